@@ -49,6 +49,9 @@ class Fields:
     def error(self, key: str, value: Any, why: str) -> ConfigError:
         return ConfigError(f"{self._source}{self.name(key)} = {value!r}: {why}")
 
+    def section_error(self, why: str) -> ConfigError:
+        return ConfigError(f"{self._source}{self._where or 'top level'}: {why}")
+
     def _get(self, key: str, default: Any) -> Any:
         self._used.add(key)
         if key in self._table:
@@ -148,6 +151,10 @@ class Fields:
         if not isinstance(value, list) or not value:
             raise self.error(key, value, "must be a non-empty array of tables")
         return [Fields(v, f"{self.name(key)}[{i}]", self._source) for i, v in enumerate(value)]
+
+    def owned_elsewhere(self, *keys: str) -> None:
+        """Mark tables that another module parses (so :meth:`done` does not refuse them)."""
+        self._used.update(keys)
 
     def done(self) -> None:
         """Refuse keys that nobody read (typos must not be silently ignored)."""

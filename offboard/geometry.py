@@ -23,6 +23,11 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` for 3-vectors (numpy's ``cross`` is ~10x slower on single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def vee(m: np.ndarray) -> np.ndarray:
     """Inverse of :func:`skew` for a skew-symmetric matrix."""
     return np.array([m[2, 1], m[0, 2], m[1, 0]])

@@ -100,7 +100,7 @@ class X4Mixer:
 def _largest_fraction(base: np.ndarray, step: np.ndarray, lo: float, hi: float) -> float:
     """Largest ``a`` in [0, 1] with ``lo <= base + a step <= hi`` (``base`` assumed feasible)."""
     a = 1.0
-    for b, s in zip(base, step):
+    for b, s in zip(base, step, strict=True):
         if s > 1e-15 and np.isfinite(hi):
             a = min(a, (hi - b) / s)
         elif s < -1e-15 and np.isfinite(lo):

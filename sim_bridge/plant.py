@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from offboard.config import Fields
-from offboard.geometry import quat_multiply, quat_normalize, quat_to_rot
+from offboard.geometry import cross, quat_multiply, quat_normalize, quat_to_rot
 from offboard.mixing import X4Mixer
 
 E3 = np.array([0.0, 0.0, 1.0])
@@ -137,9 +137,9 @@ class X4Plant:
         if self.perturbations.drag is not None:
             force = force + drag_force(v, self.perturbations.drag)  # (69) with Delta = (72)
         xi_dot = r @ v  # (1)
-        v_dot = -np.cross(w, v) + force / p.mass  # (2)
+        v_dot = -cross(w, v) + force / p.mass  # (2)
         q_dot = 0.5 * quat_multiply(q, np.concatenate(([0.0], w)))  # (3) in quaternion form
-        w_dot = self._inertia_inv @ (-np.cross(w, p.inertia @ w) + torque)  # (4)
+        w_dot = self._inertia_inv @ (-cross(w, p.inertia @ w) + torque)  # (4)
         if self.perturbations.torque_surge_amplitude is not None:
             w_dot = w_dot + torque_surge(t, self.perturbations.torque_surge_amplitude)  # (70)
         return np.concatenate((xi_dot, v_dot, q_dot, w_dot))
