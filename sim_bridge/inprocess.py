@@ -31,7 +31,7 @@ from offboard.control import (
     torque_from_tau,
 )
 from offboard.features import FeaturesLost, LineFeatures, WorldLine, exact_features
-from offboard.geometry import quat_to_rot, rot_to_euler, rotvec_to_quat, quat_multiply
+from offboard.geometry import quat_multiply, quat_to_rot, rot_to_euler, rotvec_to_quat
 from offboard.scenario import Scenario
 
 from .plant import PlantState, X4Plant
