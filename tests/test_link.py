@@ -1,0 +1,338 @@
+"""offboard.link over real loopback sockets (UDP, TCP) and a pseudo-terminal, with real pymavlink bytes."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import random
+import socket
+import time
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.link import Endpoint, LinkError, MavLink, message_id, message_name, parse_endpoint, result_name
+
+
+def run(coro, timeout=10.0):
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+# -- connection strings ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "url, expected",
+    [
+        ("udpin:127.0.0.1:14540", Endpoint("udpin", "127.0.0.1", 14540)),
+        ("udp:127.0.0.1:14540", Endpoint("udpin", "127.0.0.1", 14540)),
+        ("udpout:127.0.0.1:14580", Endpoint("udpout", "127.0.0.1", 14580)),
+        ("tcp:localhost:5760", Endpoint("tcp", "localhost", 5760)),
+        ("tcpin:127.0.0.1:5760", Endpoint("tcpin", "127.0.0.1", 5760)),
+        ("/dev/ttyUSB0", Endpoint("serial", device="/dev/ttyUSB0", baud=57600)),
+        ("/dev/ttyUSB0,921600", Endpoint("serial", device="/dev/ttyUSB0", baud=921600)),
+        ("serial:/dev/ttyACM0:115200", Endpoint("serial", device="/dev/ttyACM0", baud=115200)),
+    ],
+)
+def test_parse_endpoint(url, expected):
+    assert parse_endpoint(url) == expected
+
+
+@pytest.mark.parametrize(
+    "url, words",
+    [
+        ("udpin:127.0.0.1", "HOST:PORT"),
+        ("udpout:127.0.0.1:abc", "port"),
+        ("udpout:127.0.0.1:70000", "out of range"),
+        ("udpout:10.0.0.2:14550", "loopback"),
+        ("http://x", "expected"),
+        ("/dev/ttyUSB0,12345", "baud"),
+        ("", "empty"),
+    ],
+)
+def test_parse_endpoint_errors_name_the_problem(url, words):
+    with pytest.raises(LinkError, match=words):
+        parse_endpoint(url)
+
+
+def test_remote_host_allowed_only_when_asked():
+    assert parse_endpoint("udpout:10.0.0.2:14550", loopback_only=False).host == "10.0.0.2"
+
+
+def test_names():
+    assert message_id("ATTITUDE_QUATERNION") == 31
+    assert message_name(105) == "HIGHRES_IMU"
+    assert result_name(2) == "MAV_RESULT_DENIED"
+
+
+# -- a raw pymavlink peer on a UDP socket ----------------------------------------------------------
+
+
+class Peer:
+    """The vehicle side: a plain UDP socket and pymavlink's encoder/parser (sysid 1, compid 1)."""
+
+    def __init__(self, bind_port: int = 0) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", bind_port))
+        self.sock.setblocking(False)
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.received: list = []
+        self.last_addr = None
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def packet(self, msg) -> bytes:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return bytes(buf)
+
+    def sendto(self, data: bytes, port: int) -> None:
+        self.sock.sendto(data, ("127.0.0.1", port))
+
+    def poll(self) -> list:
+        out = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except BlockingIOError:
+                break
+            self.last_addr = addr
+            for m in self.parser.parse_buffer(data) or []:
+                if m.get_type() != "BAD_DATA":
+                    out.append(m)
+        self.received.extend(out)
+        return out
+
+    async def wait_for(self, type_: str, timeout: float = 2.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for m in self.poll():
+                if m.get_type() == type_:
+                    return m
+            await asyncio.sleep(0.005)
+        return None
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def vehicle_heartbeat():
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, 3, 3
+    )
+
+
+def test_udpout_heartbeat_as_onboard_controller_at_1hz():
+    async def main():
+        peer = Peer()
+        rec = []
+        link = MavLink(f"udpout:127.0.0.1:{peer.port}", sysid=42, recorder=lambda d, b, t: rec.append((d, b, t)))
+        await link.open()
+        try:
+            first = await peer.wait_for("HEARTBEAT", 1.0)
+            t0 = time.monotonic()
+            second = await peer.wait_for("HEARTBEAT", 2.0)
+            dt = time.monotonic() - t0
+        finally:
+            await link.close()
+            peer.close()
+        return first, second, dt, rec
+
+    first, second, dt, rec = run(main())
+    assert first is not None and second is not None
+    assert first.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+    assert first.autopilot == mavlink.MAV_AUTOPILOT_INVALID
+    assert (first.get_srcSystem(), first.get_srcComponent()) == (42, 191)
+    assert first.get_msgbuf()[0] == 0xFD  # MAVLink 2
+    assert 0.8 < dt < 1.25
+    assert [d for d, _, _ in rec].count("out") >= 2
+    assert second.get_seq() == (first.get_seq() + 1) % 256
+
+
+def test_udpin_replies_to_last_sender_and_dispatches_typed_messages():
+    async def main():
+        link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
+        await link.open()
+        port = link.local_address[1]
+        peer = Peer()
+        got = []
+        link.add_listener(got.append)
+        try:
+            peer.sendto(peer.packet(vehicle_heartbeat()), port)
+            hb = await link.recv_match("HEARTBEAT", timeout=1.0)
+            link.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            cmd = await peer.wait_for("COMMAND_LONG")
+        finally:
+            await link.close()
+            peer.close()
+        return hb, cmd, got, link.stats
+
+    hb, cmd, got, stats = run(main())
+    assert hb is not None and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
+    assert cmd is not None and cmd.command == 400 and cmd.param1 == 1.0
+    assert (cmd.get_srcSystem(), cmd.get_srcComponent()) == (1, 191)
+    assert [m.get_type() for m in got] == ["HEARTBEAT"]
+    assert stats.rx_packets == 1 and stats.tx_packets == 1 and stats.tx_errors == 0
+
+
+def test_udpin_cannot_send_before_a_peer_is_known():
+    async def main():
+        link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
+        await link.open()
+        link.send_heartbeat()
+        await link.close()
+        return link.stats
+
+    stats = run(main())
+    assert stats.tx_packets == 0 and stats.tx_errors == 1
+
+
+def test_malformed_bytes_are_counted_and_skipped():
+    async def main():
+        link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
+        await link.open()
+        port = link.local_address[1]
+        peer = Peer()
+        got = []
+        link.add_listener(lambda m: got.append(m.get_type()))
+        good = peer.packet(vehicle_heartbeat())
+        bad_crc = bytearray(peer.packet(vehicle_heartbeat()))
+        bad_crc[-1] ^= 0xFF
+        truncated = peer.packet(mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0, 0, 0))[:9]
+        try:
+            peer.sendto(b"\x00\x01garbage\xff" * 5, port)
+            peer.sendto(bytes(bad_crc), port)
+            peer.sendto(good, port)
+            peer.sendto(truncated, port)  # a datagram cut short: the parser resyncs on the next one
+            peer.sendto(random.Random(7).randbytes(300), port)
+            for _ in range(3):
+                peer.sendto(peer.packet(vehicle_heartbeat()), port)
+            peer.sendto(good[:3] + b"\xfd\xfd\xfd" + good, port)
+            await asyncio.sleep(0.2)
+        finally:
+            await link.close()
+            peer.close()
+        return got, link.stats
+
+    got, stats = run(main())
+    assert got.count("HEARTBEAT") >= 4  # the good ones, whatever the garbage around them
+    assert stats.bad_packets >= 3 and stats.bad_bytes >= 50
+
+
+def test_listener_exception_does_not_kill_the_link():
+    async def main():
+        link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
+        await link.open()
+        peer = Peer()
+
+        def boom(msg):
+            raise RuntimeError("listener bug")
+
+        link.add_listener(boom)
+        peer.sendto(peer.packet(vehicle_heartbeat()), link.local_address[1])
+        await asyncio.sleep(0.05)
+        peer.sendto(peer.packet(vehicle_heartbeat()), link.local_address[1])
+        hb = await link.recv_match("HEARTBEAT", timeout=1.0)
+        await link.close()
+        peer.close()
+        return hb, link.stats
+
+    hb, stats = run(main())
+    assert hb is not None and stats.rx_packets == 2
+
+
+def test_sequence_gaps_counted():
+    async def main():
+        link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
+        await link.open()
+        peer = Peer()
+        port = link.local_address[1]
+        peer.sendto(peer.packet(vehicle_heartbeat()), port)
+        for _ in range(3):  # three packets "lost" on the way
+            peer.packet(vehicle_heartbeat())
+        peer.sendto(peer.packet(vehicle_heartbeat()), port)
+        await asyncio.sleep(0.1)
+        await link.close()
+        peer.close()
+        return link.stats
+
+    stats = run(main())
+    assert stats.rx_packets == 2 and stats.rx_seq_lost == 3
+
+
+def test_tcp_client_both_ways():
+    async def main():
+        parser = mavlink.MAVLink(None)
+        enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        received = asyncio.Queue()
+
+        async def handle(reader, writer):
+            writer.write(bytes(vehicle_heartbeat().pack(enc)))
+            await writer.drain()
+            while True:
+                data = await reader.read(1024)
+                if not data:
+                    break
+                for m in parser.parse_buffer(data) or []:
+                    await received.put(m)
+
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        link = MavLink(f"tcp:127.0.0.1:{port}", heartbeat_hz=0)
+        await link.open()
+        try:
+            hb = await link.recv_match("HEARTBEAT", timeout=2.0)
+            link.mav.param_request_read_send(1, 1, b"MPC_THR_HOVER", -1)
+            req = await asyncio.wait_for(received.get(), 2.0)
+        finally:
+            await link.close()
+            server.close()
+        return hb, req
+
+    hb, req = run(main())
+    assert hb is not None
+    assert req.get_type() == "PARAM_REQUEST_READ" and req.param_id == "MPC_THR_HOVER"
+
+
+def test_serial_over_a_pty():
+    async def main():
+        master, slave = os.openpty()
+        path = os.ttyname(slave)
+        os.set_blocking(master, False)
+        link = MavLink(f"{path},115200", heartbeat_hz=0)
+        await link.open()
+        enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        parser = mavlink.MAVLink(None)
+        try:
+            pkt = bytes(vehicle_heartbeat().pack(enc))
+            os.write(master, pkt[:5])  # split across reads, as a UART delivers it
+            await asyncio.sleep(0.02)
+            os.write(master, pkt[5:])
+            hb = await link.recv_match("HEARTBEAT", timeout=2.0)
+            link.send_heartbeat()
+            out = None
+            for _ in range(100):
+                try:
+                    data = os.read(master, 1024)
+                except BlockingIOError:
+                    await asyncio.sleep(0.01)
+                    continue
+                msgs = parser.parse_buffer(data) or []
+                if msgs:
+                    out = msgs[0]
+                    break
+        finally:
+            await link.close()
+            os.close(master)
+            os.close(slave)
+        return hb, out
+
+    hb, out = run(main())
+    assert hb is not None and hb.type == mavlink.MAV_TYPE_QUADROTOR
+    assert out is not None and out.get_type() == "HEARTBEAT" and out.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER

@@ -1,0 +1,129 @@
+"""Controller output -> SET_ATTITUDE_TARGET / SET_ACTUATOR_CONTROL_TARGET (pure conversion + real encoding)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.setpoints import (
+    RatesSetpoint,
+    SetpointConfig,
+    SetpointError,
+    hold_setpoint,
+    rates_message,
+    rates_setpoint,
+    setpoint,
+    torque_message,
+    torque_setpoint,
+)
+
+
+@dataclass
+class Out:
+    t: float
+    thrust: float
+    tau: np.ndarray
+    torque: np.ndarray
+    thrust_rate: float = 0.0
+    status: str = "ok"
+
+
+CFG = SetpointConfig(mass=0.6, gravity=10.0, hover_thrust=0.5, rate_lead_time=0.05, max_body_rate=6.0)
+
+
+def test_hover_thrust_maps_to_mpc_thr_hover():
+    sp = rates_setpoint(Out(1.0, 6.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG, hover_thrust=0.37)
+    assert sp.thrust == pytest.approx(0.37)
+    assert not sp.saturated
+    sp2 = rates_setpoint(Out(1.0, 9.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG, hover_thrust=0.37)
+    assert sp2.thrust == pytest.approx(0.37 * 1.5)
+
+
+def test_thrust_clipped_to_unit_interval():
+    hi = rates_setpoint(Out(0.0, 100.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG)
+    lo = rates_setpoint(Out(0.0, -3.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG)
+    assert hi.thrust == 1.0 and hi.saturated
+    assert lo.thrust == 0.0 and lo.saturated
+
+
+def test_rate_setpoint_is_estimate_plus_tau_times_lead():
+    omega = np.array([0.1, -0.2, 0.05])
+    tau = np.array([2.0, 4.0, -1.0])
+    sp = rates_setpoint(Out(0.0, 6.0, tau, np.zeros(3)), omega, CFG)
+    np.testing.assert_allclose(sp.rates, omega + 0.05 * tau)
+    # First-order rate loop dOmega/dt = (sp - Omega)/T_lead delivers exactly tau at this instant.
+    np.testing.assert_allclose((sp.rates - omega) / CFG.rate_lead_time, tau)
+
+
+def test_rates_clipped_per_axis():
+    sp = rates_setpoint(Out(0.0, 6.0, np.array([1000.0, -1000.0, 0.0]), np.zeros(3)), np.zeros(3), CFG)
+    np.testing.assert_allclose(sp.rates, [6.0, -6.0, 0.0])
+    assert sp.saturated
+
+
+@pytest.mark.parametrize(
+    "out",
+    [
+        Out(0.0, float("nan"), np.zeros(3), np.zeros(3)),
+        Out(0.0, 6.0, np.array([np.inf, 0, 0]), np.zeros(3)),
+        Out(0.0, 6.0, np.zeros(2), np.zeros(3)),
+    ],
+)
+def test_non_finite_output_refused(out):
+    with pytest.raises(SetpointError):
+        rates_setpoint(out, np.zeros(3), CFG)
+
+
+def test_torque_mode_normalises_and_clips():
+    cfg = SetpointConfig(mode="torque", torque_full_scale=np.array([2.0, 2.0, 0.2]), thrust_full_scale=12.0)
+    sp = torque_setpoint(Out(0.0, 6.0, np.zeros(3), np.array([1.0, -3.0, 0.05])), cfg)
+    np.testing.assert_allclose(sp.controls, [0.5, -1.0, 0.25, 0.5])
+    assert sp.saturated
+    sp2 = setpoint(Out(0.0, 6.0, np.zeros(3), np.array([1.0, -1.0, 0.05])), np.zeros(3), cfg)
+    assert not sp2.saturated
+
+
+def _roundtrip(msg):
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    buf = msg.pack(enc)
+    assert buf[0] == 0xFD  # MAVLink 2
+    dec = mavlink.MAVLink(None)
+    return dec.parse_buffer(buf)[0]
+
+
+def test_rates_message_encodes_type_mask_128():
+    sp = RatesSetpoint(12.3456, np.array([0.1, -0.2, 0.3]), 0.42, False)
+    m = _roundtrip(rates_message(sp, 1, 1))
+    assert m.get_type() == "SET_ATTITUDE_TARGET"
+    assert m.type_mask == 128
+    assert m.time_boot_ms == 12346
+    assert (m.target_system, m.target_component) == (1, 1)
+    np.testing.assert_allclose([m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate], [0.1, -0.2, 0.3], rtol=1e-6)
+    assert m.thrust == pytest.approx(0.42)
+    assert list(m.q) == [1.0, 0.0, 0.0, 0.0]
+
+
+def test_torque_message_group0():
+    cfg = SetpointConfig(mode="torque")
+    sp = torque_setpoint(Out(2.5, 6.0, np.zeros(3), np.array([0.2, 0.4, -0.02])), cfg)
+    m = _roundtrip(torque_message(sp, 1, 1))
+    assert m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"
+    assert m.group_mlx == 0 and m.time_usec == 2_500_000
+    np.testing.assert_allclose(m.controls[:4], [0.1, 0.2, -0.1, 0.5], rtol=1e-6)
+    assert list(m.controls[4:]) == [0.0] * 4
+
+
+def test_hold_setpoint_is_harmless():
+    assert hold_setpoint(0.0, CFG).values() == (0.0, 0.0, 0.0, 0.0)
+    assert hold_setpoint(0.0, SetpointConfig(mode="torque")).values() == (0.0, 0.0, 0.0, 0.0)
+
+
+def test_bad_mode_refused():
+    with pytest.raises(ValueError):
+        SetpointConfig(mode="attitude")
