@@ -1,0 +1,170 @@
+"""Run folders: the tlog reads back with pymavlink (and mavlogdump.py), and SIGKILL loses at most ~1 s."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.features import FeaturesLost, LineFeatures
+from offboard.records import LINK_IN, LINK_OUT, RunRecorder, new_run_dir, read_tlog, tlog_record
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def packet(enc, msg) -> bytes:
+    buf = bytes(msg.pack(enc))
+    enc.seq = (enc.seq + 1) % 256
+    return buf
+
+
+def test_tlog_format_is_qgc_mavproxy():
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    pkt = packet(enc, mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
+    rec = tlog_record(pkt, 1_700_000_000.123456, LINK_OUT)
+    assert len(rec) == 8 + len(pkt)
+    usec = int.from_bytes(rec[:8], "big")
+    assert usec & 3 == LINK_OUT
+    assert abs(usec - 1_700_000_000_123_456) <= 3
+    assert rec[8:] == pkt
+
+
+def test_packets_in_and_out_read_back_with_pymavlink(tmp_path):
+    veh = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    app = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    t0 = time.time()
+    sent = []
+    with RunRecorder(tmp_path) as rec:
+        for i in range(200):
+            rec.packet("in", packet(veh, mavlink.MAVLink_attitude_message(i, 0.01 * i, 0, 0, 0, 0, 0)), t0 + 0.004 * i)
+            msg = mavlink.MAVLink_set_attitude_target_message(i, 1, 1, 128, (1, 0, 0, 0), 0.001 * i, 0, 0, 0.5)
+            rec.packet("out", packet(app, msg), t0 + 0.004 * i + 0.001)
+            sent.append(i)
+    rows = read_tlog(tmp_path / "flight.tlog")
+    assert len(rows) == 400
+    ins = [(t, m) for t, link, m in rows if link == LINK_IN]
+    outs = [(t, m) for t, link, m in rows if link == LINK_OUT]
+    assert [m.time_boot_ms for _, m in ins] == list(range(200))
+    assert [m.time_boot_ms for _, m in outs] == sent
+    assert all(m.get_type() == "SET_ATTITUDE_TARGET" and m.get_srcComponent() == 191 for _, m in outs)
+    times = [t for t, _, _ in rows]
+    assert times == sorted(times) and abs(times[0] - t0) < 1e-5
+
+
+@pytest.mark.skipif(shutil.which("mavlogdump.py") is None, reason="mavlogdump.py not installed")
+def test_mavlogdump_reads_the_tlog(tmp_path):
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    with RunRecorder(tmp_path) as rec:
+        for i in range(25):
+            msg = mavlink.MAVLink_set_attitude_target_message(i, 1, 1, 128, (1, 0, 0, 0), 0, 0, 0, 0.5)
+            rec.packet("out", packet(enc, msg), time.time())
+    out = subprocess.run(
+        [
+            sys.executable,
+            shutil.which("mavlogdump.py"),
+            "--types",
+            "SET_ATTITUDE_TARGET",
+            str(tmp_path / "flight.tlog"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env={**os.environ, "MAVLINK20": "1"},
+    )
+    assert out.returncode == 0, out.stderr
+    lines = [ln for ln in out.stdout.splitlines() if "SET_ATTITUDE_TARGET" in ln]
+    assert len(lines) == 25
+    assert "type_mask : 128" in lines[0]
+
+
+def test_frames_features_events_config(tmp_path):
+    with RunRecorder(tmp_path) as rec:
+        h = np.array([[0.0, 0.6, 0.8], [0.0, -0.6, 0.8]])
+        rec.frame(LineFeatures(1.0, h, np.array([1.0, 0, 0]), np.ones(2)), seq=3, extract_ms=1.25)
+        rec.frame(FeaturesLost(1.033, "dark frame"), seq=4)
+        rec.event("transition", src="a", dst="b", reason="because")
+        rec.config({"link": {"connect": "udpin:127.0.0.1:14540"}, "v": np.arange(3)})
+        rec.control(1.0, "servo", None, [0.1, 0.2, 0.3, 0.4])
+        rec.summary({"outcome": "ok", "nan": float("nan")})
+    frames = (tmp_path / "frames.csv").read_text().splitlines()
+    assert frames[0] == "t,seq,t_wall,lines,status,extract_ms"
+    assert frames[1].startswith("1.000000,3,") and frames[1].endswith(",2,ok,1.250")
+    assert "lost: dark frame" in frames[2]
+    feats = [json.loads(x) for x in (tmp_path / "features.jsonl").read_text().splitlines()]
+    assert feats[0]["h"] == h.tolist() and feats[1]["lost"] == "dark frame"
+    ev = json.loads((tmp_path / "events.jsonl").read_text())
+    assert ev["event"] == "transition" and ev["reason"] == "because"
+    assert json.loads((tmp_path / "config.json").read_text())["v"] == [0, 1, 2]
+    assert json.loads((tmp_path / "summary.json").read_text()) == {"outcome": "ok", "nan": None}
+
+
+def test_new_run_dir_is_unique(tmp_path):
+    a, b = new_run_dir(tmp_path, "x"), new_run_dir(tmp_path, "x")
+    assert a != b and a.is_dir() and b.is_dir()
+
+
+CHILD = textwrap.dedent(
+    """
+    import asyncio, os, sys, time
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+    from offboard.records import RunRecorder
+
+    async def main(folder, burst):
+        rec = RunRecorder(folder, flush_interval=0.5)
+        flusher = asyncio.create_task(rec.flush_periodically())
+        enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+        i = 0
+        print("ready", flush=True)
+        while True:
+            if not burst or i < 100:
+                msg = mavlink.MAVLink_set_attitude_target_message(i, 1, 1, 128, (1, 0, 0, 0), 0, 0, 0, 0.5)
+                buf = bytes(msg.pack(enc)); enc.seq = (enc.seq + 1) % 256
+                rec.packet("out", buf, time.time())
+                rec.event("tick", i=i)
+                i += 1
+            await asyncio.sleep(0.002)
+
+    asyncio.run(main(sys.argv[1], sys.argv[2] == "burst"))
+    """
+)
+
+
+@pytest.mark.parametrize("mode", ["stream", "burst"])
+def test_sigkill_loses_at_most_the_last_second(tmp_path, mode):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(tmp_path), mode], stdout=subprocess.PIPE, env=env, text=True
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(1.6)
+        t_kill = time.time()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    rows = read_tlog(tmp_path / "flight.tlog")
+    idx = [m.time_boot_ms for _, _, m in rows]
+    assert idx == list(range(len(idx))), "records must be contiguous: no hole, no garbage"
+    if mode == "burst":
+        assert len(idx) == 100  # written ~1.5 s before the kill, idle since: all of it is on disk
+    else:
+        assert len(idx) > 100
+        assert rows[-1][0] >= t_kill - 1.0  # at most the last second is lost
+    events = (tmp_path / "events.jsonl").read_text().splitlines()
+    complete = [json.loads(x) for x in events[:-1]]  # the last line may be cut mid-write
+    assert [e["i"] for e in complete] == list(range(len(complete)))
