@@ -247,8 +247,7 @@ def _run_sampled(
                 progress(t / duration)
         if k == n_ticks:
             break
-        for _ in range(sub):
-            state = plant.step_wrench(state, dt, alloc.thrust, alloc.torque)
+        state = plant.advance(state, dt, sub, alloc.thrust, alloc.torque)
     return _result(sc, rec)
 
 

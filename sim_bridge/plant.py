@@ -10,12 +10,13 @@ Pure: no I/O, no clock; time is an argument.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from offboard.config import Fields
-from offboard.geometry import cross, quat_multiply, quat_normalize, quat_to_rot
+from offboard.geometry import quat_to_rot
 from offboard.mixing import X4Mixer
 
 E3 = np.array([0.0, 0.0, 1.0])
@@ -80,7 +81,7 @@ def drag_force(v_body: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
 def torque_surge(t: float, amplitude: float) -> np.ndarray:
     """Eq. (71): the deterministic 'surge' added to the angular acceleration tau (70), rad/s^2."""
     return amplitude * np.array(
-        [0.0, 0.1 * np.cos(t / 10.0) * np.sin(t / 5.0), np.cos(t / 5.0) * np.sin(t / 10.0)]
+        [0.0, 0.1 * math.cos(t / 10.0) * math.sin(t / 5.0), math.cos(t / 5.0) * math.sin(t / 10.0)]
     )
 
 
@@ -126,34 +127,80 @@ class X4Plant:
 
     def __post_init__(self) -> None:
         self.mixer = self.params.mixer()
-        self._inertia_inv = np.linalg.inv(self.params.inertia)
+        inertia = self.params.inertia
+        if np.any(np.abs(inertia - np.diag(np.diag(inertia))) > 0.0):
+            raise ValueError("the plant takes a diagonal inertia (body axes = principal axes)")
+        self._inertia = tuple(float(v) for v in np.diag(inertia))
 
     def derivative(self, t: float, x: np.ndarray, thrust: float, torque: np.ndarray) -> np.ndarray:
-        """Time derivative of the stacked state ``(xi, V, q, Omega)`` for wrench ``(T, Gamma)``."""
+        """Time derivative of the stacked state ``(xi, V, q, Omega)`` for the wrench ``(T, Gamma)``."""
+        return np.array(self._derivative(t, [float(v) for v in x], float(thrust), [float(v) for v in torque]))
+
+    def _derivative(self, t: float, x: list[float], thrust: float, torque: list[float]) -> list[float]:
+        # Written out in floats: on 3-vectors this is ~10x faster than numpy, and the plant is the
+        # innermost loop of every simulation. The numpy form of each line is in the comment.
         p = self.params
-        v, q, w = x[3:6], x[6:10], x[10:13]
-        r = quat_to_rot(q)
-        force = -thrust * E3 + p.mass * p.gravity * (r.T @ E3)  # (60)
-        if self.perturbations.drag is not None:
-            force = force + drag_force(v, self.perturbations.drag)  # (69) with Delta = (72)
-        xi_dot = r @ v  # (1)
-        v_dot = -cross(w, v) + force / p.mass  # (2)
-        q_dot = 0.5 * quat_multiply(q, np.concatenate(([0.0], w)))  # (3) in quaternion form
-        w_dot = self._inertia_inv @ (-cross(w, p.inertia @ w) + torque)  # (4)
-        if self.perturbations.torque_surge_amplitude is not None:
-            w_dot = w_dot + torque_surge(t, self.perturbations.torque_surge_amplitude)  # (70)
-        return np.concatenate((xi_dot, v_dot, q_dot, w_dot))
+        _, _, _, v1, v2, v3, qw, qx, qy, qz, w1, w2, w3 = x
+        n2 = qw * qw + qx * qx + qy * qy + qz * qz  # R(q / |q|) without the square root
+        s = 2.0 / n2
+        r11, r12, r13 = 1.0 - s * (qy * qy + qz * qz), s * (qx * qy - qw * qz), s * (qx * qz + qw * qy)
+        r21, r22, r23 = s * (qx * qy + qw * qz), 1.0 - s * (qx * qx + qz * qz), s * (qy * qz - qw * qx)
+        r31, r32, r33 = s * (qx * qz - qw * qy), s * (qy * qz + qw * qx), 1.0 - s * (qx * qx + qy * qy)
+        mg = p.mass * p.gravity
+        f1, f2, f3 = mg * r31, mg * r32, mg * r33 - thrust  # (60): F = -T E3 + m g R^T E3
+        if self.perturbations.drag is not None:  # (69) with Delta = D of (72)
+            c1, c2, c3 = self.perturbations.drag
+            f1, f2, f3 = f1 - c1 * abs(v1) * v1, f2 - c2 * abs(v2) * v2, f3 - c3 * abs(v3) * v3
+        m = p.mass
+        ix, iy, iz = self._inertia
+        g1, g2, g3 = torque
+        a1 = (g1 - (w2 * iz * w3 - w3 * iy * w2)) / ix  # (4): I dOmega = -Omega x I Omega + Gamma
+        a2 = (g2 - (w3 * ix * w1 - w1 * iz * w3)) / iy
+        a3 = (g3 - (w1 * iy * w2 - w2 * ix * w1)) / iz
+        if self.perturbations.torque_surge_amplitude is not None:  # (70)-(71)
+            amp = self.perturbations.torque_surge_amplitude
+            a2 += amp * 0.1 * math.cos(t / 10.0) * math.sin(t / 5.0)
+            a3 += amp * math.cos(t / 5.0) * math.sin(t / 10.0)
+        return [
+            r11 * v1 + r12 * v2 + r13 * v3,  # (1): dxi/dt = R V
+            r21 * v1 + r22 * v2 + r23 * v3,
+            r31 * v1 + r32 * v2 + r33 * v3,
+            -(w2 * v3 - w3 * v2) + f1 / m,  # (2): m dV/dt = -m Omega x V + F
+            -(w3 * v1 - w1 * v3) + f2 / m,
+            -(w1 * v2 - w2 * v1) + f3 / m,
+            0.5 * (-qx * w1 - qy * w2 - qz * w3),  # (3) as dq/dt = q * (0, Omega) / 2
+            0.5 * (qw * w1 + qy * w3 - qz * w2),
+            0.5 * (qw * w2 - qx * w3 + qz * w1),
+            0.5 * (qw * w3 + qx * w2 - qy * w1),
+            a1,
+            a2,
+            a3,
+        ]
+
+    def _rk4(self, t: float, x: list[float], dt: float, thrust: float, torque: list[float]) -> list[float]:
+        h = 0.5 * dt
+        k1 = self._derivative(t, x, thrust, torque)
+        k2 = self._derivative(t + h, [a + h * b for a, b in zip(x, k1)], thrust, torque)
+        k3 = self._derivative(t + h, [a + h * b for a, b in zip(x, k2)], thrust, torque)
+        k4 = self._derivative(t + dt, [a + dt * b for a, b in zip(x, k3)], thrust, torque)
+        c = dt / 6.0
+        y = [a + c * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
+        n = (y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9]) ** 0.5  # back onto |q| = 1
+        y[6], y[7], y[8], y[9] = y[6] / n, y[7] / n, y[8] / n, y[9] / n
+        return y
+
+    def advance(self, state: PlantState, dt: float, steps: int, thrust: float, torque: np.ndarray) -> PlantState:
+        """``steps`` RK4 steps of length ``dt`` with the wrench ``(T, Gamma)`` held (zero-order hold)."""
+        x = [float(v) for v in state.as_vector()]
+        thrust, torque_list = float(thrust), [float(v) for v in torque]
+        t0 = state.time
+        for k in range(steps):
+            x = self._rk4(t0 + k * dt, x, dt, thrust, torque_list)
+        return PlantState.from_vector(np.array(x), t0 + steps * dt)
 
     def step_wrench(self, state: PlantState, dt: float, thrust: float, torque: np.ndarray) -> PlantState:
-        """One RK4 step of length ``dt`` with the wrench held constant."""
-        t, x = state.time, state.as_vector()
-        k1 = self.derivative(t, x, thrust, torque)
-        k2 = self.derivative(t + 0.5 * dt, x + 0.5 * dt * k1, thrust, torque)
-        k3 = self.derivative(t + 0.5 * dt, x + 0.5 * dt * k2, thrust, torque)
-        k4 = self.derivative(t + dt, x + dt * k3, thrust, torque)
-        x_next = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        x_next[6:10] = quat_normalize(x_next[6:10])
-        return PlantState.from_vector(x_next, t + dt)
+        """One RK4 step of length ``dt`` with the wrench held constant, then ``q <- q / |q|``."""
+        return self.advance(state, dt, 1, thrust, torque)
 
     def step(self, state: PlantState, dt: float, rotor_thrusts: np.ndarray) -> PlantState:
         """One step with the four rotor thrusts (fr, fl, rr, rl) held; (62)-(65) give the wrench."""

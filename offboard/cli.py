@@ -1,0 +1,155 @@
+"""The ``offboard`` command line. Each sub-command is a thin edge over pure code."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError
+
+
+def _progress(label: str):
+    """A one-line progress bar on stderr, only on a terminal."""
+    if not sys.stderr.isatty():
+        return None
+    last = [0.0]
+
+    def show(fraction: float) -> None:
+        now = time.monotonic()
+        if now - last[0] < 0.2 and fraction < 1.0:
+            return
+        last[0] = now
+        n = int(30 * min(max(fraction, 0.0), 1.0))
+        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * fraction:5.1f}%")
+        sys.stderr.flush()
+
+    return show
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from sim_bridge.inprocess import LOG_COLUMNS, run_scenario, summarize
+
+    from .analysis import drag_steady_pitch, drag_steady_speed
+    from .plots import trajectory_figure
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    out = Path(args.out or Path("runs") / sc.name)
+    out.mkdir(parents=True, exist_ok=True)
+    wall = time.monotonic()
+    result = run_scenario(sc, duration=args.duration, progress=_progress(sc.name))
+    wall = time.monotonic() - wall
+    if sys.stderr.isatty():
+        sys.stderr.write("\n")
+    summary = summarize(result)
+    summary["wall_time_s"] = wall
+    setpoint = None
+    if sc.perturbations.drag is not None:
+        v_pred = drag_steady_speed(sc.setpoint.speed, float(sc.perturbations.drag[0]), sc.gains, sc.vehicle.mass)
+        summary["steady_state_analysis"] = {
+            "predicted_speed": v_pred,
+            "predicted_pitch_rad": drag_steady_pitch(v_pred, float(sc.perturbations.drag[0]), sc.vehicle.mass,
+                                                     sc.vehicle.gravity),
+            "speed_error_relative": summary["steady_state_mean"]["v_forward"] / v_pred - 1.0,
+        }
+        setpoint = {"speed": sc.setpoint.speed, "predicted_speed": v_pred}
+    with open(out / "trajectory.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(LOG_COLUMNS)
+        writer.writerows(np.round(result.log, 9).tolist())
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    columns = {name: result.column(name) for name in LOG_COLUMNS}
+    trajectory_figure(columns, f"{sc.name}: {sc.description}", out / "figure.png", setpoint)
+    _print_summary(summary, out)
+    return 0
+
+
+def _print_summary(s: dict, out: Path) -> None:
+    ss = s["steady_state_mean"]
+    conv = s["convergence_time_s"]
+    print(f"scenario {s['scenario']}: {s['duration_s']:.1f} s simulated in {s['wall_time_s']:.1f} s")
+    print(f"  |delta1|: {s['delta1_initial']:.4f} -> {s['delta1_final']:.2e}; "
+          f"1 % convergence at {'never' if conv is None else f'{conv:.2f} s'}")
+    print(f"  steady state (last third): lateral offset {s['steady_state_lateral_offset_m']:+.4f} m, "
+          f"height error {s['steady_state_height_error_m']:+.4f} m, v_forward {ss['v_forward']:.4f} m/s, "
+          f"roll {np.degrees(ss['roll']):+.3f} deg, pitch {np.degrees(ss['pitch']):+.3f} deg")
+    if "steady_state_analysis" in s:
+        a = s["steady_state_analysis"]
+        print(f"  drag analysis: v = {a['predicted_speed']:.4f} m/s, pitch {np.degrees(a['predicted_pitch_rad']):+.3f} "
+              f"deg (simulated speed {100 * a['speed_error_relative']:+.2f} %)")
+    print(f"  rotor thrusts {s['rotor_thrust_min_N']:.3f} .. {s['rotor_thrust_max_N']:.3f} N "
+          f"(limits {s['rotor_limits']}, within: {s['rotors_within_limits']}); "
+          f"Lyapunov monotone: {s['lyapunov_monotone']}")
+    print(f"  wrote {out / 'trajectory.csv'}, {out / 'summary.json'}, {out / 'figure.png'}")
+
+
+def cmd_region(args: argparse.Namespace) -> int:
+    from .plots import region_figure
+    from .region import h_max_estimate, region_grid
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    g, t = sc.gains, sc.target
+    half = 0.5 * (t.count - 1) * t.spacing
+    extent = max(8.0, 2.0 * half + 4.0)
+    y = np.linspace(-extent, extent, args.resolution)
+    z = np.linspace(t.center[2] - extent, t.center[2] + 1.0, args.resolution)
+    grid = region_grid(sc.lines, y, z, g.lambda_min, g.lambda_max)
+    points = np.array([[ln.point @ t.across, ln.point[2]] for ln in sc.lines])
+    trajectory = None
+    if args.trajectory:
+        data = np.genfromtxt(args.trajectory, delimiter=",", names=True)
+        trajectory = np.column_stack((data["y"], data["z"]))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    region_figure(grid, points, g.lambda_min, g.lambda_max, out, trajectory)
+    est = h_max_estimate(t.spacing, g.lambda_min)
+    print(f"(68) estimate: h_max = {est:.3f} m for r = {t.spacing} m, lambda_min = {g.lambda_min} 1/m")
+    print(f"grid ({args.resolution}x{args.resolution}): Upsilon reaches {grid.max_height(t.center[2]):.3f} m "
+          "above the target plane")
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="offboard",
+        description="Image-based visual servoing of a multirotor on parallel lines (Mahony & Hamel), over MAVLink.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="fly a scenario in-process (no MAVLink) and write its figures")
+    p.add_argument("--scenario", required=True, help="scenario name in configs/ or a .toml path")
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--out", default=None, help="output folder (default: runs/SCENARIO)")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("region", help="draw Fig. 6 (the region Upsilon) and print the (68) estimate")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--resolution", type=int, default=161, help="grid points per axis")
+    p.add_argument("--trajectory", default=None, help="trajectory.csv of a run to overlay")
+    p.set_defaults(func=cmd_region)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"offboard: config error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("offboard: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
