@@ -263,10 +263,12 @@ def control_law(
     )
     w2 = l2 * (l2 + l3) * (l2 * e.eta2 - l2 * e.eta3 - (l2 + l3 + l4) * e.eta4)
 
-    # (39)-(41), corrected (note 3): the world-frame second derivative of F is
-    #   D(D(F)) = U w2 + sk(U) w1 = -(f F + 2 dT Omega x F + T tau x F + T Omega x (Omega x F))
+    # (39)-(41), corrected (note 3). With D(x) = dx/dt + Omega x x (the world-frame rate, in the body),
+    # (35)-(36) read w1 = D(D(F)) x U - Omega x (D(F) x U) and w2 = U^T D(D(F)), so
+    #   D(D(F)) = U w2 + U x (w1 + Omega x (D(F) x U)) = -(f F + 2 dT Omega x F + T tau x F + T Omega x (Omega x F))
     bold_f = THRUST_AXIS
-    d2_force = U * w2 + skew(U) @ w1
+    d3 = cross(thrust_force_rate(thrust, thrust_rate, omega), U)  # D3 = d/dt(F x U) + Omega x (F x U)
+    d2_force = U * w2 + skew(U) @ (w1 + cross(omega, d3))
     b = -d2_force - 2.0 * thrust_rate * cross(omega, bold_f) - thrust * cross(omega, cross(omega, bold_f))
     # b = f F + T tau x F (66, corrected: (T tau2, -T tau1, f) for F = E3); solve for f and pi_F tau
     f = float(bold_f @ b)
