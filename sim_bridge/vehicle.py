@@ -1,0 +1,726 @@
+"""The built-in X4 as a PX4-like vehicle: modes, arming, inner loops, failsafe, ground contact.
+
+Pure logic, no sockets and no wall clock: every method takes or uses the simulation time ``self.t``,
+which only :meth:`Vehicle.step` advances. The MAVLink face (``sim_bridge.mavlink_sim``) translates
+messages into the calls below and the vehicle's state back into telemetry.
+
+What it models, and how closely
+--------------------------------
+- **Modes** (PX4 nav states, heartbeat custom-mode encoding ``main << 16 | sub << 24``):
+  AUTO.LOITER ("Hold", the boot mode), AUTO.TAKEOFF, AUTO.LAND and OFFBOARD. The sim has no RC, so
+  the manual-family modes (MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED) and AUTO.MISSION / AUTO.RTL are
+  refused with ``TEMPORARILY_REJECTED``, which is what PX4 answers for a mode it cannot enter.
+- **Arming** (MAV_CMD_COMPONENT_ARM_DISARM): refused (``TEMPORARILY_REJECTED``) in OFFBOARD without a
+  live setpoint stream; disarm refused in the air unless forced (param2 = 21196), as PX4's
+  "Disarming denied: not landed". Auto-disarm after landing (COM_DISARM_LAND) and when no takeoff
+  follows arming (COM_DISARM_PRFLT); zero or negative disables either, as in PX4.
+- **OFFBOARD**: entered only while setpoints stream (the last one younger than COM_OF_LOSS_T); left
+  for the COM_OBL_RC_ACT action when the stream stops for COM_OF_LOSS_T. Actions: 0 Position,
+  1 Altitude, 5 Hold -> hold position (the sim has no sticks, so Position/Altitude mode without
+  stick input *is* a position hold); 3 Return -> land here (no RTL navigator); 4 Land; 6 Terminate
+  and 7 Disarm -> motors off.
+- **Setpoints**: body rates + normalised thrust (SET_ATTITUDE_TARGET type_mask 128), attitude +
+  thrust (type_mask 7), position/velocity (SET_POSITION_TARGET_LOCAL_NED), and, built-in sim only,
+  collective thrust [N] + body torque [N m] (SET_ACTUATOR_CONTROL_TARGET group 200, see
+  ``mavlink_sim``) for the paper-exact mode.
+- **Inner loops**: PX4's cascade shape - attitude P (MC_*_P, quaternion error, rate limits
+  MC_*RATE_MAX) -> body-rate PI with gyroscopic feed-forward (SIM_RATE_*; in rad/s^2 per rad/s, scaled
+  by the inertia, because the plant takes torques and not PX4's normalised actuator outputs) ->
+  :meth:`X4Mixer.allocate` (rotor limits, PX4-like priorities). The position loop of Hold/Takeoff/
+  Land follows mc_pos_control (MPC_XY_P, MPC_Z_P, MPC_*_VEL_P_ACC/I_ACC, MPC_TILTMAX_AIR).
+- **Thrust curve**: normalised thrust ``u`` in [0, 1] gives ``T = m g u / MPC_THR_HOVER`` (linear,
+  so hover is exactly MPC_THR_HOVER; PX4's THR_MDL_FAC = 0). Above what the rotors can give, the
+  mixer saturates.
+- **Ground**: the plane ``z = ground_z`` (NED). On it the vehicle rests level (yaw kept) until the
+  thrust lifts it; it touches down when it reaches it descending. Landed state for
+  EXTENDED_SYS_STATE is derived from that and the mode.
+- **Battery**: PX4 SITL's model - drains linearly over SIM_BAT_DRAIN s while armed, down to
+  SIM_BAT_MIN_PCT.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from offboard.config import ConfigError, Fields
+from offboard.geometry import euler_to_quat, quat_conjugate, quat_multiply, rot_to_quat
+from sim_bridge.plant import E3, Perturbations, PlantState, VehicleParams, X4Plant
+
+# -- PX4 custom modes (px4_custom_mode.h) ---------------------------------------------------------
+
+
+class MainMode(IntEnum):
+    MANUAL = 1
+    ALTCTL = 2
+    POSCTL = 3
+    AUTO = 4
+    ACRO = 5
+    OFFBOARD = 6
+    STABILIZED = 7
+    RATTITUDE = 8
+
+
+class AutoSubMode(IntEnum):
+    READY = 1
+    TAKEOFF = 2
+    LOITER = 3
+    MISSION = 4
+    RTL = 5
+    LAND = 6
+    RTGS = 7
+    FOLLOW_TARGET = 8
+    PRECLAND = 9
+
+
+class Mode(IntEnum):
+    """The nav states the sim implements."""
+
+    HOLD = 0  # AUTO.LOITER
+    TAKEOFF = 1  # AUTO.TAKEOFF
+    LAND = 2  # AUTO.LAND
+    OFFBOARD = 3
+
+    @property
+    def main_sub(self) -> tuple[int, int]:
+        return {
+            Mode.HOLD: (MainMode.AUTO, AutoSubMode.LOITER),
+            Mode.TAKEOFF: (MainMode.AUTO, AutoSubMode.TAKEOFF),
+            Mode.LAND: (MainMode.AUTO, AutoSubMode.LAND),
+            Mode.OFFBOARD: (MainMode.OFFBOARD, 0),
+        }[self]
+
+    @property
+    def custom_mode(self) -> int:
+        main, sub = self.main_sub
+        return (int(main) << 16) | (int(sub) << 24)
+
+
+def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
+    """(main, sub) of a PX4 custom mode word."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+def mode_from_px4(main: int, sub: int) -> Mode | None:
+    """The sim mode for a PX4 (main, sub) pair, or None when the sim does not implement it."""
+    if main == MainMode.OFFBOARD:
+        return Mode.OFFBOARD
+    if main == MainMode.AUTO:
+        return {AutoSubMode.LOITER: Mode.HOLD, AutoSubMode.TAKEOFF: Mode.TAKEOFF, AutoSubMode.LAND: Mode.LAND}.get(sub)
+    return None
+
+
+class Result(IntEnum):
+    """MAV_RESULT values."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+
+
+class LandedState(IntEnum):
+    """MAV_LANDED_STATE values."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces (PX4 Commander)
+
+# -- parameters -----------------------------------------------------------------------------------
+
+REAL32, INT32 = 9, 6  # MAV_PARAM_TYPE
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    kind: int  # REAL32 or INT32
+    default: float
+    lo: float
+    hi: float
+    doc: str
+
+
+PARAM_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("MPC_THR_HOVER", REAL32, 0.5, 0.1, 0.8, "normalised thrust that hovers (thrust curve)"),
+    ParamSpec("COM_OF_LOSS_T", REAL32, 1.0, 0.0, 60.0, "offboard loss timeout, s"),
+    ParamSpec("COM_OBL_RC_ACT", INT32, 0, 0, 7, "offboard loss action (0 pos..7 disarm)"),
+    ParamSpec("COM_DISARM_LAND", REAL32, 2.0, -1.0, 20.0, "auto-disarm after landing, s (<= 0 off)"),
+    ParamSpec("COM_DISARM_PRFLT", REAL32, 10.0, -1.0, 20.0, "auto-disarm without takeoff, s (<= 0 off)"),
+    ParamSpec("MIS_TAKEOFF_ALT", REAL32, 2.5, 0.0, 80.0, "takeoff altitude above home, m"),
+    ParamSpec("MPC_TKO_SPEED", REAL32, 1.5, 0.1, 5.0, "takeoff climb rate, m/s"),
+    ParamSpec("MPC_LAND_SPEED", REAL32, 0.7, 0.1, 5.0, "landing descent rate, m/s"),
+    ParamSpec("MPC_XY_P", REAL32, 0.95, 0.0, 2.0, "horizontal position gain, 1/s"),
+    ParamSpec("MPC_Z_P", REAL32, 1.0, 0.1, 1.5, "vertical position gain, 1/s"),
+    ParamSpec("MPC_XY_VEL_P_ACC", REAL32, 1.8, 1.2, 5.0, "horizontal velocity P, 1/s"),
+    ParamSpec("MPC_XY_VEL_I_ACC", REAL32, 0.4, 0.0, 60.0, "horizontal velocity I, 1/s^2"),
+    ParamSpec("MPC_Z_VEL_P_ACC", REAL32, 4.0, 2.0, 15.0, "vertical velocity P, 1/s"),
+    ParamSpec("MPC_Z_VEL_I_ACC", REAL32, 2.0, 0.2, 3.0, "vertical velocity I, 1/s^2"),
+    ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, 0.0, 20.0, "horizontal speed limit, m/s"),
+    ParamSpec("MPC_Z_VEL_MAX_UP", REAL32, 3.0, 0.5, 8.0, "climb rate limit, m/s"),
+    ParamSpec("MPC_Z_VEL_MAX_DN", REAL32, 1.5, 0.5, 4.0, "descent rate limit, m/s"),
+    ParamSpec("MPC_TILTMAX_AIR", REAL32, 45.0, 20.0, 89.0, "tilt limit of the position loop, deg"),
+    ParamSpec("MC_ROLL_P", REAL32, 6.5, 0.0, 12.0, "roll attitude gain, 1/s"),
+    ParamSpec("MC_PITCH_P", REAL32, 6.5, 0.0, 12.0, "pitch attitude gain, 1/s"),
+    ParamSpec("MC_YAW_P", REAL32, 2.8, 0.0, 5.0, "yaw attitude gain, 1/s"),
+    ParamSpec("MC_ROLLRATE_MAX", REAL32, 220.0, 0.0, 1800.0, "roll rate limit of the attitude loop, deg/s"),
+    ParamSpec("MC_PITCHRATE_MAX", REAL32, 220.0, 0.0, 1800.0, "pitch rate limit of the attitude loop, deg/s"),
+    ParamSpec("MC_YAWRATE_MAX", REAL32, 200.0, 0.0, 1800.0, "yaw rate limit of the attitude loop, deg/s"),
+    ParamSpec("SIM_RATE_RP_P", REAL32, 20.0, 0.0, 500.0, "sim rate loop roll/pitch P, rad/s^2 per rad/s"),
+    ParamSpec("SIM_RATE_RP_I", REAL32, 5.0, 0.0, 500.0, "sim rate loop roll/pitch I, rad/s^2 per rad"),
+    ParamSpec("SIM_RATE_Y_P", REAL32, 5.0, 0.0, 500.0, "sim rate loop yaw P, rad/s^2 per rad/s"),
+    ParamSpec("SIM_RATE_Y_I", REAL32, 1.0, 0.0, 500.0, "sim rate loop yaw I, rad/s^2 per rad"),
+    ParamSpec("SIM_BAT_DRAIN", REAL32, 60.0, 1.0, 86400.0, "battery drain time 100% -> 0% while armed, s"),
+    ParamSpec("SIM_BAT_MIN_PCT", REAL32, 50.0, 0.0, 100.0, "battery stops draining here, %"),
+)
+PARAM_BY_NAME = {p.name: p for p in PARAM_SPECS}
+FAILSAFE_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_DISARM_LAND", "COM_DISARM_PRFLT")
+
+
+class ParamTable:
+    """The vehicle's MAVLink parameters, in PX4's names, with range checks."""
+
+    def __init__(self, overrides: dict[str, float] | None = None) -> None:
+        self.values: dict[str, float] = {p.name: float(p.default) for p in PARAM_SPECS}
+        for name, value in (overrides or {}).items():
+            if not self.set(name, value):
+                spec = PARAM_BY_NAME.get(name)
+                rng = f"[{spec.lo}, {spec.hi}]" if spec else "unknown parameter"
+                raise ConfigError(f"parameter {name} = {value!r}: {rng}")
+
+    def __getitem__(self, name: str) -> float:
+        return self.values[name]
+
+    def names(self) -> list[str]:
+        return [p.name for p in PARAM_SPECS]
+
+    def set(self, name: str, value: float) -> bool:
+        """Set a parameter; False (and no change) for an unknown name or an out-of-range value."""
+        spec = PARAM_BY_NAME.get(name)
+        if spec is None or not math.isfinite(value):
+            return False
+        if spec.kind == INT32:
+            if value != round(value):
+                return False
+            value = float(round(value))
+        if not spec.lo <= value <= spec.hi:
+            return False
+        self.values[name] = float(value)
+        return True
+
+
+def read_param_overrides(f: Fields, names: tuple[str, ...] | None = None) -> dict[str, float]:
+    """A ``[params]``/``[failsafe]`` table: PX4 names -> values, each range-checked; unknown refused."""
+    out: dict[str, float] = {}
+    for spec in PARAM_SPECS:
+        if names is not None and spec.name not in names:
+            continue
+        if f.has(spec.name):
+            if spec.kind == INT32:
+                out[spec.name] = float(f.int(spec.name, ge=int(spec.lo), le=int(spec.hi)))
+            else:
+                out[spec.name] = f.float(spec.name, ge=spec.lo, le=spec.hi)
+    f.done()
+    return out
+
+
+# -- configuration of the sim vehicle ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimVehicleConfig:
+    """``[sim_vehicle]``: the sim-only parts (integration step, start, home, sensor noise)."""
+
+    dt: float = 0.002  # physics and inner-loop step, s
+    start: str = "ground"  # "ground": disarmed on the ground; "airborne": armed, holding at [initial]
+    initial_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # NED, m (z clamped to the ground)
+    initial_yaw_deg: float = 0.0
+    ground_z: float = 0.0  # NED down coordinate of the ground plane, m
+    home_lat_deg: float = 47.397742  # PX4 SITL's default home
+    home_lon_deg: float = 8.545594
+    home_alt_m: float = 488.0  # AMSL of the ground plane
+    gyro_noise: float = 0.0  # white noise std per sample, rad/s
+    accel_noise: float = 0.0  # m/s^2
+
+    @classmethod
+    def from_fields(cls, f: Fields) -> SimVehicleConfig:
+        dt = f.float("dt", 0.002, gt=0.0, le=0.05)
+        start = f.str("start", "ground", choices=("ground", "airborne"))
+        pos = f.vector("initial_position", 3, [0.0, 0.0, 0.0])
+        yaw = f.float("initial_yaw_deg", 0.0)
+        ground_z = f.float("ground_z", 0.0)
+        lat = f.float("home_lat_deg", 47.397742, ge=-89.0, le=89.0)
+        lon = f.float("home_lon_deg", 8.545594, ge=-180.0, le=180.0)
+        alt = f.float("home_alt_m", 488.0)
+        gyro = f.float("gyro_noise", 0.0, ge=0.0)
+        accel = f.float("accel_noise", 0.0, ge=0.0)
+        f.done()
+        return cls(dt, start, (float(pos[0]), float(pos[1]), float(pos[2])), yaw, ground_z, lat, lon, alt, gyro, accel)
+
+
+# -- setpoints ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RatesThrust:
+    rates: np.ndarray  # body FRD, rad/s
+    thrust: float  # normalised [0, 1]
+
+
+@dataclass(frozen=True)
+class AttitudeThrust:
+    quaternion: np.ndarray  # (w, x, y, z) body -> NED
+    thrust: float  # normalised [0, 1]
+    rates_ff: np.ndarray  # body rates feed-forward, rad/s
+
+
+@dataclass(frozen=True)
+class TorqueThrust:
+    """Built-in-sim only: collective thrust [N] and body torque [N m], straight to the allocator."""
+
+    thrust: float
+    torque: np.ndarray
+
+
+@dataclass(frozen=True)
+class PositionTarget:
+    position: np.ndarray | None  # NED, m (None: not controlled)
+    velocity: np.ndarray | None  # NED, m/s (feed-forward with a position, else the target)
+    yaw: float | None  # rad
+    yaw_rate: float | None  # rad/s
+
+
+Setpoint = RatesThrust | AttitudeThrust | TorqueThrust | PositionTarget
+
+
+# -- the vehicle ------------------------------------------------------------------------------------
+
+
+@dataclass
+class Imu:
+    accel: np.ndarray  # specific force, body FRD, m/s^2
+    gyro: np.ndarray  # body FRD, rad/s
+
+
+@dataclass
+class _PosCtl:
+    integ: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class Vehicle:
+    """A PX4-like quadrotor around :class:`X4Plant`. Time only moves in :meth:`step`."""
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        perturbations: Perturbations | None = None,
+        config: SimVehicleConfig | None = None,
+        param_overrides: dict[str, float] | None = None,
+        initial_state: PlantState | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.vp = params
+        self.config = config or SimVehicleConfig()
+        self.plant = X4Plant(params, perturbations or Perturbations())
+        self.mixer = self.plant.mixer
+        self.params = ParamTable(param_overrides)
+        self.rng = np.random.default_rng(seed)
+        self.t = 0.0
+        self.statustext: deque[tuple[int, str]] = deque(maxlen=64)  # (MAV_SEVERITY, text) for the link
+        c = self.config
+        if initial_state is None:
+            q0 = euler_to_quat(0.0, 0.0, math.radians(c.initial_yaw_deg))
+            initial_state = PlantState(np.array(c.initial_position, float), np.zeros(3), q0, np.zeros(3), 0.0)
+        self.state = initial_state.copy()
+        self.state.time = 0.0
+        self.on_ground = False
+        self.armed = False
+        self.mode = Mode.HOLD
+        self.failsafe = False  # an offboard-loss action is in force
+        self.terminated = False
+        self.setpoint: Setpoint | None = None
+        self.last_setpoint_t: float | None = None  # sim time of the last offboard setpoint
+        self.setpoint_count = 0
+        self.arm_time = 0.0
+        self.have_taken_off = False
+        self.ground_since: float | None = None
+        self.battery = 1.0
+        self.rotor_thrusts = np.zeros(4)
+        self.thrust = 0.0  # achieved collective thrust, N
+        self.torque = np.zeros(3)
+        self.saturated = False
+        self._rate_integ = np.zeros(3)
+        self._pos = _PosCtl()
+        self._hold_pos = self.state.position.copy()
+        self._hold_yaw = self.yaw
+        self._takeoff_z = 0.0
+        self._specific_force = np.zeros(3)
+        if c.start == "airborne" and self.state.position[2] < c.ground_z:
+            self.armed = True
+            self.have_taken_off = True
+            self._enter_hold()
+        else:
+            self.state.position[2] = min(self.state.position[2], c.ground_z)
+            if self.state.position[2] >= c.ground_z - 1e-9:
+                self._touch_down()
+        self._specific_force = self._measured_specific_force()
+
+    # -- derived quantities -------------------------------------------------------------------
+    @property
+    def yaw(self) -> float:
+        r = self.state.rotation
+        return math.atan2(r[1, 0], r[0, 0])
+
+    @property
+    def hover_thrust_n(self) -> float:
+        return self.vp.mass * self.vp.gravity
+
+    def thrust_from_normalised(self, u: float) -> float:
+        """The thrust curve: ``T = m g u / MPC_THR_HOVER`` for ``u`` clipped to [0, 1]."""
+        return self.hover_thrust_n * min(max(u, 0.0), 1.0) / self.params["MPC_THR_HOVER"]
+
+    @property
+    def full_thrust_n(self) -> float:
+        return self.thrust_from_normalised(1.0)
+
+    def offboard_available(self) -> bool:
+        return self.last_setpoint_t is not None and self.t - self.last_setpoint_t <= self.params["COM_OF_LOSS_T"]
+
+    @property
+    def landed_state(self) -> LandedState:
+        if self.on_ground:
+            return LandedState.ON_GROUND
+        if self.armed and self.mode == Mode.TAKEOFF:
+            return LandedState.TAKEOFF
+        if self.armed and self.mode == Mode.LAND:
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def imu(self) -> Imu:
+        """Ideal IMU plus optional white noise (seeded): specific force and body rate."""
+        acc, gyro = self._specific_force.copy(), self.state.omega.copy()
+        if self.config.accel_noise > 0.0:
+            acc = acc + self.rng.normal(0.0, self.config.accel_noise, 3)
+        if self.config.gyro_noise > 0.0:
+            gyro = gyro + self.rng.normal(0.0, self.config.gyro_noise, 3)
+        return Imu(acc, gyro)
+
+    def _say(self, severity: int, text: str) -> None:
+        self.statustext.append((severity, text))
+
+    # -- commands -----------------------------------------------------------------------------------
+    def arm(self, arm: bool, force: bool = False) -> Result:
+        if arm:
+            if self.armed:
+                return Result.ACCEPTED
+            if not force:
+                if not self.on_ground:
+                    self._say(2, "Arming denied: not landed")
+                    return Result.TEMPORARILY_REJECTED
+                if self.mode == Mode.OFFBOARD and not self.offboard_available():
+                    self._say(2, "Arming denied: offboard signal lost")
+                    return Result.TEMPORARILY_REJECTED
+                if self.mode == Mode.LAND:
+                    self._say(2, "Arming denied: land mode")
+                    return Result.TEMPORARILY_REJECTED
+            self.armed = True
+            self.terminated = False
+            self.arm_time = self.t
+            self.have_taken_off = not self.on_ground
+            self.failsafe = False
+            self._reset_integrators()
+            if self.mode == Mode.HOLD:
+                self._enter_hold()
+            elif self.mode == Mode.TAKEOFF:
+                self._enter_takeoff(None)
+            self._say(6, "Armed by external command")
+            return Result.ACCEPTED
+        if not self.armed:
+            return Result.ACCEPTED
+        if not force and not self.on_ground:
+            self._say(2, "Disarming denied: not landed")
+            return Result.TEMPORARILY_REJECTED
+        self._disarm("external command")
+        return Result.ACCEPTED
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.have_taken_off = False
+        self._reset_integrators()
+        self._say(6, f"Disarmed by {why}")
+
+    def set_mode(self, main: int, sub: int) -> Result:
+        mode = mode_from_px4(main, sub)
+        if mode is None:
+            self._say(2, f"Switching to mode {main}.{sub} is not possible (no RC / not implemented)")
+            return Result.TEMPORARILY_REJECTED
+        return self._request_mode(mode)
+
+    def _request_mode(self, mode: Mode, takeoff_alt: float | None = None) -> Result:
+        if mode == Mode.OFFBOARD:
+            if not self.offboard_available():
+                self._say(2, "Switching to Offboard is currently not possible")
+                return Result.TEMPORARILY_REJECTED
+            self.mode = Mode.OFFBOARD
+            self.failsafe = False
+            return Result.ACCEPTED
+        self.failsafe = False
+        if mode == Mode.HOLD:
+            self.mode = Mode.HOLD
+            self._enter_hold()
+        elif mode == Mode.TAKEOFF:
+            self.mode = Mode.TAKEOFF
+            self._enter_takeoff(takeoff_alt)
+        elif mode == Mode.LAND:
+            self.mode = Mode.LAND
+            self._enter_land()
+        return Result.ACCEPTED
+
+    def takeoff(self, altitude_amsl: float = math.nan) -> Result:
+        """MAV_CMD_NAV_TAKEOFF: param7 AMSL; NaN uses MIS_TAKEOFF_ALT above home."""
+        alt = None
+        if math.isfinite(altitude_amsl):
+            alt = altitude_amsl - self.config.home_alt_m
+        return self._request_mode(Mode.TAKEOFF, alt)
+
+    def land(self) -> Result:
+        return self._request_mode(Mode.LAND)
+
+    def offer_setpoint(self, setpoint: Setpoint) -> None:
+        """An offboard setpoint arrived (at the current sim time)."""
+        self.setpoint = setpoint
+        self.last_setpoint_t = self.t
+        self.setpoint_count += 1
+
+    # -- mode entry -----------------------------------------------------------------------------------
+    def _enter_hold(self) -> None:
+        self._hold_pos = self.state.position.copy()
+        self._hold_yaw = self.yaw
+        self._pos.integ = np.zeros(3)
+
+    def _enter_takeoff(self, alt_above_home: float | None) -> None:
+        minimum = self.params["MIS_TAKEOFF_ALT"]
+        if alt_above_home is None:
+            alt_above_home = minimum
+        elif alt_above_home < minimum:  # PX4 navigator: raised to home + MIS_TAKEOFF_ALT
+            if alt_above_home < minimum - 0.1:
+                self._say(2, f"Using minimum takeoff altitude: {minimum:.2f} m")
+            alt_above_home = minimum
+        self._hold_pos = self.state.position.copy()
+        self._hold_yaw = self.yaw
+        self._takeoff_z = self.config.ground_z - alt_above_home
+        self._pos.integ = np.zeros(3)
+
+    def _enter_land(self) -> None:
+        self._hold_pos = self.state.position.copy()
+        self._hold_yaw = self.yaw
+        self._pos.integ = np.zeros(3)
+
+    def _reset_integrators(self) -> None:
+        self._rate_integ = np.zeros(3)
+        self._pos.integ = np.zeros(3)
+
+    # -- supervision (failsafe, auto-disarm) ---------------------------------------------------------
+    def _supervise(self) -> None:
+        if not self.armed:
+            return
+        p = self.params
+        if self.mode == Mode.OFFBOARD and not self.offboard_available():
+            action = int(p["COM_OBL_RC_ACT"])
+            self.failsafe = True
+            self._say(2, f"Failsafe activated: no offboard (action {action})")
+            if action in (0, 1, 2, 5):
+                self.mode = Mode.HOLD
+                self._enter_hold()
+            elif action in (3, 4):
+                self.mode = Mode.LAND
+                self._enter_land()
+            else:
+                self.mode = Mode.HOLD
+                self.terminated = action == 6
+                self._disarm("failsafe")
+                return
+        if self.mode == Mode.TAKEOFF and not self.on_ground:
+            if self.state.position[2] <= self._takeoff_z + 0.1:
+                self.mode = Mode.HOLD
+                self._enter_hold()
+                self._hold_pos[2] = self._takeoff_z
+        if self.on_ground and self.ground_since is not None:
+            t_land, t_pre = p["COM_DISARM_LAND"], p["COM_DISARM_PRFLT"]
+            grounded = self.t - self.ground_since
+            if self.have_taken_off and t_land > 0.0 and grounded >= t_land - 1e-9:
+                self._disarm("landing")
+            elif not self.have_taken_off and t_pre > 0.0 and self.t - self.arm_time >= t_pre - 1e-9:
+                if self.mode != Mode.TAKEOFF:
+                    self._disarm("auto preflight disarming")
+
+    # -- controllers ------------------------------------------------------------------------------------
+    def _rate_control(self, rates_sp: np.ndarray, dt: float) -> np.ndarray:
+        p = self.params
+        kp = np.array([p["SIM_RATE_RP_P"], p["SIM_RATE_RP_P"], p["SIM_RATE_Y_P"]])
+        ki = np.array([p["SIM_RATE_RP_I"], p["SIM_RATE_RP_I"], p["SIM_RATE_Y_I"]])
+        w = self.state.omega
+        err = rates_sp - w
+        if not self.on_ground and not self.saturated:
+            self._rate_integ = np.clip(self._rate_integ + err * dt, -0.5, 0.5)
+        inertia = self.vp.inertia
+        return inertia @ (kp * err + ki * self._rate_integ) + cross(w, inertia @ w)
+
+    def _attitude_control(self, q_sp: np.ndarray, rates_ff: np.ndarray) -> np.ndarray:
+        p = self.params
+        qe = quat_multiply(quat_conjugate(self.state.quaternion), q_sp)
+        if qe[0] < 0.0:
+            qe = -qe
+        k = np.array([p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_YAW_P"]])
+        rates = 2.0 * k * qe[1:] + rates_ff
+        lim = np.radians([p["MC_ROLLRATE_MAX"], p["MC_PITCHRATE_MAX"], p["MC_YAWRATE_MAX"]])
+        return np.clip(rates, -lim, lim)
+
+    def _position_control(
+        self, pos_sp: np.ndarray | None, vel_sp: np.ndarray | None, yaw_sp: float, dt: float
+    ) -> tuple[np.ndarray, float]:
+        """mc_pos_control's shape: P on position, PI on velocity -> attitude and normalised thrust."""
+        p = self.params
+        pos, vel = self.state.position, self.state.velocity_ned
+        v_sp = np.zeros(3) if vel_sp is None else np.where(np.isfinite(vel_sp), vel_sp, 0.0)
+        if pos_sp is not None:
+            kpos = np.array([p["MPC_XY_P"], p["MPC_XY_P"], p["MPC_Z_P"]])
+            ok = np.isfinite(pos_sp)
+            v_sp = v_sp + np.where(ok, kpos * (np.where(ok, pos_sp, 0.0) - pos), 0.0)
+        vxy = float(np.hypot(v_sp[0], v_sp[1]))
+        if vxy > p["MPC_XY_VEL_MAX"]:
+            v_sp[:2] *= p["MPC_XY_VEL_MAX"] / vxy
+        v_sp[2] = min(max(v_sp[2], -p["MPC_Z_VEL_MAX_UP"]), p["MPC_Z_VEL_MAX_DN"])
+        kp = np.array([p["MPC_XY_VEL_P_ACC"], p["MPC_XY_VEL_P_ACC"], p["MPC_Z_VEL_P_ACC"]])
+        ki = np.array([p["MPC_XY_VEL_I_ACC"], p["MPC_XY_VEL_I_ACC"], p["MPC_Z_VEL_I_ACC"]])
+        err = v_sp - vel
+        if not self.on_ground:
+            self._pos.integ = np.clip(self._pos.integ + err * dt, -5.0, 5.0)
+        acc_sp = kp * err + ki * self._pos.integ
+        g = self.vp.gravity
+        # m a = m g e3 - T b3  =>  T b3 = m (g e3 - a); the tilt of b3 is limited.
+        f = self.vp.mass * (g * E3 - acc_sp)
+        f[2] = max(f[2], 0.1 * self.vp.mass * g)
+        tilt_max = math.radians(p["MPC_TILTMAX_AIR"])
+        fxy = float(np.hypot(f[0], f[1]))
+        if fxy > f[2] * math.tan(tilt_max):
+            f[:2] *= f[2] * math.tan(tilt_max) / fxy
+        thrust_n = float(np.linalg.norm(f))
+        b3 = f / thrust_n
+        c = np.array([math.cos(yaw_sp), math.sin(yaw_sp), 0.0])
+        b2 = cross(b3, c)
+        b2 = b2 / np.linalg.norm(b2)
+        b1 = cross(b2, b3)
+        q_sp = rot_to_quat(np.column_stack((b1, b2, b3)))
+        return q_sp, thrust_n * self.params["MPC_THR_HOVER"] / self.hover_thrust_n
+
+    def _wrench_demand(self, dt: float) -> tuple[float, np.ndarray]:
+        """(collective thrust N, body torque N m) the flight controller asks for at this step."""
+        if not self.armed:
+            return 0.0, np.zeros(3)
+        mode = self.mode
+        if mode == Mode.OFFBOARD:
+            sp = self.setpoint
+            if isinstance(sp, TorqueThrust):
+                return float(sp.thrust), np.asarray(sp.torque, float)
+            if isinstance(sp, RatesThrust):
+                return self.thrust_from_normalised(sp.thrust), self._rate_control(sp.rates, dt)
+            if isinstance(sp, AttitudeThrust):
+                rates = self._attitude_control(sp.quaternion, sp.rates_ff)
+                return self.thrust_from_normalised(sp.thrust), self._rate_control(rates, dt)
+            if isinstance(sp, PositionTarget):
+                yaw = self._hold_yaw if sp.yaw is None else sp.yaw
+                if sp.yaw is None and sp.yaw_rate is not None:
+                    self._hold_yaw = yaw = _wrap(self._hold_yaw + sp.yaw_rate * dt)
+                q_sp, u = self._position_control(sp.position, sp.velocity, yaw, dt)
+                rates = self._attitude_control(q_sp, np.zeros(3))
+                return self.thrust_from_normalised(u), self._rate_control(rates, dt)
+            return 0.0, np.zeros(3)
+        # AUTO modes
+        if mode == Mode.HOLD and self.on_ground:
+            return 0.0, np.zeros(3)  # armed on the ground in Hold: idle, as PX4
+        pos_sp = self._hold_pos.copy()
+        vel_ff = None
+        if mode == Mode.TAKEOFF:
+            pos_sp[2] = math.nan
+            vel_ff = np.array([0.0, 0.0, -self.params["MPC_TKO_SPEED"]])
+        elif mode == Mode.LAND:
+            pos_sp[2] = math.nan
+            vel_ff = np.array([0.0, 0.0, self.params["MPC_LAND_SPEED"]])
+        q_sp, u = self._position_control(pos_sp, vel_ff, self._hold_yaw, dt)
+        if mode == Mode.LAND and self.on_ground:
+            u = 0.0
+        rates = self._attitude_control(q_sp, np.zeros(3))
+        return self.thrust_from_normalised(u), self._rate_control(rates, dt)
+
+    # -- physics ------------------------------------------------------------------------------------
+    def _measured_specific_force(self) -> np.ndarray:
+        if self.on_ground:
+            return self.state.rotation.T @ (-self.vp.gravity * E3)
+        f = -self.thrust * E3
+        pert = self.plant.perturbations
+        if pert.drag is not None:
+            v = self.state.velocity
+            f = f - pert.drag * np.abs(v) * v
+        return f / self.vp.mass
+
+    def _touch_down(self) -> None:
+        s = self.state
+        s.position[2] = self.config.ground_z
+        s.velocity = np.zeros(3)
+        s.omega = np.zeros(3)
+        s.quaternion = euler_to_quat(0.0, 0.0, self.yaw)
+        if not self.on_ground:
+            self.ground_since = self.t
+        self.on_ground = True
+        self._rate_integ = np.zeros(3)
+
+    def step(self, dt: float | None = None) -> None:
+        """Advance by ``dt`` (default: the configured step): supervise, control, allocate, integrate."""
+        dt = self.config.dt if dt is None else dt
+        self._supervise()
+        thrust, torque = self._wrench_demand(dt)
+        alloc = self.mixer.allocate(thrust, torque)
+        self.rotor_thrusts = alloc.rotor_thrusts
+        self.thrust, self.torque, self.saturated = alloc.thrust, alloc.torque, alloc.saturated
+        if self.armed and self.battery > self.params["SIM_BAT_MIN_PCT"] / 100.0:
+            self.battery = max(self.params["SIM_BAT_MIN_PCT"] / 100.0, self.battery - dt / self.params["SIM_BAT_DRAIN"])
+        g = self.vp.gravity
+        if self.on_ground:
+            # Lift-off once the vertical thrust beats the weight; until then the ground holds it.
+            lift = self.thrust * float(self.state.rotation[2, 2])
+            if lift > self.vp.mass * g * (1.0 + 1e-9):
+                self.on_ground = False
+                self.ground_since = None
+            else:
+                self.t += dt
+                self.state.time = self.t
+                self._specific_force = self._measured_specific_force()
+                return
+        self.state = self.plant.step_wrench(self.state, dt, self.thrust, self.torque)  # the achieved wrench
+        self.t = self.state.time
+        if self.armed and not self.have_taken_off and self.state.position[2] < self.config.ground_z - 0.05:
+            self.have_taken_off = True
+        if self.state.position[2] >= self.config.ground_z and self.state.velocity_ned[2] >= 0.0:
+            self._touch_down()
+        self._specific_force = self._measured_specific_force()
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` for 3-vectors (np.cross is slow on single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
