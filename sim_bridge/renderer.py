@@ -1,0 +1,231 @@
+"""A downward camera's view of painted stripes on a textured ground (grayscale, uint8).
+
+Each pixel's ray (through the lens distortion of :class:`offboard.camera.CameraConfig`) is cast onto the
+ground plane ``z = ground_z`` (NED, so the ground is below a camera at ``z < ground_z``). Rays that do
+not reach the ground in front of the camera (above the horizon, beyond ``max_range_m``) see the sky;
+points behind the camera are never drawn, which is the near-plane clipping of the infinite lines.
+
+A stripe is the set of ground points within ``width_m / 2`` of a target line (``offboard.features.
+WorldLine``, which must lie in the ground plane and be horizontal). Stripe edges are anti-aliased with a
+signed-distance box filter (the lateral ground distance divided by its pixel gradient), so edges sit at
+the right sub-pixel place. The ground carries a world-fixed, periodic band-limited noise texture (it
+moves with the ground, not with the image). After shading: optional optical blur (Gaussian PSF), linear
+motion blur, brightness gain (with optional per-frame jitter), Gaussian sensor noise, then
+quantisation to uint8.
+
+Deterministic: the texture comes from ``seed`` and the per-frame randomness from ``(seed, frame)``.
+Pure computation, no I/O, no clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from offboard.camera import CameraConfig
+from offboard.config import Fields
+from offboard.features import WorldLine
+
+_TEXTURE_SIZE = 512
+
+
+@dataclass(frozen=True)
+class StripeConfig:
+    """Appearance of the painted stripes, the ground and the sensor. Intensities in DN (0..255)."""
+
+    width_m: float = 0.10  # painted stripe width
+    stripe_level: float = 210.0  # stripe brightness (darker than the ground gives dark stripes)
+    ground_level: float = 90.0  # mean ground brightness
+    texture_contrast: float = 15.0  # ground texture standard deviation
+    texture_scale_m: float = 0.04  # texel size of the ground texture (finest detail ~ 2 texels)
+    sky_level: float = 200.0
+    ground_z: float = 0.0  # NED height of the ground plane
+    max_range_m: float = 200.0  # ground farther than this is drawn as sky
+    psf_sigma_px: float = 0.6  # optical blur (Gaussian sigma); 0 disables
+    motion_blur_px: float = 0.0  # length of a linear motion-blur kernel; 0 disables
+    motion_blur_angle_deg: float = 0.0  # its direction in the image (0 = along +u)
+    brightness_gain: float = 1.0
+    brightness_jitter: float = 0.0  # relative std of a per-frame random gain
+    noise_sigma: float = 0.0  # Gaussian sensor noise std
+
+    @property
+    def polarity(self) -> int:
+        """+1 for stripes brighter than the ground, -1 for darker ones."""
+        return 1 if self.stripe_level >= self.ground_level else -1
+
+    @classmethod
+    def from_fields(cls, f: Fields) -> StripeConfig:
+        """Read a ``[stripes]`` table (see configs/camera.toml); unknown keys are refused."""
+        d = cls()
+        out = cls(
+            width_m=f.float("width_m", d.width_m, gt=0.0, le=10.0),
+            stripe_level=f.float("stripe_level", d.stripe_level, ge=0.0, le=255.0),
+            ground_level=f.float("ground_level", d.ground_level, ge=0.0, le=255.0),
+            texture_contrast=f.float("texture_contrast", d.texture_contrast, ge=0.0, le=128.0),
+            texture_scale_m=f.float("texture_scale_m", d.texture_scale_m, gt=0.0, le=100.0),
+            sky_level=f.float("sky_level", d.sky_level, ge=0.0, le=255.0),
+            ground_z=f.float("ground_z", d.ground_z),
+            max_range_m=f.float("max_range_m", d.max_range_m, gt=0.0),
+            psf_sigma_px=f.float("psf_sigma_px", d.psf_sigma_px, ge=0.0, le=20.0),
+            motion_blur_px=f.float("motion_blur_px", d.motion_blur_px, ge=0.0, le=100.0),
+            motion_blur_angle_deg=f.float("motion_blur_angle_deg", d.motion_blur_angle_deg),
+            brightness_gain=f.float("brightness_gain", d.brightness_gain, ge=0.0, le=10.0),
+            brightness_jitter=f.float("brightness_jitter", d.brightness_jitter, ge=0.0, le=1.0),
+            noise_sigma=f.float("noise_sigma", d.noise_sigma, ge=0.0, le=100.0),
+        )
+        f.done()
+        if abs(out.stripe_level - out.ground_level) < 1.0:
+            raise f.error("stripe_level", out.stripe_level, "must differ from ground_level (no contrast)")
+        return out
+
+
+def parallel_lines(
+    count: int, spacing_m: float, direction: np.ndarray = (1.0, 0.0, 0.0), centre: np.ndarray = (0.0, 0.0, 0.0)
+) -> list[WorldLine]:
+    """``count`` horizontal parallel lines ``spacing_m`` apart, centred on ``centre`` (NED)."""
+    u = np.asarray(direction, dtype=float)
+    u = u / np.linalg.norm(u)
+    e = np.array([-u[1], u[0], 0.0])
+    e = e / np.linalg.norm(e)
+    c = np.asarray(centre, dtype=float)
+    offsets = (np.arange(count) - (count - 1) / 2.0) * spacing_m
+    return [WorldLine(c + o * e, u.copy()) for o in offsets]
+
+
+def _texture(seed: int) -> np.ndarray:
+    """A periodic, zero-mean, unit-std band-limited noise tile (float32, _TEXTURE_SIZE^2)."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x7E47]))
+    n = _TEXTURE_SIZE
+    f = np.fft.fftfreq(n)
+    fr = np.sqrt(f[:, None] ** 2 + f[None, :] ** 2)
+    amp = 1.0 / (fr + 4.0 / n) * np.exp(-((fr / 0.2) ** 2))  # pink-ish, cut below ~2.5 texels
+    spec = amp * np.exp(2j * np.pi * rng.random((n, n)))
+    tile = np.real(np.fft.ifft2(spec))
+    tile = (tile - tile.mean()) / tile.std()
+    return tile.astype(np.float32)
+
+
+class Renderer:
+    """Renders frames of one camera; caches the per-pixel rays and the ground texture."""
+
+    def __init__(self, camera: CameraConfig, stripes: StripeConfig, seed: int = 0) -> None:
+        self.camera = camera
+        self.stripes = stripes
+        self.seed = int(seed)
+        u, v = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
+        x, y = camera.pixel_to_normalized(u, v)
+        self._x = x.astype(np.float32)  # ideal normalised coordinates of every pixel (ray = (x, y, 1))
+        self._y = y.astype(np.float32)
+        # d(x, y) / d(u, v) of the (undistorted) normalised coordinates, for the anti-aliasing footprint
+        self._xu = np.gradient(x, axis=1).astype(np.float32)
+        self._yu = np.gradient(y, axis=1).astype(np.float32)
+        self._xv = np.gradient(x, axis=0).astype(np.float32)
+        self._yv = np.gradient(y, axis=0).astype(np.float32)
+        self._tex = _texture(self.seed)
+        self._motion_kernel = self._make_motion_kernel()
+
+    def _make_motion_kernel(self) -> np.ndarray | None:
+        length = self.stripes.motion_blur_px
+        if length < 1.0:
+            return None
+        size = int(np.ceil(length)) | 1
+        k = np.zeros((size, size), np.float32)
+        c = size // 2
+        a = np.radians(self.stripes.motion_blur_angle_deg)
+        for s in np.linspace(-length / 2.0, length / 2.0, 4 * size):
+            k[int(round(c + s * np.sin(a))), int(round(c + s * np.cos(a)))] += 1.0
+        return k / k.sum()
+
+    def render(self, position: np.ndarray, rotation: np.ndarray, lines: list[WorldLine], frame: int = 0) -> np.ndarray:
+        """The frame seen from the *body* pose ``(position, R)`` (the mount is applied)."""
+        cam_pos, r_wc = self.camera.camera_pose(position, rotation)
+        return self.render_camera(cam_pos, r_wc, lines, frame)
+
+    def render_camera(
+        self, cam_position: np.ndarray, r_wc: np.ndarray, lines: list[WorldLine], frame: int = 0
+    ) -> np.ndarray:
+        """The frame seen from an optical centre ``cam_position`` with attitude ``r_wc`` (camera -> world)."""
+        st = self.stripes
+        c = np.asarray(cam_position, dtype=float)
+        r = np.asarray(r_wc, dtype=float)
+        x, y = self._x, self._y
+        # world direction of every pixel's ray (unnormalised, camera z component 1)
+        dx = np.float32(r[0, 0]) * x + np.float32(r[0, 1]) * y + np.float32(r[0, 2])
+        dy = np.float32(r[1, 0]) * x + np.float32(r[1, 1]) * y + np.float32(r[1, 2])
+        dz = np.float32(r[2, 0]) * x + np.float32(r[2, 1]) * y + np.float32(r[2, 2])
+        height = st.ground_z - c[2]  # > 0 when the camera is above the ground
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.float32(height) / dz
+        ground = (dz > 1e-6) & (t > 0.0) if height > 0.0 else np.zeros(dz.shape, bool)
+        t = np.where(ground, t, np.float32(0.0))
+        rng2 = t * t * (dx * dx + dy * dy + dz * dz)
+        ground &= rng2 < np.float32(st.max_range_m**2)
+        t = np.where(ground, t, np.float32(0.0))
+        # ground coordinates relative to the point under the camera (keeps float32 precise)
+        gx = t * dx
+        gy = t * dy
+        # d g / d(x, y) = h / dz^2 (R[:, j] dz - d R[2, j]); chained with d(x, y) / d(u, v) below
+        k = np.where(ground, np.float32(height) / np.where(ground, dz * dz, np.float32(1.0)), np.float32(0.0))
+        texel = st.texture_scale_m
+        n = _TEXTURE_SIZE
+        ox = float(np.mod(c[0] / texel, n))
+        oy = float(np.mod(c[1] / texel, n))
+        mapx = gx * np.float32(1.0 / texel) + np.float32(ox)
+        mapy = gy * np.float32(1.0 / texel) + np.float32(oy)
+        tex = cv2.remap(self._tex, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        img = np.float32(st.ground_level) + np.float32(st.texture_contrast) * tex
+
+        cover = np.zeros_like(gx)
+        half = np.float32(st.width_m / 2.0)
+        for line in lines:
+            u = np.asarray(line.direction, dtype=float)
+            if abs(u[2]) > 1e-6 or abs(line.point[2] - st.ground_z) > 1e-6:
+                raise ValueError("stripe lines must be horizontal and lie in the ground plane")
+            u = u / np.linalg.norm(u[:2])
+            ex, ey = -u[1], u[0]  # in-ground unit normal of the line
+            off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
+            ed = np.float32(ex) * dx + np.float32(ey) * dy
+            s = t * ed - np.float32(off)  # signed lateral distance from the line, m
+            a0 = np.float32(ex * r[0, 0] + ey * r[1, 0])
+            a1 = np.float32(ex * r[0, 1] + ey * r[1, 1])
+            sx = k * (a0 * dz - ed * np.float32(r[2, 0]))
+            sy = k * (a1 * dz - ed * np.float32(r[2, 1]))
+            gu = sx * self._xu + sy * self._yu
+            gv = sx * self._xv + sy * self._yv
+            grad = np.sqrt(gu * gu + gv * gv) + np.float32(1e-9)  # m per pixel across the stripe
+            cov = np.clip(np.float32(0.5) + (half - np.abs(s)) / grad, 0.0, 1.0)
+            np.maximum(cover, cov, out=cover)
+        img += cover * (np.float32(st.stripe_level) - img)
+        img = np.where(ground, img, np.float32(st.sky_level))
+
+        if st.psf_sigma_px > 0.0:
+            img = cv2.GaussianBlur(img, (0, 0), st.psf_sigma_px)
+        if self._motion_kernel is not None:
+            img = cv2.filter2D(img, -1, self._motion_kernel, borderType=cv2.BORDER_REPLICATE)
+        rng = None
+        gain = st.brightness_gain
+        if st.brightness_jitter > 0.0 or st.noise_sigma > 0.0:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, int(frame) & 0xFFFFFFFF]))
+        if st.brightness_jitter > 0.0:
+            gain *= max(0.0, 1.0 + st.brightness_jitter * float(rng.standard_normal()))
+        if gain != 1.0:
+            img *= np.float32(gain)
+        if st.noise_sigma > 0.0:
+            img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(st.noise_sigma)
+        np.clip(img, 0.0, 255.0, out=img)
+        return np.rint(img).astype(np.uint8)
+
+
+def render(
+    camera: CameraConfig,
+    stripes: StripeConfig,
+    lines: list[WorldLine],
+    position: np.ndarray,
+    rotation: np.ndarray,
+    seed: int = 0,
+    frame: int = 0,
+) -> np.ndarray:
+    """One-shot convenience: build a :class:`Renderer` and render the body pose (slow for sequences)."""
+    return Renderer(camera, stripes, seed).render(position, rotation, lines, frame)
