@@ -1,0 +1,50 @@
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+REQUIRED = ["t", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "delta1_norm", "lyapunov", "thrust"]
+
+
+def offboard(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "offboard.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=300)
+
+
+def test_simulate_writes_trajectory_summary_and_figure(tmp_path):
+    out = tmp_path / "run"
+    res = offboard("simulate", "--scenario", "paper_perturbed", "--duration", "3", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "scenario paper_perturbed" in res.stdout and "drag analysis" in res.stdout
+    with open(out / "trajectory.csv") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0][: len(REQUIRED)] == REQUIRED
+    assert len(rows) == 1 + 3 * 50 + 1  # 50 Hz log, both ends
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("convergence_time_s", "final_state", "steady_state_mean", "rotor_thrust_min_N",
+                "rotor_thrust_max_N", "lyapunov_monotone", "steady_state_analysis"):
+        assert key in summary
+    assert (out / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_region_prints_the_68_estimate(tmp_path):
+    res = offboard("region", "--scenario", "paper_ideal", "--out", str(tmp_path / "fig6.png"), "--resolution", "61")
+    assert res.returncode == 0, res.stderr
+    assert "h_max = 5.762 m" in res.stdout
+    assert (tmp_path / "fig6.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["simulate", "--scenario", "nope"], "scenario 'nope' not found"),
+        (["simulate"], "--scenario"),
+        (["simulate", "--scenario", "paper_ideal", "--duration", "x"], "invalid float value"),
+    ],
+)
+def test_errors_name_the_bad_option(args, message):
+    res = offboard(*args)
+    assert res.returncode == 2
+    assert message in res.stderr

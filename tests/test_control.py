@@ -1,0 +1,163 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+from offboard.config import ConfigError, Fields
+from offboard.control import (
+    THRUST_AXIS,
+    Gains,
+    IbvsController,
+    StateInput,
+    control_law,
+    lemma_3_3_violation,
+    sigma_block,
+    thrust_force_rate,
+    torque_from_tau,
+)
+from offboard.features import FeaturesLost, exact_features
+from offboard.geometry import cross, euler_to_rot
+from offboard.scenario import load_scenario
+from sim_bridge.plant import X4Plant
+
+PAPER_GAINS = {"k1": 0.4, "k2": 6.0, "k3": 3.5, "k4": 2.0, "l2": 1.0, "l3": 1.0, "l4": 1.0, "c1": 1.0, "c2": 1.0,
+               "lambda_min": 0.01, "lambda_max": 5.0}
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return load_scenario("paper_ideal")
+
+
+def gains(**over):
+    return Gains.from_fields(Fields({**PAPER_GAINS, **over}, "gains"))
+
+
+def test_paper_gains_pass_lemma_3_3():
+    g = gains()
+    assert lemma_3_3_violation(g) is None
+    for lam in np.linspace(g.lambda_min, g.lambda_max, 50):
+        assert np.linalg.eigvalsh(sigma_block(g, lam)).min() > 0
+
+
+@pytest.mark.parametrize(
+    ("over", "pattern"),
+    [
+        ({"k4": 0.5}, r"gains: Sigma of Lemma 3.3 is not positive definite at lambda\(Q\) = 0.01: smallest eig.* -0.0"),
+        ({"k2": 4.0}, r"gains: k2 = 4.0 must exceed lambda_max = 5.0"),
+        ({"k3": 0.2}, r"not positive definite at lambda\(Q\) = 5.0.*k3=0.2"),
+        ({"k1": -0.4}, r"gains.k1 = -0.4: must be > 0"),
+        ({"lambda_max": 0.001}, r"gains.lambda_max = 0.001: must be > 0.01"),
+    ],
+)
+def test_bad_gains_are_refused_with_the_numbers(over, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        gains(**over)
+
+
+def test_endpoint_check_is_exact_for_the_affine_block():
+    """Positive definiteness on an interval of lambda is decided by its ends (affine in lambda)."""
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        g = dataclasses.replace(gains(), k1=rng.uniform(0.1, 2), k3=rng.uniform(0.1, 5), k4=rng.uniform(0.1, 5))
+        dense = all(np.linalg.eigvalsh(sigma_block(g, lam)).min() > 0 for lam in np.linspace(0.01, 5.0, 200))
+        ends = lemma_3_3_violation(g) is None
+        assert dense == ends
+
+
+def _law_at(sc, xi, rpy, V, W, T, Td):
+    r = euler_to_rot(*rpy)
+    feats = exact_features(sc.lines, np.asarray(xi, float), r, 0.0)
+    return control_law(feats, r, np.asarray(V, float), np.asarray(W, float), T, Td, sc.gains, sc.control_target(),
+                       sc.model()), feats, r
+
+
+def test_solve_of_41_realises_w1_and_w2(sc):
+    """Plugging the computed (tau, f) into D(D(F)) gives back the w1, w2 of (42) (across U for w1)."""
+    rng = np.random.default_rng(4)
+    for _ in range(25):
+        W = rng.normal(scale=0.5, size=3)
+        T, Td = rng.uniform(4, 8), rng.normal()
+        law, feats, _ = _law_at(sc, rng.uniform([-3, -2, -5], [3, 2, -1]), rng.uniform(-0.3, 0.3, 3),
+                                rng.normal(scale=0.5, size=3), W, T, Td)
+        U, bf = feats.U, THRUST_AXIS
+        d2f = -(law.f * bf + 2 * Td * cross(W, bf) + T * cross(law.tau, bf) + T * cross(W, cross(W, bf)))
+        w1 = cross(d2f, U) - cross(W, cross(thrust_force_rate(T, Td, W), U))
+        w2 = U @ d2f
+        assert w2 == pytest.approx(law.w2, rel=1e-9, abs=1e-9)
+        proj = np.eye(3) - np.outer(U, U)
+        np.testing.assert_allclose(proj @ w1, proj @ law.w1, atol=1e-9 * max(1.0, np.abs(law.w1).max()))
+
+
+def test_66_structure_of_the_input_map():
+    """(66), corrected: f F + T tau x F = (T tau2, -T tau1, f) for F = E3."""
+    tau, T, f = np.array([0.3, -0.7, 0.2]), 5.0, 1.5
+    np.testing.assert_allclose(f * THRUST_AXIS + T * np.cross(tau, THRUST_AXIS), [T * tau[1], -T * tau[0], f])
+
+
+def test_torque_from_tau_inverts_37(sc):
+    plant = X4Plant(sc.vehicle)
+    W, tau = np.array([0.4, -1.0, 0.7]), np.array([0.2, 0.1, -0.3])
+    x = np.concatenate((np.zeros(3), np.zeros(3), [1.0, 0, 0, 0], W))
+    d = plant.derivative(0.0, x, 6.0, torque_from_tau(tau, W, sc.vehicle.inertia))
+    np.testing.assert_allclose(d[10:13], tau, atol=1e-12)
+
+
+def test_law_is_zero_on_the_goal_trajectory(sc):
+    """On xi* + t u, level, V = v_d u, T = m g: every error and every input vanishes."""
+    law, _, _ = _law_at(sc, sc.goal_position + np.array([3.0, 0, 0]), (0, 0, 0), [0.5, 0, 0], [0, 0, 0], 6.0, 0.0)
+    assert law.primary.lyapunov < 1e-20
+    np.testing.assert_allclose(law.tau, 0, atol=1e-12)
+    assert abs(law.f) < 1e-12
+
+
+def test_secondary_task_turns_the_nose_back_onto_the_lines(sc):
+    # yawed right by 0.2 rad relative to the lines: the yaw demand must be negative (turn left)
+    v = [0.5 * np.cos(0.2), -0.5 * np.sin(0.2), 0]
+    law, _, _ = _law_at(sc, sc.goal_position, (0, 0, 0.2), v, [0, 0, 0], 6.0, 0)
+    assert law.tau[2] < 0
+    assert law.secondary.sigma2 == pytest.approx(np.sin(0.2))
+
+
+def test_law_refuses_non_positive_thrust(sc):
+    with pytest.raises(ValueError, match="T > 0"):
+        _law_at(sc, sc.goal_position, (0, 0, 0), [0, 0, 0], [0, 0, 0], 0.0, 0.0)
+
+
+def _state(t, rpy=(0, 0, 0), V=(0, 0, 0), W=(0, 0, 0)):
+    return StateInput(t, euler_to_rot(*rpy), np.array(V, float), np.array(W, float))
+
+
+def test_controller_integrates_the_dynamic_extension_exactly(sc):
+    c = IbvsController(sc.gains, sc.control_target(), sc.model())
+    feats = exact_features(sc.lines, sc.initial.position, np.eye(3), 0.0)
+    out0 = c.update(_state(0.0), feats)
+    f0 = out0.law.f
+    feats1 = exact_features(sc.lines, sc.initial.position, np.eye(3), 0.01)
+    out1 = c.update(_state(0.01), feats1)
+    assert out1.thrust == pytest.approx(6.0 + 0.5 * f0 * 0.01**2)
+    assert out1.thrust_rate == pytest.approx(f0 * 0.01)
+    with pytest.raises(ValueError, match="backwards"):
+        c.update(_state(0.005), feats1)
+
+
+def test_controller_holds_level_when_features_are_lost(sc):
+    c = IbvsController(sc.gains, sc.control_target(), sc.model(), feature_timeout=0.2)
+    out = c.update(_state(0.0, rpy=(0.2, 0, 0)), FeaturesLost(0.0, "dark frame"))
+    assert out.status == "hold"
+    assert out.tau[0] < 0  # rolls back to level
+    assert np.all(np.isfinite(out.torque))
+    feats = exact_features(sc.lines, sc.initial.position, np.eye(3), 0.1)
+    assert c.update(_state(0.1), feats).status == "servo"
+    # stale features (older than the timeout) fall back to hold as well
+    assert c.update(_state(0.5), FeaturesLost(0.5, "no lines")).status == "hold"
+
+
+def test_goal_ramp_starts_at_the_first_image_and_ends_at_q_star(sc):
+    target = dataclasses.replace(sc.control_target(), ramp_time=2.0)
+    c = IbvsController(sc.gains, target, sc.model())
+    feats = exact_features(sc.lines, sc.initial.position, np.eye(3), 1.0)
+    out = c.update(_state(1.0), feats)
+    assert np.linalg.norm(out.law.primary.delta1) < 1e-12  # the goal starts at the seen image
+    np.testing.assert_allclose(c.target.goal(3.0), sc.control_target().q_star_world)
+    np.testing.assert_allclose(c.target.goal(2.0), 0.5 * (c.target.q_start_world + c.target.q_star_world))

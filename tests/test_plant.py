@@ -1,0 +1,112 @@
+import numpy as np
+import pytest
+
+from offboard.config import ConfigError, Fields
+from offboard.geometry import quat_to_rot
+from sim_bridge.plant import Perturbations, PlantState, VehicleParams, X4Plant, drag_force, torque_surge
+
+PAPER = {"mass": 0.6, "inertia_diag": [0.4, 0.4, 0.6], "gravity": 10.0, "arm": 0.25, "kappa": 0.01}
+
+
+def params(**over):
+    return VehicleParams.from_fields(Fields({**PAPER, **over}, "vehicle"))
+
+
+def hover_state():
+    return PlantState(np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+
+
+def test_hover_is_an_equilibrium():
+    plant = X4Plant(params())
+    s = plant.advance(hover_state(), 0.01, 100, 6.0, np.zeros(3))
+    np.testing.assert_allclose(s.position, 0, atol=1e-12)
+    np.testing.assert_allclose(s.velocity, 0, atol=1e-12)
+
+
+def test_free_fall_and_thrust_direction():
+    plant = X4Plant(params())
+    s = plant.advance(hover_state(), 0.001, 1000, 0.0, np.zeros(3))
+    assert s.position[2] == pytest.approx(0.5 * 10.0 * 1.0**2, rel=1e-9)  # falls down (+z NED)
+    s = plant.advance(hover_state(), 0.001, 1000, 12.0, np.zeros(3))
+    assert s.position[2] == pytest.approx(-0.5 * 10.0, rel=1e-9)  # 2 g of thrust climbs at g
+
+
+def test_rk4_is_fourth_order():
+    plant = X4Plant(params())
+    s0 = PlantState(np.zeros(3), np.array([1.0, 0.5, -0.2]), np.array([1.0, 0, 0, 0]), np.array([0.3, -0.5, 1.0]))
+    torque = np.array([0.05, -0.02, 0.03])
+    ref = plant.advance(s0, 1e-4, 20000, 5.0, torque).as_vector()
+    errs = [np.linalg.norm(plant.advance(s0, dt, int(round(2.0 / dt)), 5.0, torque).as_vector() - ref)
+            for dt in (0.04, 0.02)]
+    assert 12 < errs[0] / errs[1] < 20  # 2^4 = 16
+
+
+def test_rotation_stays_orthonormal_over_a_million_steps():
+    """The plant's fixed-step scheme over 10^6 steps of a tumbling, yawing airframe."""
+    plant = X4Plant(params())
+    s = PlantState(np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.array([2.0, -1.0, 3.0]))
+    s = plant.advance(s, 1e-3, 1_000_000, 6.0, np.array([0.01, -0.02, 0.005]))
+    r = quat_to_rot(s.quaternion)
+    assert np.max(np.abs(r @ r.T - np.eye(3))) < 1e-9
+    assert abs(np.linalg.det(r) - 1.0) < 1e-9
+    assert np.all(np.isfinite(s.omega))
+
+
+def test_euler_equation_energy_conserved_without_torque():
+    plant = X4Plant(params())
+    w0 = np.array([0.5, 1.0, -0.7])
+    s0 = PlantState(np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), w0)
+    s = plant.advance(s0, 1e-3, 5000, 6.0, np.zeros(3))
+    inertia = np.diag(PAPER["inertia_diag"])
+    assert s.omega @ inertia @ s.omega == pytest.approx(w0 @ inertia @ w0, rel=1e-9)
+    assert np.linalg.norm(inertia @ s.omega) == pytest.approx(np.linalg.norm(inertia @ w0), rel=1e-9)
+
+
+def test_drag_72_and_surge_71():
+    np.testing.assert_allclose(drag_force(np.array([1.0, -2.0, 0.5]), np.array([0.3, 0.3, 0.5])),
+                               [-0.3, 1.2, -0.125])
+    t = 7.0
+    expected = 0.05 * np.array([0, 0.1 * np.cos(t / 10) * np.sin(t / 5), np.cos(t / 5) * np.sin(t / 10)])
+    np.testing.assert_allclose(torque_surge(t, 0.05), expected)
+    drag = X4Plant(params(), Perturbations(drag=np.array([0.3, 0.3, 0.5])))
+    s = PlantState(np.zeros(3), np.array([2.0, 0, 0]), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    assert drag.derivative(0.0, s.as_vector(), 6.0, np.zeros(3))[3] == pytest.approx(-0.3 * 4 / 0.6)
+    surge = X4Plant(params(), Perturbations(torque_surge_amplitude=0.05))
+    np.testing.assert_allclose(surge.derivative(t, hover_state().as_vector(), 6.0, np.zeros(3))[10:13],
+                               torque_surge(t, 0.05), atol=1e-15)
+
+
+def test_numpy_and_float_derivatives_agree_with_the_equations():
+    """The float-level derivative against (1)-(4) written with numpy."""
+    plant = X4Plant(params())
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    x = np.concatenate((rng.normal(size=3), rng.normal(size=3), q, rng.normal(size=3)))
+    thrust, torque = 5.5, rng.normal(size=3)
+    d = plant.derivative(0.0, x, thrust, torque)
+    r, v, w = quat_to_rot(q), x[3:6], x[10:13]
+    inertia = np.diag(PAPER["inertia_diag"])
+    np.testing.assert_allclose(d[0:3], r @ v, atol=1e-12)
+    np.testing.assert_allclose(d[3:6], -np.cross(w, v) + (-thrust * np.array([0, 0, 1]) + 6.0 * r.T @ [0, 0, 1]) / 0.6,
+                               atol=1e-12)
+    np.testing.assert_allclose(d[10:13], np.linalg.solve(inertia, -np.cross(w, inertia @ w) + torque), atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("mass", -1.0, "vehicle.mass = -1.0: must be > 0"),
+        ("inertia_diag", [0.4, 0.4], "vehicle.inertia_diag"),
+        ("rotor_thrust_max", 1.0, "cannot lift"),
+        ("kappa", "x", "vehicle.kappa = 'x': must be a number"),
+    ],
+)
+def test_bad_vehicle_config_names_the_field(field, value, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace(".", r"\.")):
+        params(**{field: value})
+
+
+def test_unknown_vehicle_field_refused():
+    with pytest.raises(ConfigError, match=r"unknown field.*mas"):
+        VehicleParams.from_fields(Fields({**PAPER, "mas": 1.0}, "vehicle"))
