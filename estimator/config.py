@@ -56,7 +56,7 @@ class EstimatorConfig:
     accel_bias_random_walk: float = 1.0e-3  # m/s^2/sqrt(s)
     estimate_accel_bias: bool = True
     # measurement noise (1 sigma)
-    attitude_noise: float = 0.01  # rad per axis (ATTITUDE_QUATERNION; the paper's Fig. 8 noise)
+    attitude_noise: float = math.radians(0.5)  # rad per axis (ATTITUDE_QUATERNION; Fig. 8, as paper_perturbed)
     velocity_noise: float = 0.05  # m/s per axis (LOCAL_POSITION_NED vx, vy, vz)
     # initial uncertainty (1 sigma)
     init_attitude_sigma: float = 0.02  # rad
@@ -106,10 +106,11 @@ class EstimatorConfig:
         return chi2_ppf(self.gate_probability, 3)
 
     @classmethod
-    def from_fields(cls, f: Fields) -> EstimatorConfig:
+    def from_fields(cls, f: Fields, *, gravity: float | None = None) -> EstimatorConfig:
+        """Read ``[estimator]``; ``gravity`` (e.g. the vehicle's g) is the default of the ``gravity`` key."""
         d = cls()
         kw: dict[str, object] = {}
-        kw["gravity"] = f.float("gravity", d.gravity, gt=0.0)
+        kw["gravity"] = f.float("gravity", d.gravity if gravity is None else gravity, gt=0.0)
         for name in ["gyro_noise_density", "accel_noise_density", "attitude_noise", "velocity_noise",
                      "init_attitude_sigma", "init_velocity_sigma", "max_delay", "imu_gap", "imu_timeout",
                      "attitude_timeout", "velocity_timeout", "max_attitude_sigma", "max_velocity_sigma"]:  # fmt: skip

@@ -1,0 +1,175 @@
+"""Sensor models of the simulated X4: IMU, attitude estimate and velocity, sampled from the plant's truth.
+
+- IMU (HIGHRES_IMU-like): ``gyro = Omega + b_g + n_g``, ``accel = a + b_a + n_a`` in body FRD, where ``a`` is
+  the specific force ``(F - m g R^T e3) / m`` (``(-T e3 + drag) / m`` for the X4). White noise of density
+  ``N`` gives a per-sample standard deviation ``N sqrt(rate)``; biases start from ``N(0, sigma_0^2)``
+  (turn-on offset) and random-walk with ``b += sigma_w sqrt(dt) xi``.
+- Attitude (ATTITUDE_QUATERNION-like): ``q_meas = q * Exp(n)``, ``n ~ N(0, sigma^2 I)`` rad, white - the
+  "high-frequency noise added to the attitude estimates" of the paper's perturbed simulation (Fig. 8), plus a
+  transport latency.
+- Velocity (LOCAL_POSITION_NED vx, vy, vz-like): NED velocity plus white noise, with a latency.
+
+Every sample carries the time it *describes* (``t``); the suite hands it out once ``latency`` has passed
+(delivery order = arrival order at the estimator). Deterministic for a given ``numpy.random.Generator``.
+Defaults: Bosch BMI088 datasheet figures (BST-BMI088-DS001): gyro noise density 0.014 deg/s/sqrt(Hz),
+zero-rate offset +-1 deg/s typ.; accelerometer noise density 175 ug/sqrt(Hz), zero-g offset +-20 mg typ.
+Bias random walks are not datasheet figures (Bosch gives none); the values are typical of small MEMS
+IMUs. Pure: no I/O, no clock; time is an argument.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from offboard.config import Fields
+from offboard.geometry import quat_multiply, rotvec_to_quat
+
+_DEG = math.pi / 180.0
+_G0 = 9.80665
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    # IMU (BMI088)
+    imu_rate: float = 250.0  # Hz (>= 200 as HIGHRES_IMU; the adapter samples at most once per control step)
+    gyro_noise_density: float = 0.014 * _DEG  # rad/s/sqrt(Hz)  = 2.443e-4 (datasheet 0.014 deg/s/sqrt(Hz))
+    accel_noise_density: float = 175e-6 * _G0  # m/s^2/sqrt(Hz) = 1.716e-3 (datasheet 175 ug/sqrt(Hz))
+    gyro_bias_sigma: float = 0.5 * _DEG  # rad/s, turn-on bias 1 sigma (datasheet ZRO +-1 deg/s typ.)
+    accel_bias_sigma: float = 0.1  # m/s^2, turn-on bias 1 sigma (~10 mg; datasheet +-20 mg typ.)
+    gyro_bias_random_walk: float = 1.0e-4  # rad/s/sqrt(s) (not in the datasheet; typical MEMS)
+    accel_bias_random_walk: float = 1.0e-3  # m/s^2/sqrt(s) (not in the datasheet; typical MEMS)
+    # attitude estimate (Fig. 8 noise)
+    attitude_rate: float = 50.0  # Hz; 0 disables
+    attitude_noise: float = 0.5 * _DEG  # rad per axis, 1 sigma, white (configs/paper_perturbed.toml: 0.5 deg)
+    attitude_latency: float = 0.01  # s
+    # NED velocity
+    velocity_rate: float = 50.0  # Hz; 0 disables
+    velocity_noise: float = 0.05  # m/s per axis, 1 sigma, white
+    velocity_latency: float = 0.03  # s
+
+    @classmethod
+    def from_fields(cls, f: Fields) -> SensorConfig:
+        d = cls()
+        kw: dict[str, float] = {"imu_rate": f.float("imu_rate", d.imu_rate, ge=200.0, le=10000.0)}
+        for name in ["gyro_noise_density", "accel_noise_density", "gyro_bias_sigma", "accel_bias_sigma",
+                     "gyro_bias_random_walk", "accel_bias_random_walk", "attitude_noise", "velocity_noise",
+                     "attitude_latency", "velocity_latency"]:  # fmt: skip
+            kw[name] = f.float(name, getattr(d, name), ge=0.0)
+        for name in ["attitude_rate", "velocity_rate"]:
+            kw[name] = f.float(name, getattr(d, name), ge=0.0, le=kw["imu_rate"])
+        for name in ["attitude_latency", "velocity_latency"]:
+            if kw[name] > 1.0:
+                raise f.error(name, kw[name], "must be <= 1 s")
+        f.done()
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    t: float
+    gyro: np.ndarray  # rad/s, body FRD
+    accel: np.ndarray  # m/s^2, specific force, body FRD
+    kind: str = "imu"
+
+
+@dataclass(frozen=True)
+class AttitudeSample:
+    t: float
+    quaternion: np.ndarray  # (w, x, y, z), body -> NED
+    kind: str = "attitude"
+
+
+@dataclass(frozen=True)
+class VelocitySample:
+    t: float
+    velocity_ned: np.ndarray  # m/s
+    kind: str = "velocity"
+
+
+Sample = ImuSample | AttitudeSample | VelocitySample
+
+
+class ImuModel:
+    """Gyro + accelerometer with white noise and random-walk biases; ``gyro_bias``/``accel_bias`` are truth."""
+
+    def __init__(self, cfg: SensorConfig, rng: np.random.Generator) -> None:
+        self.cfg = cfg
+        self.rng = rng
+        self.gyro_bias = cfg.gyro_bias_sigma * rng.standard_normal(3)
+        self.accel_bias = cfg.accel_bias_sigma * rng.standard_normal(3)
+        self._sg = cfg.gyro_noise_density * math.sqrt(cfg.imu_rate)
+        self._sa = cfg.accel_noise_density * math.sqrt(cfg.imu_rate)
+        self._t: float | None = None
+
+    def sample(self, t: float, omega: np.ndarray, specific_force: np.ndarray) -> ImuSample:
+        if self._t is not None and t > self._t:
+            sq = math.sqrt(t - self._t)
+            self.gyro_bias = self.gyro_bias + self.cfg.gyro_bias_random_walk * sq * self.rng.standard_normal(3)
+            self.accel_bias = self.accel_bias + self.cfg.accel_bias_random_walk * sq * self.rng.standard_normal(3)
+        self._t = t
+        gyro = omega + self.gyro_bias + self._sg * self.rng.standard_normal(3)
+        accel = specific_force + self.accel_bias + self._sa * self.rng.standard_normal(3)
+        return ImuSample(t, gyro, accel)
+
+
+def noisy_attitude(q: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """``q * Exp(n)`` with ``n ~ N(0, sigma^2 I)`` (body-frame noise), sign fixed to ``w >= 0``."""
+    out = quat_multiply(q, rotvec_to_quat(sigma * rng.standard_normal(3)))
+    out = out / np.linalg.norm(out)
+    return -out if out[0] < 0.0 else out
+
+
+class _Schedule:
+    """Fires at ``rate`` on the caller's time grid (never more than once per call, no bursts)."""
+
+    def __init__(self, rate: float) -> None:
+        self.period = 1.0 / rate if rate > 0.0 else math.inf
+        self.next: float | None = None
+
+    def due(self, t: float) -> bool:
+        if not math.isfinite(self.period):
+            return False
+        if self.next is None or t >= self.next - 1e-9:
+            nxt = (self.next if self.next is not None else t) + self.period
+            self.next = nxt if nxt > t + 1e-9 else t + self.period
+            return True
+        return False
+
+
+class SensorSuite:
+    """All three sensors, sampled from truth at their own rates, delivered after their latencies."""
+
+    def __init__(self, cfg: SensorConfig, rng: np.random.Generator) -> None:
+        self.cfg = cfg
+        self.rng = rng
+        self.imu = ImuModel(cfg, rng)
+        self._imu_s = _Schedule(cfg.imu_rate)
+        self._att_s = _Schedule(cfg.attitude_rate)
+        self._vel_s = _Schedule(cfg.velocity_rate)
+        self._queue: list[tuple[float, int, Sample]] = []
+        self._seq = 0
+
+    def _push(self, deliver: float, sample: Sample) -> None:
+        heapq.heappush(self._queue, (deliver, self._seq, sample))
+        self._seq += 1
+
+    def step(
+        self, t: float, quaternion: np.ndarray, omega: np.ndarray, velocity_ned: np.ndarray, specific_force: np.ndarray
+    ) -> list[Sample]:
+        """Sample what is due at ``t`` from the true state and return what has arrived by ``t``."""
+        if self._vel_s.due(t):
+            v = velocity_ned + self.cfg.velocity_noise * self.rng.standard_normal(3)
+            self._push(t + self.cfg.velocity_latency, VelocitySample(t, v))
+        if self._att_s.due(t):
+            q = noisy_attitude(quaternion, self.cfg.attitude_noise, self.rng)
+            self._push(t + self.cfg.attitude_latency, AttitudeSample(t, q))
+        if self._imu_s.due(t):
+            self._push(t, self.imu.sample(t, omega, specific_force))
+        out: list[Sample] = []
+        while self._queue and self._queue[0][0] <= t + 1e-9:
+            out.append(heapq.heappop(self._queue)[2])
+        return out
