@@ -31,10 +31,11 @@ from offboard.control import (
     torque_from_tau,
 )
 from offboard.features import FeaturesLost, LineFeatures, WorldLine, exact_features
-from offboard.geometry import quat_multiply, quat_to_rot, rot_to_euler, rotvec_to_quat
+from offboard.geometry import quat_to_rot, rot_to_euler
 from offboard.scenario import Scenario
 
 from .plant import PlantState, X4Plant
+from .sensors import noisy_attitude
 
 
 class FeatureSource(Protocol):
@@ -65,7 +66,7 @@ class TruthWithAttitudeNoise:
     def estimate(self, truth: PlantState, applied_thrust: float) -> StateInput:
         q = truth.quaternion
         if self.std_rad > 0.0:
-            q = quat_multiply(q, rotvec_to_quat(self.rng.normal(0.0, self.std_rad, 3)))
+            q = noisy_attitude(q, self.std_rad, self.rng)
         return StateInput(truth.time, quat_to_rot(q), truth.velocity.copy(), truth.omega.copy())
 
 
