@@ -37,6 +37,24 @@ class Out:
 CFG = SetpointConfig(mass=0.6, gravity=10.0, hover_thrust=0.5, rate_lead_time=0.05, max_body_rate=6.0)
 
 
+def test_per_axis_lead_time():
+    cfg = SetpointConfig(rate_lead_time=np.array([0.05, 0.05, 0.2]))
+    sp = rates_setpoint(Out(0.0, 6.0, np.array([1.0, 2.0, 3.0]), np.zeros(3)), np.zeros(3), cfg)
+    np.testing.assert_allclose(sp.rates, [0.05, 0.1, 0.6])
+    with pytest.raises(ValueError):
+        SetpointConfig(rate_lead_time=np.array([0.05, 0.0, 0.2]))
+
+
+def test_sim_si_group_passes_newton_metres():
+    cfg = SetpointConfig(mode="torque", torque_group=200)
+    sp = torque_setpoint(Out(1.0, 6.5, np.zeros(3), np.array([3.0, -0.2, 0.01])), cfg)
+    m = _roundtrip(torque_message(sp, 1, 1, stamp=1.004))
+    assert m.group_mlx == 200 and m.time_usec == 1_004_000
+    np.testing.assert_allclose(m.controls[:4], [3.0, -0.2, 0.01, 6.5], rtol=1e-6)
+    with pytest.raises(ValueError):
+        SetpointConfig(mode="torque", torque_group=1)
+
+
 def test_hover_thrust_maps_to_mpc_thr_hover():
     sp = rates_setpoint(Out(1.0, 6.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG, hover_thrust=0.37)
     assert sp.thrust == pytest.approx(0.37)
@@ -110,7 +128,7 @@ def test_rates_message_encodes_type_mask_128():
 
 
 def test_torque_message_group0():
-    cfg = SetpointConfig(mode="torque")
+    cfg = SetpointConfig(mode="torque", torque_full_scale=np.array([2.0, 2.0, 0.2]))
     sp = torque_setpoint(Out(2.5, 6.0, np.zeros(3), np.array([0.2, 0.4, -0.02])), cfg)
     m = _roundtrip(torque_message(sp, 1, 1))
     assert m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"

@@ -1,0 +1,1012 @@
+"""The offboard app: asyncio tasks around the pure pieces.
+
+::
+
+    link rx ──> Telemetry ──> estimator.handle(sample) ──> [state slot] ─┐
+                  │  HEARTBEAT/ACK/PARAM/EXTENDED_SYS_STATE ─> mission    ├─> control task ──> link tx
+    feature source ─────────────────────────────────────> [features slot]┘    (250 Hz)       SET_ATTITUDE_TARGET
+    mission task (20 Hz + on ACK/PARAM): OffboardMission.step -> COMMAND_LONG / PARAM_REQUEST_READ  or ACTUATOR_CONTROL
+    status task: one line on stderr; records: every packet, frame, control step and event
+
+Tasks exchange small dataclasses through latest-value slots (no queues: a slow consumer sees the
+newest value, never a backlog). Injected objects:
+
+- ``controller.update(state, features) -> output`` (``offboard.control.IbvsController``); ``state`` is a
+  :class:`VehicleState` (``.t``, ``.rotation``, ``.velocity`` body, ``.omega``), ``features`` the latest
+  ``LineFeatures | FeaturesLost`` (or None). The output needs ``.t``, ``.thrust``, ``.tau``,
+  ``.torque`` (``.thrust_rate`` and ``.status`` are recorded). ``controller.reset(thrust, thrust_rate,
+  t)`` is called when servo starts, if the controller has it.
+- ``estimator`` (optional): ``handle(sample)`` for each :class:`ImuSample`, :class:`AttitudeSample`,
+  :class:`PositionSample`, :class:`OdometrySample`, and ``estimate() -> VehicleState | None``.
+  Default :class:`TelemetryEstimator` passes the autopilot's own estimate through.
+- ``feature_source`` (optional): an async iterable of ``LineFeatures | FeaturesLost`` or of
+  :class:`FrameResult`; feature time ``.t`` must be on the vehicle clock (the built-in sim stamps frames
+  with sim time). :func:`extract_in_thread` turns frames + an extractor into one.
+
+Clock: ``clock = "wall"`` runs the control loop on a wall-clock timer (plus one step as soon as new
+features arrive); ``clock = "vehicle"`` runs one step per ``1 / control_rate_hz`` of *vehicle* time as
+telemetry arrives (the built-in sim's lockstep: its end-of-step SYSTEM_TIME marker triggers the step
+and the setpoint carries that time). Inside the math, time is always the message timestamps.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import signal
+import sys
+import time
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from .config import ConfigError, Fields
+from .features import FeaturesLost, LineFeatures
+from .geometry import quat_to_rot, rot_to_euler
+from .link import MAV_COMP_ID_ONBOARD_COMPUTER, LinkStats, MavLink, message_id, parse_endpoint
+from .mission import (
+    Command,
+    MissionConfig,
+    OffboardMission,
+    ParamRequest,
+    Phase,
+    VehicleView,
+    mode_name,
+    px4_mode,
+)
+from .records import RunRecorder, new_run_dir
+from .setpoints import (
+    SetpointConfig,
+    SetpointError,
+    hold_setpoint,
+    setpoint,
+    setpoint_config_from_fields,
+    setpoint_message,
+)
+from .status import LatencyMeter, RateMeter, StatusLine
+from .takeoff import HoldGains, PoseHold
+
+log = logging.getLogger(__name__)
+
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_LANDED_STATE_ON_GROUND = 1
+MAV_FRAME_BODY_FRD = 12
+MAV_FRAME_BODY_NED = 8
+MAV_FRAME_LOCAL_FRD = 20
+GCS_OR_COMPANION_TYPES = {6, 18, 26, 27}  # GCS, ONBOARD_CONTROLLER, GIMBAL, ADSB: not a vehicle
+
+DEFAULT_STREAMS: dict[str, float] = {
+    "HIGHRES_IMU": 250.0,
+    "ATTITUDE_QUATERNION": 250.0,
+    "LOCAL_POSITION_NED": 50.0,
+    "ODOMETRY": 50.0,
+    "EXTENDED_SYS_STATE": 5.0,
+}
+
+
+# -- samples and state ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    t: float  # vehicle time, s
+    accel: np.ndarray  # specific force, body FRD, m/s^2
+    gyro: np.ndarray  # body FRD, rad/s
+
+
+@dataclass(frozen=True)
+class AttitudeSample:
+    t: float
+    q: np.ndarray  # (w, x, y, z) body -> NED
+    omega: np.ndarray  # body, rad/s
+
+
+@dataclass(frozen=True)
+class PositionSample:
+    t: float
+    position: np.ndarray  # NED, m
+    velocity: np.ndarray  # NED, m/s
+
+
+@dataclass(frozen=True)
+class OdometrySample:
+    t: float
+    position: np.ndarray  # NED, m
+    q: np.ndarray
+    velocity_body: np.ndarray  # body FRD, m/s
+    omega: np.ndarray
+
+
+Sample = ImuSample | AttitudeSample | PositionSample | OdometrySample
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """What the controller gets (``offboard.control.StateInput`` has the same first four fields)."""
+
+    t: float
+    rotation: np.ndarray  # R, body -> NED
+    velocity: np.ndarray  # V, body FRD, m/s
+    omega: np.ndarray  # Omega, body FRD, rad/s
+    position: np.ndarray | None = None  # NED, m (not used by the IBVS law)
+
+
+class Estimator(Protocol):
+    def handle(self, sample: Sample) -> None: ...
+
+    def estimate(self) -> VehicleState | None: ...
+
+
+class TelemetryEstimator:
+    """Pass-through: the autopilot's attitude, rates and velocity as they arrive (no filtering)."""
+
+    def __init__(self) -> None:
+        self._att: AttitudeSample | None = None
+        self._gyro: ImuSample | None = None
+        self._vel_ned: np.ndarray | None = None
+        self._vel_body: tuple[float, np.ndarray] | None = None
+        self._pos: np.ndarray | None = None
+
+    def handle(self, sample: Sample) -> None:
+        if isinstance(sample, AttitudeSample):
+            if self._att is None or sample.t >= self._att.t:
+                self._att = sample
+        elif isinstance(sample, ImuSample):
+            if self._gyro is None or sample.t >= self._gyro.t:
+                self._gyro = sample
+        elif isinstance(sample, PositionSample):
+            self._vel_ned, self._pos = sample.velocity, sample.position
+            self._vel_body = None
+        elif isinstance(sample, OdometrySample):
+            self._att = (
+                AttitudeSample(sample.t, sample.q, sample.omega)
+                if (self._att is None or sample.t >= self._att.t)
+                else self._att
+            )
+            self._vel_body = (sample.t, sample.velocity_body)
+            self._pos = sample.position
+
+    def estimate(self) -> VehicleState | None:
+        if self._att is None:
+            return None
+        r = quat_to_rot(self._att.q)
+        omega, t = self._att.omega, self._att.t
+        if self._gyro is not None and self._gyro.t > t:
+            omega, t = self._gyro.gyro, self._gyro.t
+        if self._vel_body is not None:
+            v = self._vel_body[1]
+        elif self._vel_ned is not None:
+            v = r.T @ self._vel_ned
+        else:
+            v = np.zeros(3)
+        return VehicleState(t, r, v, omega, self._pos)
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """A feature result with its frame's bookkeeping (what a feature source may yield)."""
+
+    features: LineFeatures | FeaturesLost
+    seq: int | None = None
+    t_arrival: float | None = None  # time.perf_counter() when the frame arrived
+    extract_ms: float | None = None
+
+
+async def extract_in_thread(
+    frames: AsyncIterable[Any], extractor: Callable[[Any], LineFeatures | FeaturesLost]
+) -> AsyncIterator[FrameResult]:
+    """Run ``extractor(frame)`` in a worker thread for each frame (latest frame wins when it is slow).
+
+    A frame needs ``.t`` (vehicle time) and may have ``.seq``; the extractor gets the frame object.
+    """
+    loop = asyncio.get_running_loop()
+    latest: list[Any] = []
+    ready = asyncio.Event()
+    finished = False
+
+    async def pump() -> None:
+        nonlocal finished
+        async for frame in frames:
+            latest[:] = [(frame, time.perf_counter())]
+            ready.set()
+        finished = True
+        ready.set()
+
+    task = asyncio.create_task(pump())
+    try:
+        while True:
+            await ready.wait()
+            ready.clear()
+            if not latest:
+                if finished:
+                    return
+                continue
+            (frame, t_arrival), latest[:] = latest[0], []
+            t0 = time.perf_counter()
+            features = await loop.run_in_executor(None, extractor, frame)
+            yield FrameResult(features, getattr(frame, "seq", None), t_arrival, (time.perf_counter() - t0) * 1e3)
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+# -- settings --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    connect: str = "udpin:127.0.0.1:14540"
+    sysid: int = 1
+    compid: int = MAV_COMP_ID_ONBOARD_COMPUTER
+    target_system: int = 1
+    target_component: int = 1
+    heartbeat_hz: float = 1.0
+    loopback_only: bool = True
+
+    @classmethod
+    def from_fields(cls, f: Fields) -> LinkSettings:
+        loopback_only = f.bool("loopback_only", True)
+        connect = f.str("connect", "udpin:127.0.0.1:14540")
+        try:
+            parse_endpoint(connect, loopback_only=loopback_only)
+        except ValueError as exc:
+            raise f.error("connect", connect, str(exc)) from None
+        out = cls(
+            connect=connect,
+            sysid=f.int("sysid", 1, ge=1, le=255),
+            compid=f.int("compid", MAV_COMP_ID_ONBOARD_COMPUTER, ge=1, le=255),
+            target_system=f.int("target_system", 1, ge=1, le=255),
+            target_component=f.int("target_component", 1, ge=0, le=255),
+            heartbeat_hz=f.float("heartbeat_hz", 1.0, ge=0.0, le=50.0),
+            loopback_only=loopback_only,
+        )
+        f.done()
+        return out
+
+
+@dataclass(frozen=True)
+class AppSettings:
+    """Everything ``run_app`` needs; build it with :meth:`from_config` or field by field."""
+
+    link: LinkSettings = field(default_factory=LinkSettings)
+    setpoints: SetpointConfig = field(default_factory=SetpointConfig)
+    mission: MissionConfig = field(default_factory=lambda: MissionConfig(streams=_stream_ids(DEFAULT_STREAMS)))
+    control_rate_hz: float = 250.0
+    clock: str = "wall"  # "wall", "vehicle" or "lockstep"
+    inertia: np.ndarray = field(default_factory=lambda: np.diag([0.4, 0.4, 0.6]))  # for the take-off hold
+    hold_gains: HoldGains = field(default_factory=HoldGains)
+    controller_error_limit: float = 0.5  # s of consecutive controller failures before a failsafe
+    records_dir: Path | None = Path("runs")  # run folders are created here; None: no records
+    run_name: str | None = None
+    status: bool = True  # one-line status on stderr
+    status_interval: float = 0.5  # s
+    wall_timeout: float | None = None  # s: request a stop after this long (tests, benchmarks)
+    handle_signals: bool = True  # SIGINT/SIGTERM: first = leave offboard and land, second = abort
+    config_sources: tuple[str, ...] = ()  # TOML files copied into the run folder
+    config_data: Mapping[str, Any] | None = None  # the merged config, written as config.json
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("wall", "vehicle", "lockstep"):
+            raise ValueError(f"clock must be 'wall', 'vehicle' or 'lockstep', not {self.clock!r}")
+        if not self.control_rate_hz > 0:
+            raise ValueError("control_rate_hz must be > 0")
+
+    @classmethod
+    def from_config(cls, data: Mapping[str, Any], source: str = "", **overrides: Any) -> AppSettings:
+        """Read ``[link]``, ``[app]``, ``[failsafe]`` (and ``[vehicle]``, ``[initial]`` if present)."""
+        src = f"{source}: " if source else ""
+        root = Fields(data, "", src)
+        link = LinkSettings.from_fields(root.section("link", {}))
+        vehicle = data.get("vehicle")
+        mass, gravity, inertia = 0.6, 10.0, np.diag([0.4, 0.4, 0.6])
+        if isinstance(vehicle, Mapping):
+            vf = Fields(vehicle, "vehicle", src)
+            mass = vf.float("mass", mass, gt=0.0)
+            gravity = vf.float("gravity", gravity, gt=0.0)
+            inertia = np.diag(vf.vector("inertia_diag", 3, np.diag(inertia)))
+        start_default: Any = [5.0, 2.5, -4.0]
+        yaw_default = 0.0
+        initial = data.get("initial")
+        if isinstance(initial, Mapping):
+            start_default = initial.get("position", start_default)
+            euler = initial.get("attitude_euler_deg")
+            if isinstance(euler, list) and len(euler) == 3:
+                yaw_default = float(euler[2])
+        app = root.section("app", {})
+        failsafe = root.section("failsafe_app" if "failsafe_app" in data else "failsafe", {})
+        sp = setpoint_config_from_fields(app, mass=mass, gravity=gravity)
+        streams_f = app.section("streams", {})
+        streams = dict(DEFAULT_STREAMS)
+        raw_streams = data.get("app", {}).get("streams", {}) if isinstance(data.get("app"), Mapping) else {}
+        for name in raw_streams:
+            try:
+                message_id(name)
+            except ValueError:
+                raise streams_f.error(name, raw_streams[name], "unknown MAVLink message") from None
+            streams[name] = streams_f.float(name, ge=0.0, le=1000.0)
+        streams_f.done()
+        duration = app.float("servo_duration", 60.0, ge=0.0)
+        mission = MissionConfig(
+            streams=_stream_ids(streams),
+            hover_param=app.str("hover_thrust_param", "MPC_THR_HOVER"),
+            hover_fallback=app.optional_float("hover_thrust_fallback", gt=0.0, lt=1.0),
+            prestream_time=app.float("prestream_time", 1.2, ge=0.0),
+            start_position=tuple(app.vector("start_position", 3, start_default)),
+            start_yaw=math.radians(app.float("start_yaw_deg", yaw_default)),
+            takeoff_tolerance=app.float("takeoff_tolerance", 0.25, gt=0.0),
+            takeoff_speed_tolerance=app.float("takeoff_speed_tolerance", 0.25, gt=0.0),
+            takeoff_settle=app.float("takeoff_settle", 1.0, ge=0.0),
+            takeoff_timeout=app.float("takeoff_timeout", 60.0, gt=0.0),
+            servo_duration=None if duration == 0.0 else duration,
+            arm=app.bool("arm", True),
+            command_timeout=failsafe.float("command_timeout", 0.5, gt=0.0),
+            command_retries=failsafe.int("command_retries", 3, ge=0, le=20),
+            mode_confirm_timeout=failsafe.float("mode_confirm_timeout", 2.0, gt=0.0),
+            vehicle_timeout=failsafe.float("vehicle_timeout", 15.0, gt=0.0),
+            heartbeat_timeout=failsafe.float("heartbeat_timeout", 3.0, gt=0.0),
+            telemetry_timeout=failsafe.float("telemetry_timeout", 0.5, gt=0.0),
+            features_lost_timeout=failsafe.float("features_lost_timeout", 2.0, gt=0.0),
+            on_stop=failsafe.str("on_stop", "land", choices=("land", "loiter")),
+            on_failsafe=failsafe.str("on_failsafe", "land", choices=("land", "loiter")),
+            land_timeout=failsafe.float("land_timeout", 60.0, gt=0.0),
+        )
+        records = app.str("records_dir", "runs")
+        values: dict[str, Any] = dict(
+            link=link,
+            setpoints=sp,
+            mission=mission,
+            control_rate_hz=app.float("control_rate_hz", 250.0, gt=0.0, le=2000.0),
+            clock=app.str("clock", "wall", choices=("wall", "vehicle", "lockstep")),
+            inertia=inertia,
+            controller_error_limit=failsafe.float("controller_error_limit", 0.5, gt=0.0),
+            records_dir=Path(records) if records else None,
+            status=app.bool("status", True),
+            status_interval=app.float("status_interval", 0.5, gt=0.0),
+            config_sources=(source,) if source else (),
+            config_data=data,
+        )
+        app.done()
+        failsafe.done()
+        values.update(overrides)
+        return cls(**values)
+
+
+def _stream_ids(streams: Mapping[str, float]) -> tuple[tuple[int, float], ...]:
+    return tuple((message_id(name), float(rate)) for name, rate in streams.items())
+
+
+def load_app_settings(path: str | Path, **overrides: Any) -> AppSettings:
+    """``AppSettings`` from a TOML file (with its ``extends`` chain), e.g. configs/link.toml."""
+    from .config import load_toml, resolve_config
+
+    p = resolve_config(path)
+    return AppSettings.from_config(load_toml(p), str(p), **overrides)
+
+
+# -- summary ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunSummary:
+    outcome: str  # completed / stopped / failsafe / handed_over / failed / aborted
+    reason: str
+    final_phase: str
+    transitions: list[tuple[str, str, str]]
+    refusals: list[str]
+    wall_time: float  # s
+    servo_time: float  # s of vehicle time in servo
+    control_steps: int
+    control_rate_hz: float  # achieved, over the streaming time
+    setpoints_sent: int
+    setpoint_errors: int
+    controller_errors: int
+    frames: int
+    features_lost: int
+    hover_thrust: float | None
+    latency_telemetry_ms: dict[str, float]  # state message arrival -> setpoint on the wire
+    latency_frame_ms: dict[str, float]  # frame/features arrival -> setpoint on the wire
+    link: dict[str, Any]
+    run_dir: str | None
+
+    @property
+    def ok(self) -> bool:
+        return self.outcome in ("completed", "stopped")
+
+
+# -- the app ---------------------------------------------------------------------------------------
+
+
+class Telemetry:
+    """Link listener: parses the vehicle's messages into samples and status (latest-value slots)."""
+
+    def __init__(self, app: OffboardApp) -> None:
+        self.app = app
+        s = app.settings.link
+        self.target = (s.target_system, s.target_component)
+        self.heartbeat_at: float | None = None  # loop time
+        self.armed = False
+        self.main_mode = self.sub_mode = 0
+        self.autopilot: int | None = None
+        self.landed: bool | None = None
+        self.position: np.ndarray | None = None
+        self.velocity_ned: np.ndarray | None = None
+        self.attitude_at: float | None = None  # loop time of the last attitude sample
+        self.vehicle_time: float | None = None  # newest vehicle timestamp seen
+        self.rejected = 0
+        self.statustext: list[str] = []
+
+    def __call__(self, msg: Any) -> None:
+        if msg.get_srcSystem() != self.target[0]:
+            return
+        if self.target[1] != 0 and msg.get_srcComponent() != self.target[1]:
+            return
+        handler = getattr(self, "_on_" + msg.get_type().lower(), None)
+        if handler is not None:
+            handler(msg)
+
+    def _clock(self, t: float) -> None:
+        if self.vehicle_time is None or t > self.vehicle_time:
+            self.vehicle_time = t
+
+    def _sample(self, sample: Sample, *, state: bool) -> bool:
+        arrays = [v for v in vars(sample).values() if isinstance(v, np.ndarray)]
+        if not all(np.all(np.isfinite(a)) for a in arrays) or not math.isfinite(sample.t):
+            self.rejected += 1
+            return False
+        self._clock(sample.t)
+        self.app.estimator.handle(sample)
+        if state:
+            self.app.on_state_sample(sample.t)
+        return True
+
+    def _on_heartbeat(self, msg: Any) -> None:
+        if msg.type in GCS_OR_COMPANION_TYPES:
+            return
+        self.heartbeat_at = self.app.loop.time()
+        self.autopilot = msg.autopilot
+        self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        self.main_mode, self.sub_mode = px4_mode(msg.custom_mode)
+        self.app.wake_mission()
+
+    def _on_command_ack(self, msg: Any) -> None:
+        self.app.mission.on_ack(msg.command, msg.result)
+        self.app.wake_mission()
+
+    def _on_param_value(self, msg: Any) -> None:
+        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
+        self.app.mission.on_param(name, float(msg.param_value))
+        self.app.wake_mission()
+
+    def _on_extended_sys_state(self, msg: Any) -> None:
+        self.landed = msg.landed_state == MAV_LANDED_STATE_ON_GROUND
+
+    def _on_statustext(self, msg: Any) -> None:
+        text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else str(msg.text)
+        self.statustext.append(text)
+        self.app.record_event("statustext", severity=int(msg.severity), text=text)
+        log.info("vehicle: %s", text)
+
+    def _on_system_time(self, msg: Any) -> None:
+        if msg.time_boot_ms:
+            self._clock(msg.time_boot_ms * 1e-3)
+            self.app.on_step_marker(msg.time_boot_ms * 1e-3)
+
+    def _on_highres_imu(self, msg: Any) -> None:
+        t = msg.time_usec * 1e-6
+        self._sample(
+            ImuSample(t, np.array([msg.xacc, msg.yacc, msg.zacc]), np.array([msg.xgyro, msg.ygyro, msg.zgyro])),
+            state=True,
+        )
+
+    def _on_attitude_quaternion(self, msg: Any) -> None:
+        t = msg.time_boot_ms * 1e-3
+        q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
+        n = float(np.linalg.norm(q))
+        if not 0.5 < n < 1.5:
+            self.rejected += 1
+            return
+        if self._sample(AttitudeSample(t, q / n, np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])), state=True):
+            self.attitude_at = self.app.loop.time()
+
+    def _on_local_position_ned(self, msg: Any) -> None:
+        t = msg.time_boot_ms * 1e-3
+        pos, vel = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
+        if np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)):
+            self.position, self.velocity_ned = pos, vel
+        self._sample(PositionSample(t, pos, vel), state=False)
+
+    def _on_odometry(self, msg: Any) -> None:
+        t = msg.time_usec * 1e-6
+        q = np.array(msg.q, dtype=float)
+        n = float(np.linalg.norm(q))
+        if not 0.5 < n < 1.5:
+            self.rejected += 1
+            return
+        q = q / n
+        pos = np.array([msg.x, msg.y, msg.z])
+        vel = np.array([msg.vx, msg.vy, msg.vz])
+        if msg.child_frame_id not in (MAV_FRAME_BODY_FRD, MAV_FRAME_BODY_NED):
+            vel = quat_to_rot(q).T @ vel  # given in the local frame
+        sample = OdometrySample(t, pos, q, vel, np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
+        if self._sample(sample, state=True):
+            self.attitude_at = self.app.loop.time()
+            if self.position is None:
+                self.position, self.velocity_ned = pos, quat_to_rot(q) @ vel
+
+
+class OffboardApp:
+    def __init__(
+        self,
+        settings: AppSettings,
+        controller: Any,
+        *,
+        feature_source: AsyncIterable[Any] | None = None,
+        estimator: Estimator | None = None,
+        recorder: RunRecorder | None = None,
+    ) -> None:
+        self.settings = settings
+        self.controller = controller
+        self.feature_source = feature_source
+        self.estimator: Estimator = estimator or TelemetryEstimator()
+        self.mission = OffboardMission(settings.mission)
+        self.recorder = recorder
+        sp = settings.setpoints
+        self.pose_hold = PoseHold(sp.mass, sp.gravity, settings.inertia, replace(settings.hold_gains, k_rate=1.0))
+        self._k_rate = 1.0 / sp.rate_lead_time  # per axis: the rates setpoint is then exactly w_d
+        self.loop: asyncio.AbstractEventLoop = None  # type: ignore[assignment]
+        self.link: MavLink = None  # type: ignore[assignment]
+        self.telemetry = Telemetry(self)
+        self._wake_control = asyncio.Event()
+        self._wake_mission_ev = asyncio.Event()
+        self._features: LineFeatures | FeaturesLost | None = None
+        self._features_at: float | None = None  # loop time of the last *usable* features
+        self._new_features = False
+        self._frame_trigger: float | None = None  # perf_counter of the newest unconsumed frame
+        self._state_trigger: float | None = None  # perf_counter of the newest unconsumed state sample
+        self._last_control_vt: float | None = None
+        self._marker_time: float | None = None  # newest lockstep end-of-step marker
+        self._marker_done: float | None = None  # marker answered last
+        self._last_control_wall = -math.inf
+        self._servo_started = False
+        self._last_output: Any = None
+        self._controller_fail_since: float | None = None
+        self.control_steps = 0
+        self.setpoints_sent = 0
+        self.setpoint_errors = 0
+        self.controller_errors = 0
+        self.frames = 0
+        self.features_lost = 0
+        self.lat_state = LatencyMeter()
+        self.lat_frame = LatencyMeter()
+        self.control_meter = RateMeter()
+        self.frame_meter = RateMeter()
+        self._stream_started: float | None = None
+        self._stream_ended: float | None = None
+        self._aborted: str | None = None
+        self._stop_count = 0
+
+    # -- callbacks from the telemetry -----------------------------------------------------------------
+    def on_state_sample(self, t: float) -> None:
+        if self._state_trigger is None:
+            self._state_trigger = time.perf_counter()
+        if self.settings.clock == "vehicle":
+            self._wake_control.set()
+
+    def on_step_marker(self, t: float) -> None:
+        """SYSTEM_TIME from the vehicle: in lockstep, the end of a sim step (all its telemetry is in)."""
+        if self.settings.clock == "lockstep" and (self._marker_time is None or t > self._marker_time):
+            self._marker_time = t
+            self._state_trigger = time.perf_counter()
+            self._wake_control.set()
+
+    def wake_mission(self) -> None:
+        self._wake_mission_ev.set()
+
+    def record_event(self, kind: str, **fields: Any) -> None:
+        if self.recorder is not None:
+            self.recorder.event(kind, **fields)
+
+    # -- stop ---------------------------------------------------------------------------------------
+    def request_stop(self, reason: str = "stop requested") -> None:
+        self._stop_count += 1
+        if self._stop_count == 1:
+            log.warning("%s: leaving offboard (%s); again to abort", reason, self.settings.mission.on_stop)
+            self.mission.request_stop(reason)
+        else:
+            log.warning("second stop: aborting now (setpoints stop; the vehicle's offboard-loss failsafe acts)")
+            self._aborted = reason
+        self.wake_mission()
+
+    # -- tasks --------------------------------------------------------------------------------------
+    async def run(self, stop: asyncio.Event | None = None) -> RunSummary:
+        self.loop = asyncio.get_running_loop()
+        s = self.settings
+        t_start = self.loop.time()
+        own_recorder = False
+        if self.recorder is None and s.records_dir is not None:
+            self.recorder = RunRecorder(new_run_dir(s.records_dir, s.run_name))
+            own_recorder = True
+        if self.recorder is not None:
+            self.recorder.config(s.config_data if s.config_data is not None else s, s.config_sources)
+        self.link = MavLink(
+            s.link.connect,
+            sysid=s.link.sysid,
+            compid=s.link.compid,
+            recorder=self.recorder,
+            heartbeat_hz=s.link.heartbeat_hz,
+            loopback_only=s.link.loopback_only,
+        )
+        self.link.add_listener(self.telemetry)
+        installed = self._install_signals() if s.handle_signals else []
+        tasks: list[asyncio.Task[Any]] = []
+        try:
+            await self.link.open()
+            tasks = [
+                asyncio.create_task(self._control_task(), name="control"),
+                asyncio.create_task(self._status_task(), name="status"),
+            ]
+            if self.feature_source is not None:
+                tasks.append(asyncio.create_task(self._features_task(), name="features"))
+            if self.recorder is not None:
+                tasks.append(asyncio.create_task(self.recorder.flush_periodically(), name="flush"))
+            if stop is not None:
+                tasks.append(asyncio.create_task(self._watch_stop(stop), name="stop"))
+            if s.wall_timeout is not None:
+                tasks.append(asyncio.create_task(self._watch_timeout(s.wall_timeout), name="timeout"))
+            await self._mission_task()
+        finally:
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+            for sig in installed:
+                with contextlib.suppress(Exception):
+                    self.loop.remove_signal_handler(sig)
+            await self.link.close()
+            if s.status and sys.stderr.isatty():
+                sys.stderr.write("\n")
+        summary = self._summary(self.loop.time() - t_start)
+        if self.recorder is not None:
+            self.recorder.summary(summary)
+            if own_recorder:
+                self.recorder.close()
+        return summary
+
+    def _install_signals(self) -> list[int]:
+        out = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self.loop.add_signal_handler(sig, self.request_stop, f"signal {signal.Signals(sig).name}")
+                out.append(sig)
+            except (RuntimeError, ValueError, NotImplementedError):  # not the main thread
+                pass
+        return out
+
+    async def _watch_stop(self, stop: asyncio.Event) -> None:
+        await stop.wait()
+        self.request_stop("stop requested")
+        while True:
+            await asyncio.sleep(3600)
+
+    async def _watch_timeout(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+        self.request_stop(f"wall timeout {seconds:.1f} s")
+        await asyncio.sleep(max(10.0, seconds))
+        self._aborted = "wall timeout: the mission did not end after the stop request"
+        self.wake_mission()
+
+    def _view(self) -> VehicleView:
+        tel = self.telemetry
+        now = self.loop.time()
+        return VehicleView(
+            now=now,
+            heartbeat_age=None if tel.heartbeat_at is None else now - tel.heartbeat_at,
+            armed=tel.armed,
+            main_mode=tel.main_mode,
+            sub_mode=tel.sub_mode,
+            landed=tel.landed,
+            position=tel.position,
+            velocity=tel.velocity_ned,
+            telemetry_age=None if tel.attitude_at is None else now - tel.attitude_at,
+            features_age=None if self._features_at is None else now - self._features_at,
+            vehicle_time=tel.vehicle_time,
+        )
+
+    async def _mission_task(self) -> None:
+        s = self.settings.link
+        m = self.mission
+        while not m.done and self._aborted is None:
+            for action in m.step(self._view()):
+                if isinstance(action, Command):
+                    self.link.mav.command_long_send(
+                        s.target_system, s.target_component, action.command, action.confirmation, *action.params
+                    )
+                elif isinstance(action, ParamRequest):
+                    self.link.mav.param_request_read_send(s.target_system, s.target_component, action.name.encode(), -1)
+            for ev in m.pop_events():
+                self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
+                if ev.kind == "transition" and ev.dst == Phase.SERVO.value:
+                    self._servo_started = False
+            if m.streaming and self._stream_started is None:
+                self._stream_started = self.loop.time()
+            if m.done:
+                break
+            self._wake_mission_ev.clear()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._wake_mission_ev.wait(), 0.05)
+        if self._stream_started is not None:
+            self._stream_ended = self.loop.time()
+        for ev in m.pop_events():
+            self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
+        if self._aborted is not None:
+            self.record_event("aborted", text=self._aborted)
+
+    async def _features_task(self) -> None:
+        assert self.feature_source is not None
+        async for item in self.feature_source:
+            now_pc = time.perf_counter()
+            if isinstance(item, FrameResult):
+                feats, seq, arrival, extract_ms = item.features, item.seq, item.t_arrival, item.extract_ms
+            else:
+                feats, seq, arrival, extract_ms = item, getattr(item, "seq", None), None, None
+            self.frames += 1
+            self.frame_meter.tick(self.loop.time())
+            self._features = feats
+            if isinstance(feats, LineFeatures):
+                self._features_at = self.loop.time()
+            else:
+                self.features_lost += 1
+            self._frame_trigger = arrival if arrival is not None else now_pc
+            self._new_features = True
+            self._wake_control.set()
+            if self.recorder is not None:
+                self.recorder.frame(feats, seq=seq, extract_ms=extract_ms)
+
+    async def _control_task(self) -> None:
+        s = self.settings
+        period = 1.0 / s.control_rate_hz
+        loop = self.loop
+        next_tick = loop.time()
+        keepalive = 0.1  # s: with the vehicle's clock, stream at least this often (lockstep start, gaps)
+        while True:
+            deadline = next_tick if s.clock == "wall" else self._last_control_wall + keepalive
+            timeout = deadline - loop.time()
+            if timeout > 0:
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(self._wake_control.wait(), timeout)
+            self._wake_control.clear()
+            now = loop.time()
+            if not self.mission.streaming:
+                next_tick = now + period
+                self._state_trigger = self._frame_trigger = None
+                continue
+            run = False
+            if s.clock == "wall":
+                run = self._new_features
+                if now >= next_tick:
+                    run = True
+                    next_tick += period
+                    if next_tick < now:  # fell behind (GC, slow step): do not burst to catch up
+                        next_tick = now + period
+            elif s.clock == "vehicle":
+                vt = self.telemetry.vehicle_time
+                due = vt is not None and (self._last_control_vt is None or vt - self._last_control_vt >= period - 1e-6)
+                run = due or self._new_features or now - self._last_control_wall >= keepalive
+            else:  # lockstep: one setpoint per end-of-step marker, nothing in between (determinism)
+                fresh = self._marker_time is not None and self._marker_time != self._marker_done
+                run = fresh or now - self._last_control_wall >= keepalive
+                self._marker_done = self._marker_time
+            if run:
+                self._control_step(self.estimator.estimate())
+
+    def _control_step(self, est: VehicleState | None) -> None:
+        s = self.settings
+        m = self.mission
+        now = self.loop.time()
+        self._new_features = False
+        vt = self.telemetry.vehicle_time
+        stamp = vt if vt is not None else 0.0
+        mode = m.control
+        out = None
+        hover = m.hover_thrust if m.hover_thrust is not None else s.setpoints.hover_thrust
+        try:
+            if est is None or mode == "idle":
+                sp = hold_setpoint(est.t if est is not None else 0.0, s.setpoints)
+            else:
+                if mode == "servo":
+                    out = self._servo_output(est)
+                if out is None:  # takeoff/hover, or the controller failed this step
+                    out = self._hold_output(est, mode)
+                sp = setpoint(out, est.omega, s.setpoints, hover)
+        except SetpointError as exc:
+            self.setpoint_errors += 1
+            log.debug("setpoint refused: %s", exc)
+            out = self._hold_output(est, "hover") if est is not None else None
+            try:
+                sp = setpoint(out, est.omega, s.setpoints, hover) if out is not None and est is not None else None
+            except SetpointError:
+                sp = None
+            if sp is None:
+                return
+        self.link.send(setpoint_message(sp, s.link.target_system, s.link.target_component, stamp))
+        t_sent = time.perf_counter()
+        self.setpoints_sent += 1
+        self.control_steps += 1
+        self.control_meter.tick(now)
+        self._last_control_wall = now
+        self._last_control_vt = vt
+        if self._state_trigger is not None:
+            self.lat_state.add(t_sent - self._state_trigger)
+            self._state_trigger = None
+        if self._frame_trigger is not None:
+            self.lat_frame.add(t_sent - self._frame_trigger)
+            self._frame_trigger = None
+        if out is not None:
+            self._last_output = out
+        if self.recorder is not None:
+            self.recorder.control(stamp, mode, out, sp.values())
+
+    def _servo_output(self, est: VehicleState) -> Any:
+        s = self.settings
+        now = self.loop.time()
+        if not self._servo_started:
+            self._servo_started = True
+            reset = getattr(self.controller, "reset", None)
+            if callable(reset):
+                thrust = float(getattr(self._last_output, "thrust", s.setpoints.mass * s.setpoints.gravity))
+                try:
+                    reset(thrust, 0.0, est.t)
+                except TypeError:
+                    reset()
+        try:
+            out = self.controller.update(est, self._features)
+            for name in ("t", "thrust", "tau", "torque"):
+                getattr(out, name)
+        except Exception as exc:
+            self.controller_errors += 1
+            if self._controller_fail_since is None:
+                self._controller_fail_since = now
+                log.warning("controller failed: %r (holding position meanwhile)", exc)
+            if now - self._controller_fail_since > s.controller_error_limit:
+                self.mission.failsafe(f"controller failing for {now - self._controller_fail_since:.2f} s: {exc!r}")
+                self.wake_mission()
+            return None
+        self._controller_fail_since = None
+        return out
+
+    def _hold_output(self, est: VehicleState, mode: str) -> Any:
+        tel = self.telemetry
+        m = self.mission
+        pos = tel.position if tel.position is not None else est.position
+        if pos is None:
+            pos = np.zeros(3)
+            vel = np.zeros(3)
+        else:
+            vel = tel.velocity_ned if tel.velocity_ned is not None else est.rotation @ est.velocity
+        if mode == "takeoff":
+            target, yaw = np.asarray(m.cfg.start_position, dtype=float), m.cfg.start_yaw
+        else:
+            target = m.hold_position if m.hold_position is not None else pos
+            yaw = rot_to_euler(est.rotation)[2]
+        out = self.pose_hold.update(est.t, pos, vel, est.rotation, est.omega, target, yaw, mode)
+        # PoseHold ran with k_rate = 1: scale to 1 / T_lead per axis so that the rates setpoint is w_d
+        tau = out.tau * self._k_rate
+        torque = self.settings.inertia @ tau + np.cross(est.omega, self.settings.inertia @ est.omega)
+        return replace(out, tau=tau, torque=torque)
+
+    async def _status_task(self) -> None:
+        s = self.settings
+        tty = sys.stderr.isatty()
+        interval = s.status_interval if tty else max(5.0, s.status_interval)
+        while True:
+            await asyncio.sleep(interval)
+            if not s.status:
+                continue
+            line = self.status_line().format()
+            if tty:
+                sys.stderr.write("\r" + line[:160] + "\x1b[K")
+                sys.stderr.flush()
+            else:
+                log.info("%s", line)
+
+    def status_line(self) -> StatusLine:
+        now = self.loop.time()
+        tel = self.telemetry
+        out = self._last_output
+        delta1 = None
+        law = getattr(out, "law", None)
+        primary = getattr(law, "primary", None)
+        d1 = getattr(primary, "delta1", None)
+        if d1 is not None:
+            delta1 = float(np.linalg.norm(d1))
+        est = self.estimator.estimate()
+        lines = self._features.count if isinstance(self._features, LineFeatures) else (0 if self._features else None)
+        return StatusLine(
+            phase=self.mission.phase.value,
+            mode=mode_name(tel.main_mode, tel.sub_mode) if tel.heartbeat_at is not None else "-",
+            armed=tel.armed,
+            delta1=delta1,
+            vx=None if est is None else float(est.velocity[0]),
+            lines=lines,
+            fps=self.frame_meter.rate(now),
+            control_hz=self.control_meter.rate(now),
+            latency_ms=self.lat_state.percentile_ms(50),
+            vehicle_time=tel.vehicle_time,
+        )
+
+    def _summary(self, wall: float) -> RunSummary:
+        m = self.mission
+        outcome, reason = m.outcome or ("failed" if m.phase == Phase.FAILED else ""), m.reason
+        if self._aborted is not None:
+            outcome, reason = "aborted", self._aborted
+        span = (self._stream_ended or self.loop.time()) - (self._stream_started or self.loop.time())
+        st: LinkStats = self.link.stats
+        return RunSummary(
+            outcome=outcome,
+            reason=reason,
+            final_phase=m.phase.value,
+            transitions=[(e.src, e.dst, e.text) for e in m.events if e.kind == "transition"],
+            refusals=[e.text for e in m.events if e.kind == "refused"],
+            wall_time=wall,
+            servo_time=m.servo_time,
+            control_steps=self.control_steps,
+            control_rate_hz=self.control_steps / span if span > 0 else 0.0,
+            setpoints_sent=self.setpoints_sent,
+            setpoint_errors=self.setpoint_errors,
+            controller_errors=self.controller_errors,
+            frames=self.frames,
+            features_lost=self.features_lost,
+            hover_thrust=m.hover_thrust,
+            latency_telemetry_ms=self.lat_state.summary(),
+            latency_frame_ms=self.lat_frame.summary(),
+            link={
+                "rx_packets": st.rx_packets,
+                "tx_packets": st.tx_packets,
+                "bad_packets": st.bad_packets,
+                "bad_bytes": st.bad_bytes,
+                "rx_seq_lost": st.rx_seq_lost,
+                "tx_errors": st.tx_errors,
+                "rejected_samples": self.telemetry.rejected,
+            },
+            run_dir=str(self.recorder.folder) if self.recorder is not None else None,
+        )
+
+
+async def run_app(
+    settings: AppSettings,
+    *,
+    controller: Any,
+    feature_source: AsyncIterable[Any] | None = None,
+    estimator: Estimator | None = None,
+    stop: asyncio.Event | None = None,
+) -> RunSummary:
+    """Fly one mission (see the module docstring); returns when it has ended, however it ended."""
+    app = OffboardApp(settings, controller, feature_source=feature_source, estimator=estimator)
+    return await app.run(stop)
+
+
+__all__ = [
+    "AppSettings",
+    "AttitudeSample",
+    "ConfigError",
+    "Estimator",
+    "FrameResult",
+    "ImuSample",
+    "LinkSettings",
+    "OdometrySample",
+    "OffboardApp",
+    "PositionSample",
+    "RunSummary",
+    "TelemetryEstimator",
+    "VehicleState",
+    "extract_in_thread",
+    "load_app_settings",
+    "run_app",
+]

@@ -1,0 +1,568 @@
+"""The offboard state machine. Pure: no I/O, no clock; time and the vehicle's state come in a
+:class:`VehicleView`, commands go out as :class:`Command` / :class:`ParamRequest` actions.
+
+Phases, in order (each transition is logged with its reason):
+
+``wait_vehicle``  until a heartbeat from the autopilot (``vehicle_timeout``);
+``streams``       SET_MESSAGE_INTERVAL (MAV_CMD 511) for each configured stream, one at a time;
+``params``        PARAM_REQUEST_READ of the hover throttle (``MPC_THR_HOVER``) for thrust normalisation;
+``prestream``     setpoints streamed for ``prestream_time`` s: PX4 refuses OFFBOARD without them;
+``offboard``      MAV_CMD_DO_SET_MODE (176) with ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`` and PX4 custom main
+                  mode 6 (OFFBOARD); confirmed by the heartbeat's custom_mode;
+``arm``           MAV_CMD_COMPONENT_ARM_DISARM (400), param1 = 1; confirmed by the heartbeat's armed flag;
+``takeoff``       the app flies to the start pose (position hold on LOCAL_POSITION_NED) until it is
+                  within tolerance and slow for ``takeoff_settle`` s;
+``servo``         the injected controller flies; ends after ``servo_duration`` s of *vehicle* time, on a
+                  stop request (Ctrl-C) or on a failsafe (features or telemetry lost);
+``leave``         DO_SET_MODE to AUTO.LOITER (main 4, sub 3) or AUTO.LAND (main 4, sub 6), confirmed by
+                  the heartbeat; while it is pending the app holds the position it had at the stop;
+``landing``       (LAND only) until EXTENDED_SYS_STATE says on ground, or the vehicle disarms itself;
+``disarm``        MAV_CMD_COMPONENT_ARM_DISARM, param1 = 0 - only on the ground: after LOITER in the air
+                  the vehicle is left holding, armed, and the summary says so;
+``done`` / ``failed``.
+
+Commands are retried (``command_retries``) when no COMMAND_ACK arrives within ``command_timeout``;
+``MAV_RESULT_IN_PROGRESS`` extends the wait; any other refusal is reported with its MAV_RESULT name.
+If the vehicle leaves OFFBOARD by itself (pilot, failsafe) the machine does not fight it: it stops
+streaming and ends with outcome ``handed_over``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# MAVLink constants (common.xml) - spelled out so this module needs no pymavlink.
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_IN_PROGRESS = 5
+_RESULT_NAMES = {
+    0: "MAV_RESULT_ACCEPTED",
+    1: "MAV_RESULT_TEMPORARILY_REJECTED",
+    2: "MAV_RESULT_DENIED",
+    3: "MAV_RESULT_UNSUPPORTED",
+    4: "MAV_RESULT_FAILED",
+    5: "MAV_RESULT_IN_PROGRESS",
+    6: "MAV_RESULT_CANCELLED",
+    7: "MAV_RESULT_COMMAND_LONG_ONLY",
+    8: "MAV_RESULT_COMMAND_INT_ONLY",
+    9: "MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME",
+}
+
+# PX4 custom mode (px4_custom_mode.h): custom_mode = main << 16 | sub << 24
+PX4_MAIN_AUTO = 4
+PX4_MAIN_OFFBOARD = 6
+PX4_SUB_AUTO_LOITER = 3
+PX4_SUB_AUTO_LAND = 6
+PX4_MODE_NAMES = {
+    (1, 0): "MANUAL",
+    (2, 0): "ALTCTL",
+    (3, 0): "POSCTL",
+    (4, 1): "AUTO.READY",
+    (4, 2): "AUTO.TAKEOFF",
+    (4, 3): "AUTO.LOITER",
+    (4, 4): "AUTO.MISSION",
+    (4, 5): "AUTO.RTL",
+    (4, 6): "AUTO.LAND",
+    (5, 0): "ACRO",
+    (6, 0): "OFFBOARD",
+    (7, 0): "STABILIZED",
+}
+
+
+def result_name(result: int) -> str:
+    return _RESULT_NAMES.get(result, f"MAV_RESULT({result})")
+
+
+def px4_mode(custom_mode: int) -> tuple[int, int]:
+    """``(main, sub)`` of a PX4 heartbeat custom_mode."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+def mode_name(main: int, sub: int) -> str:
+    return PX4_MODE_NAMES.get((main, sub), PX4_MODE_NAMES.get((main, 0), f"mode({main},{sub})"))
+
+
+class Phase(str, Enum):
+    WAIT_VEHICLE = "wait_vehicle"
+    STREAMS = "streams"
+    PARAMS = "params"
+    PRESTREAM = "prestream"
+    OFFBOARD = "offboard"
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    SERVO = "servo"
+    LEAVE = "leave"
+    LANDING = "landing"
+    DISARM = "disarm"
+    DONE = "done"
+    FAILED = "failed"
+
+
+FLYING = (Phase.OFFBOARD, Phase.ARM, Phase.TAKEOFF, Phase.SERVO)
+TERMINAL = (Phase.DONE, Phase.FAILED)
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    streams: tuple[tuple[int, float], ...] = ()  # (message id, rate Hz)
+    hover_param: str = "MPC_THR_HOVER"
+    hover_fallback: float | None = None  # used if the vehicle does not answer; None: fail
+    prestream_time: float = 1.2  # s; PX4 wants > 1 s of setpoints before OFFBOARD
+    command_timeout: float = 0.5  # s per attempt
+    command_retries: int = 3
+    mode_confirm_timeout: float = 2.0  # s from ACK to the heartbeat showing the mode / armed flag
+    vehicle_timeout: float = 15.0  # s to hear the first heartbeat
+    heartbeat_timeout: float = 3.0  # s without a heartbeat: vehicle lost
+    telemetry_timeout: float = 0.5  # s without attitude telemetry while flying: failsafe
+    features_lost_timeout: float = 2.0  # s without usable features in servo: failsafe
+    start_position: tuple[float, float, float] = (5.0, 2.5, -4.0)  # NED, m
+    start_yaw: float = 0.0  # rad
+    takeoff_tolerance: float = 0.25  # m
+    takeoff_speed_tolerance: float = 0.25  # m/s
+    takeoff_settle: float = 1.0  # s (vehicle time)
+    takeoff_timeout: float = 60.0  # s (wall)
+    servo_duration: float | None = 60.0  # s of vehicle time; None: until stopped
+    on_stop: str = "land"  # "land" or "loiter"
+    on_failsafe: str = "land"
+    land_timeout: float = 60.0  # s
+    arm: bool = True  # False: expect the vehicle armed already (e.g. taking over in the air)
+
+    def __post_init__(self) -> None:
+        for name in ("on_stop", "on_failsafe"):
+            if getattr(self, name) not in ("land", "loiter"):
+                raise ValueError(f"{name} must be 'land' or 'loiter', not {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class VehicleView:
+    """What the state machine sees of the vehicle at one instant."""
+
+    now: float  # wall (monotonic) time, s - for timeouts only
+    heartbeat_age: float | None = None  # s since the vehicle's last heartbeat; None: never heard
+    armed: bool = False
+    main_mode: int = 0
+    sub_mode: int = 0
+    landed: bool | None = None  # EXTENDED_SYS_STATE on ground; None: unknown
+    position: np.ndarray | None = None  # NED, m
+    velocity: np.ndarray | None = None  # NED, m/s
+    telemetry_age: float | None = None  # s since the last attitude sample arrived
+    features_age: float | None = None  # s since the last usable features arrived
+    vehicle_time: float | None = None  # latest vehicle clock, s
+
+    @property
+    def offboard(self) -> bool:
+        return self.main_mode == PX4_MAIN_OFFBOARD
+
+
+@dataclass(frozen=True)
+class Command:
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    confirmation: int = 0
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class ParamRequest:
+    name: str
+
+
+Action = Command | ParamRequest
+
+
+@dataclass(frozen=True)
+class Event:
+    now: float
+    kind: str  # "transition", "refused", "failsafe", "warning", "info"
+    text: str
+    src: str = ""
+    dst: str = ""
+
+
+@dataclass
+class _Pending:
+    command: Command
+    attempts: int = 0
+    sent_at: float = -math.inf
+    result: int | None = None
+    accepted_at: float | None = None
+
+
+class OffboardMission:
+    def __init__(self, cfg: MissionConfig) -> None:
+        self.cfg = cfg
+        self.phase = Phase.WAIT_VEHICLE
+        self.hover_thrust: float | None = None
+        self.outcome = ""  # completed / stopped / failsafe / handed_over / failed
+        self.reason = ""
+        self.events: list[Event] = []
+        self._new_events: list[Event] = []
+        self._actions: list[Action] = []
+        self._pending: _Pending | None = None
+        self._phase_since = math.nan
+        self._started = math.nan
+        self._stream_index = 0
+        self._param_attempts = 0
+        self._param_sent = -math.inf
+        self._stop: tuple[str, str, str] | None = None  # (outcome, reason, action)
+        self._leave_target: tuple[int, int] = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
+        self._leave_tried_land = False
+        self._settled_since: float | None = None
+        self._servo_t0: float | None = None
+        self.servo_time = 0.0  # vehicle seconds spent in servo
+        self.hold_position: np.ndarray | None = None  # where to hold while leaving offboard
+
+    # -- outputs the app reads -----------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        return self.phase in TERMINAL
+
+    @property
+    def streaming(self) -> bool:
+        """Whether setpoints must be streamed now."""
+        return self.phase in (Phase.PRESTREAM, Phase.OFFBOARD, Phase.ARM, Phase.TAKEOFF, Phase.SERVO, Phase.LEAVE)
+
+    @property
+    def control(self) -> str:
+        """What produces the setpoints: "idle" (zero rates/thrust), "takeoff", "servo" or "hover"."""
+        if self.phase == Phase.TAKEOFF:
+            return "takeoff"
+        if self.phase == Phase.SERVO:
+            return "servo"
+        if self.phase == Phase.LEAVE and self.hold_position is not None:
+            return "hover"
+        return "idle"
+
+    def pop_events(self) -> list[Event]:
+        out, self._new_events = self._new_events, []
+        return out
+
+    # -- inputs ---------------------------------------------------------------------------------------
+    def on_ack(self, command: int, result: int) -> None:
+        p = self._pending
+        if p is not None and p.command.command == command and p.result is None:
+            p.result = result
+
+    def on_param(self, name: str, value: float) -> None:
+        if self.phase != Phase.PARAMS or name != self.cfg.hover_param:
+            return
+        if 0.0 < value < 1.0 and math.isfinite(value):
+            self.hover_thrust = float(value)
+        else:
+            self._event(self._phase_since, "warning", f"{name} = {value} is not a hover throttle in (0, 1)")
+            self._param_attempts = 10**6  # fall back now
+
+    def request_stop(self, reason: str) -> None:
+        """Ctrl-C or end of mission: leave offboard per ``on_stop``."""
+        if self._stop is None:
+            self._stop = ("stopped", reason, self.cfg.on_stop)
+
+    def failsafe(self, reason: str) -> None:
+        """Something the app detected (controller failing ...): leave offboard per ``on_failsafe``."""
+        if self._stop is None or self._stop[0] == "stopped":
+            self._stop = ("failsafe", reason, self.cfg.on_failsafe)
+
+    # -- the machine ----------------------------------------------------------------------------------
+    def step(self, v: VehicleView) -> list[Action]:
+        self._actions = []
+        if math.isnan(self._started):
+            self._started = v.now
+            self._phase_since = v.now
+        if self.done:
+            return []
+        if self._check_global(v):
+            getattr(self, f"_step_{self.phase.value}")(v)
+        return self._actions
+
+    def _check_global(self, v: VehicleView) -> bool:
+        """Stop requests and failsafes that apply in several phases. False: the phase handler is skipped."""
+        heard = v.heartbeat_age is not None
+        if self.phase != Phase.WAIT_VEHICLE and heard and v.heartbeat_age > self.cfg.heartbeat_timeout:
+            self._finish(Phase.FAILED, "failed", f"vehicle lost: no heartbeat for {v.heartbeat_age:.1f} s", v)
+            return False
+        if self.phase in (Phase.TAKEOFF, Phase.SERVO) and not v.offboard:
+            self._finish(
+                Phase.DONE,
+                "handed_over",
+                f"vehicle left OFFBOARD by itself (now {mode_name(v.main_mode, v.sub_mode)}): not fighting it",
+                v,
+            )
+            return False
+        if self.phase in (Phase.TAKEOFF, Phase.SERVO) and not v.armed:
+            self._finish(Phase.DONE, "handed_over", "vehicle disarmed by itself", v)
+            return False
+        if self._armed_phase() and self._stop is None:
+            if v.telemetry_age is None or v.telemetry_age > self.cfg.telemetry_timeout:
+                age = "never" if v.telemetry_age is None else f"{v.telemetry_age:.2f} s ago"
+                self.failsafe(f"attitude telemetry lost (last {age})")
+        if self._stop is not None and self.phase not in (Phase.LEAVE, Phase.LANDING, Phase.DISARM):
+            outcome, reason, action = self._stop
+            if self._armed_phase() or v.armed:
+                self._begin_leave(v, action, outcome, reason)
+            else:
+                self._finish(Phase.DONE, outcome, reason, v)
+            return False
+        return True
+
+    def _armed_phase(self) -> bool:
+        return self.phase in (Phase.TAKEOFF, Phase.SERVO)
+
+    # phase handlers
+    def _step_wait_vehicle(self, v: VehicleView) -> None:
+        if v.heartbeat_age is not None:
+            self._goto(Phase.STREAMS, "vehicle heartbeat received", v)
+        elif v.now - self._phase_since > self.cfg.vehicle_timeout:
+            self._finish(Phase.FAILED, "failed", f"no vehicle heartbeat within {self.cfg.vehicle_timeout:.0f} s", v)
+
+    def _step_streams(self, v: VehicleView) -> None:
+        while self._stream_index < len(self.cfg.streams):
+            msg_id, rate = self.cfg.streams[self._stream_index]
+            interval_us = 1e6 / rate if rate > 0 else -1.0
+            cmd = Command(
+                MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us, 0, 0, 0, 0, 0), label=f"msg {msg_id}"
+            )
+            state = self._run(cmd, v)
+            if state == "pending":
+                return
+            if state != "accepted":  # not fatal: the vehicle may stream it anyway
+                self._event(v.now, "warning", f"stream request for message {msg_id} at {rate:g} Hz: {state}")
+            self._pending = None
+            self._stream_index += 1
+        self._goto(Phase.PARAMS, f"{len(self.cfg.streams)} stream rate(s) requested", v)
+
+    def _step_params(self, v: VehicleView) -> None:
+        if self.hover_thrust is not None:
+            self._goto(Phase.PRESTREAM, f"{self.cfg.hover_param} = {self.hover_thrust:.3f}", v)
+            return
+        if v.now - self._param_sent >= self.cfg.command_timeout:
+            if self._param_attempts > self.cfg.command_retries:
+                if self.cfg.hover_fallback is None:
+                    self._finish(Phase.FAILED, "failed", f"{self.cfg.hover_param} not received", v)
+                    return
+                self.hover_thrust = self.cfg.hover_fallback
+                self._event(v.now, "warning", f"{self.cfg.hover_param} not received; using {self.hover_thrust}")
+                self._goto(Phase.PRESTREAM, f"{self.cfg.hover_param} fallback {self.hover_thrust:.3f}", v)
+                return
+            self._actions.append(ParamRequest(self.cfg.hover_param))
+            self._param_attempts += 1
+            self._param_sent = v.now
+
+    def _step_prestream(self, v: VehicleView) -> None:
+        if v.now - self._phase_since >= self.cfg.prestream_time:
+            self._goto(Phase.OFFBOARD, f"setpoints streamed for {self.cfg.prestream_time:.1f} s", v)
+
+    def _step_offboard(self, v: VehicleView) -> None:
+        if v.offboard and self._pending is None:
+            self._goto(Phase.ARM, "vehicle already in OFFBOARD", v)
+            return
+        cmd = Command(
+            MAV_CMD_DO_SET_MODE,
+            (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(PX4_MAIN_OFFBOARD), 0.0, 0, 0, 0, 0),
+            label="OFFBOARD",
+        )
+        state = self._run(cmd, v, confirmed=v.offboard)
+        if state == "accepted":
+            self._pending = None
+            self._goto(Phase.ARM, "vehicle in OFFBOARD", v)
+        elif state != "pending":
+            self._event(v.now, "refused", f"OFFBOARD: {state}")
+            self._finish(Phase.FAILED, "failed", f"OFFBOARD refused by the vehicle: {state}", v)
+
+    def _step_arm(self, v: VehicleView) -> None:
+        if v.armed and self._pending is None:
+            self._goto(Phase.TAKEOFF, "vehicle already armed", v)
+            return
+        if not self.cfg.arm:
+            if v.now - self._phase_since > self.cfg.mode_confirm_timeout:
+                self._finish(Phase.FAILED, "failed", "vehicle not armed and arming is disabled (arm = false)", v)
+            return
+        cmd = Command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), label="arm")
+        state = self._run(cmd, v, confirmed=v.armed)
+        if state == "accepted":
+            self._pending = None
+            self._goto(Phase.TAKEOFF, "vehicle armed", v)
+        elif state != "pending":
+            # on the ground and disarmed: stopping the setpoints is enough, PX4 drops out of OFFBOARD
+            self._event(v.now, "refused", f"arm: {state}")
+            self._finish(Phase.FAILED, "failed", f"arming refused by the vehicle: {state}", v)
+
+    def _step_takeoff(self, v: VehicleView) -> None:
+        if v.now - self._phase_since > self.cfg.takeoff_timeout:
+            self.failsafe(f"start pose not reached within {self.cfg.takeoff_timeout:.0f} s")
+            return
+        if v.position is None or v.velocity is None or v.vehicle_time is None:
+            return
+        err = float(np.linalg.norm(np.asarray(v.position) - np.asarray(self.cfg.start_position)))
+        speed = float(np.linalg.norm(v.velocity))
+        if err <= self.cfg.takeoff_tolerance and speed <= self.cfg.takeoff_speed_tolerance:
+            if self._settled_since is None:
+                self._settled_since = v.vehicle_time
+            elif v.vehicle_time - self._settled_since >= self.cfg.takeoff_settle:
+                self._servo_t0 = v.vehicle_time
+                self._goto(Phase.SERVO, f"at the start pose ({err:.2f} m, {speed:.2f} m/s)", v)
+        else:
+            self._settled_since = None
+
+    def _step_servo(self, v: VehicleView) -> None:
+        if v.vehicle_time is not None and self._servo_t0 is not None:
+            self.servo_time = v.vehicle_time - self._servo_t0
+        if self.cfg.servo_duration is not None and self.servo_time >= self.cfg.servo_duration:
+            self._stop = ("completed", f"servo for {self.servo_time:.1f} s (mission end)", self.cfg.on_stop)
+            self._begin_leave(v, self.cfg.on_stop, *self._stop[:2])
+            return
+        age = v.features_age if v.features_age is not None else v.now - self._phase_since
+        if age > self.cfg.features_lost_timeout:
+            what = "never received" if v.features_age is None else f"lost for {age:.1f} s"
+            self._begin_leave(v, self.cfg.on_failsafe, "failsafe", f"features {what}")
+
+    def _begin_leave(self, v: VehicleView, action: str, outcome: str, reason: str) -> None:
+        self.outcome, self.reason = outcome, reason
+        self._stop = (outcome, reason, action)
+        self._pending = None
+        self._leave_target = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND if action == "land" else PX4_SUB_AUTO_LOITER)
+        self._leave_tried_land = action == "land"
+        if v.position is not None:
+            self.hold_position = np.asarray(v.position, dtype=float).copy()
+        if outcome == "failsafe":
+            self._event(v.now, "failsafe", reason)
+        self._goto(Phase.LEAVE, f"{reason} -> {mode_name(*self._leave_target)}", v)
+
+    def _step_leave(self, v: VehicleView) -> None:
+        main, sub = self._leave_target
+        there = v.main_mode == main and v.sub_mode == sub
+        if not v.armed and not v.offboard:
+            self._finish(Phase.DONE, self.outcome, f"{self.reason}; vehicle disarmed", v)
+            return
+        cmd = Command(
+            MAV_CMD_DO_SET_MODE,
+            (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub), 0, 0, 0, 0),
+            label=mode_name(main, sub),
+        )
+        state = self._run(cmd, v, confirmed=there)
+        if state == "pending":
+            return
+        if state == "accepted":
+            self._pending = None
+            if sub == PX4_SUB_AUTO_LAND:
+                self._goto(Phase.LANDING, "vehicle in AUTO.LAND", v)
+            elif v.landed:
+                self._goto(Phase.DISARM, "vehicle in AUTO.LOITER, on the ground", v)
+            else:
+                self._finish(Phase.DONE, self.outcome, f"{self.reason}; vehicle holding in AUTO.LOITER (armed)", v)
+            return
+        # refused or no answer: try LAND if LOITER failed, otherwise give up and stop streaming
+        self._event(v.now, "refused", f"{mode_name(main, sub)}: {state}")
+        self._pending = None
+        if not self._leave_tried_land:
+            self._leave_tried_land = True
+            self._leave_target = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
+            return
+        self._finish(
+            Phase.FAILED,
+            "failed",
+            f"{self.reason}; could not leave OFFBOARD ({state}): setpoints stopped, the vehicle's offboard-loss "
+            "failsafe takes over",
+            v,
+        )
+
+    def _step_landing(self, v: VehicleView) -> None:
+        if not v.armed:
+            self._finish(Phase.DONE, self.outcome, f"{self.reason}; landed, vehicle disarmed itself", v)
+        elif v.landed:
+            self._goto(Phase.DISARM, "landed", v)
+        elif v.now - self._phase_since > self.cfg.land_timeout:
+            self._finish(
+                Phase.DONE, self.outcome, f"{self.reason}; still landing after {self.cfg.land_timeout:.0f} s", v
+            )
+
+    def _step_disarm(self, v: VehicleView) -> None:
+        if not v.armed:
+            self._finish(Phase.DONE, self.outcome, f"{self.reason}; landed and disarmed", v)
+            return
+        cmd = Command(MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0), label="disarm")
+        state = self._run(cmd, v, confirmed=not v.armed)
+        if state in ("pending", "accepted"):
+            return  # accepted: wait for the heartbeat to show it
+        self._event(v.now, "refused", f"disarm: {state}")
+        self._finish(Phase.DONE, self.outcome, f"{self.reason}; disarm refused ({state})", v)
+
+    # -- helpers --------------------------------------------------------------------------------------
+    def _run(self, cmd: Command, v: VehicleView, confirmed: bool | None = None) -> str:
+        """Drive one command: send, retry, wait for the ACK (and ``confirmed`` when given).
+
+        Returns "pending", "accepted" or a refusal text with the MAV_RESULT name.
+        """
+        p = self._pending
+        if p is None or p.command.command != cmd.command or p.command.params != cmd.params:
+            p = self._pending = _Pending(cmd)
+        if p.result is not None:
+            if p.result == MAV_RESULT_IN_PROGRESS:
+                p.result = None
+                p.sent_at = v.now  # keep waiting, no resend
+                return "pending"
+            if p.result != MAV_RESULT_ACCEPTED:
+                return result_name(p.result)
+            if p.accepted_at is None:
+                p.accepted_at = v.now
+            if confirmed is None or confirmed:
+                return "accepted"
+            if v.now - p.accepted_at > self.cfg.mode_confirm_timeout:
+                return f"accepted, but the heartbeat did not confirm it within {self.cfg.mode_confirm_timeout:.1f} s"
+            return "pending"
+        if v.now - p.sent_at >= self.cfg.command_timeout:
+            if p.attempts > self.cfg.command_retries:
+                return f"no COMMAND_ACK after {p.attempts} attempts"
+            self._actions.append(Command(cmd.command, cmd.params, confirmation=min(p.attempts, 255), label=cmd.label))
+            p.attempts += 1
+            p.sent_at = v.now
+        return "pending"
+
+    def _goto(self, phase: Phase, reason: str, v: VehicleView) -> None:
+        src = self.phase
+        self.phase = phase
+        self._phase_since = v.now
+        if phase != Phase.TAKEOFF:
+            self._settled_since = None
+        self._event(v.now, "transition", reason, src.value, phase.value)
+
+    def _finish(self, phase: Phase, outcome: str, reason: str, v: VehicleView) -> None:
+        self.outcome, self.reason = outcome, reason
+        self._pending = None
+        self._goto(phase, reason, v)
+
+    def _event(self, now: float, kind: str, text: str, src: str = "", dst: str = "") -> None:
+        ev = Event(now, kind, text, src, dst)
+        self.events.append(ev)
+        self._new_events.append(ev)
+        if kind == "transition":
+            log.info("%s -> %s: %s", src, dst, text)
+        elif kind in ("refused", "failsafe", "warning"):
+            log.warning("%s: %s", kind, text)
+        else:
+            log.info("%s", text)
+
+
+@dataclass
+class MissionTrace:
+    """Convenience for tests and summaries: the transitions as ``(src, dst, reason)``."""
+
+    events: list[Event] = field(default_factory=list)
+
+    @property
+    def transitions(self) -> list[tuple[str, str, str]]:
+        return [(e.src, e.dst, e.text) for e in self.events if e.kind == "transition"]

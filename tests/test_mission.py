@@ -1,0 +1,379 @@
+"""The offboard state machine: pure transitions, then the whole app against a scripted PX4-like vehicle
+on real UDP loopback sockets (ephemeral ports)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from offboard.app import AppSettings, LinkSettings, run_app
+from offboard.features import FeaturesLost, LineFeatures
+from offboard.mission import (
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    Command,
+    MissionConfig,
+    OffboardMission,
+    ParamRequest,
+    Phase,
+    VehicleView,
+    px4_custom_mode,
+    px4_mode,
+)
+from offboard.records import LINK_OUT, read_tlog
+from offboard.setpoints import SetpointConfig
+from tests.scripted_vehicle import LAND, LOITER, OFFBOARD, POSCTL, Script, ScriptedVehicle
+
+# -- pure state machine ------------------------------------------------------------------------------
+
+
+def test_px4_custom_mode_encoding():
+    assert px4_custom_mode(6) == 6 << 16 == 393216
+    assert px4_mode(px4_custom_mode(4, 3)) == (4, 3)
+
+
+class Harness:
+    """Drives OffboardMission with synthetic views and an instant, obedient (or scripted) vehicle."""
+
+    def __init__(self, cfg: MissionConfig, refuse: dict[int, int] | None = None) -> None:
+        self.m = OffboardMission(cfg)
+        self.now = 0.0
+        self.refuse = refuse or {}
+        self.view = VehicleView(now=0.0, heartbeat_age=0.0, telemetry_age=0.0, features_age=0.0)
+        self.sent: list = []
+
+    def step(self, dt: float = 0.05, **view) -> list:
+        self.now += dt
+        self.view = replace(self.view, now=self.now, **view)
+        actions = self.m.step(self.view)
+        self.sent.extend(actions)
+        return actions
+
+    def answer(self, actions, obey: bool = True) -> None:
+        for a in actions:
+            if isinstance(a, Command):
+                result = self.refuse.get(a.command, 0)
+                self.m.on_ack(a.command, result)
+                if obey and result == 0 and a.command == MAV_CMD_DO_SET_MODE:
+                    self.view = replace(self.view, main_mode=int(a.params[1]), sub_mode=int(a.params[2]))
+                if obey and result == 0 and a.command == MAV_CMD_COMPONENT_ARM_DISARM:
+                    self.view = replace(self.view, armed=a.params[0] == 1.0)
+            elif isinstance(a, ParamRequest):
+                self.m.on_param(a.name, 0.4)
+
+
+CFG = MissionConfig(streams=((31, 250.0), (105, 250.0)), prestream_time=0.2, servo_duration=1.0, takeoff_settle=0.1)
+
+
+def test_happy_path_transitions_in_order():
+    h = Harness(CFG)
+    h.view = replace(h.view, heartbeat_age=None)
+    h.step()
+    assert h.m.phase == Phase.WAIT_VEHICLE
+    for _ in range(40):
+        h.answer(h.step(heartbeat_age=0.0, vehicle_time=h.now))
+        if h.m.phase == Phase.TAKEOFF:
+            h.view = replace(h.view, position=np.array(CFG.start_position), velocity=np.zeros(3))
+        if h.m.phase == Phase.SERVO:
+            break
+    assert h.m.phase == Phase.SERVO, h.m.events
+    assert h.m.hover_thrust == 0.4
+    for _ in range(40):  # servo_duration = 1 s of vehicle time, then AUTO.LAND (obeyed at once)
+        h.answer(h.step(vehicle_time=h.now))
+        if h.m.phase == Phase.LANDING:
+            break
+    assert (h.view.main_mode, h.view.sub_mode) == (4, 6)
+    assert h.m.servo_time == pytest.approx(1.0, abs=0.06)
+    h.view = replace(h.view, landed=True)
+    for _ in range(5):
+        h.answer(h.step())
+    assert not h.view.armed
+    assert h.m.phase == Phase.DONE and h.m.outcome == "completed"
+    order = [e.dst for e in h.m.events if e.kind == "transition"]
+    assert order == [
+        "streams", "params", "prestream", "offboard", "arm", "takeoff", "servo", "leave", "landing", "disarm", "done"
+    ]  # fmt: skip
+    intervals = [a for a in h.sent if isinstance(a, Command) and a.command == MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert [(a.params[0], a.params[1]) for a in intervals] == [(31.0, 4000.0), (105.0, 4000.0)]
+
+
+def test_offboard_refusal_reports_the_ack_result():
+    h = Harness(CFG, refuse={MAV_CMD_DO_SET_MODE: 2})
+    for _ in range(20):
+        h.answer(h.step())
+    assert h.m.phase == Phase.FAILED
+    assert "MAV_RESULT_DENIED" in h.m.reason
+    assert not any(isinstance(a, Command) and a.command == MAV_CMD_COMPONENT_ARM_DISARM for a in h.sent)
+    assert not h.m.streaming
+
+
+def test_in_progress_waits_and_missing_ack_retries_with_confirmation():
+    h = Harness(replace(CFG, streams=((31, 100.0),), command_timeout=0.2, command_retries=2))
+    h.step()  # -> streams
+    first = h.step()
+    assert [a.confirmation for a in first] == [0]
+    h.m.on_ack(MAV_CMD_SET_MESSAGE_INTERVAL, 5)  # IN_PROGRESS: no resend
+    assert h.step(0.15) == []  # IN_PROGRESS seen here: the wait restarts
+    assert h.step(0.1) == []
+    resend = h.step(0.15)
+    assert [a.confirmation for a in resend] == [1]
+    for _ in range(4):
+        h.step(0.2)
+    assert h.m.phase == Phase.PARAMS  # a stream refusal or silence is a warning, not fatal
+    assert sum(isinstance(a, Command) for a in h.sent) == 3  # 1 + command_retries
+    assert any(e.kind == "warning" and "no COMMAND_ACK" in e.text for e in h.m.events)
+
+
+def test_accepted_but_never_confirmed_fails():
+    h = Harness(replace(CFG, streams=(), mode_confirm_timeout=0.3))
+    for _ in range(30):
+        h.answer(h.step(), obey=False)  # the vehicle ACKs OFFBOARD but its heartbeat never shows it
+    assert h.m.phase == Phase.FAILED and "did not confirm" in h.m.reason
+
+
+def test_stop_before_arming_ends_without_commands():
+    h = Harness(replace(CFG, streams=()))
+    h.step()
+    h.m.request_stop("Ctrl-C")
+    h.step()
+    assert h.m.phase == Phase.DONE and h.m.outcome == "stopped"
+    assert not any(isinstance(a, Command) for a in h.sent)
+
+
+def test_param_fallback_and_failure():
+    for fallback, phase in ((0.35, Phase.PRESTREAM), (None, Phase.FAILED)):
+        h = Harness(replace(CFG, streams=(), hover_fallback=fallback, command_timeout=0.1, command_retries=1))
+        for _ in range(20):
+            h.step()
+            if h.m.phase not in (Phase.WAIT_VEHICLE, Phase.STREAMS, Phase.PARAMS):
+                break
+        assert h.m.phase == phase
+        assert h.m.hover_thrust == fallback
+        assert sum(isinstance(a, ParamRequest) for a in h.sent) == 2
+
+
+def test_telemetry_loss_in_flight_is_a_failsafe():
+    h = Harness(replace(CFG, streams=(), on_failsafe="loiter"))
+    h.m.phase = Phase.SERVO  # as if it got there
+    h.view = replace(h.view, armed=True, main_mode=6, position=np.zeros(3))
+    h.step(telemetry_age=2.0)
+    assert h.m.phase == Phase.LEAVE and h.m.outcome == "failsafe" and "telemetry" in h.m.reason
+    assert h.m.control == "hover"
+    acts = h.step()
+    assert [(a.params[1], a.params[2]) for a in acts] == [(4.0, 3.0)]  # AUTO.LOITER
+
+
+# -- the app against the scripted vehicle --------------------------------------------------------------
+
+
+@dataclass
+class Out:
+    t: float
+    thrust: float
+    thrust_rate: float
+    tau: np.ndarray
+    torque: np.ndarray
+    status: str
+
+
+class FakeController:
+    """Hover at constant thrust, level: enough to check the plumbing (the IBVS law is tested elsewhere)."""
+
+    def __init__(self) -> None:
+        self.calls: list = []
+        self.resets: list = []
+
+    def reset(self, thrust, thrust_rate=0.0, t=None):
+        self.resets.append((thrust, thrust_rate, t))
+
+    def update(self, state, features):
+        self.calls.append((state.t, time.time(), features))
+        tilt = np.cross(np.array([0.0, 0.0, 1.0]), state.rotation.T @ np.array([0.0, 0.0, 1.0]))
+        tau = 4.0 * tilt - 4.0 * state.omega
+        return Out(state.t, 6.0, 0.0, tau, 0.4 * tau, "servo")
+
+
+async def features_from(vehicle: ScriptedVehicle, rate: float = 30.0, lose_after: float | None = None):
+    """Features stamped with the vehicle's clock, as the sim's camera stream does."""
+    h = np.array([[0.0, 0.6, 0.8], [0.0, -0.6, 0.8]])
+    t_first = None
+    while True:
+        await asyncio.sleep(1.0 / rate)
+        t = vehicle.t
+        t_first = t if t_first is None else t_first
+        if lose_after is not None and vehicle.mode == OFFBOARD and vehicle.armed and t - t_first > lose_after:
+            yield FeaturesLost(t, "test: lines left the image")
+        else:
+            yield LineFeatures(t, h, np.array([1.0, 0.0, 0.0]), np.ones(2))
+
+
+def settings_for(port: int, tmp_path, **mission) -> AppSettings:
+    m = MissionConfig(
+        streams=((31, 250.0), (105, 250.0), (32, 50.0), (245, 10.0)),
+        prestream_time=0.6,
+        start_position=(1.0, 0.5, -0.6),
+        takeoff_tolerance=0.2,
+        takeoff_speed_tolerance=0.3,
+        takeoff_settle=0.2,
+        takeoff_timeout=15.0,
+        servo_duration=0.8,
+        command_timeout=0.3,
+        features_lost_timeout=0.4,
+        land_timeout=10.0,
+        vehicle_timeout=5.0,
+    )
+    m = replace(m, **mission)
+    return AppSettings(
+        link=LinkSettings(connect=f"udpout:127.0.0.1:{port}", sysid=7),
+        setpoints=SetpointConfig(mass=0.6, gravity=10.0, rate_lead_time=np.array([0.05, 0.05, 0.2])),
+        mission=m,
+        records_dir=tmp_path,
+        status=False,
+        handle_signals=False,
+        wall_timeout=40.0,
+    )
+
+
+async def fly(script: Script | None, tmp_path, *, controller=None, lose_after=None, during=None, **mission):
+    vehicle = ScriptedVehicle(script, position=(1.0, 0.5, 0.0))
+    port = await vehicle.start()
+    controller = controller or FakeController()
+    settings = settings_for(port, tmp_path, **mission)
+    stop = asyncio.Event()
+    side = asyncio.create_task(during(vehicle, stop)) if during else None
+    try:
+        summary = await run_app(
+            settings,
+            controller=controller,
+            feature_source=features_from(vehicle, lose_after=lose_after),
+            stop=stop,
+        )
+    finally:
+        if side:
+            side.cancel()
+        await vehicle.stop()
+    return summary, vehicle, controller
+
+
+def run(coro, timeout=60.0):
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+def test_full_mission_against_scripted_vehicle(tmp_path):
+    summary, veh, ctl = run(fly(Script(hover_param=0.42), tmp_path))
+    assert summary.outcome == "completed", summary
+    assert [d for _, d, _ in summary.transitions] == [
+        "streams", "params", "prestream", "offboard", "arm", "takeoff", "servo", "leave", "landing", "disarm", "done"
+    ]  # fmt: skip
+    assert summary.hover_thrust == pytest.approx(0.42)
+    assert not veh.armed and veh.on_ground
+    # the vehicle got our identity, stream requests and the PX4 mode numbers
+    hb = [m for m in veh.received if m.get_type() == "HEARTBEAT"]
+    assert hb and all((m.get_srcSystem(), m.get_srcComponent(), m.type) == (7, 191, 18) for m in hb)
+    cmds = [(c.command, c.param1, c.param2, c.param3) for c in veh.commands]
+    assert (511, 31.0, 4000.0, 0.0) in cmds and (511, 105.0, 4000.0, 0.0) in cmds
+    assert (176, 1.0, 6.0, 0.0) in cmds and (400, 1.0, 0.0, 0.0) in cmds
+    assert (176, 1.0, 4.0, 6.0) in cmds and (400, 0.0, 0.0, 0.0) in cmds  # AUTO.LAND, then disarm
+    assert [m for _, m in veh.mode_log] == [OFFBOARD, LAND]
+    # setpoints: type_mask 128, hover throttle from MPC_THR_HOVER, stamped with vehicle time
+    sps = [m for _, m in veh.setpoints]
+    assert sps and all(m.get_type() == "SET_ATTITUDE_TARGET" and m.type_mask == 128 for m in sps)
+    servo = [m for t, m in veh.setpoints if m.thrust > 0 and abs(m.thrust - 0.42 * 6.0 / 6.0) < 1e-6]
+    assert len(servo) > 50  # FakeController asks for T = m g exactly -> thrust = MPC_THR_HOVER
+    stamps = [m.time_boot_ms for m in sps]
+    assert stamps == sorted(stamps) and stamps[-1] <= round(veh.t * 1000) + 1
+    # the controller saw message time (vehicle clock), not the wall clock; reset at servo start
+    assert ctl.resets and ctl.calls
+    assert all(abs(t_state - t_wall) > 1e6 for t_state, t_wall, _ in ctl.calls)
+    assert isinstance(ctl.calls[-1][2], LineFeatures)
+    # control rate near 250 Hz while streaming; latency figures present
+    assert 150.0 < summary.control_rate_hz < 300.0
+    assert summary.latency_telemetry_ms["p50_ms"] < 5.0
+    assert summary.link["bad_packets"] == 0
+    # the tlog holds every setpoint sent, and what the vehicle received
+    rows = read_tlog(os.path.join(summary.run_dir, "flight.tlog"))
+    sent = [m for _, link, m in rows if link == LINK_OUT and m.get_type() == "SET_ATTITUDE_TARGET"]
+    assert len(sent) == summary.setpoints_sent == len(sps)
+    assert [m.time_boot_ms for m in sent] == stamps
+    assert any(link == 0 and m.get_type() == "COMMAND_ACK" for _, link, m in rows)
+    for name in ("frames.csv", "features.jsonl", "control.csv", "events.jsonl", "config.json", "summary.json"):
+        assert os.path.getsize(os.path.join(summary.run_dir, name)) > 0
+
+
+def test_offboard_refused_is_reported_and_nothing_flies(tmp_path):
+    summary, veh, _ = run(fly(Script(refuse={176: 4}), tmp_path))
+    assert summary.outcome == "failed"
+    assert "MAV_RESULT_FAILED" in summary.reason and summary.refusals
+    assert not any(c.command == 400 for c in veh.commands)
+    assert not veh.armed
+
+
+def test_arm_refused_and_acks_dropped_then_retried(tmp_path):
+    script = Script(refuse={400: 1}, drop_acks={511: 2})
+    summary, veh, _ = run(fly(script, tmp_path))
+    assert summary.final_phase == "failed" and "MAV_RESULT_TEMPORARILY_REJECTED" in summary.reason
+    first = [c for c in veh.commands if c.command == 511 and c.param1 == 31.0]
+    assert [c.confirmation for c in first] == [0, 1, 2]  # two ACKs lost: resent with confirmation++
+
+
+def test_stop_in_servo_leaves_to_loiter_and_does_not_disarm_in_the_air(tmp_path):
+    async def press_ctrl_c(vehicle, stop):
+        while not (vehicle.mode == OFFBOARD and vehicle.armed and vehicle.state.position[2] < -0.4):
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(1.0)
+        stop.set()
+
+    summary, veh, _ = run(fly(None, tmp_path, during=press_ctrl_c, on_stop="loiter", servo_duration=None))
+    assert summary.outcome == "stopped", summary
+    assert veh.mode == LOITER and veh.armed
+    assert not any(c.command == 400 and c.param1 == 0.0 for c in veh.commands)
+    assert "holding in AUTO.LOITER" in summary.reason
+
+
+def test_features_lost_triggers_failsafe_land(tmp_path):
+    summary, veh, ctl = run(fly(None, tmp_path, lose_after=0.3, servo_duration=30.0))
+    assert summary.outcome == "failsafe" and "features lost" in summary.reason
+    assert (LAND in [m for _, m in veh.mode_log]) and not veh.armed
+    assert summary.features_lost > 0
+    assert any(isinstance(f, FeaturesLost) for _, _, f in ctl.calls)
+
+
+def test_vehicle_taking_over_is_not_fought(tmp_path):
+    async def pilot(vehicle, stop):
+        while not (vehicle.mode == OFFBOARD and vehicle.armed):
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.5)
+        vehicle.set_mode(POSCTL)  # the pilot flips the switch
+
+    summary, veh, _ = run(fly(None, tmp_path, during=pilot, servo_duration=None))
+    assert summary.outcome == "handed_over" and "POSCTL" in summary.reason
+    modes = [(c.param2, c.param3) for c in veh.commands if c.command == 176]
+    assert modes == [(6.0, 0.0)]  # only the OFFBOARD request: no fight afterwards
+    assert veh.armed
+
+
+def test_torque_mode_flies_the_takeoff(tmp_path):
+    async def main():
+        vehicle = ScriptedVehicle(Script(hover_param=0.5), position=(1.0, 0.5, 0.0))
+        port = await vehicle.start()
+        s = settings_for(port, tmp_path)
+        s = replace(s, setpoints=replace(s.setpoints, mode="torque", torque_group=200))
+        try:
+            summary = await run_app(s, controller=FakeController(), feature_source=features_from(vehicle))
+        finally:
+            await vehicle.stop()
+        return summary, vehicle
+
+    summary, veh = run(main())
+    assert summary.outcome == "completed", summary
+    sps = [m for _, m in veh.setpoints]
+    assert sps and all(m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and m.group_mlx == 200 for m in sps)
+    assert any(abs(m.controls[3] - 6.0) < 1e-5 for m in sps)  # N, straight from the controller
