@@ -243,7 +243,7 @@ class SimVehicleConfig:
     """``[sim_vehicle]``: the sim-only parts (integration step, start, home, sensor noise)."""
 
     dt: float = 0.002  # physics and inner-loop step, s
-    start: str = "ground"  # "ground": disarmed on the ground; "airborne": armed, holding at [initial]
+    start: str = "auto"  # "ground" | "airborne" (armed, holding at the start pose) | "auto" (airborne if above ground)
     initial_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # NED, m (z clamped to the ground)
     initial_yaw_deg: float = 0.0
     ground_z: float = 0.0  # NED down coordinate of the ground plane, m
@@ -256,7 +256,7 @@ class SimVehicleConfig:
     @classmethod
     def from_fields(cls, f: Fields) -> SimVehicleConfig:
         dt = f.float("dt", 0.002, gt=0.0, le=0.05)
-        start = f.str("start", "ground", choices=("ground", "airborne"))
+        start = f.str("start", "auto", choices=("auto", "ground", "airborne"))
         pos = f.vector("initial_position", 3, [0.0, 0.0, 0.0])
         yaw = f.float("initial_yaw_deg", 0.0)
         ground_z = f.float("ground_z", 0.0)
@@ -366,7 +366,8 @@ class Vehicle:
         self._hold_yaw = self.yaw
         self._takeoff_z = 0.0
         self._specific_force = np.zeros(3)
-        if c.start == "airborne" and self.state.position[2] < c.ground_z:
+        above = self.state.position[2] < c.ground_z
+        if c.start in ("airborne", "auto") and above:
             self.armed = True
             self.have_taken_off = True
             self._enter_hold()

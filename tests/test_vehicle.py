@@ -205,11 +205,19 @@ def test_auto_preflight_disarm():
 
 def test_disarmed_vehicle_falls_and_rests_on_the_ground():
     state = PlantState(np.array([0.0, 0.0, -1.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
-    v = Vehicle(params(), initial_state=state)
+    v = Vehicle(params(), config=SimVehicleConfig(start="ground"), initial_state=state)
     assert not v.on_ground and not v.armed
     run(v, 1.0)
     assert v.on_ground and v.state.position[2] == 0.0
     assert v.imu().accel == pytest.approx([0.0, 0.0, -10.0])
+
+
+def test_auto_start_is_airborne_above_the_ground():
+    cfg = load_sim_config("paper_ideal")
+    v = Vehicle(cfg.vehicle, config=cfg.sim_vehicle, initial_state=cfg.initial_state)
+    assert v.armed and not v.on_ground and v.mode == Mode.HOLD
+    run(v, 3.0)
+    assert v.state.position == pytest.approx([5.0, 2.5, -4.0], abs=0.05)
 
 
 def test_param_table_ranges():

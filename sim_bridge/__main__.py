@@ -1,0 +1,99 @@
+"""``python -m sim_bridge``: run the built-in X4 as a MAVLink 2 vehicle on loopback UDP.
+
+Examples::
+
+    python -m sim_bridge                                  # sim.toml, real time, PX4 SITL ports
+    python -m sim_bridge --scenario paper_ideal --speed 5
+    python -m sim_bridge --lockstep --seed 3 --ports api=24540,api_local=0,gcs=24550,gcs_local=0
+
+Once the sockets are bound it prints one JSON line ``{"ready": true, "ports": {...}, ...}`` on stdout
+(``api_local``/``gcs_local`` are the actually bound ports, useful with 0 = ephemeral). Ports, the
+lockstep contract and the camera stream: see ``sim_bridge.mavlink_sim``, ``sim_bridge.clock`` and
+``sim_bridge.camera_stream``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+
+from offboard.config import ConfigError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m sim_bridge", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default=None, help="scenario name or .toml path, merged over configs/sim.toml")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default 1)")
+    pace.add_argument("--lockstep", action="store_true", help="advance only when the app's setpoint arrives")
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's [sim] seed, else 0)")
+    p.add_argument(
+        "--ports",
+        default="",
+        help="comma list of api=,api_local=,gcs=,gcs_local=,truth=,camera= (0 = ephemeral for the bound ones)",
+    )
+    p.add_argument("--duration", type=float, default=None, help="stop after this much sim time, s")
+    p.add_argument(
+        "--camera",
+        choices=("synthetic", "off"),
+        default="synthetic",
+        help="frame source for the camera stream (the renderer plugs in here when it lands)",
+    )
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
+    from sim_bridge.camera_stream import synthetic_frame_source
+    from sim_bridge.mavlink_sim import Ports, SimServer, print_ready, serve
+    from sim_bridge.simconfig import load_sim_config
+
+    try:
+        cfg = load_sim_config(args.scenario)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if not args.speed > 0:
+        print("error: --speed must be > 0", file=sys.stderr)
+        return 2
+    lc = cfg.link
+    base = Ports(lc.api_port, lc.api_local_port, lc.gcs_port, lc.gcs_local_port, lc.truth_port, lc.camera_port)
+    try:
+        ports = Ports.parse(args.ports, base)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    frame_source = synthetic_frame_source() if args.camera == "synthetic" else None
+    server = SimServer(
+        cfg,
+        seed=cfg.seed if args.seed is None else args.seed,
+        lockstep=args.lockstep,
+        speed=args.speed,
+        ports=ports,
+        frame_source=frame_source,
+        duration=args.duration,
+    )
+
+    async def go() -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError):
+                loop.add_signal_handler(sig, server.stop)
+        await serve(server, lambda p: print_ready(server, p))
+
+    try:
+        asyncio.run(go())
+    except OSError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

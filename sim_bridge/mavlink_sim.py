@@ -1,0 +1,785 @@
+"""The MAVLink 2 face of the built-in X4: to any client it is a PX4 quadrotor on SITL's UDP ports.
+
+Sockets (all on 127.0.0.1; ports from ``[link]`` of configs/sim.toml or ``--ports``):
+
+==============  =========================  ==========================================================
+link            sim binds -> sends to      traffic
+==============  =========================  ==========================================================
+offboard API    14580 -> 14540 (app)       full MAVLink: telemetry (``api_rates``), commands, params,
+                                           setpoints; lockstep marker SYSTEM_TIME
+GCS             18570 -> 14550 (QGC)       same protocol, GCS rates (``gcs_rates``)
+ground truth    ephemeral -> 14560         send-only: HIL_STATE_QUATERNION, LOCAL_POSITION_NED and
+                                           ATTITUDE_QUATERNION (float, true state), ACTUATOR_OUTPUT_STATUS
+                                           (rotor thrusts in N), all stamped with sim time
+camera          TCP listen 14570           frames, see ``sim_bridge.camera_stream``
+==============  =========================  ==========================================================
+
+As PX4 does, each UDP link replies to the last address that sent to it (so MAVSDK/mavutil
+``udpin:127.0.0.1:14540`` on the app side and a client that connects *to* 14580 both work).
+Identity: sysid 1, compid 1 (MAV_COMP_ID_AUTOPILOT1), MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, PX4
+custom modes (``sim_bridge.vehicle.Mode``). Times in messages are sim time (``time_boot_ms`` since sim
+start; TIMESYNC answers with sim nanoseconds).
+
+Commands (COMMAND_LONG and COMMAND_INT), each answered by COMMAND_ACK:
+400 COMPONENT_ARM_DISARM (param2 21196 forces), 176 DO_SET_MODE (param1 must have
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED; param2 main, param3 sub mode), 22 NAV_TAKEOFF (param7 AMSL, NaN ->
+MIS_TAKEOFF_ALT), 21 NAV_LAND, 511 SET_MESSAGE_INTERVAL (param2 us; -1 off, 0 default),
+510 GET_MESSAGE_INTERVAL, 512 REQUEST_MESSAGE (answered ACCEPTED then the message; DENIED if the sim
+cannot produce it), 520 REQUEST_AUTOPILOT_CAPABILITIES. Anything else: UNSUPPORTED.
+
+Setpoints: SET_ATTITUDE_TARGET (type_mask 128 rates + thrust; 7 attitude + thrust; other masks by the
+bits), SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED; position and/or velocity, yaw, yaw rate),
+SET_ACTUATOR_CONTROL_TARGET: group_mlx 0 = PX4 normalised (controls[0..2] roll/pitch/yaw torque in
+[-1, 1] of the mixer's full scale, controls[3] thrust in [0, 1] through the thrust curve);
+**group_mlx 200 = built-in sim only, paper-exact: controls[0..2] body torque in N m (FRD),
+controls[3] collective thrust in N**, straight to the rotor allocation.
+
+Parameters: PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET, INT32 values byte-wise encoded as
+PX4 does (a C-cast float is accepted on PARAM_SET when unambiguous). A PARAM_SET out of range is
+answered with the unchanged value; unknown names get no answer.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import struct
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from offboard.geometry import quat_to_euler
+from sim_bridge.camera_stream import CameraServer, FrameSource
+from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
+from sim_bridge.simconfig import STREAMS, SimConfig
+from sim_bridge.vehicle import (
+    FORCE_MAGIC,
+    INT32,
+    PARAM_BY_NAME,
+    AttitudeThrust,
+    Mode,
+    PositionTarget,
+    RatesThrust,
+    Result,
+    TorqueThrust,
+    Vehicle,
+    decode_custom_mode,
+)
+
+log = logging.getLogger(__name__)
+
+SYSID, COMPID = 1, 1
+HOST = "127.0.0.1"
+EARTH_RADIUS = 6378137.0
+GROUP_SI = 200  # SET_ACTUATOR_CONTROL_TARGET group of the paper-exact torque + thrust input
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "1.15.0 official", for AUTOPILOT_VERSION
+_SENSORS = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_AHRS
+    | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+_CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+)
+_MAG_NED = np.array([0.21, 0.015, 0.42])  # gauss, roughly PX4 SITL's home
+_STREAM_BY_ID = {v: k for k, v in STREAMS.items()}
+
+
+def int_to_param_float(value: int) -> float:
+    """PX4's byte-wise encoding of an INT32 parameter in PARAM_VALUE.param_value."""
+    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+def param_float_to_int(value: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", value))[0]
+
+
+@dataclass
+class Ports:
+    """Where the sim sends (app/GCS/truth) and binds (api_local/gcs_local/camera); 0 binds = ephemeral."""
+
+    api: int = 14540
+    api_local: int = 14580
+    gcs: int = 14550
+    gcs_local: int = 18570
+    truth: int = 14560
+    camera: int = 14570
+
+    @classmethod
+    def parse(cls, spec: str, base: Ports) -> Ports:
+        """``api=24540,api_local=0,gcs=24550,...`` over ``base``."""
+        values = dict(base.__dict__)
+        for item in filter(None, (s.strip() for s in spec.split(","))):
+            key, sep, val = item.partition("=")
+            if not sep or key not in values:
+                raise ValueError(f"--ports: {item!r}: expected one of {', '.join(values)} = PORT")
+            port = int(val)
+            if not 0 <= port <= 65535:
+                raise ValueError(f"--ports: {item!r}: port out of range")
+            values[key] = port
+        return cls(**values)
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, link: Link) -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.link.received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable: nobody listening
+        self.link.send_errors += 1
+
+
+@dataclass
+class Stream:
+    interval: float  # s of sim time; 0 = off
+    default: float
+    next_due: float = 0.0
+
+
+@dataclass
+class Link:
+    """One MAVLink UDP endpoint of the sim."""
+
+    name: str
+    remote: tuple[str, int]
+    server: SimServer
+    rates: dict[str, float]
+    mav: Any = None
+    transport: asyncio.DatagramTransport | None = None
+    streams: dict[str, Stream] = field(default_factory=dict)
+    rx: int = 0
+    tx: int = 0
+    send_errors: int = 0
+    remote_sysid: int = 255
+    remote_compid: int = 0
+
+    def __post_init__(self) -> None:
+        self.mav = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+        self.mav.robust_parsing = True
+        for name in STREAMS:
+            hz = float(self.rates.get(name, 0.0))
+            interval = 1.0 / hz if hz > 0 else 0.0
+            self.streams[name] = Stream(interval, interval)
+
+    @property
+    def local_port(self) -> int:
+        assert self.transport is not None
+        return self.transport.get_extra_info("sockname")[1]
+
+    def received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.remote = addr
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some garbage even with robust_parsing
+            return
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                continue
+            self.rx += 1
+            self.remote_sysid, self.remote_compid = msg.get_srcSystem(), msg.get_srcComponent()
+            try:
+                self.server.handle(self, msg)
+            except Exception:
+                log.exception("handling %s", msg.get_type())
+
+    def send(self, msg: Any) -> None:
+        if self.transport is None:
+            return
+        buf = msg.pack(self.mav)
+        try:
+            self.transport.sendto(buf, self.remote)
+            self.tx += 1
+        except OSError:
+            self.send_errors += 1
+
+
+class SimServer:
+    """The vehicle, its clock and its links. :meth:`run` is the sim's main loop."""
+
+    def __init__(
+        self,
+        config: SimConfig,
+        *,
+        seed: int = 0,
+        lockstep: bool = False,
+        speed: float = 1.0,
+        ports: Ports | None = None,
+        frame_source: FrameSource | None = None,
+        duration: float | None = None,
+    ) -> None:
+        self.config = config
+        self.vehicle = Vehicle(
+            config.vehicle,
+            config.perturbations,
+            config.sim_vehicle,
+            config.param_overrides,
+            config.initial_state,
+            seed=seed,
+        )
+        self.clock = SimClock(round(config.sim_vehicle.dt * 1e6))
+        self.lockstep = lockstep
+        self.speed = speed
+        self.duration = duration
+        lc = config.link
+        self.ports = ports or Ports(
+            lc.api_port, lc.api_local_port, lc.gcs_port, lc.gcs_local_port, lc.truth_port, lc.camera_port
+        )
+        self.api = Link("api", (HOST, self.ports.api), self, lc.api_rates)
+        self.gcs = Link("gcs", (HOST, self.ports.gcs), self, lc.gcs_rates)
+        self.truth = Link("truth", (HOST, self.ports.truth), self, {})
+        self.links = (self.api, self.gcs)
+        self.gate = LockstepGate()
+        self._release = asyncio.Event()
+        self.frame_source = frame_source
+        self.camera: CameraServer | None = None
+        self._truth_interval = 1.0 / lc.truth_rate_hz
+        self._truth_due = 0.0
+        self._camera_interval = 1.0 / lc.camera_rate_hz if lc.camera_rate_hz > 0 else 0.0
+        self._camera_due = 0.0
+        self._stopping = False
+        self.steps_taken = 0
+        self.wall_started = 0.0
+        self.home = (config.sim_vehicle.home_lat_deg, config.sim_vehicle.home_lon_deg, config.sim_vehicle.home_alt_m)
+
+    # -- sockets ----------------------------------------------------------------------------------
+    async def start(self) -> dict[str, int]:
+        loop = asyncio.get_running_loop()
+        for link, port in ((self.api, self.ports.api_local), (self.gcs, self.ports.gcs_local), (self.truth, 0)):
+            transport, _ = await loop.create_datagram_endpoint(lambda link=link: _Udp(link), local_addr=(HOST, port))
+            link.transport = transport
+        if self.frame_source is not None:
+            self.camera = CameraServer(self.ports.camera)
+            await self.camera.start()
+        return self.bound_ports()
+
+    def bound_ports(self) -> dict[str, int]:
+        return {
+            "api": self.ports.api,
+            "api_local": self.api.local_port,
+            "gcs": self.ports.gcs,
+            "gcs_local": self.gcs.local_port,
+            "truth": self.ports.truth,
+            "truth_local": self.truth.local_port,
+            "camera": self.camera.port if self.camera else 0,
+        }
+
+    async def close(self) -> None:
+        self._stopping = True
+        for link in (*self.links, self.truth):
+            if link.transport is not None:
+                link.transport.close()
+        if self.camera is not None:
+            await self.camera.close()
+
+    def stop(self) -> None:
+        self._stopping = True
+        self._release.set()
+
+    # -- time ------------------------------------------------------------------------------------
+    @property
+    def t_us(self) -> int:
+        return self.clock.t_us
+
+    @property
+    def t_ms(self) -> int:
+        return self.clock.t_us // 1000
+
+    # -- main loop ---------------------------------------------------------------------------------
+    async def run(self) -> None:
+        self.wall_started = time.monotonic()
+        self._publish(first=True)
+        n = self.config.steps_per_lockstep
+        pacer = RealTimePacer(self.speed)
+        since_yield = 0
+        while not self._stopping:
+            if self.duration is not None and self.clock.t >= self.duration - 1e-9:
+                break
+            if self.lockstep:
+                self._end_of_step_marker()
+                await self._lockstep_wait()
+                if self._stopping:
+                    break
+                for _ in range(n):
+                    self._step()
+            else:
+                self._step()
+                delay = pacer.delay(self.clock.t)
+                since_yield += 1
+                if delay > 0.0005:
+                    await asyncio.sleep(delay)
+                    since_yield = 0
+                elif since_yield >= 20:
+                    await asyncio.sleep(0)
+                    since_yield = 0
+                    if delay < -0.5:  # far behind (CPU-bound at a high speed factor): do not try to catch up
+                        pacer.rebase(self.clock.t)
+
+    def _step(self) -> None:
+        self.vehicle.step(self.config.sim_vehicle.dt)
+        self.clock.step += 1
+        self.steps_taken += 1
+        self._publish()
+
+    def _end_of_step_marker(self) -> None:
+        self.api.send(self.api.mav.system_time_encode(self._unix_us(), self.t_ms))
+
+    async def _lockstep_wait(self) -> None:
+        g = self.gate
+        g.pause(self.t_us)
+        self._release.clear()
+        timeout = self.config.link.lockstep_timeout
+        last_beat = time.monotonic()
+        while not g.released and not self._stopping:
+            if not g.attached:
+                # Not attached yet: wait indefinitely, with a heartbeat each wall second.
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(self._release.wait(), 1.0)
+                if not g.released and time.monotonic() - last_beat >= 1.0:
+                    for link in self.links:
+                        self._send_stream(link, "HEARTBEAT")
+                    self._end_of_step_marker()  # repeated (same t): for an app that starts late
+                    last_beat = time.monotonic()
+                continue
+            wait = self.config.link.lockstep_period if g.free_running else timeout
+            try:
+                await asyncio.wait_for(self._release.wait(), wait)
+            except asyncio.TimeoutError:
+                if not g.free_running:
+                    g.timeouts += 1
+                    g.free_running = True
+                    self._statustext(4, "Lockstep: no setpoint from the app, running on in real time")
+                return
+
+    # -- telemetry ----------------------------------------------------------------------------------
+    def _publish(self, first: bool = False) -> None:
+        t = self.clock.t
+        eps = 1e-9
+        for link in self.links:
+            for name, s in link.streams.items():
+                if s.interval <= 0.0 or (self.lockstep and link is self.api and name == "SYSTEM_TIME"):
+                    continue  # in lockstep SYSTEM_TIME on the API link is the end-of-step marker only
+                if first or t >= s.next_due - eps:
+                    self._send_stream(link, name)
+                    s.next_due = (t if first else s.next_due) + s.interval
+                    if s.next_due < t - eps:
+                        s.next_due = t + s.interval
+        if first or t >= self._truth_due - eps:
+            self._send_truth()
+            self._truth_due = (t if first else self._truth_due) + self._truth_interval
+        if self.camera is not None and self._camera_interval > 0.0 and (first or t >= self._camera_due - eps):
+            self._camera_due = (t if first else self._camera_due) + self._camera_interval
+            if self.camera.has_readers and self.frame_source is not None:
+                self.camera.publish(self.t_us, self.frame_source(self.vehicle.state, t))
+        while self.vehicle.statustext:
+            severity, text = self.vehicle.statustext.popleft()
+            self._statustext(severity, text)
+
+    def _statustext(self, severity: int, text: str) -> None:
+        for link in self.links:
+            link.send(link.mav.statustext_encode(severity, text.encode()[:50]))
+
+    def _unix_us(self) -> int:
+        return 1_700_000_000_000_000 + self.t_us  # a fixed epoch + sim time: deterministic
+
+    def _geo(self) -> tuple[int, int, int, int]:
+        lat0, lon0, alt0 = self.home
+        n, e, d = self.vehicle.state.position
+        lat = lat0 + math.degrees(n / EARTH_RADIUS)
+        lon = lon0 + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(lat0))))
+        ground = self.config.sim_vehicle.ground_z
+        alt = alt0 - (d - ground)
+        return round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(-(d - ground) * 1000)
+
+    def _heartbeat(self, link: Link) -> Any:
+        v = self.vehicle
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+            mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+            | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+            | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        )
+        if v.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if v.failsafe:
+            status = mavlink.MAV_STATE_CRITICAL
+        elif v.armed:
+            status = mavlink.MAV_STATE_ACTIVE
+        else:
+            status = mavlink.MAV_STATE_STANDBY
+        return link.mav.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, status
+        )
+
+    def _message(self, link: Link, name: str) -> Any | None:
+        """Encode message ``name`` from the current state, or None if the sim cannot produce it."""
+        v, mav = self.vehicle, link.mav
+        s = v.state
+        t_ms, t_us = self.t_ms, self.t_us
+        if name == "HEARTBEAT":
+            return self._heartbeat(link)
+        if name == "SYS_STATUS":
+            volt, pct = self._battery()
+            return mav.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 200, volt, -1, pct, 0, 0, 0, 0, 0, 0)
+        if name == "SYSTEM_TIME":
+            return mav.system_time_encode(self._unix_us(), t_ms)
+        if name == "EXTENDED_SYS_STATE":
+            return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(v.landed_state))
+        if name == "HIGHRES_IMU":
+            imu = v.imu()
+            mag = s.rotation.T @ _MAG_NED
+            alt = self.home[2] - (s.position[2] - self.config.sim_vehicle.ground_z)
+            pressure = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588  # hPa, ISA
+            return mav.highres_imu_encode(t_us, *imu.accel, *imu.gyro, *mag, pressure, 0.0, alt, 25.0, 0x1FFF, 0)
+        if name == "ATTITUDE":
+            roll, pitch, yaw = quat_to_euler(s.quaternion)
+            return mav.attitude_encode(t_ms, roll, pitch, yaw, *s.omega)
+        if name == "ATTITUDE_QUATERNION":
+            return mav.attitude_quaternion_encode(t_ms, *s.quaternion, *s.omega)
+        if name == "LOCAL_POSITION_NED":
+            return mav.local_position_ned_encode(t_ms, *s.position, *s.velocity_ned)
+        if name == "GLOBAL_POSITION_INT":
+            lat, lon, alt, rel = self._geo()
+            vn = s.velocity_ned
+            _, _, yaw = quat_to_euler(s.quaternion)
+            hdg = round(math.degrees(yaw) % 360.0 * 100) % 36000
+            return mav.global_position_int_encode(
+                t_ms, lat, lon, alt, rel, *(int(np.clip(round(x * 100), -32768, 32767)) for x in vn), hdg
+            )
+        if name == "ODOMETRY":
+            nan21 = [math.nan] * 21
+            return mav.odometry_encode(
+                t_us,
+                mavlink.MAV_FRAME_LOCAL_NED,
+                mavlink.MAV_FRAME_BODY_FRD,
+                *s.position,
+                list(s.quaternion),
+                *s.velocity,
+                *s.omega,
+                nan21,
+                nan21,
+                0,
+                mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+                100,
+            )
+        if name == "BATTERY_STATUS":
+            volt, pct = self._battery()
+            cells = [round(volt / 4)] * 4 + [65535] * 6
+            return mav.battery_status_encode(
+                0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, pct
+            )
+        if name == "HOME_POSITION":
+            lat0, lon0, alt0 = self.home
+            return mav.home_position_encode(
+                round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000), 0.0, 0.0, self.config.sim_vehicle.ground_z,
+                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us,
+            )  # fmt: skip
+        if name == "AUTOPILOT_VERSION":
+            return mav.autopilot_version_encode(
+                _CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x5834
+            )
+        return None
+
+    def _battery(self) -> tuple[int, int]:
+        rem = self.vehicle.battery
+        volt_mv = round(4 * (3.5 + (4.05 - 3.5) * rem) * 1000)
+        return volt_mv, round(rem * 100)
+
+    def _send_stream(self, link: Link, name: str) -> None:
+        msg = self._message(link, name)
+        if msg is not None:
+            link.send(msg)
+
+    def _send_truth(self) -> None:
+        v, mav = self.vehicle, self.truth.mav
+        s = v.state
+        lat, lon, alt, _ = self._geo()
+        vn = s.velocity_ned
+        acc_mg = [int(np.clip(round(a / 9.80665 * 1000), -32768, 32767)) for a in v.imu().accel]
+        cm = [int(np.clip(round(x * 100), -32768, 32767)) for x in vn]
+        speed = int(min(round(float(np.linalg.norm(vn)) * 100), 65535))
+        t_us, t_ms = self.t_us, self.t_ms
+        self.truth.send(
+            mav.hil_state_quaternion_encode(
+                t_us, list(s.quaternion), *s.omega, lat, lon, alt, *cm, speed, speed, *acc_mg
+            )
+        )
+        self.truth.send(mav.local_position_ned_encode(t_ms, *s.position, *vn))
+        self.truth.send(mav.attitude_quaternion_encode(t_ms, *s.quaternion, *s.omega))
+        act = [float(x) for x in v.rotor_thrusts] + [0.0] * 28
+        self.truth.send(mav.actuator_output_status_encode(t_us, 0xF if v.armed else 0, act))
+
+    # -- input ---------------------------------------------------------------------------------
+    def handle(self, link: Link, msg: Any) -> None:
+        kind = msg.get_type()
+        handler: Callable[[Link, Any], None] | None = getattr(self, f"_on_{kind.lower()}", None)
+        if handler is not None:
+            handler(link, msg)
+
+    @staticmethod
+    def _for_me(msg: Any) -> bool:
+        return getattr(msg, "target_system", SYSID) in (0, SYSID) and getattr(msg, "target_component", COMPID) in (
+            0,
+            COMPID,
+        )
+
+    def _ack(self, link: Link, msg: Any, command: int, result: int) -> None:
+        link.send(link.mav.command_ack_encode(command, int(result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _on_command_long(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._command(link, msg, msg.command, p)
+
+    def _on_command_int(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        self._command(link, msg, msg.command, p)
+
+    def _command(self, link: Link, msg: Any, command: int, p: tuple[float, ...]) -> None:
+        v = self.vehicle
+        r = [round(x) if math.isfinite(x) else 0 for x in p]  # MAVSDK sends NaN for unused params
+        after: Callable[[], None] | None = None
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] not in (0.0, 1.0):
+                result = Result.UNSUPPORTED
+            else:
+                result = v.arm(p[0] == 1.0, force=r[1] == FORCE_MAGIC)
+        elif command == mavlink.MAV_CMD_DO_SET_MODE:
+            if r[0] & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                result = v.set_mode(r[1], r[2])
+            else:
+                result = Result.TEMPORARILY_REJECTED  # standard-mode flags map to manual/mission: not available
+        elif command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            result = v.takeoff(p[6])
+        elif command == mavlink.MAV_CMD_NAV_LAND:
+            result = v.land()
+        elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(link, r[0], p[1] if math.isfinite(p[1]) else 0.0)
+        elif command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            name = _STREAM_BY_ID.get(r[0])
+            result = Result.ACCEPTED if name else Result.DENIED
+            if name:
+                us = round(link.streams[name].interval * 1e6) or -1
+
+                def after(link: Link = link, mid: int = r[0], us: int = us) -> None:
+                    link.send(link.mav.message_interval_encode(mid, us))
+
+        elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            mid = r[0]
+            name = _STREAM_BY_ID.get(mid) or {148: "AUTOPILOT_VERSION"}.get(mid)
+            m = self._message(link, name) if name else None
+            result = Result.ACCEPTED if m is not None else Result.DENIED
+            if m is not None:
+
+                def after(link: Link = link, m: Any = m) -> None:
+                    link.send(m)
+
+        elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result = Result.ACCEPTED
+
+            def after(link: Link = link) -> None:
+                self._send_stream(link, "AUTOPILOT_VERSION")
+
+        else:
+            result = Result.UNSUPPORTED
+        self._ack(link, msg, command, result)
+        if after is not None:
+            after()
+        while v.statustext:
+            severity, text = v.statustext.popleft()
+            self._statustext(severity, text)
+
+    def _set_interval(self, link: Link, msg_id: int, interval_us: float) -> Result:
+        name = _STREAM_BY_ID.get(msg_id)
+        if name is None:
+            return Result.DENIED
+        s = link.streams[name]
+        if interval_us < 0:
+            s.interval = 0.0
+        elif interval_us == 0:
+            s.interval = s.default
+        else:
+            s.interval = interval_us * 1e-6
+        s.next_due = self.clock.t
+        return Result.ACCEPTED
+
+    # setpoints
+    def _setpoint_arrived(self, stamp_ms: int | None = None, stamp_us: int | None = None) -> None:
+        released = self.gate.offer_us(stamp_us) if stamp_us is not None else self.gate.offer_ms(stamp_ms or 0)
+        if released:
+            self._release.set()
+
+    def _on_set_attitude_target(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        v = self.vehicle
+        tm = msg.type_mask
+        thrust = float(msg.thrust)
+        body = getattr(msg, "thrust_body", None)
+        if tm & 32 and body is not None:  # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET
+            thrust = -float(body[2])
+        if tm & 64:  # THROTTLE_IGNORE: keep the last thrust
+            last = v.setpoint
+            thrust = last.thrust if isinstance(last, (RatesThrust, AttitudeThrust)) else v.params["MPC_THR_HOVER"]
+        rates = np.array(
+            [
+                0.0 if tm & 1 else msg.body_roll_rate,
+                0.0 if tm & 2 else msg.body_pitch_rate,
+                0.0 if tm & 4 else msg.body_yaw_rate,
+            ]
+        )
+        if not np.all(np.isfinite(rates)) or not math.isfinite(thrust):
+            return
+        if tm & 128:
+            v.offer_setpoint(RatesThrust(rates, thrust))
+        else:
+            q = np.array(msg.q, dtype=float)
+            n = float(np.linalg.norm(q))
+            if not math.isfinite(n) or n < 0.5:
+                return
+            v.offer_setpoint(AttitudeThrust(q / n, thrust, rates))
+        self._setpoint_arrived(stamp_ms=msg.time_boot_ms)
+
+    def _on_set_position_target_local_ned(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg) or msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+            return
+        tm = msg.type_mask
+        pos = None if tm & 0x7 == 0x7 else np.array([msg.x, msg.y, msg.z], float)
+        vel = None if tm & 0x38 == 0x38 else np.array([msg.vx, msg.vy, msg.vz], float)
+        if pos is None and vel is None:
+            return
+        yaw = None if tm & 1024 else float(msg.yaw)
+        yaw_rate = None if tm & 2048 else float(msg.yaw_rate)
+        self.vehicle.offer_setpoint(PositionTarget(pos, vel, yaw, yaw_rate))
+        self._setpoint_arrived(stamp_ms=msg.time_boot_ms)
+
+    def _on_set_actuator_control_target(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        c = np.array(msg.controls[:4], float)
+        if not np.all(np.isfinite(c)):
+            return
+        v = self.vehicle
+        if msg.group_mlx == GROUP_SI:
+            v.offer_setpoint(TorqueThrust(float(c[3]), c[:3].copy()))
+        elif msg.group_mlx == 0:
+            full = v.full_thrust_n
+            vp = v.vp
+            scale = np.array([vp.arm * full / 2.0, vp.arm * full / 2.0, vp.kappa * full / 2.0])
+            v.offer_setpoint(TorqueThrust(v.thrust_from_normalised(float(c[3])), np.clip(c[:3], -1, 1) * scale))
+        else:
+            return
+        self._setpoint_arrived(stamp_us=msg.time_usec)
+
+    # misc
+    def _on_timesync(self, link: Link, msg: Any) -> None:
+        if msg.tc1 == 0:
+            link.send(link.mav.timesync_encode(self.t_us * 1000, msg.ts1))
+
+    def _on_heartbeat(self, link: Link, msg: Any) -> None:
+        pass
+
+    # params
+    def _param_value(self, link: Link, name: str) -> None:
+        spec = PARAM_BY_NAME[name]
+        value = self.vehicle.params[name]
+        wire = int_to_param_float(round(value)) if spec.kind == INT32 else float(value)
+        names = self.vehicle.params.names()
+        link.send(link.mav.param_value_encode(name.encode(), wire, spec.kind, len(names), names.index(name)))
+
+    def _on_param_request_list(self, link: Link, msg: Any) -> None:
+        if self._for_me(msg):
+            for name in self.vehicle.params.names():
+                self._param_value(link, name)
+
+    def _on_param_request_read(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        names = self.vehicle.params.names()
+        if msg.param_index >= 0:
+            if msg.param_index < len(names):
+                self._param_value(link, names[msg.param_index])
+            return
+        name = _param_id(msg.param_id)
+        if name in PARAM_BY_NAME:
+            self._param_value(link, name)
+
+    def _on_param_set(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        name = _param_id(msg.param_id)
+        spec = PARAM_BY_NAME.get(name)
+        if spec is None:
+            return
+        table = self.vehicle.params
+        if spec.kind == INT32:
+            as_int = param_float_to_int(msg.param_value)
+            if not table.set(name, float(as_int)) and math.isfinite(msg.param_value):
+                table.set(name, float(msg.param_value))  # a C-cast client
+        else:
+            table.set(name, float(msg.param_value))
+        self._param_value(link, name)
+
+
+def _param_id(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode(errors="replace")
+    return str(raw).split("\x00", 1)[0]
+
+
+async def serve(server: SimServer, ready: Callable[[dict[str, int]], None] | None = None) -> None:
+    ports = await server.start()
+    if ready is not None:
+        ready(ports)
+    try:
+        await server.run()
+    finally:
+        await server.close()
+
+
+def print_ready(server: SimServer, ports: dict[str, int]) -> None:
+    """One JSON line on stdout once the sockets are bound (tests and scripts wait for it)."""
+    info = {
+        "ready": True,
+        "ports": ports,
+        "lockstep": server.lockstep,
+        "speed": server.speed,
+        "dt": server.config.sim_vehicle.dt,
+        "lockstep_period": server.config.link.lockstep_period,
+        "config": server.config.source,
+        "mode": Mode(server.vehicle.mode).name,
+    }
+    sys.stdout.write(json.dumps(info) + "\n")
+    sys.stdout.flush()
+
+
+__all__ = ["GROUP_SI", "Ports", "SimServer", "decode_custom_mode", "print_ready", "serve"]

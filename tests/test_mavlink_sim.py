@@ -1,0 +1,356 @@
+"""Protocol tests: the sim as a separate process (``python -m sim_bridge``) over UDP loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import math
+import struct
+import time
+from collections import Counter
+
+import pytest
+from sim_harness import HOST, SimProcess
+
+from sim_bridge.camera_stream import GRAY8, read_frame
+
+mavlink = pytest.importorskip("pymavlink.dialects.v20.common")
+
+ARM, SET_MODE, TAKEOFF, LAND = 400, 176, 22, 21
+SET_INTERVAL, REQUEST_MESSAGE = 511, 512
+CUSTOM = 1  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+NAN = math.nan
+
+
+def main_sub(hb) -> tuple[int, int]:
+    return (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
+
+
+def rates_setpoint(c, thrust: float, t_ms: int = 0):
+    return c.mav.set_attitude_target_encode(t_ms, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, thrust)
+
+
+@pytest.fixture(scope="module")
+def realtime():
+    with SimProcess("--speed", "1") as sim:
+        yield sim
+
+
+@pytest.fixture
+def fast():
+    with SimProcess("--speed", "8") as sim:
+        yield sim
+
+
+def test_identity_heartbeat_mavlink2(realtime):
+    c = realtime.api
+    c.keep_raw = True
+    hb = c.recv("HEARTBEAT", 3.0)
+    c.keep_raw = False
+    assert hb is not None
+    assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
+    assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
+    assert hb.base_mode & CUSTOM and not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert main_sub(hb) == (4, 3)  # AUTO.LOITER (Hold) after boot
+    assert hb.system_status == mavlink.MAV_STATE_STANDBY
+    assert c.raw and all(pkt[0] == 0xFD for pkt in c.raw)  # MAVLink 2 framing
+    # the GCS link is a separate instance with its own stream set
+    assert realtime.gcs.recv("HEARTBEAT", 3.0) is not None
+
+
+def _rates(msgs, names):
+    """Messages per second of *sim* time (from each message's own timestamp)."""
+    out = {}
+    for name in names:
+        ts = [m.time_usec if hasattr(m, "time_usec") else m.time_boot_ms * 1000 for m in msgs if m.get_type() == name]
+        if len(ts) >= 3:
+            out[name] = (len(ts) - 1) / ((ts[-1] - ts[0]) * 1e-6)
+    return out
+
+
+def test_stream_rates_within_10_percent_and_set_message_interval(realtime):
+    c = realtime.api
+    window = 2.0
+    c.flush()
+    msgs = c.drain(window)
+    wall = Counter(m.get_type() for m in msgs)
+    expected = {"HIGHRES_IMU": 50, "ATTITUDE": 50, "ATTITUDE_QUATERNION": 50, "LOCAL_POSITION_NED": 50,
+                "ODOMETRY": 50, "GLOBAL_POSITION_INT": 10, "SYS_STATUS": 5, "EXTENDED_SYS_STATE": 5}  # fmt: skip
+    for name, hz in expected.items():
+        assert wall[name] / window == pytest.approx(hz, rel=0.10), name  # wall clock, speed 1
+    sim = _rates(msgs, [n for n in expected if n not in ("SYS_STATUS", "EXTENDED_SYS_STATE")])
+    for name, hz in sim.items():
+        assert hz == pytest.approx(expected[name], rel=0.10), name  # sim clock
+    assert 1 <= wall["HEARTBEAT"] <= 3 and wall["BATTERY_STATUS"] >= 1
+
+    ack = c.command(SET_INTERVAL, 30, 5000)  # ATTITUDE at 200 Hz
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    ack = c.command(SET_INTERVAL, 32, -1)  # LOCAL_POSITION_NED off
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert c.command(SET_INTERVAL, 9999, 1000).result == mavlink.MAV_RESULT_DENIED
+    c.drain(0.2)
+    c.flush()
+    msgs = c.drain(1.0)
+    n = Counter(m.get_type() for m in msgs)
+    assert _rates(msgs, ["ATTITUDE"])["ATTITUDE"] == pytest.approx(200, rel=0.10)
+    assert n["LOCAL_POSITION_NED"] == 0
+    assert c.command(SET_INTERVAL, 30, 0).result == mavlink.MAV_RESULT_ACCEPTED  # 0 = default
+    assert c.command(SET_INTERVAL, 32, 0).result == mavlink.MAV_RESULT_ACCEPTED
+    c.drain(0.2)
+    c.flush()
+    msgs = c.drain(1.0)
+    r = _rates(msgs, ["ATTITUDE", "LOCAL_POSITION_NED"])
+    assert r["ATTITUDE"] == pytest.approx(50, rel=0.10) and r["LOCAL_POSITION_NED"] == pytest.approx(50, rel=0.10)
+    # the GCS link kept its own rates throughout
+    realtime.gcs.flush()
+    g = Counter(m.get_type() for m in realtime.gcs.drain(1.0))
+    assert g["ATTITUDE"] == pytest.approx(20, rel=0.15) and g["HIGHRES_IMU"] == 0
+
+
+def test_request_message_timesync_and_unsupported(realtime):
+    c = realtime.api
+    ack = c.command(REQUEST_MESSAGE, 148)  # AUTOPILOT_VERSION
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    av = c.recv("AUTOPILOT_VERSION", 2.0)
+    assert av is not None and av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    assert c.command(REQUEST_MESSAGE, 242).result == mavlink.MAV_RESULT_ACCEPTED
+    home = c.recv("HOME_POSITION", 2.0)
+    assert home.latitude == 473977420 and home.longitude == 85455940
+    assert c.command(REQUEST_MESSAGE, 9999).result == mavlink.MAV_RESULT_DENIED
+    assert c.command(183, 1, 1500).result == mavlink.MAV_RESULT_UNSUPPORTED  # DO_SET_SERVO
+    c.send(c.mav.timesync_encode(0, 123456789))
+    ts = c.recv("TIMESYNC", 2.0, cond=lambda m: m.ts1 == 123456789)
+    att = c.recv("ATTITUDE", 2.0)
+    assert ts is not None and ts.tc1 > 0
+    assert abs(ts.tc1 / 1e6 - att.time_boot_ms) < 200  # sim nanoseconds vs sim milliseconds
+
+
+def test_param_protocol(realtime):
+    c = realtime.api
+    c.send(c.mav.param_request_list_encode(1, 1))
+    values = {}
+    deadline = time.monotonic() + 3.0
+    count = None
+    while time.monotonic() < deadline and (count is None or len(values) < count):
+        m = c.recv("PARAM_VALUE", 1.0)
+        if m is None:
+            break
+        values[m.param_id] = m
+        count = m.param_count
+    assert count and len(values) == count
+    assert sorted(m.param_index for m in values.values()) == list(range(count))
+    for name in ("MPC_THR_HOVER", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "SIM_BAT_DRAIN", "MIS_TAKEOFF_ALT"):
+        assert name in values
+    assert values["MPC_THR_HOVER"].param_type == mavlink.MAV_PARAM_TYPE_REAL32
+    assert values["MPC_THR_HOVER"].param_value == pytest.approx(0.5)
+    obl = values["COM_OBL_RC_ACT"]
+    assert obl.param_type == mavlink.MAV_PARAM_TYPE_INT32
+    assert struct.unpack("<i", struct.pack("<f", obl.param_value))[0] == 0  # byte-wise, as PX4
+
+    def read(name):
+        c.send(c.mav.param_request_read_encode(1, 1, name.encode(), -1))
+        return c.recv("PARAM_VALUE", 2.0, cond=lambda m: m.param_id == name)
+
+    def write(name, value, kind):
+        c.send(c.mav.param_set_encode(1, 1, name.encode(), value, kind))
+        return c.recv("PARAM_VALUE", 2.0, cond=lambda m: m.param_id == name)
+
+    assert write("MPC_THR_HOVER", 0.45, mavlink.MAV_PARAM_TYPE_REAL32).param_value == pytest.approx(0.45)
+    assert read("MPC_THR_HOVER").param_value == pytest.approx(0.45)
+    assert write("MPC_THR_HOVER", 0.95, mavlink.MAV_PARAM_TYPE_REAL32).param_value == pytest.approx(0.45)  # range
+    bytewise = struct.unpack("<f", struct.pack("<i", 4))[0]
+    got = write("COM_OBL_RC_ACT", bytewise, mavlink.MAV_PARAM_TYPE_INT32)
+    assert struct.unpack("<i", struct.pack("<f", got.param_value))[0] == 4
+    got = write("COM_OBL_RC_ACT", 5.0, mavlink.MAV_PARAM_TYPE_INT32)  # a C-cast client
+    assert struct.unpack("<i", struct.pack("<f", got.param_value))[0] == 5
+    c.send(c.mav.param_request_read_encode(1, 1, b"", values["COM_OF_LOSS_T"].param_index))
+    assert c.recv("PARAM_VALUE", 2.0).param_id == "COM_OF_LOSS_T"
+    c.send(c.mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert c.recv("PARAM_VALUE", 0.5) is None
+    write("MPC_THR_HOVER", 0.5, mavlink.MAV_PARAM_TYPE_REAL32)
+    write("COM_OBL_RC_ACT", 0.0, mavlink.MAV_PARAM_TYPE_INT32)
+
+
+def test_commands_acks_and_refusals(fast):
+    c = fast.api
+    R = mavlink
+    assert c.recv("HEARTBEAT", 3.0) is not None
+    # OFFBOARD without a setpoint stream: refused, as PX4
+    assert c.command(SET_MODE, CUSTOM, 6, 0).result == R.MAV_RESULT_TEMPORARILY_REJECTED
+    assert c.command(SET_MODE, CUSTOM, 3, 0).result == R.MAV_RESULT_TEMPORARILY_REJECTED  # POSCTL, no RC
+    assert c.command(SET_MODE, CUSTOM, 4, 3).result == R.MAV_RESULT_ACCEPTED  # Hold
+    assert c.command(ARM, 2).result == R.MAV_RESULT_UNSUPPORTED
+    assert c.command(ARM, 1).result == R.MAV_RESULT_ACCEPTED
+    hb = c.recv("HEARTBEAT", 3.0, cond=lambda m: m.base_mode & R.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert hb is not None and hb.system_status == R.MAV_STATE_ACTIVE
+    assert c.command(ARM, 0).result == R.MAV_RESULT_ACCEPTED  # on the ground: fine
+    assert c.command(ARM, 1).result == R.MAV_RESULT_ACCEPTED
+    assert c.command(TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN).result == R.MAV_RESULT_ACCEPTED
+    assert c.recv("EXTENDED_SYS_STATE", 3.0, cond=lambda m: m.landed_state == R.MAV_LANDED_STATE_TAKEOFF)
+    hb = c.recv("HEARTBEAT", 10.0, cond=lambda m: main_sub(m) == (4, 3))  # back in Hold at MIS_TAKEOFF_ALT
+    assert hb is not None
+    lp = c.recv("LOCAL_POSITION_NED", 2.0)
+    assert lp.z == pytest.approx(-2.5, abs=0.3)
+    assert c.recv("EXTENDED_SYS_STATE", 2.0).landed_state == R.MAV_LANDED_STATE_IN_AIR
+    assert c.command(ARM, 0).result == R.MAV_RESULT_TEMPORARILY_REJECTED  # not landed
+    st = c.recv("STATUSTEXT", 2.0, cond=lambda m: "not landed" in m.text)
+    assert st is not None
+    assert c.command(LAND).result == R.MAV_RESULT_ACCEPTED
+    assert c.recv("HEARTBEAT", 3.0, cond=lambda m: main_sub(m) == (4, 6)) is not None
+    assert c.recv("EXTENDED_SYS_STATE", 3.0, cond=lambda m: m.landed_state == R.MAV_LANDED_STATE_LANDING)
+    # landed and auto-disarmed after COM_DISARM_LAND
+    hb = c.recv("HEARTBEAT", 15.0, cond=lambda m: not m.base_mode & R.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert hb is not None
+    assert c.recv("LOCAL_POSITION_NED", 2.0).z == 0.0
+    # COMMAND_INT is handled too; force disarm in the air
+    assert c.command(ARM, 1).result == R.MAV_RESULT_TEMPORARILY_REJECTED  # still in AUTO.LAND
+    assert c.command(SET_MODE, CUSTOM, 4, 3).result == R.MAV_RESULT_ACCEPTED
+    assert c.command(ARM, 1).result == R.MAV_RESULT_ACCEPTED
+    c.send(c.mav.command_int_encode(1, 1, 0, TAKEOFF, 0, 0, NAN, 0, 0, NAN, 0, 0, NAN))
+    assert c.recv("COMMAND_ACK", 2.0, cond=lambda m: m.command == TAKEOFF).result == R.MAV_RESULT_ACCEPTED
+    assert c.recv("LOCAL_POSITION_NED", 5.0, cond=lambda m: m.z < -1.0) is not None
+    assert c.command(ARM, 0, 21196).result == R.MAV_RESULT_ACCEPTED
+    assert c.recv("HEARTBEAT", 3.0, cond=lambda m: not m.base_mode & R.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def test_offboard_rate_hover_and_loss_failsafe_timing():
+    """Rates + thrust setpoints in OFFBOARD; when they stop, COM_OBL_RC_ACT acts after COM_OF_LOSS_T (sim time)."""
+    with SimProcess("--speed", "2") as sim:
+        c = sim.api
+        R = mavlink
+        c.send(c.mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 0.5, R.MAV_PARAM_TYPE_REAL32))
+        assert c.recv("PARAM_VALUE", 2.0, cond=lambda m: m.param_id == "COM_OF_LOSS_T").param_value == 0.5
+        c.send(c.mav.param_set_encode(1, 1, b"COM_OBL_RC_ACT", 4.0, R.MAV_PARAM_TYPE_INT32))  # Land
+        assert c.recv("PARAM_VALUE", 2.0, cond=lambda m: m.param_id == "COM_OBL_RC_ACT")
+        assert c.command(SET_INTERVAL, 0, 4000).result == R.MAV_RESULT_ACCEPTED  # HEARTBEAT each 4 ms
+        assert c.command(SET_INTERVAL, 32, 4000).result == R.MAV_RESULT_ACCEPTED  # LOCAL_POSITION_NED
+        c.send(rates_setpoint(c, 0.0))
+        assert c.command(ARM, 1).result == R.MAV_RESULT_ACCEPTED  # Hold on the ground
+        c.send(rates_setpoint(c, 0.0))
+        assert c.command(SET_MODE, CUSTOM, 6, 0).result == R.MAV_RESULT_ACCEPTED
+        # climb for 1 s of sim time, then hover at MPC_THR_HOVER: the vertical speed stays constant
+        t_end, climbing = None, True
+        last_pos = None
+        while True:
+            m = c.recv("LOCAL_POSITION_NED", 2.0)
+            assert m is not None
+            if t_end is None:
+                t_end = m.time_boot_ms + 3000
+            if climbing and m.time_boot_ms > t_end - 2000:
+                climbing = False
+                v_hover = m.vz
+            c.send(rates_setpoint(c, 0.6 if climbing else 0.5))
+            last_pos = m
+            if m.time_boot_ms >= t_end:
+                break
+        assert v_hover < -1.5  # climbed
+        assert last_pos.vz == pytest.approx(v_hover, abs=0.02)  # hover thrust: no vertical acceleration
+        hb = c.recv("HEARTBEAT", 1.0)
+        assert main_sub(hb) == (6, 0)
+        t_last = last_pos.time_boot_ms  # the last setpoint answered this sample
+        # stop streaming; find the sim time of the switch to AUTO.LAND
+        switched = None
+        while switched is None:
+            m = c.recv(("HEARTBEAT", "LOCAL_POSITION_NED"), 3.0)
+            assert m is not None
+            if m.get_type() == "HEARTBEAT" and main_sub(m) == (4, 6):
+                switched = c.recv("LOCAL_POSITION_NED", 1.0).time_boot_ms
+        after = c.drain(0.3)
+        assert hb.system_status == R.MAV_STATE_ACTIVE
+        assert (switched - t_last) / 1000 == pytest.approx(0.5, abs=0.03)
+        assert any(m.get_type() == "HEARTBEAT" and m.system_status == R.MAV_STATE_CRITICAL for m in after)
+        assert any(m.get_type() == "STATUSTEXT" and "Failsafe" in m.text for m in after)
+
+
+def test_actuator_control_target_si_group_is_exact_hover():
+    """Built-in-sim-only group 200: thrust [N] = m g exactly hovers the paper X4 at its start pose."""
+    with SimProcess("--speed", "4", "--scenario", "paper_ideal") as sim:
+        c = sim.api
+        sp = c.mav.set_actuator_control_target_encode(0, 200, 1, 1, [0.0, 0.0, 0.0, 6.0, 0, 0, 0, 0])
+        c.send(sp)
+        assert c.command(SET_MODE, CUSTOM, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED  # started airborne
+        t0 = None
+        while True:
+            m = c.recv("LOCAL_POSITION_NED", 2.0)
+            c.send(sp)
+            t0 = t0 or m.time_boot_ms
+            if m.time_boot_ms - t0 > 2000:
+                break
+        assert (m.x, m.y) == (5.0, 2.5)
+        assert m.z == pytest.approx(-4.0, abs=1e-3) and abs(m.vz) < 1e-3
+
+
+def _fly_lockstep(seed: int, steps: int) -> list[bytes]:
+    """A deterministic app in lockstep: arm, offboard, a P loop on height; returns the truth datagrams."""
+    with SimProcess("--lockstep", "--seed", str(seed), "--duration", f"{steps * 0.004:.3f}") as sim:
+        c, truth = sim.api, sim.truth
+        truth.keep_raw = True
+        R = mavlink
+        marker = c.recv("SYSTEM_TIME", 5.0)
+        assert marker.time_boot_ms == 0
+        assert c.command(SET_INTERVAL, 32, 4000).result == R.MAV_RESULT_ACCEPTED
+        c.send(rates_setpoint(c, 0.0, 0))  # attach: releases step 0
+        assert c.command(ARM, 1).result == R.MAV_RESULT_ACCEPTED
+        pos = None
+        for k in range(1, steps):
+            while True:
+                m = c.recv(("LOCAL_POSITION_NED", "SYSTEM_TIME"), 5.0)
+                assert m is not None, f"no marker for step {k}"
+                if m.get_type() == "LOCAL_POSITION_NED":
+                    pos = m
+                else:
+                    break
+            assert m.time_boot_ms == 4 * k
+            if k == 5:
+                assert c.command(SET_MODE, CUSTOM, 6, 0).result == R.MAV_RESULT_ACCEPTED
+            thrust = min(max(0.5 + 0.3 * (pos.z + 1.0) + 0.2 * pos.vz, 0.0), 1.0)  # to 1 m
+            c.send(rates_setpoint(c, thrust, m.time_boot_ms))
+        assert pos.z < -0.5  # it flew
+        truth.drain(0.3)
+        return truth.raw
+
+
+def test_lockstep_determinism_same_truth_bytes():
+    a = _fly_lockstep(1, 400)
+    b = _fly_lockstep(1, 400)
+    assert len(a) > 100
+    assert a == b
+
+
+def test_lockstep_runs_on_after_timeout():
+    with SimProcess("--lockstep") as sim:
+        c = sim.api
+        marker = c.recv("SYSTEM_TIME", 5.0)
+        c.send(rates_setpoint(c, 0.0, marker.time_boot_ms))  # attach
+        # not held at t = 0 for ever: after lockstep_timeout the sim runs on in real time
+        time.sleep(1.5)
+        last = None
+        for m in c.drain(0.5):
+            if m.get_type() == "SYSTEM_TIME":
+                last = m.time_boot_ms
+        assert last is not None and 400 <= last <= 1500
+
+
+def test_camera_stream_header_seq_and_latest_wins():
+    with SimProcess("--speed", "1", camera=True) as sim:
+        port = sim.info["ports"]["camera"]
+
+        async def read() -> tuple[list, object]:
+            reader, writer = await asyncio.open_connection(HOST, port)
+            frames = [await asyncio.wait_for(read_frame(reader, writer), 3.0) for _ in range(4)]
+            await asyncio.sleep(1.0)  # a slow reader: ~30 frames rendered meanwhile
+            fresh = await asyncio.wait_for(read_frame(reader, writer), 3.0)
+            writer.close()
+            return frames, fresh
+
+        frames, fresh = asyncio.run(read())
+        assert all(f.fmt == GRAY8 and (f.width, f.height) == (160, 120) for f in frames)
+        assert len(frames[0].data) == 160 * 120
+        seqs = [f.seq for f in frames]
+        assert seqs == list(range(seqs[0], seqs[0] + 4))
+        dts = [b.t_us - a.t_us for a, b in itertools.pairwise(frames)]
+        assert all(abs(d - 33333) <= 2000 for d in dts)  # 30 Hz of sim time
+        # after the pause the next frame is the newest one, not the next of a backlog
+        assert fresh.seq - frames[-1].seq >= 25
+        assert fresh.t_us - frames[-1].t_us >= 900_000
