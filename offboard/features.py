@@ -71,12 +71,20 @@ def binormalized(line: WorldLine, position: np.ndarray, rotation: np.ndarray) ->
 
 
 def exact_features(lines: list[WorldLine], position: np.ndarray, rotation: np.ndarray, t: float) -> LineFeatures:
-    """Features of ideal continuous sensing: the true h_i and U (the paper's Section IV-A)."""
-    hs, U = [], None
-    for line in lines:
-        U, h, _ = binormalized(line, position, rotation)
-        hs.append(h)
-    return LineFeatures(t, np.array(hs), U, np.ones(len(hs)))
+    """Features of ideal continuous sensing: the true h_i and U (the paper's Section IV-A).
+
+    Vectorised :func:`binormalized` over the lines (this runs inside every RK4 stage of the ideal loop).
+    """
+    points = np.array([ln.point for ln in lines]) - position
+    U_all = np.array([ln.direction for ln in lines]) @ rotation  # rows R^T u_i
+    rel = points @ rotation  # rows R^T (p_i - xi)
+    P = rel - np.einsum("ij,ij->i", rel, U_all)[:, None] * U_all
+    a, b = U_all.T, P.T
+    H = np.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]), axis=1)
+    norms = np.sqrt(np.einsum("ij,ij->i", H, H))
+    if np.any(norms < 1e-12):
+        raise ValueError("the camera centre lies on a line: h is undefined")
+    return LineFeatures(t, H / norms[:, None], U_all[0], np.ones(len(lines)))
 
 
 def q1(h: np.ndarray) -> np.ndarray:
