@@ -319,7 +319,7 @@ class AppSettings:
             if isinstance(euler, list) and len(euler) == 3:
                 yaw_default = float(euler[2])
         app = root.section("app", {})
-        failsafe = root.section("failsafe_app" if "failsafe_app" in data else "failsafe", {})
+        failsafe = root.section("failsafe", {})
         sp = setpoint_config_from_fields(app, mass=mass, gravity=gravity)
         streams_f = app.section("streams", {})
         streams = dict(DEFAULT_STREAMS)
@@ -337,7 +337,7 @@ class AppSettings:
             hover_param=app.str("hover_thrust_param", "MPC_THR_HOVER"),
             hover_fallback=app.optional_float("hover_thrust_fallback", gt=0.0, lt=1.0),
             prestream_time=app.float("prestream_time", 1.2, ge=0.0),
-            start_position=tuple(app.vector("start_position", 3, start_default)),
+            start_position=tuple(float(x) for x in app.vector("start_position", 3, start_default)),
             start_yaw=math.radians(app.float("start_yaw_deg", yaw_default)),
             takeoff_tolerance=app.float("takeoff_tolerance", 0.25, gt=0.0),
             takeoff_speed_tolerance=app.float("takeoff_speed_tolerance", 0.25, gt=0.0),

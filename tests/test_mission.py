@@ -377,3 +377,42 @@ def test_torque_mode_flies_the_takeoff(tmp_path):
     sps = [m for _, m in veh.setpoints]
     assert sps and all(m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and m.group_mlx == 200 for m in sps)
     assert any(abs(m.controls[3] - 6.0) < 1e-5 for m in sps)  # N, straight from the controller
+
+
+# -- settings ------------------------------------------------------------------------------------------
+
+
+def test_link_toml_loads_and_unknown_or_bad_fields_are_named():
+    import copy
+
+    from offboard.app import load_app_settings
+    from offboard.config import ConfigError, load_toml, resolve_config
+
+    s = load_app_settings("link")
+    assert s.link.connect == "udpin:127.0.0.1:14540" and s.link.compid == 191
+    assert s.control_rate_hz == 250.0 and s.setpoints.mode == "rates"
+    assert (105, 250.0) in s.mission.streams and s.mission.on_stop == "land"
+    data = load_toml(resolve_config("link"))
+    for table, key, value, words in [
+        ("app", "outptu", "rates", "app: unknown field(s) outptu"),
+        ("link", "connect", "udpout:8.8.8.8:14550", "link.connect"),
+        ("app", "control_rate_hz", -1.0, "app.control_rate_hz"),
+        ("failsafe", "on_stop", "crash", "failsafe.on_stop"),
+        ("app", "streams", {"NOT_A_MESSAGE": 1.0}, "app.streams.NOT_A_MESSAGE"),
+        ("app", "rate_lead_time", [0.05, 0.0, 0.2], "app.rate_lead_time"),
+    ]:
+        bad = copy.deepcopy(data)
+        bad[table][key] = value
+        with pytest.raises(ConfigError, match=words.replace("(", r"\(").replace(")", r"\)")):
+            AppSettings.from_config(bad, "link.toml")
+
+
+def test_settings_take_vehicle_and_start_pose_from_a_scenario():
+    from offboard.config import load_toml, resolve_config
+
+    merged = {**load_toml(resolve_config("paper_ideal")), **load_toml(resolve_config("link"))}
+    merged["vehicle"] = {**merged["vehicle"], "mass": 0.9}
+    s = AppSettings.from_config(merged)
+    assert s.setpoints.mass == 0.9 and s.setpoints.gravity == 10.0
+    assert s.mission.start_position == (5.0, 2.5, -4.0)
+    np.testing.assert_allclose(np.diag(s.inertia), [0.4, 0.4, 0.6])
