@@ -110,6 +110,13 @@ class _Step:
 
 
 _SOURCES = ("attitude", "velocity", "velocity_body")
+_KIND_ORDER = {k: i for i, k in enumerate(_SOURCES)}
+
+
+def _meas_order(m: _Meas) -> tuple[float, int, int]:
+    """Fusion order inside a step: by stamp, then by source, then by arrival - so that the result does not
+    depend on the sources' relative latencies."""
+    return (m.t, _KIND_ORDER[m.kind], m.seq)
 
 
 class ErrorStateEkf:
@@ -150,6 +157,7 @@ class ErrorStateEkf:
         self._seq = 0
         self._last_src: dict[str, float] = {}
         self._last_imu_t = -math.inf  # newest *real* IMU sample
+        self._t_start = -math.inf  # alignment / time-base start (acts as an IMU sample for the timeout)
         self._last_gyro = _ZERO3
         self._imu_dt = math.nan
         self._backwards = 0
@@ -186,6 +194,7 @@ class ErrorStateEkf:
         self.kf.P = np.array(covariance, dtype=float)
         self.kf.x = np.zeros(N_ERR)
         anchor = _Step(float(t), None, None, False)
+        self._t_start = anchor.t
         self._store(anchor)
         self._steps.append(anchor)
         self._times.append(anchor.t)
@@ -255,7 +264,7 @@ class ErrorStateEkf:
         inside = [m for m in self._pending if m.t <= step.t]
         if inside:
             self._pending = [m for m in self._pending if m.t > step.t]
-            step.meas = sorted(inside, key=lambda m: (m.t, m.seq))
+            step.meas = sorted(inside, key=_meas_order)
         self._run_step(self._steps[-1], step)
         self._steps.append(step)
         self._times.append(step.t)
@@ -376,7 +385,7 @@ class ErrorStateEkf:
             return m.decision or "pending"
         newest = self._steps[-1].t
         if t > newest:
-            if t - max(self._last_imu_t, newest) > self.cfg.imu_timeout:
+            if t - max(self._last_imu_t, self._t_start) > self.cfg.imu_timeout:
                 # the IMU is silent: advance on a virtual step that holds the last sample
                 gyro, accel = self._held_imu()
                 self._pending.append(m)
@@ -389,7 +398,7 @@ class ErrorStateEkf:
             k = bisect.bisect_left(self._times, t)  # first step with t_step >= t (k >= 1)
             step = self._steps[k]
             step.meas.append(m)
-            step.meas.sort(key=lambda x: (x.t, x.seq))
+            step.meas.sort(key=_meas_order)
             self.counters[f"{kind}_delayed"] += 1
             self._replay_from(k)
         return m.decision or "pending"
