@@ -40,6 +40,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
+    if args.estimator or args.features:
+        sc = sc.with_sensing(estimator=args.estimator, features=args.features)
     out = Path(args.out or Path("runs") / sc.name)
     out.mkdir(parents=True, exist_ok=True)
     wall = time.monotonic()
@@ -128,6 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", required=True, help="scenario name in configs/ or a .toml path")
     p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", default=None, help="output folder (default: runs/SCENARIO)")
+    p.add_argument("--estimator", choices=("truth", "ekf"), default=None,
+                   help="state estimate: the truth (plus the scenario's attitude noise) or sensors + EKF")
+    p.add_argument("--features", choices=("exact", "pixels"), default=None,
+                   help="image features: exact geometry or rendered frames + extractor")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("region", help="draw Fig. 6 (the region Upsilon) and print the (68) estimate")

@@ -7,7 +7,7 @@ raw in :attr:`Scenario.raw` and parsed by their owners.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -153,6 +153,20 @@ class Scenario:
     def control_target(self) -> ControlTarget:
         q = q_star(self.lines, self.goal_position, self.goal_rotation)
         return ControlTarget(q, self.setpoint.speed, self.setpoint.goal_ramp_time)
+
+    def with_sensing(self, estimator: str | None = None, features: str | None = None) -> Scenario:
+        """The same scenario with another estimator or feature source (``offboard simulate`` flags)."""
+        sensing = replace(
+            self.sensing,
+            estimator=estimator or self.sensing.estimator,
+            features=features or self.sensing.features,
+        )
+        if sensing.features == "pixels" and sensing.camera_rate_hz == 0.0:
+            raise ConfigError(f"{self.path}: features = 'pixels' needs sensing.camera_rate_hz > 0 (a sampled scenario)")
+        if self.sim.integration == "continuous" and sensing != self.sensing:
+            raise ConfigError(f"{self.path}: sim.integration = 'continuous' takes exact features and the true state; "
+                              "use a sampled scenario (e.g. paper_perturbed)")
+        return replace(self, sensing=sensing)
 
     def model(self) -> ModelParams:
         v = self.vehicle

@@ -20,6 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
+from offboard.config import ConfigError, Fields
 from offboard.control import (
     ControlTarget,
     IbvsController,
@@ -145,6 +146,43 @@ class _Recorder:
         )  # fmt: skip
 
 
+def make_feature_source(sc: Scenario) -> FeatureSource:
+    """The scenario's camera: exact features, or frames rendered from the true pose and extracted."""
+    if sc.sensing.features == "exact":
+        return ExactFeatures(sc.lines)
+    from offboard.camera import CameraConfig
+    from offboard.vision import PixelFeatureSource
+
+    from .renderer import StripeConfig
+
+    where = f"{sc.path}: "
+    camera = CameraConfig.from_fields(Fields(sc.raw.get("camera", {}), "camera", where))
+    if abs(camera.rate_hz - sc.sensing.camera_rate_hz) > 1e-9:
+        raise ConfigError(f"{where}sensing.camera_rate_hz = {sc.sensing.camera_rate_hz}: "
+                          f"must equal camera.rate_hz = {camera.rate_hz} for pixel features")
+    stripes = StripeConfig.from_fields(Fields(sc.raw.get("stripes", {}), "stripes", where))
+    return PixelFeatureSource(camera, stripes, sc.lines, seed=sc.sim.seed)
+
+
+def make_state_source(sc: Scenario) -> StateSource:
+    """The scenario's state estimate: the truth (plus Fig. 8 attitude noise), or sensors + EKF."""
+    if sc.sensing.estimator == "truth":
+        rng = np.random.default_rng(sc.sim.seed)
+        return TruthWithAttitudeNoise(np.radians(sc.sensing.attitude_noise_deg), rng)
+    from estimator.config import EstimatorConfig
+    from estimator.source import EkfStateSource
+
+    from .sensors import SensorConfig
+
+    where = f"{sc.path}: "
+    sensors = SensorConfig.from_fields(Fields(sc.raw.get("sensors", {}), "sensors", where))
+    estimator = EstimatorConfig.from_fields(Fields(sc.raw.get("estimator", {}), "estimator", where),
+                                            gravity=sc.vehicle.gravity)
+    source = EkfStateSource(sensors, estimator, sc.sim.seed, vehicle=sc.vehicle, drag=sc.perturbations.drag)
+    source.reset(sc.initial)
+    return source
+
+
 def run_scenario(
     sc: Scenario,
     duration: float | None = None,
@@ -152,18 +190,20 @@ def run_scenario(
     state_source: StateSource | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> RunResult:
-    """Fly ``sc`` for ``duration`` (default: the scenario's) and return the log and figures."""
+    """Fly ``sc`` for ``duration`` (default: the scenario's) and return the log and figures.
+
+    The feature and state sources default to the scenario's ``[sensing]`` choices.
+    """
     duration = sc.duration if duration is None else duration
     if sc.sim.integration == "continuous":
         if features is not None or state_source is not None or sc.sensing.camera_rate_hz > 0:
             raise ValueError("continuous integration takes exact features and the true state only")
+        if sc.sensing.features != "exact" or sc.sensing.estimator != "truth":
+            raise ConfigError(f"{sc.path}: sim.integration = 'continuous' needs exact features and the true state")
         return _run_continuous(sc, duration, progress)
-    if features is None:
-        features = ExactFeatures(sc.lines)
-    if state_source is None:
-        rng = np.random.default_rng(sc.sim.seed)
-        state_source = TruthWithAttitudeNoise(np.radians(sc.sensing.attitude_noise_deg), rng)
-    return _run_sampled(sc, duration, features, state_source, progress)
+    features = make_feature_source(sc) if features is None else features
+    states = make_state_source(sc) if state_source is None else state_source
+    return _run_sampled(sc, duration, features, states, progress)
 
 
 def _run_continuous(sc: Scenario, duration: float, progress: Callable[[float], None] | None) -> RunResult:
@@ -229,15 +269,19 @@ def _run_sampled(
     n_ticks = int(round(duration * sc.sim.control_rate_hz))
     log_every = max(1, int(round(sc.sim.control_rate_hz / sc.sim.log_rate_hz)))
     frame_period = 0.0 if sc.sensing.camera_rate_hz == 0.0 else 1.0 / sc.sensing.camera_rate_hz
+    latency = getattr(getattr(features, "camera", None), "exposure_latency_s", 0.0)
     next_frame = 0.0
     held: LineFeatures | FeaturesLost | None = None
+    pending: list[tuple[float, LineFeatures | FeaturesLost]] = []  # (delivery time, result)
     state = sc.initial.copy()
     for k in range(n_ticks + 1):
         t = k / sc.sim.control_rate_hz
         state.time = t
         if frame_period == 0.0 or t >= next_frame - 1e-9:
-            held = features.measure(t, state.position, state.rotation)
+            pending.append((t + latency, features.measure(t, state.position, state.rotation)))
             next_frame += frame_period
+        while pending and pending[0][0] <= t + 1e-9:
+            held = pending.pop(0)[1]
         estimate = state_source.estimate(state, controller.thrust)
         out = controller.update(estimate, held)
         alloc = mixer.allocate(out.thrust, out.torque)
