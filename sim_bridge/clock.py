@@ -11,7 +11,8 @@ ending at sim time ``t_k`` it has sent every telemetry message due up to ``t_k``
 for ``t_k`` and, on the API link, a ``SYSTEM_TIME`` with ``time_boot_ms = t_k`` as the end-of-step
 marker. It then waits until an offboard setpoint *for that step* arrives: SET_ATTITUDE_TARGET or
 SET_POSITION_TARGET_LOCAL_NED with ``time_boot_ms >= t_k`` (ms, rounded down) or
-SET_ACTUATOR_CONTROL_TARGET with ``time_usec >= t_k`` (us); a stamp of 0 releases any step.
+SET_ACTUATOR_CONTROL_TARGET with ``time_usec >= t_k`` (us, rounded down to whole ms); a stamp of 0
+releases any step. (The lockstep period is at least 1 ms, so the previous step's stamp never counts.)
 Commands and parameter writes that arrive while it waits take effect at ``t_k``.
 
 - Before the first setpoint ever arrives the sim waits indefinitely at t = 0 (heartbeats still go
@@ -83,7 +84,8 @@ class LockstepGate:
         return self._offer(None if time_boot_ms == 0 else time_boot_ms, (self.paused_at_us or 0) // 1000)
 
     def offer_us(self, time_usec: int) -> bool:
-        return self._offer(None if time_usec == 0 else time_usec, self.paused_at_us or 0)
+        # a stamp truncated to whole ms (an app that only knows time_boot_ms) still counts
+        return self._offer(None if time_usec == 0 else time_usec, (self.paused_at_us or 0) // 1000 * 1000)
 
     def _offer(self, stamp: int | None, need: int) -> bool:
         self.attached = True

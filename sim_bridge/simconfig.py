@@ -72,7 +72,7 @@ class LinkConfig:
             camera_port=port("camera_port", 14570),
             truth_rate_hz=f.float("truth_rate_hz", 100.0, gt=0.0),
             camera_rate_hz=f.float("camera_rate_hz", 30.0, ge=0.0),
-            lockstep_period=f.float("lockstep_period", 0.004, gt=0.0),
+            lockstep_period=f.float("lockstep_period", 0.004, ge=0.001),
             lockstep_timeout=f.float("lockstep_timeout", 0.5, gt=0.0),
             api_rates=rates("api_rates"),
             gcs_rates=rates("gcs_rates"),
