@@ -34,7 +34,7 @@ def default_mount_rotation() -> np.ndarray:
     return np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CameraConfig:
     """Intrinsics, distortion, timing and mount of the camera. Lengths in m, times in s, angles in rad."""
 
@@ -64,6 +64,8 @@ class CameraConfig:
             raise ValueError(f"image size {self.width}x{self.height} too small")
         if not (self.fx > 0.0 and self.fy > 0.0):
             raise ValueError("fx and fy must be > 0")
+        coeffs = (self.k1, self.k2, self.p1, self.p2, self.k3)
+        object.__setattr__(self, "_distorted", any(c != 0.0 for c in coeffs))
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
@@ -106,7 +108,7 @@ class CameraConfig:
 
     @property
     def has_distortion(self) -> bool:
-        return bool(np.any(self.dist_coeffs != 0.0))
+        return self._distorted
 
     @property
     def shape(self) -> tuple[int, int]:

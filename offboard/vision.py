@@ -172,10 +172,7 @@ class LineExtractor:
         small = img
         if img.shape[1] > self._small_size[0]:
             small = cv2.resize(img, self._small_size, interpolation=cv2.INTER_AREA)
-        hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel().cumsum()
-        p1 = int(np.searchsorted(hist, 0.01 * hist[-1]))
-        p50 = int(np.searchsorted(hist, 0.50 * hist[-1]))
-        p99 = int(np.searchsorted(hist, 0.99 * hist[-1]))
+        p1, p50, p99 = _percentiles(small)
         if p99 < cfg.min_brightness or p99 - p1 < cfg.min_dynamic_range:
             self.reset()
             return FeaturesLost(t, f"dark or featureless frame (p1={p1}, p99={p99})")
@@ -219,34 +216,41 @@ class LineExtractor:
         if small.shape[1] != self._small_size[0]:
             small = cv2.resize(small, self._small_size, interpolation=cv2.INTER_AREA)
         if levels is None:
-            hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel().cumsum()
-            levels = tuple(int(np.searchsorted(hist, q * hist[-1])) for q in (0.01, 0.5, 0.99))
+            levels = _percentiles(small)
         _, p50, p99 = levels
         p1 = levels[0]
         contrast = max(float(max(p99 - p50, p50 - p1)), 1.0)
         high = max(20.0, 2.0 * contrast)
-        edges = cv2.Canny(small, 0.5 * high, high, L2gradient=True)
+        edges = cv2.Canny(small, 0.5 * high, high)
         if self._maps is not None:  # move the edge pixels to the undistorted detection image
-            ys, xs = np.nonzero(edges)
+            pts = cv2.findNonZero(edges)
             edges = np.zeros_like(edges)
-            edges[self._maps[1][ys, xs], self._maps[0][ys, xs]] = 255
+            if pts is not None:
+                pts = pts.reshape(-1, 2)
+                xs, ys = pts[:, 0], pts[:, 1]
+                edges[self._maps[1][ys, xs], self._maps[0][ys, xs]] = 255
         sw, sh = self._small_size
         thr = max(15, int(0.15 * min(sw, sh)))
-        found = cv2.HoughLines(edges, 1.0, np.radians(1.5), thr)
+        found = cv2.HoughLines(edges, 1.0, np.radians(2.0), thr)
         if found is None:
             return []
         fx, fy, cx, cy = self._detect_K[0, 0], self._detect_K[1, 1], self._detect_K[0, 2], self._detect_K[1, 2]
-        cands: list[np.ndarray] = []
         # Hough lines closer than about a stripe width (the two edges of one stripe, near-duplicate
-        # peaks) seed a single refinement
+        # peaks) seed a single refinement; found is sorted by votes
         cos_tol = np.cos(cfg.cluster_stripes * np.arctan(self._max_stripe / self.camera.fx))
-        for rho, theta in found[: 8 * cfg.max_candidates, 0]:
-            c, s = np.cos(theta), np.sin(theta)
-            n = _unit(np.array([c * fx, s * fy, c * cx + s * cy - rho]))
-            if all(abs(float(n @ m)) < cos_tol for m in cands):
-                cands.append(n)
-            if len(cands) >= cfg.max_candidates:
+        rho, theta = found[: 8 * cfg.max_candidates, 0, 0], found[: 8 * cfg.max_candidates, 0, 1]
+        c, s = np.cos(theta), np.sin(theta)
+        normals = np.stack([c * fx, s * fy, c * cx + s * cy - rho], axis=1)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        free = np.ones(len(normals), bool)
+        cands: list[np.ndarray] = []
+        while len(cands) < cfg.max_candidates:
+            left = np.nonzero(free)[0]
+            if left.size == 0:
                 break
+            n = normals[left[0]]
+            cands.append(n)
+            free[left] &= np.abs(normals[left] @ n) < cos_tol
         half = self._max_stripe + 0.02 * self.camera.fx
         return [(n, half) for n in cands]
 
@@ -290,21 +294,21 @@ class LineExtractor:
             lo, hi = max(lo, min(ta, tb)), min(hi, max(ta, tb))
         if not hi > lo:
             return None
-        lam = np.linspace(lo, hi, 6 * self.config.profiles)
+        lam = np.linspace(lo, hi, 3 * self.config.profiles)
         pts = p0[None, :] + lam[:, None] * d[None, :]
         u, v = self.camera.normalized_to_pixel(pts[:, 0], pts[:, 1])
-        inside = self.camera.in_image(np.stack([u, v], axis=1), margin=2.0)
-        idx = np.nonzero(inside)[0]
+        w, h = self.camera.width, self.camera.height
+        idx = np.nonzero((u >= 2.0) & (u <= w - 3.0) & (v >= 2.0) & (v <= h - 3.0))[0]
         if idx.size < self.config.min_points:
             return None
-        # spread the profiles evenly over the visible part (in pixels along the curve)
-        seg = np.hypot(np.diff(u[idx]), np.diff(v[idx]))
-        seg = np.where(np.diff(idx) == 1, seg, 0.0)
-        arc = np.concatenate([[0.0], np.cumsum(seg)])
-        if arc[-1] < 4.0 * self.config.min_points:
+        # spread the profiles evenly between the first and last visible points (with a distorted lens the
+        # image is not convex in the ideal plane: profiles falling outside find no edges and are dropped)
+        lam_in = np.linspace(lam[idx[0]], lam[idx[-1]], self.config.profiles)
+        span_px = np.hypot(u[idx[-1]] - u[idx[0]], v[idx[-1]] - v[idx[0]])
+        if span_px < 4.0 * self.config.min_points:
             return None
-        want = np.linspace(arc[0] + 2.0, arc[-1] - 2.0, self.config.profiles)
-        pick = idx[np.clip(np.searchsorted(arc, want), 0, idx.size - 1)]
+        pts = p0[None, :] + lam_in[:, None] * d[None, :]
+        pick = slice(None)
         return pts[pick], nrm
 
     def _refine(self, img: np.ndarray, n: np.ndarray, half_px: float) -> _Line | None:
@@ -337,7 +341,7 @@ class LineExtractor:
         ok = (ia < ib) & (strength > thr) & (width < 2.0 * self._max_stripe + 4.0)
         if np.count_nonzero(ok) < cfg.min_points:
             return None
-        ok &= strength > 0.35 * float(np.median(strength[ok]))
+        ok &= strength > 0.35 * _median(strength[ok])
         cen, good = _stripe_centroid(prof, ia + 1, ib + 1, pol)
         ok &= good
         if np.count_nonzero(ok) < cfg.min_points:
@@ -357,7 +361,7 @@ class LineExtractor:
             r = rays[keep]
             normal = np.linalg.eigh(r.T @ r)[1][:, 0]
             res_px = (rays @ normal) * cam.fx
-            sigma = 1.4826 * float(np.median(np.abs(res_px[keep])))
+            sigma = 1.4826 * _median(np.abs(res_px[keep]))
             new = ok & (np.abs(res_px) < max(cfg.fit_tol_px, 3.0 * sigma))
             if np.array_equal(new, keep):
                 break
@@ -371,7 +375,7 @@ class LineExtractor:
         if rms > cfg.max_rms_px or conf < cfg.min_confidence:
             return None
         centre = rays[keep][count // 2]
-        return _Line(normal, centre / centre[2], conf, float(np.median(width[keep])), rms, count)
+        return _Line(normal, centre / centre[2], conf, _median(width[keep]), rms, count)
 
     @staticmethod
     def _polarity(prof: np.ndarray) -> int:
@@ -388,7 +392,7 @@ class LineExtractor:
         best, best_score = lines[:0], -np.inf
         for i in range(len(lines)):
             for j in range(i + 1, len(lines)):
-                d = np.cross(lines[i].n, lines[j].n)
+                d = _cross(lines[i].n, lines[j].n)
                 nd = float(np.linalg.norm(d))
                 if nd < np.sin(np.radians(cfg.merge_deg)):
                     continue
@@ -402,6 +406,24 @@ class LineExtractor:
         if cfg.expected_lines is not None and len(best) > cfg.expected_lines:
             best = sorted(best, key=lambda ln: -ln.confidence)[: cfg.expected_lines]
         return best
+
+
+def _percentiles(img: np.ndarray) -> tuple[int, int, int]:
+    """1st, 50th and 99th percentiles of a uint8 image (from a 2x2-subsampled histogram)."""
+    hist = np.bincount(img[::2, ::2].ravel(), minlength=256).cumsum()
+    p1, p50, p99 = np.searchsorted(hist, np.array([0.01, 0.5, 0.99]) * hist[-1])
+    return int(p1), int(p50), int(p99)
+
+
+def _median(x: np.ndarray) -> float:
+    """Median of a small 1-D array (np.median's overhead dominates at this size)."""
+    s = np.sort(x)
+    n = s.size
+    return float(s[n // 2]) if n % 2 else 0.5 * float(s[n // 2 - 1] + s[n // 2])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _stripe_centroid(prof: np.ndarray, a: np.ndarray, b: np.ndarray, pol: int,
