@@ -1,0 +1,130 @@
+"""EKF speed and accuracy.
+
+    python benchmarks/bench_ekf.py            # speed + 50-run Monte-Carlo accuracy (about a minute)
+    python benchmarks/bench_ekf.py --quick    # speed + 10 runs
+
+Speed (single thread, BLAS threads off): median wall time of
+- ``predict``: one IMU step (``push_imu``, no measurement in the step),
+- ``predict+update``: one IMU step that also fuses one attitude measurement stamped at the IMU sample's time
+  (``push_attitude`` pending + ``push_imu``) - the figure the issue's 100 us goal refers to,
+- the same with the measurement stamped between two IMU samples (the step is split at the stamp: 2 predicts),
+- ``per IMU sample, default sensors``: everything the filter does per IMU sample with the default sensor suite
+  (50 Hz attitude with 10 ms latency and 50 Hz velocity with 30 ms latency, i.e. including the replays that fuse
+  delayed measurements at their own time), amortised.
+
+Accuracy: RMS errors of the estimate vs truth over a representative perturbed flight
+(``estimator.evaluation.representative_flight``) against the raw measurements, and the filter's consistency
+(average NEES / NIS against their two-sided 95 % chi-square bounds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one core: no BLAS threads (must precede the numpy import)
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from estimator.config import EstimatorConfig, chi2_ppf  # noqa: E402
+from estimator.ekf import ErrorStateEkf  # noqa: E402
+from estimator.evaluation import PAPER_VEHICLE, representative_flight, run_filter  # noqa: E402
+
+
+def _median_us(samples: list[int]) -> float:
+    return float(np.median(samples)) / 1000.0
+
+
+def bench_speed(n: int = 5000) -> dict[str, float]:
+    rng = np.random.default_rng(0)
+    cfg = EstimatorConfig(gravity=PAPER_VEHICLE.gravity)
+    ekf = ErrorStateEkf(cfg)
+    ekf.initialize(0.0, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))
+    dt = 1.0 / 250.0
+    gyro = lambda: 0.01 * rng.standard_normal(3)  # noqa: E731
+    accel = lambda: np.array([0.0, 0.0, -10.0]) + 0.01 * rng.standard_normal(3)  # noqa: E731
+    t = 0.0
+    pred, both, split = [], [], []
+    for i in range(n):
+        t += dt
+        g, a = gyro(), accel()
+        q = np.array([1.0, 0.001, -0.001, 0.0005]) + 0.001 * rng.standard_normal(4)
+        if i % 3 == 0:
+            t0 = time.perf_counter_ns()
+            ekf.push_imu(t, g, a)
+            pred.append(time.perf_counter_ns() - t0)
+        elif i % 3 == 1:  # attitude stamped at the IMU sample's time (as the simulated sensors do)
+            t0 = time.perf_counter_ns()
+            ekf.push_attitude(t, q)
+            ekf.push_imu(t, g, a)
+            both.append(time.perf_counter_ns() - t0)
+        else:  # attitude stamped between two IMU samples: the step is split at its stamp (two predicts)
+            t0 = time.perf_counter_ns()
+            ekf.push_attitude(t - 0.5 * dt, q)
+            ekf.push_imu(t, g, a)
+            split.append(time.perf_counter_ns() - t0)
+    # amortised, default sensors (with latencies -> replays), on the representative flight
+    flight = representative_flight(4.0)
+    t0 = time.perf_counter_ns()
+    res = run_filter(flight, seed=0, every=10**9)
+    per_sample = (time.perf_counter_ns() - t0) / 1000.0 / len(flight.t)
+    return {
+        "predict": _median_us(pred),
+        "predict+update": _median_us(both),
+        "predict+update split": _median_us(split),
+        "per_sample_default": per_sample,
+        "replays_per_s": res.counters.get("replays", 0) / float(flight.t[-1] - flight.t[0]),
+    }
+
+
+def bench_accuracy(runs: int, duration: float = 6.0) -> None:
+    flight = representative_flight(duration)
+    results = [run_filter(flight, seed=s, every=5) for s in range(runs)]
+    att = np.concatenate([np.linalg.norm(r.err[:, 0:3], axis=1) for r in results])
+    vel = np.concatenate([np.linalg.norm(r.err[:, 3:6], axis=1) for r in results])
+    om = np.concatenate([np.linalg.norm(r.omega_err, axis=1) for r in results])
+    raw_att = np.concatenate([r.raw_att_err for r in results])
+    raw_vel = np.concatenate([np.linalg.norm(r.raw_vel_err, axis=1) for r in results])
+    raw_gyro = np.concatenate([np.linalg.norm(r.raw_gyro_err, axis=1) for r in results])
+    rms = lambda x: float(np.sqrt(np.mean(x**2)))  # noqa: E731
+    print(f"accuracy: {runs} Monte-Carlo runs x {duration:.0f} s, paper vehicle, drag + torque surge, 250 Hz IMU")
+    deg = np.degrees
+    print(f"  attitude RMS  {deg(rms(att)):7.3f} deg   raw ATTITUDE_QUATERNION {deg(rms(raw_att)):.3f} deg")
+    print(f"  velocity RMS  {rms(vel):7.4f} m/s   raw LOCAL_POSITION_NED  {rms(raw_vel):7.4f} m/s")
+    print(f"  rate RMS      {rms(om):7.4f} rad/s raw gyro              {rms(raw_gyro):7.4f} rad/s")
+    nees = np.mean([r.nees for r in results], axis=0)
+    lo, hi = chi2_ppf(0.025, 12 * runs) / runs, chi2_ppf(0.975, 12 * runs) / runs
+    print(f"  NEES (12 dof) run-average, time mean {nees.mean():6.2f}  95% bounds [{lo:.2f}, {hi:.2f}]"
+          f"  epochs inside {np.mean((nees > lo) & (nees < hi)):.1%}")  # fmt: skip
+    for kind in ("attitude", "velocity"):
+        nis = np.concatenate([r.nis[kind] for r in results])
+        n = len(nis)
+        lo, hi = chi2_ppf(0.025, 3 * n) / n, chi2_ppf(0.975, 3 * n) / n
+        print(f"  NIS {kind:8s} mean {nis.mean():6.3f} over {n} updates  95% bounds [{lo:.3f}, {hi:.3f}]")
+    rejected = sum(r.counters.get("attitude_rejected", 0) + r.counters.get("velocity_rejected", 0) for r in results)
+    total = sum(len(r.nis["attitude"]) + len(r.nis["velocity"]) for r in results)
+    print(f"  gated (NIS > chi2 99.9%): {rejected} of {total}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="10 Monte-Carlo runs instead of 50")
+    args = ap.parse_args()
+    s = bench_speed()
+    print("speed (one core, median):")
+    print(f"  predict                              {s['predict']:7.1f} us")
+    print(f"  predict+update (attitude)            {s['predict+update']:7.1f} us   goal <= 100 us")
+    print(f"  predict+update, stamp between IMU    {s['predict+update split']:7.1f} us   (step split: two predicts)")
+    print(f"  per IMU sample, default sensors      {s['per_sample_default']:7.1f} us   "
+          f"(amortised, incl. {s['replays_per_s']:.0f} replays/s and the evaluation loop)")  # fmt: skip
+    bench_accuracy(10 if args.quick else 50)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,568 @@
+"""Error-state EKF (estimator/): Jacobians vs finite differences, Monte-Carlo consistency, faults, adapter."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from estimator.config import EstimatorConfig, chi2_ppf
+from estimator.ekf import ErrorStateEkf
+from estimator.evaluation import PAPER_PERTURBATIONS, PAPER_VEHICLE, representative_flight, run_filter
+from estimator.models import (
+    H_ATTITUDE,
+    H_VELOCITY_NED,
+    attitude_residual,
+    error_transition,
+    inject,
+    output_jacobian,
+    predict_step,
+    propagate_nominal,
+    quat_times_exp,
+    quat_to_rot_fast,
+    reset_jacobian,
+    state_error,
+    velocity_body_jacobian,
+    velocity_body_predict,
+)
+from offboard.config import ConfigError, Fields
+from offboard.geometry import quat_to_rot, so3_exp
+from sim_bridge.plant import PlantState
+from sim_bridge.sensors import AttitudeSample, ImuSample, SensorConfig, VelocitySample
+
+G = PAPER_VEHICLE.gravity
+N_MC = 50
+
+
+def _random_state(rng, rate_scale=1.0):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    q = q if q[0] >= 0 else -q
+    v = rng.normal(size=3)
+    bg = 0.05 * rng.normal(size=3)
+    ba = 0.2 * rng.normal(size=3)
+    gyro = rate_scale * rng.normal(size=3) + bg
+    accel = np.array([0.0, 0.0, -G]) + rng.normal(size=3)
+    return q, v, bg, ba, gyro, accel
+
+
+def _boxminus(x, y):
+    return state_error(*x, *y)
+
+
+# -- Jacobians ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("rate_scale", "dt"), [(0.0, 0.004), (1.0, 0.004), (3.0, 0.05), (20.0, 0.02)])
+def test_process_jacobian_matches_central_differences(rate_scale, dt):
+    rng = np.random.default_rng(int(rate_scale * 10) + 1)
+    q, v, bg, ba, gyro, accel = _random_state(rng, rate_scale)
+    f_an = error_transition(quat_to_rot_fast(q), gyro - bg, accel - ba, dt)
+
+    def prop(dx):
+        qp, vp, bgp, bap = inject(q, v, bg, ba, dx)
+        q1, v1 = propagate_nominal(qp, vp, bgp, bap, gyro, accel, dt, G)
+        return (q1, v1, bgp, bap)
+
+    ref = prop(np.zeros(12))
+    eps = 1e-6
+    f_num = np.zeros((12, 12))
+    for i in range(12):
+        d = np.zeros(12)
+        d[i] = eps
+        f_num[:, i] = (_boxminus(prop(d), ref) - _boxminus(prop(-d), ref)) / (2 * eps)
+    np.testing.assert_allclose(f_an, f_num, atol=1e-8)
+    # and the filter's fused hot path is the same map and the same Jacobian
+    q2, v2, f2 = predict_step(q, v, bg, ba, gyro, accel, dt, G)
+    np.testing.assert_allclose(q2, ref[0], atol=1e-14)
+    np.testing.assert_allclose(v2, ref[1], atol=1e-13)
+    np.testing.assert_allclose(f2, f_an, atol=1e-13)
+
+
+def test_measurement_jacobians_match_central_differences():
+    rng = np.random.default_rng(5)
+    q, v, bg, ba, _, _ = _random_state(rng)
+    x = (q, v, bg, ba)
+    eps = 1e-6
+
+    def num(h, ref_fun=None):
+        cols = []
+        for i in range(12):
+            d = np.zeros(12)
+            d[i] = eps
+            cols.append((h(inject(*x, d)) - h(inject(*x, -d))) / (2 * eps))
+        return np.array(cols).T
+
+    # attitude: innovation z boxminus h(x) with z = h(x_true): d/d dx of Log(R_hat^T R(x + dx))
+    np.testing.assert_allclose(num(lambda xx: attitude_residual(q, xx[0])), H_ATTITUDE, atol=1e-8)
+    np.testing.assert_allclose(num(lambda xx: xx[1]), H_VELOCITY_NED, atol=1e-8)
+    r = quat_to_rot_fast(q)
+    np.testing.assert_allclose(
+        num(lambda xx: velocity_body_predict(quat_to_rot_fast(xx[0]), xx[1])), velocity_body_jacobian(r, v), atol=1e-8
+    )
+    # outputs (dtheta, V_body, Omega = gyro - b_g)
+    gyro = rng.normal(size=3)
+
+    def out(xx):
+        rr = quat_to_rot_fast(xx[0])
+        return np.concatenate((attitude_residual(q, xx[0]), rr.T @ xx[1], gyro - xx[2]))
+
+    np.testing.assert_allclose(num(out), output_jacobian(r, v), atol=1e-8)
+
+
+def test_reset_jacobian_matches_finite_differences():
+    """After injecting dtheta_hat the error is redefined, dtheta' = Log(Exp(dtheta_hat)^T Exp(dtheta)); G is
+    its Jacobian to first order in |dtheta_hat| (the standard ESKF reset), so the mismatch is O(|dtheta_hat|^2)."""
+    rng = np.random.default_rng(6)
+    direction = rng.normal(size=3)
+    one = np.array([1.0, 0.0, 0.0, 0.0])
+    eps = 1e-7
+    for scale in (0.1, 0.01):
+        dth = scale * direction
+        num = np.zeros((3, 3))
+        for i in range(3):
+            d = np.zeros(3)
+            d[i] = eps
+            err_p = attitude_residual(quat_times_exp(one, dth), quat_times_exp(one, dth + d))
+            err_m = attitude_residual(quat_times_exp(one, dth), quat_times_exp(one, dth - d))
+            num[:, i] = (err_p - err_m) / (2 * eps)
+        g = reset_jacobian(dth)
+        assert np.max(np.abs(g[0:3, 0:3] - num)) < 0.25 * float(dth @ dth)
+        assert np.max(np.abs(g[0:3, 0:3] - np.eye(3))) > 0.1 * scale  # and it is not just the identity
+        np.testing.assert_allclose(g[3:, 3:], np.eye(9))
+
+
+def test_helpers_agree_with_geometry_module():
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        phi = rng.normal(size=3)
+        np.testing.assert_allclose(quat_to_rot_fast(q), quat_to_rot(q), atol=1e-14)
+        np.testing.assert_allclose(quat_to_rot(quat_times_exp(q, phi)), quat_to_rot(q) @ so3_exp(phi), atol=1e-12)
+        np.testing.assert_allclose(attitude_residual(q, quat_times_exp(q, 0.3 * phi / np.linalg.norm(phi))),
+                                   0.3 * phi / np.linalg.norm(phi), atol=1e-12)  # fmt: skip
+
+
+def test_chi2_ppf_matches_scipy():
+    for p in (0.025, 0.5, 0.975, 0.999):
+        for dof in (1, 3, 6, 12, 600):
+            assert chi2_ppf(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-6)
+    assert EstimatorConfig().gate3 == pytest.approx(16.266, abs=1e-3)
+
+
+def test_estimator_config_from_fields():
+    c = EstimatorConfig.from_fields(Fields({"velocity_noise": 0.1}, "estimator"), gravity=10.0)
+    assert c.gravity == 10.0 and c.velocity_noise == 0.1
+    assert EstimatorConfig.from_fields(Fields({"gravity": 9.81}, "estimator"), gravity=10.0).gravity == 9.81
+    with pytest.raises(ConfigError, match="unknown field"):
+        EstimatorConfig.from_fields(Fields({"velocity_nois": 0.1}, "estimator"))
+    with pytest.raises(ConfigError, match="attitude_noise"):
+        EstimatorConfig.from_fields(Fields({"attitude_noise": 0.0}, "estimator"))
+    with pytest.raises(ConfigError, match="gate_probability"):
+        EstimatorConfig.from_fields(Fields({"gate_probability": 1.0}, "estimator"))
+    with pytest.raises(ValueError, match="velocity_noise"):
+        EstimatorConfig(velocity_noise=-1.0)
+
+
+# -- Monte-Carlo consistency ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return representative_flight(duration=4.0)
+
+
+@pytest.fixture(scope="module")
+def mc(flight):
+    return [run_filter(flight, seed=s, every=5) for s in range(N_MC)]
+
+
+def _in_bounds(avg, dof, n_runs):
+    lo, hi = chi2.ppf([0.025, 0.975], dof * n_runs) / n_runs
+    return lo, hi, np.mean((avg > lo) & (avg < hi))
+
+
+def test_mc_average_nees_inside_95_percent_bounds(mc):
+    nees = np.mean([r.nees for r in mc], axis=0)  # average over runs at each epoch (12 dof)
+    lo, hi, frac = _in_bounds(nees, 12, N_MC)
+    assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
+    # most epochs inside too; not 95 %: the bias errors of a run persist for seconds, so consecutive epochs'
+    # averages are strongly correlated and leave the band together (seen with other seed sets: 83 %)
+    assert frac > 0.75, frac
+    nees6 = np.mean([r.nees_av for r in mc], axis=0)  # attitude + velocity only
+    lo6, hi6, frac6 = _in_bounds(nees6, 6, N_MC)
+    assert lo6 < nees6.mean() < hi6 and frac6 > 0.75, (nees6.mean(), lo6, hi6, frac6)
+
+
+@pytest.mark.parametrize("kind", ["attitude", "velocity"])
+def test_mc_average_nis_inside_95_percent_bounds(mc, kind):
+    n_upd = min(len(r.nis[kind]) for r in mc)
+    assert n_upd > 150
+    nis = np.mean([r.nis[kind][:n_upd] for r in mc], axis=0)  # average over runs at each update
+    lo, hi, frac = _in_bounds(nis, 3, N_MC)
+    assert lo < nis.mean() < hi, (nis.mean(), lo, hi)
+    assert frac > 0.85, frac
+    pooled = np.concatenate([r.nis[kind] for r in mc])  # every update of every run: a much tighter band
+    lo_p, hi_p = chi2.ppf([0.025, 0.975], 3 * len(pooled)) / len(pooled)
+    assert lo_p < pooled.mean() < hi_p, (pooled.mean(), lo_p, hi_p)
+
+
+def test_mc_filter_beats_the_raw_measurements(mc):
+    rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
+    att = rms(np.concatenate([np.linalg.norm(r.err[:, 0:3], axis=1) for r in mc]))
+    raw_att = rms(np.concatenate([r.raw_att_err for r in mc]))
+    vel = rms(np.concatenate([np.linalg.norm(r.err[:, 3:6], axis=1) for r in mc]))
+    raw_vel = rms(np.concatenate([np.linalg.norm(r.raw_vel_err, axis=1) for r in mc]))
+    om = rms(np.concatenate([np.linalg.norm(r.omega_err, axis=1) for r in mc]))
+    raw_om = rms(np.concatenate([np.linalg.norm(r.raw_gyro_err, axis=1) for r in mc]))
+    assert att < 0.5 * raw_att, (att, raw_att)
+    assert vel < 0.5 * raw_vel, (vel, raw_vel)
+    assert om < raw_om, (om, raw_om)
+
+
+def test_mc_covariance_stays_symmetric_positive_definite_and_gating_is_rare(mc):
+    for r in mc:
+        assert r.finite
+        assert np.all(r.p_min_eig > 0.0)
+        assert np.all(r.p_asym < 1e-12)
+        assert not any(r.degraded[5:])  # after the first measurements nothing is degraded
+    total = sum(len(r.nis["attitude"]) + len(r.nis["velocity"]) for r in mc)
+    rejected = sum(r.counters.get("attitude_rejected", 0) + r.counters.get("velocity_rejected", 0) for r in mc)
+    assert rejected < 0.005 * total  # ~0.1 % expected at the 99.9 % gate
+
+
+# -- timing: delayed measurements are fused at their own time ------------------------------------
+
+
+def _samples(flight, sensor_cfg, seed=3):
+    from sim_bridge.sensors import SensorSuite
+
+    suite = SensorSuite(sensor_cfg, np.random.default_rng(seed))
+    out = []
+    for i, t in enumerate(flight.t):
+        for s in suite.step(float(t), flight.quaternion[i], flight.omega[i], flight.velocity_ned[i],
+                            flight.specific_force[i]):  # fmt: skip
+            out.append((float(t), s))
+    return out
+
+
+def _feed(ekf, s):
+    if s.kind == "imu":
+        return ekf.push_imu(s.t, s.gyro, s.accel)
+    if s.kind == "attitude":
+        return ekf.push_attitude(s.t, s.quaternion)
+    return ekf.push_velocity_ned(s.t, s.velocity_ned)
+
+
+def _ekf(flight, cfg=None):
+    ekf = ErrorStateEkf(cfg or EstimatorConfig(gravity=G))
+    ekf.initialize(float(flight.t[0]) - 1e-3, flight.quaternion[0], flight.velocity_ned[0])
+    return ekf
+
+
+def test_delayed_measurements_give_the_same_estimate_as_undelayed_ones(flight):
+    """Buffer + replay is exact: the same samples delivered 30-60 ms late give the same state."""
+    sc = SensorConfig(attitude_latency=0.0, velocity_latency=0.0)
+    samples = [s for _, s in _samples(flight, sc)]
+    a = _ekf(flight)
+    for s in samples:
+        _feed(a, s)
+    # deliver measurements late (attitude +32 ms, velocity +60 ms), keeping each source's own order
+    delay = {"imu": 0.0, "attitude": 0.032, "velocity": 0.06}
+    late = sorted(samples, key=lambda s: (s.t + delay[s.kind], s.kind != "imu"))
+    b = _ekf(flight)
+    for s in late:
+        _feed(b, s)
+    assert b.counters["replays"] > 100
+    assert b.counters["attitude"] == a.counters["attitude"] and b.counters["velocity"] == a.counters["velocity"]
+    np.testing.assert_allclose(b.q, a.q, atol=1e-10)
+    np.testing.assert_allclose(b.v, a.v, atol=1e-10)
+    np.testing.assert_allclose(b.P, a.P, atol=1e-12)
+    # fusing them at arrival time instead would be measurably worse: check the replay is doing something
+    c = _ekf(flight)
+    for s in late:
+        if s.kind == "imu":
+            _feed(c, s)
+        else:
+            arrival = s.t + delay[s.kind]
+            _feed(c, s.__class__(arrival, *[getattr(s, f) for f in s.__dataclass_fields__ if f not in ("t", "kind")]))
+    assert np.linalg.norm(c.v - a.v) > 10 * np.linalg.norm(b.v - a.v) + 1e-6
+
+
+def test_measurement_between_imu_samples_is_fused_at_its_stamp():
+    """A velocity measurement stamped mid-step is fused after propagating exactly to its stamp."""
+    cfg = EstimatorConfig(gravity=G)
+    ekf = ErrorStateEkf(cfg)
+    ekf.initialize(0.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
+    f = np.array([1.0, 0.0, -G])  # 1 m/s^2 forward
+    ekf.push_imu(0.0, np.zeros(3), f)
+    assert ekf.push_velocity_ned(0.002, np.array([0.002, 0.0, 0.0])) == "pending"
+    ekf.push_imu(0.004, np.zeros(3), f)
+    assert ekf.counters["velocity"] == 1 and ekf.t == 0.004
+    # the innovation was taken at t = 2 ms (v = 2 mm/s), so the measurement agreed with the prediction: the
+    # estimate is exactly the dead-reckoned 4 mm/s
+    np.testing.assert_allclose(ekf.v, [0.004, 0.0, 0.0], atol=1e-12)
+
+
+# -- faults -----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def long_flight():
+    return representative_flight(duration=9.0)
+
+
+def _drop(kind, t0, t1):
+    def fault(t, samples):
+        return [s for s in samples if not (s.kind == kind and t0 <= s.t < t1)]
+
+    return fault
+
+
+def _recovered(r, t_from, k_sigma=4.0):
+    sel = r.t >= t_from
+    z = np.abs(r.err[sel, 0:6]) / r.sigma[sel, 0:6]
+    return float(np.max(z))
+
+
+def _ok_cov(r):
+    return r.finite and np.all(r.p_min_eig > 0.0) and np.all(r.p_asym < 1e-12)
+
+
+def test_imu_gap_half_a_second(flight):
+    r = run_filter(flight, seed=11, fault=_drop("imu", 2.0, 2.5), every=5)
+    assert _ok_cov(r)
+    gap = (r.t > 2.06) & (r.t < 2.5)
+    assert all("imu" in m for m, g in zip(r.missing, gap, strict=True) if g)
+    assert all({"attitude", "velocity", "omega"} <= set(d) for d, g in zip(r.degraded, gap, strict=True) if g)
+    assert r.counters["virtual_steps"] > 10  # attitude and velocity kept being fused during the gap
+    after = r.t > 2.6
+    assert not any(d for d, a in zip(r.degraded, after, strict=True) if a)
+    assert _recovered(r, 2.6) < 4.5
+    # the filter kept the attitude during the gap to within a few (inflated) sigmas
+    assert np.max(np.abs(r.err[gap, 0:3]) / r.sigma[gap, 0:3]) < 4.5
+    assert np.degrees(np.max(np.linalg.norm(r.err[gap, 0:3], axis=1))) < 3.0
+
+
+def test_velocity_source_lost_for_five_seconds(long_flight):
+    r = run_filter(long_flight, seed=12, fault=_drop("velocity", 1.5, 6.5), every=5)
+    assert _ok_cov(r)
+    lost = (r.t > 1.5 + 0.35) & (r.t < 6.5)
+    assert all("velocity" in d and "attitude" not in d for d, m in zip(r.degraded, lost, strict=True) if m)
+    assert all(m == ("velocity",) for m, s in zip(r.missing, lost, strict=True) if s)
+    sig = r.sigma[:, 3:6].max(axis=1)
+    assert sig[np.searchsorted(r.t, 6.4)] > 2.0 * sig[np.searchsorted(r.t, 1.4)]  # honest growth
+    assert np.max(np.abs(r.err[lost, 3:6]) / r.sigma[lost, 3:6]) < 4.5  # and consistent meanwhile
+    assert np.max(np.linalg.norm(r.err[lost, 3:6], axis=1)) < 0.5
+    after = r.t > 7.0
+    assert not any(d for d, a in zip(r.degraded, after, strict=True) if a)
+    assert _recovered(r, 7.0) < 4.5
+    assert np.max(np.linalg.norm(r.err[after, 3:6], axis=1)) < 0.1
+
+
+def test_nan_burst_is_rejected_counted_and_survived(flight):
+    def nan_burst(t, samples):
+        out = []
+        for s in samples:
+            if 1.5 <= s.t < 1.8:
+                nan = np.full(3, np.nan)
+                if s.kind == "imu":
+                    s = ImuSample(s.t, nan, np.array([np.inf, 0.0, 0.0]))
+                elif s.kind == "attitude":
+                    s = AttitudeSample(s.t, np.array([np.nan, 0, 0, 1.0]))
+                else:
+                    s = VelocitySample(s.t, nan)
+            out.append(s)
+        return out
+
+    r = run_filter(flight, seed=13, fault=nan_burst, every=5)
+    assert _ok_cov(r)
+    c = r.counters
+    assert c["imu_nonfinite"] == pytest.approx(75, abs=1)
+    assert c["attitude_nonfinite"] == pytest.approx(15, abs=1) and c["velocity_nonfinite"] == pytest.approx(15, abs=1)
+    burst = (r.t > 1.6) & (r.t < 1.8)
+    assert all({"attitude", "velocity", "omega"} <= set(d) for d, b in zip(r.degraded, burst, strict=True) if b)
+    after = r.t > 2.2
+    assert not any(d for d, a in zip(r.degraded, after, strict=True) if a)
+    assert _recovered(r, 2.2) < 4.5
+
+
+def test_single_backwards_timestamp_is_dropped(flight):
+    def glitch(t, samples):
+        return [ImuSample(s.t - 1.0, s.gyro, s.accel) if (s.kind == "imu" and abs(s.t - 2.0) < 1e-9) else s
+                for s in samples]  # fmt: skip
+
+    r = run_filter(flight, seed=14, fault=glitch, every=5)
+    ref = run_filter(flight, seed=14, every=5)
+    assert r.counters["imu_out_of_order"] == 1 and r.counters.get("clock_resets", 0) == 0
+    assert _ok_cov(r)
+    np.testing.assert_allclose(r.err[-1], ref.err[-1], atol=2e-3)  # one missing IMU sample: negligible
+
+
+def test_clock_jump_backwards_is_detected_reported_and_recovered(flight):
+    jump_at, jump = 2.0, 1.5
+
+    def vehicle_time(t):
+        return t - jump if t >= jump_at else t
+
+    def shifted(t, samples):
+        out = []
+        for s in samples:
+            if s.t >= jump_at:
+                fields = {f: getattr(s, f) for f in s.__dataclass_fields__ if f != "kind"}
+                fields["t"] = s.t - jump
+                s = s.__class__(**fields)
+            out.append(s)
+        return out
+
+    r = run_filter(flight, seed=15, fault=shifted, clock=vehicle_time, every=5)
+    assert _ok_cov(r)
+    c = r.counters
+    cfg = EstimatorConfig()
+    assert c["clock_resets"] == 1
+    assert c["imu_out_of_order"] == cfg.clock_reset_samples
+    during = (r.t >= jump_at) & (r.t < jump_at + (cfg.clock_reset_samples - 1) / 250.0)
+    assert during.any() and all("clock" in m for m, d in zip(r.missing, during, strict=True) if d)
+    after = r.t > jump_at + 0.6
+    assert not any(d for d, a in zip(r.degraded, after, strict=True) if a)
+    assert _recovered(r, jump_at + 0.6) < 4.5
+
+
+def test_duplicates_out_of_order_and_outliers_are_counted():
+    ekf = ErrorStateEkf(EstimatorConfig(gravity=G))
+    ekf.initialize(0.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
+    f = np.array([0.0, 0.0, -G])
+    for i in range(50):
+        assert ekf.push_imu(0.004 * (i + 1), np.zeros(3), f)
+    assert not ekf.push_imu(0.2, np.zeros(3), f)
+    assert ekf.counters["imu_duplicate"] == 1
+    q_id = np.array([1.0, 0, 0, 0])
+    assert ekf.push_attitude(0.1, q_id) == "accept"  # delayed -> replayed -> accepted
+    assert ekf.push_attitude(0.1, q_id) == "duplicate"
+    assert ekf.push_attitude(0.09, q_id) == "out_of_order"
+    q_before = ekf.q.copy()
+    outlier = quat_times_exp(q_id, np.radians([30.0, 0.0, 0.0]))
+    assert ekf.push_attitude(0.15, outlier) == "reject"
+    np.testing.assert_allclose(ekf.q, q_before, atol=1e-12)  # state untouched by the rejected innovation
+    assert ekf.counters["attitude_rejected"] == 1
+    assert ekf.push_attitude(0.16, np.array([1.0, 0, 0, np.nan])) == "nonfinite"
+    assert ekf.push_velocity_ned(-1.0, np.zeros(3)) == "too_old"
+    assert ekf.push_attitude(0.17, np.array([0.1, 0, 0, 0])) == "invalid"
+    assert ekf.counters["attitude_nonfinite"] == 1 and ekf.counters["velocity_too_old"] == 1
+
+
+def test_persistent_offset_is_reacquired_after_gate_resets():
+    """A source that jumps (e.g. an autopilot yaw reset) is rejected, then re-acquired, not ignored forever."""
+    cfg = EstimatorConfig(gravity=G)
+    ekf = ErrorStateEkf(cfg)
+    ekf.initialize(0.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
+    f = np.array([0.0, 0.0, -G])
+    q_new = quat_times_exp(np.array([1.0, 0, 0, 0]), np.radians([0.0, 0.0, 20.0]))
+    t = 0.0
+    for i in range(1, 2001):
+        t = 0.004 * i
+        if i % 5 == 0:
+            ekf.push_attitude(t, np.array([1.0, 0, 0, 0]) if t < 2.0 else q_new)
+        ekf.push_imu(t, np.zeros(3), f)
+    assert ekf.counters["attitude_rejected"] >= cfg.gate_reset_count - 1
+    assert ekf.counters["attitude_gate_resets"] >= 1
+    assert abs(np.degrees(attitude_residual(ekf.q, q_new)[2])) < 0.5
+    assert np.all(np.linalg.eigvalsh(ekf.P) > 0)
+
+
+def test_without_a_velocity_source_velocity_is_reported_degraded(flight):
+    r = run_filter(flight, SensorConfig(velocity_rate=0.0), seed=16, every=5)
+    assert _ok_cov(r)
+    assert all("velocity" in d and "attitude" not in d for d in r.degraded[20:])
+
+
+# -- adapter for the in-process runner -----------------------------------------------------------
+
+
+def _drive(source, flight, n=None):
+    out = []
+    for i, s in enumerate(flight.states[: n or len(flight.states)]):
+        out.append(source.update(s, float(flight.thrust[i])) if i else source.reset(s))
+    return out
+
+
+@pytest.mark.parametrize("with_vehicle", [True, False])
+def test_ekf_state_source_tracks_truth(flight, with_vehicle):
+    from estimator.source import EkfStateSource
+
+    kw = {"vehicle": PAPER_VEHICLE, "drag": PAPER_PERTURBATIONS.drag} if with_vehicle else {}
+    src = EkfStateSource(SensorConfig(), EstimatorConfig(gravity=G), seed=3, **kw)
+    est = _drive(src, flight)
+    k0 = 250
+    att = [np.linalg.norm(attitude_residual(flight.quaternion[i], _q(e.rotation))) for i, e in enumerate(est)][k0:]
+    vel = [np.linalg.norm(e.velocity - flight.velocity_body[i]) for i, e in enumerate(est)][k0:]
+    om = [np.linalg.norm(e.omega - flight.omega[i]) for i, e in enumerate(est)][k0:]
+    assert np.sqrt(np.mean(np.square(att))) < math.radians(0.3)
+    assert np.sqrt(np.mean(np.square(vel))) < (0.04 if with_vehicle else 0.06)
+    assert np.sqrt(np.mean(np.square(om))) < 0.02
+    e = est[-1]
+    assert e.t == flight.t[-1] and e.rotation.shape == (3, 3) and e.covariance.shape == (9, 9)
+    assert np.all(np.linalg.eigvalsh(e.covariance) > 0) and e.degraded == ()
+    assert src.counters["imu"] == len(flight.t) - 1  # reset() aligns, update() samples
+
+
+def test_ekf_state_source_is_deterministic_and_checks_gravity(flight):
+    from estimator.source import EkfStateSource
+
+    a = _drive(EkfStateSource(seed=4, estimator_config=EstimatorConfig(gravity=G), vehicle=PAPER_VEHICLE), flight, 300)
+    b = _drive(EkfStateSource(seed=4, estimator_config=EstimatorConfig(gravity=G), vehicle=PAPER_VEHICLE), flight, 300)
+    np.testing.assert_array_equal(a[-1].rotation, b[-1].rotation)
+    np.testing.assert_array_equal(a[-1].velocity, b[-1].velocity)
+    with pytest.raises(ValueError, match="gravity"):
+        EkfStateSource(vehicle=PAPER_VEHICLE)  # default g = 9.80665 != the paper's 10
+
+
+def test_ekf_state_source_at_1khz_calls():
+    from estimator.source import EkfStateSource
+
+    fl = representative_flight(duration=2.0, rate=1000.0)
+    src = EkfStateSource(SensorConfig(imu_rate=1000.0), EstimatorConfig(gravity=G), seed=5, vehicle=PAPER_VEHICLE,
+                         drag=PAPER_PERTURBATIONS.drag)  # fmt: skip
+    est = _drive(src, fl)
+    assert src.counters["imu"] == len(fl.t) - 1
+    vel = [np.linalg.norm(e.velocity - fl.velocity_body[i]) for i, e in enumerate(est)][500:]
+    assert np.sqrt(np.mean(np.square(vel))) < 0.05
+
+
+def _q(r):
+    from offboard.geometry import rot_to_quat
+
+    return rot_to_quat(r)
+
+
+def test_state_estimate_covariance_is_the_output_covariance(flight):
+    """The 9x9 output covariance is J P J^T (+ gyro white noise on Omega)."""
+    r = run_filter(flight, seed=17, every=50)
+    ekf = r.ekf
+    est = ekf.estimate()
+    j = output_jacobian(quat_to_rot_fast(ekf.q), ekf.v)
+    np.testing.assert_allclose(est.covariance[0:6, 0:6], (j @ ekf.P @ j.T)[0:6, 0:6], atol=1e-15)
+    assert np.all(np.diag(est.covariance)[6:9] > np.diag(ekf.P)[6:9])
+    _ = PlantState  # (the adapter takes PlantState; imported for the type)
+
+
+def test_configs_sensors_toml_loads_and_documents_the_defaults():
+    from pathlib import Path
+
+    from offboard.config import load_toml
+
+    data = load_toml(Path(__file__).resolve().parent.parent / "configs" / "sensors.toml")
+    sc = SensorConfig.from_fields(Fields(data["sensors"], "sensors"))
+    ec = EstimatorConfig.from_fields(Fields(data["estimator"], "estimator"))
+    assert ec.gravity == G
+    d_s, d_e = SensorConfig(), EstimatorConfig()
+    for name in d_s.__dataclass_fields__:
+        assert getattr(sc, name) == pytest.approx(getattr(d_s, name), rel=1e-3), name
+    for name in d_e.__dataclass_fields__:
+        if name != "gravity":
+            assert getattr(ec, name) == pytest.approx(getattr(d_e, name), rel=1e-3), name
+    # the filter's noise model is the sensors' one
+    assert ec.gyro_noise_density == sc.gyro_noise_density and ec.attitude_noise == sc.attitude_noise
