@@ -39,9 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after this much sim time, s")
     p.add_argument(
         "--camera",
-        choices=("synthetic", "off"),
-        default="synthetic",
-        help="frame source for the camera stream (the renderer plugs in here when it lands)",
+        choices=("auto", "render", "synthetic", "off"),
+        default="auto",
+        help="camera frames: render the scenario's [camera]/[stripes]/[target] with sim_bridge.renderer, "
+        "a synthetic test pattern, or none; auto = render if the scenario has a [camera], else synthetic",
     )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
     from sim_bridge.camera_stream import synthetic_frame_source
     from sim_bridge.mavlink_sim import Ports, SimServer, print_ready, serve
-    from sim_bridge.simconfig import load_sim_config
+    from sim_bridge.simconfig import load_sim_config, renderer_frame_source
 
     try:
         cfg = load_sim_config(args.scenario)
@@ -69,14 +70,29 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    frame_source = synthetic_frame_source() if args.camera == "synthetic" else None
+    seed = cfg.seed if args.seed is None else args.seed
+    frame_source, camera_hz = None, None
+    if args.camera in ("auto", "render"):
+        try:
+            rendered = renderer_frame_source(cfg, seed)
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        if rendered is not None:
+            frame_source, camera_hz = rendered
+        elif args.camera == "render":
+            print("error: --camera render needs [camera] and [target] in the scenario", file=sys.stderr)
+            return 2
+    if frame_source is None and args.camera in ("auto", "synthetic"):
+        frame_source = synthetic_frame_source()
     server = SimServer(
         cfg,
-        seed=cfg.seed if args.seed is None else args.seed,
+        seed=seed,
         lockstep=args.lockstep,
         speed=args.speed,
         ports=ports,
         frame_source=frame_source,
+        camera_rate_hz=camera_hz,
         duration=args.duration,
     )
 

@@ -42,6 +42,7 @@ answered with the unchanged value; unknown names get no answer.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import json
 import logging
@@ -233,6 +234,7 @@ class SimServer:
         speed: float = 1.0,
         ports: Ports | None = None,
         frame_source: FrameSource | None = None,
+        camera_rate_hz: float | None = None,
         duration: float | None = None,
     ) -> None:
         self.config = config
@@ -262,8 +264,13 @@ class SimServer:
         self.camera: CameraServer | None = None
         self._truth_interval = 1.0 / lc.truth_rate_hz
         self._truth_due = 0.0
-        self._camera_interval = 1.0 / lc.camera_rate_hz if lc.camera_rate_hz > 0 else 0.0
+        cam_hz = lc.camera_rate_hz if camera_rate_hz is None else camera_rate_hz
+        self._camera_interval = 1.0 / cam_hz if cam_hz > 0 else 0.0
         self._camera_due = 0.0
+        self._camera_tick = 0  # frame seq = camera tick, so skipped ticks show as gaps
+        self._render_busy = False
+        self._render_pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self.frames_skipped = 0
         self._stopping = False
         self.steps_taken = 0
         self.wall_started = 0.0
@@ -298,6 +305,8 @@ class SimServer:
                 link.transport.close()
         if self.camera is not None:
             await self.camera.close()
+        if self._render_pool is not None:
+            self._render_pool.shutdown(wait=False, cancel_futures=True)
 
     def stop(self) -> None:
         self._stopping = True
@@ -396,11 +405,42 @@ class SimServer:
             self._truth_due = (t if first else self._truth_due) + self._truth_interval
         if self.camera is not None and self._camera_interval > 0.0 and (first or t >= self._camera_due - eps):
             self._camera_due = (t if first else self._camera_due) + self._camera_interval
+            tick = self._camera_tick
+            self._camera_tick += 1
             if self.camera.has_readers and self.frame_source is not None:
-                self.camera.publish(self.t_us, self.frame_source(self.vehicle.state, t))
+                self._render(tick, t)
         while self.vehicle.statustext:
             severity, text = self.vehicle.statustext.popleft()
             self._statustext(severity, text)
+
+    def _render(self, tick: int, t: float) -> None:
+        """Render the frame of camera tick ``tick`` from the pose at ``t``.
+
+        Lockstep, or a cheap source: synchronously (in lockstep the frame of step k is then on its way
+        before step k's marker). A source marked ``slow`` in real time: on a worker thread, so it does
+        not stall the physics; a tick that comes while the previous frame is still rendering is skipped."""
+        assert self.camera is not None and self.frame_source is not None
+        t_us = self.t_us
+        if self.lockstep or not getattr(self.frame_source, "slow", False):
+            self.camera.publish(t_us, self.frame_source(self.vehicle.state, t), seq=tick)
+            return
+        if self._render_busy:
+            self.frames_skipped += 1
+            return
+        if self._render_pool is None:
+            self._render_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="render")
+        self._render_busy = True
+        state = self.vehicle.state.copy()
+        fut = asyncio.get_running_loop().run_in_executor(self._render_pool, self.frame_source, state, t)
+
+        def done(f: asyncio.Future[Any], tick: int = tick, t_us: int = t_us) -> None:
+            self._render_busy = False
+            if not f.cancelled() and f.exception() is None and self.camera is not None:
+                self.camera.publish(t_us, f.result(), seq=tick)
+            elif not f.cancelled():
+                log.error("frame source failed: %r", f.exception())
+
+        fut.add_done_callback(done)
 
     def _statustext(self, severity: int, text: str) -> None:
         for link in self.links:

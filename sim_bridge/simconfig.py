@@ -91,6 +91,7 @@ class SimConfig:
     param_overrides: dict[str, float]
     initial_state: PlantState | None
     seed: int = 0  # [sim] seed of the scenario, if any (--seed overrides)
+    raw: Mapping[str, Any] = field(default_factory=dict)  # the merged tables (for [camera]/[stripes]/[target])
 
     @property
     def steps_per_lockstep(self) -> int:
@@ -159,8 +160,40 @@ def config_from_data(data: Mapping[str, Any], source: str = "<data>") -> SimConf
     sim = data.get("sim")
     if isinstance(sim, Mapping) and isinstance(sim.get("seed"), int) and not isinstance(sim.get("seed"), bool):
         seed = int(sim["seed"])
-    cfg = SimConfig(source, vehicle, perturbations, sim_vehicle, link, overrides, initial, seed)
+    cfg = SimConfig(source, vehicle, perturbations, sim_vehicle, link, overrides, initial, seed, data)
     _ = cfg.steps_per_lockstep  # validate now
     if not math.isfinite(sim_vehicle.dt):
         raise ConfigError(f"{source}: sim_vehicle.dt must be finite")
     return cfg
+
+
+def renderer_frame_source(cfg: SimConfig, seed: int) -> tuple[Any, float] | None:
+    """(frame_source, rate_hz) rendering the scenario's stripes with ``sim_bridge.renderer``, or None
+    when the scenario has no ``[camera]`` + ``[target]`` (or the renderer is not available)."""
+    data = cfg.raw
+    if not isinstance(data.get("camera"), Mapping) or not isinstance(data.get("target"), Mapping):
+        return None
+    try:
+        from offboard.camera import CameraConfig
+        from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
+    except ImportError:
+        return None
+    where = f"{cfg.source}: "
+    camera = CameraConfig.from_fields(Fields(data["camera"], "camera", where))
+    stripes = StripeConfig.from_fields(Fields(data.get("stripes", {}), "stripes", where))
+    # [target] belongs to the scenario (offboard.scenario validates it); only its line geometry is read here.
+    t = Fields(data["target"], "target", where)
+    lines = parallel_lines(
+        t.int("count", 2, ge=1),
+        t.float("spacing", gt=0.0),
+        t.vector("direction", 3, [1.0, 0.0, 0.0], unit=True),
+        t.vector("center", 3, [0.0, 0.0, 0.0]),
+    )
+    renderer = Renderer(camera, stripes, seed)
+    rate = camera.rate_hz
+
+    def source(state: PlantState, t_s: float) -> np.ndarray:
+        return renderer.render(state.position, state.rotation, lines, frame=round(t_s * rate))
+
+    source.slow = True  # type: ignore[attr-defined]  # rendered off the sim loop in real time
+    return source, rate

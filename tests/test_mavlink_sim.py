@@ -347,10 +347,10 @@ def test_camera_stream_header_seq_and_latest_wins():
         frames, fresh = asyncio.run(read())
         assert all(f.fmt == GRAY8 and (f.width, f.height) == (160, 120) for f in frames)
         assert len(frames[0].data) == 160 * 120
-        seqs = [f.seq for f in frames]
-        assert seqs == list(range(seqs[0], seqs[0] + 4))
-        dts = [b.t_us - a.t_us for a, b in itertools.pairwise(frames)]
-        assert all(abs(d - 33333) <= 2000 for d in dts)  # 30 Hz of sim time
+        for a, b in itertools.pairwise(frames):
+            # consecutive camera ticks at 30 Hz of sim time (a loaded machine may skip one: latest wins)
+            assert 1 <= b.seq - a.seq <= 2
+            assert abs((b.t_us - a.t_us) - 33333 * (b.seq - a.seq)) <= 2000
         # after the pause the next frame is the newest one, not the next of a backlog
         assert fresh.seq - frames[-1].seq >= 25
         assert fresh.t_us - frames[-1].t_us >= 900_000
