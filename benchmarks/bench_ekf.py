@@ -107,9 +107,29 @@ def bench_accuracy(runs: int, duration: float = 6.0) -> None:
         n = len(nis)
         lo, hi = chi2_ppf(0.025, 3 * n) / n, chi2_ppf(0.975, 3 * n) / n
         print(f"  NIS {kind:8s} mean {nis.mean():6.3f} over {n} updates  95% bounds [{lo:.3f}, {hi:.3f}]")
+    _report_gating(results)
+
+
+def _report_gating(results) -> None:
     rejected = sum(r.counters.get("attitude_rejected", 0) + r.counters.get("velocity_rejected", 0) for r in results)
     total = sum(len(r.nis["attitude"]) + len(r.nis["velocity"]) for r in results)
     print(f"  gated (NIS > chi2 99.9%): {rejected} of {total}")
+
+
+def bench_accel_bias_ablation(runs: int = 10, duration: float = 6.0) -> None:
+    """Does estimating the accelerometer bias pay? Same flight and noise, b_a frozen at 0 instead."""
+    flight = representative_flight(duration)
+    print(f"accelerometer-bias state ({runs} runs): estimated vs frozen at 0")
+    for on in (True, False):
+        cfg = EstimatorConfig(gravity=PAPER_VEHICLE.gravity, estimate_accel_bias=on)
+        rs = [run_filter(flight, est_cfg=cfg, seed=s, every=5) for s in range(runs)]
+        att = np.concatenate([np.linalg.norm(r.err[:, 0:3], axis=1) for r in rs])
+        vel = np.concatenate([np.linalg.norm(r.err[:, 3:6], axis=1) for r in rs])
+        nees6 = float(np.mean([r.nees_av for r in rs]))
+        rej = sum(r.counters.get("velocity_rejected", 0) for r in rs)
+        print(f"  {'estimated' if on else 'frozen   '}  attitude RMS {np.degrees(np.sqrt(np.mean(att**2))):.3f} deg"
+              f"  velocity RMS {np.sqrt(np.mean(vel**2)):.4f} m/s  NEES(6 dof) {nees6:8.2f}"
+              f"  velocity updates gated {rej}")  # fmt: skip
 
 
 def main() -> None:
@@ -124,6 +144,7 @@ def main() -> None:
     print(f"  per IMU sample, default sensors      {s['per_sample_default']:7.1f} us   "
           f"(amortised, incl. {s['replays_per_s']:.0f} replays/s and the evaluation loop)")  # fmt: skip
     bench_accuracy(10 if args.quick else 50)
+    bench_accel_bias_ablation(5 if args.quick else 10)
 
 
 if __name__ == "__main__":

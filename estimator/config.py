@@ -54,7 +54,7 @@ class EstimatorConfig:
     accel_noise_density: float = 1.716e-3  # m/s^2/sqrt(Hz)  (BMI088: 175 ug/sqrt(Hz))
     gyro_bias_random_walk: float = 1.0e-4  # rad/s/sqrt(s)
     accel_bias_random_walk: float = 1.0e-3  # m/s^2/sqrt(s)
-    estimate_accel_bias: bool = True
+    estimate_accel_bias: bool = True  # False: b_a frozen at 0 (P block 1e-12, no process noise)
     # measurement noise (1 sigma)
     attitude_noise: float = math.radians(0.5)  # rad per axis (ATTITUDE_QUATERNION; Fig. 8, as paper_perturbed)
     velocity_noise: float = 0.05  # m/s per axis (LOCAL_POSITION_NED vx, vy, vz)

@@ -54,6 +54,7 @@ from estimator.models import (
 )
 
 _ZERO3 = np.zeros(3)
+_FROZEN_SIGMA = 1e-6  # 1-sigma of b_a when estimate_accel_bias is off: b_a stays ~0, P stays positive definite
 
 
 def _finite(a: np.ndarray) -> bool:
@@ -187,7 +188,7 @@ class ErrorStateEkf:
                     np.full(3, cfg.init_attitude_sigma),
                     np.full(3, cfg.init_velocity_sigma),
                     np.full(3, cfg.init_gyro_bias_sigma),
-                    np.full(3, cfg.init_accel_bias_sigma if cfg.estimate_accel_bias else 0.0),
+                    np.full(3, cfg.init_accel_bias_sigma if cfg.estimate_accel_bias else _FROZEN_SIGMA),
                 )
             )
             covariance = np.diag(sig**2)

@@ -43,10 +43,13 @@ def _velocity_command(t: float) -> tuple[np.ndarray, float]:
     return v, 0.3 * np.sin(0.3 * t)
 
 
-def _control(s: PlantState, t: float, p: VehicleParams) -> tuple[float, np.ndarray]:
+def _control(
+    rotation: np.ndarray, velocity_body: np.ndarray, omega: np.ndarray, t: float, p: VehicleParams
+) -> tuple[float, np.ndarray]:
+    """Velocity loop -> thrust direction + yaw -> attitude PD (natural frequency 6 rad/s): (T, torque)."""
     v_des, yaw = _velocity_command(t)
-    r = s.rotation
-    a_des = 1.5 * (v_des - r @ s.velocity)
+    r = rotation
+    a_des = 1.5 * (v_des - r @ velocity_body)
     f_ned = p.mass * (a_des - p.gravity * E3)  # = -T R e3
     b3 = -f_ned / np.linalg.norm(f_ned)
     b1c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
@@ -57,7 +60,7 @@ def _control(s: PlantState, t: float, p: VehicleParams) -> tuple[float, np.ndarr
     e_r = 0.5 * vee(r_des.T @ r - r.T @ r_des)
     inertia = p.inertia
     wn = 6.0
-    torque = -inertia @ (wn * wn * e_r + 2.0 * 0.8 * wn * s.omega) + np.cross(s.omega, inertia @ s.omega)
+    torque = -inertia @ (wn * wn * e_r + 2.0 * 0.8 * wn * omega) + np.cross(omega, inertia @ omega)
     return thrust, torque
 
 
@@ -70,7 +73,7 @@ def representative_flight(duration: float = 8.0, rate: float = 250.0, perturbed:
     n = int(round(duration * rate)) + 1
     states, thrusts, forces = [], [], []
     for _ in range(n):
-        thrust, torque = _control(s, s.time, p)
+        thrust, torque = _control(s.rotation, s.velocity, s.omega, s.time, p)
         force = -thrust * E3
         if pert.drag is not None:
             force = force + drag_force(s.velocity, pert.drag)
@@ -88,6 +91,26 @@ def representative_flight(duration: float = 8.0, rate: float = 250.0, perturbed:
         thrust=np.array(thrusts),
         states=tuple(states),
     )
+
+
+def closed_loop_flight(source, duration: float = 6.0, rate: float = 250.0, perturbed: bool = True):
+    """The same flight with ``source`` (e.g. :class:`estimator.source.EkfStateSource`) *in the loop*: the
+    controller sees ``source.update(truth, thrust)`` instead of the truth. Returns (truth states, estimates)."""
+    p = PAPER_VEHICLE
+    plant = X4Plant(p, PAPER_PERTURBATIONS if perturbed else Perturbations())
+    dt = 1.0 / rate
+    s = PlantState(np.array([5.0, 2.5, -4.0]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.0)
+    est = source.reset(s)
+    thrust = p.mass * p.gravity
+    states, estimates = [], []
+    for i in range(int(round(duration * rate)) + 1):
+        if i:
+            est = source.update(s, thrust)
+        thrust, torque = _control(est.rotation, est.velocity, est.omega, s.time, p)
+        states.append(s)
+        estimates.append(est)
+        s = plant.step_wrench(s, dt, thrust, torque)
+    return states, estimates
 
 
 # A fault hook rewrites the delivered sample stream: (time index, list of samples) -> list of samples.

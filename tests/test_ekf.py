@@ -566,3 +566,22 @@ def test_configs_sensors_toml_loads_and_documents_the_defaults():
             assert getattr(ec, name) == pytest.approx(getattr(d_e, name), rel=1e-3), name
     # the filter's noise model is the sensors' one
     assert ec.gyro_noise_density == sc.gyro_noise_density and ec.attitude_noise == sc.attitude_noise
+
+
+def test_closed_loop_with_the_ekf_in_the_loop_flies_like_truth_in_the_loop():
+    """The controller fed by EkfStateSource (sensors -> EKF) flies the perturbed flight as it does on truth."""
+    from estimator.evaluation import _velocity_command, closed_loop_flight
+    from estimator.source import EkfStateSource
+
+    src = EkfStateSource(SensorConfig(), EstimatorConfig(gravity=G), seed=2, vehicle=PAPER_VEHICLE,
+                         drag=PAPER_PERTURBATIONS.drag)  # fmt: skip
+    states, ests = closed_loop_flight(src, duration=5.0)
+    ref = representative_flight(duration=5.0)  # truth in the loop
+    t = np.array([s.time for s in states])
+    track = np.array([np.linalg.norm(s.velocity_ned - _velocity_command(s.time)[0]) for s in states])
+    track_ref = np.array([np.linalg.norm(s.velocity_ned - _velocity_command(s.time)[0]) for s in ref.states])
+    late = t > 2.0
+    assert np.sqrt(np.mean(track[late] ** 2)) < 1.2 * np.sqrt(np.mean(track_ref[late] ** 2))
+    dev = max(np.linalg.norm(a.velocity_ned - b.velocity_ned) for a, b in zip(states, ref.states, strict=True))
+    assert dev < 0.1
+    assert all(e.degraded == () for e in ests[50:])
