@@ -19,7 +19,9 @@ Pure computation, no I/O, no clock.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -29,6 +31,7 @@ from offboard.config import Fields
 from offboard.features import WorldLine
 
 _TEXTURE_SIZE = 512
+_FOOTPRINT_DECIMATION = 4
 
 
 @dataclass(frozen=True)
@@ -119,11 +122,19 @@ class Renderer:
         self._x = x.astype(np.float32)  # ideal normalised coordinates of every pixel (ray = (x, y, 1))
         self._y = y.astype(np.float32)
         # d(x, y) / d(u, v) of the (undistorted) normalised coordinates, for the anti-aliasing footprint
-        self._xu = np.gradient(x, axis=1).astype(np.float32)
-        self._yu = np.gradient(y, axis=1).astype(np.float32)
-        self._xv = np.gradient(x, axis=0).astype(np.float32)
-        self._yv = np.gradient(y, axis=0).astype(np.float32)
+        # (smooth: kept on a grid 4x coarser, where the stripes' pixel footprint is computed)
+        q = _FOOTPRINT_DECIMATION
+        self._low_size = (max(2, camera.width // q), max(2, camera.height // q))
+
+        def low(a: np.ndarray) -> np.ndarray:
+            return cv2.resize(a.astype(np.float32), self._low_size, interpolation=cv2.INTER_AREA)
+
+        self._xl, self._yl = low(x), low(y)
+        self._xu, self._yu = low(np.gradient(x, axis=1)), low(np.gradient(y, axis=1))
+        self._xv, self._yv = low(np.gradient(x, axis=0)), low(np.gradient(y, axis=0))
+        self._n2 = (x * x + y * y + 1.0).astype(np.float32)  # |ray|^2, rotation invariant
         self._tex = _texture(self.seed)
+        self._noise: np.ndarray | None = None
         self._motion_kernel = self._make_motion_kernel()
 
     def _make_motion_kernel(self) -> np.ndarray | None:
@@ -150,72 +161,110 @@ class Renderer:
         st = self.stripes
         c = np.asarray(cam_position, dtype=float)
         r = np.asarray(r_wc, dtype=float)
-        x, y = self._x, self._y
-        # world direction of every pixel's ray (unnormalised, camera z component 1)
-        dx = np.float32(r[0, 0]) * x + np.float32(r[0, 1]) * y + np.float32(r[0, 2])
-        dy = np.float32(r[1, 0]) * x + np.float32(r[1, 1]) * y + np.float32(r[1, 2])
-        dz = np.float32(r[2, 0]) * x + np.float32(r[2, 1]) * y + np.float32(r[2, 2])
-        height = st.ground_z - c[2]  # > 0 when the camera is above the ground
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.float32(height) / dz
-        ground = (dz > 1e-6) & (t > 0.0) if height > 0.0 else np.zeros(dz.shape, bool)
-        t = np.where(ground, t, np.float32(0.0))
-        rng2 = t * t * (dx * dx + dy * dy + dz * dz)
-        ground &= rng2 < np.float32(st.max_range_m**2)
-        t = np.where(ground, t, np.float32(0.0))
-        # ground coordinates relative to the point under the camera (keeps float32 precise)
-        gx = t * dx
-        gy = t * dy
-        # d g / d(x, y) = h / dz^2 (R[:, j] dz - d R[2, j]); chained with d(x, y) / d(u, v) below
-        k = np.where(ground, np.float32(height) / np.where(ground, dz * dz, np.float32(1.0)), np.float32(0.0))
-        texel = st.texture_scale_m
-        n = _TEXTURE_SIZE
-        ox = float(np.mod(c[0] / texel, n))
-        oy = float(np.mod(c[1] / texel, n))
-        mapx = gx * np.float32(1.0 / texel) + np.float32(ox)
-        mapy = gy * np.float32(1.0 / texel) + np.float32(oy)
-        tex = cv2.remap(self._tex, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        img = np.float32(st.ground_level) + np.float32(st.texture_contrast) * tex
-
-        cover = np.zeros_like(gx)
-        half = np.float32(st.width_m / 2.0)
         for line in lines:
             u = np.asarray(line.direction, dtype=float)
             if abs(u[2]) > 1e-6 or abs(line.point[2] - st.ground_z) > 1e-6:
                 raise ValueError("stripe lines must be horizontal and lie in the ground plane")
+        height = st.ground_z - c[2]  # > 0 when the camera is above the ground
+        if height <= 0.0:
+            img = np.full(self._x.shape, np.float32(st.sky_level))
+        else:
+            img = self._shade(c, r, height, lines)
+        return self._sensor(img, frame)
+
+    def _shade(self, c: np.ndarray, r: np.ndarray, height: float, lines: list[WorldLine]) -> np.ndarray:
+        st = self.stripes
+        f32 = np.float32
+        x, y = self._x, self._y
+        # world direction of every pixel's ray (unnormalised, camera z component 1)
+        dx = f32(r[0, 0]) * x + f32(r[0, 1]) * y + f32(r[0, 2])
+        dy = f32(r[1, 0]) * x + f32(r[1, 1]) * y + f32(r[1, 2])
+        dz = f32(r[2, 0]) * x + f32(r[2, 1]) * y + f32(r[2, 2])
+        # ray parameter of the ground hit, clamped: rays at or above the horizon get a huge range and
+        # are sky; |ray| >= 1, so t <= max_range keeps every ground point drawn within range
+        t = np.minimum(f32(height) / np.maximum(dz, f32(1e-6)), f32(st.max_range_m))
+        ground = (dz > f32(1e-6)) & (t * t * self._n2 < f32(st.max_range_m**2))
+        # ground coordinates relative to the point under the camera (keeps float32 precise)
+        gx = t * dx
+        gy = t * dy
+        # pixel footprint on the ground, on the coarse grid: d g / d(x, y) = h / dz^2 (R[:, j] dz - d R[2, j]),
+        # chained with d(x, y) / d(u, v); where the ray misses the ground the footprint is made huge
+        xl, yl = self._xl, self._yl
+        dxl = f32(r[0, 0]) * xl + f32(r[0, 1]) * yl + f32(r[0, 2])
+        dyl = f32(r[1, 0]) * xl + f32(r[1, 1]) * yl + f32(r[1, 2])
+        dzl = f32(r[2, 0]) * xl + f32(r[2, 1]) * yl + f32(r[2, 2])
+        hits = dzl > 1e-6
+        kl = f32(height) / np.where(hits, dzl * dzl, f32(1.0))
+
+        texel = st.texture_scale_m
+        n = _TEXTURE_SIZE
+        ox = float(np.mod(c[0] / texel, n))
+        oy = float(np.mod(c[1] / texel, n))
+        mapx = gx * f32(1.0 / texel) + f32(ox)
+        mapy = gy * f32(1.0 / texel) + f32(oy)
+        tex = cv2.remap(self._tex, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        img = f32(st.ground_level) + f32(st.texture_contrast) * tex
+
+        cover = np.zeros_like(gx)
+        half = f32(st.width_m / 2.0)
+        for line in lines:
+            u = np.asarray(line.direction, dtype=float)
             u = u / np.linalg.norm(u[:2])
             ex, ey = -u[1], u[0]  # in-ground unit normal of the line
             off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
-            ed = np.float32(ex) * dx + np.float32(ey) * dy
-            s = t * ed - np.float32(off)  # signed lateral distance from the line, m
-            a0 = np.float32(ex * r[0, 0] + ey * r[1, 0])
-            a1 = np.float32(ex * r[0, 1] + ey * r[1, 1])
-            sx = k * (a0 * dz - ed * np.float32(r[2, 0]))
-            sy = k * (a1 * dz - ed * np.float32(r[2, 1]))
+            s = t * (f32(ex) * dx + f32(ey) * dy) - f32(off)  # signed lateral distance from the line, m
+            a0 = f32(ex * r[0, 0] + ey * r[1, 0])
+            a1 = f32(ex * r[0, 1] + ey * r[1, 1])
+            edl = f32(ex) * dxl + f32(ey) * dyl
+            sx = kl * (a0 * dzl - edl * f32(r[2, 0]))
+            sy = kl * (a1 * dzl - edl * f32(r[2, 1]))
             gu = sx * self._xu + sy * self._yu
             gv = sx * self._xv + sy * self._yv
-            grad = np.sqrt(gu * gu + gv * gv) + np.float32(1e-9)  # m per pixel across the stripe
-            cov = np.clip(np.float32(0.5) + (half - np.abs(s)) / grad, 0.0, 1.0)
+            foot = np.where(hits, np.sqrt(gu * gu + gv * gv), f32(1e6)) + f32(1e-9)  # m per pixel
+            foot = cv2.resize(foot, (self.camera.width, self.camera.height), interpolation=cv2.INTER_LINEAR)
+            # 1-D box filter of the pixel footprint across the stripe: the covered fraction of
+            # [s - foot/2, s + foot/2] by [-half, half] (right for stripes thinner than a pixel too)
+            fh = f32(0.5) * foot
+            cov = (np.minimum(s + fh, half) - np.maximum(s - fh, -half)) / foot
             np.maximum(cover, cov, out=cover)
-        img += cover * (np.float32(st.stripe_level) - img)
-        img = np.where(ground, img, np.float32(st.sky_level))
+        img += cover * (f32(st.stripe_level) - img)
+        sky = f32(st.sky_level)
+        img -= sky
+        img *= ground
+        img += sky
+        return img
 
+    def _sensor(self, img: np.ndarray, frame: int) -> np.ndarray:
+        """Optics, exposure, noise and quantisation of a shaded float32 image."""
+        st = self.stripes
         if st.psf_sigma_px > 0.0:
             img = cv2.GaussianBlur(img, (0, 0), st.psf_sigma_px)
         if self._motion_kernel is not None:
             img = cv2.filter2D(img, -1, self._motion_kernel, borderType=cv2.BORDER_REPLICATE)
-        rng = None
         gain = st.brightness_gain
         if st.brightness_jitter > 0.0 or st.noise_sigma > 0.0:
             rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, int(frame) & 0xFFFFFFFF]))
-        if st.brightness_jitter > 0.0:
-            gain *= max(0.0, 1.0 + st.brightness_jitter * float(rng.standard_normal()))
-        if gain != 1.0:
-            img *= np.float32(gain)
-        if st.noise_sigma > 0.0:
-            img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(st.noise_sigma)
+            if st.brightness_jitter > 0.0:
+                gain *= max(0.0, 1.0 + st.brightness_jitter * float(rng.standard_normal()))
+            if gain != 1.0:
+                img = img * np.float32(gain)
+            if st.noise_sigma > 0.0:
+                # a window at a random offset of a fixed bank of Gaussian samples (drawing 0.3 M normal
+                # samples per frame would cost more than the rest of the rendering)
+                h, w = img.shape
+                oy, ox = int(rng.integers(0, h)), int(rng.integers(0, w))
+                img = img + self._noise_bank()[oy : oy + h, ox : ox + w] * np.float32(st.noise_sigma)
+        elif gain != 1.0:
+            img = img * np.float32(gain)
         np.clip(img, 0.0, 255.0, out=img)
         return np.rint(img).astype(np.uint8)
+
+    def _noise_bank(self) -> np.ndarray:
+        if self._noise is None:
+            h, w = self._x.shape
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, 0x401CE]))
+            self._noise = rng.standard_normal((2 * h, 2 * w), dtype=np.float32)
+        return self._noise
 
 
 def render(
@@ -229,3 +278,19 @@ def render(
 ) -> np.ndarray:
     """One-shot convenience: build a :class:`Renderer` and render the body pose (slow for sequences)."""
     return Renderer(camera, stripes, seed).render(position, rotation, lines, frame)
+
+
+def frame_source(renderer: Renderer, lines: list[WorldLine]) -> Callable[[Any, float], np.ndarray]:
+    """A ``frame_source(state, t)`` for ``sim_bridge.camera_stream``: renders the body pose of any state with
+    ``position`` and ``rotation`` (e.g. ``sim_bridge.plant.PlantState``); the noise is seeded from ``t``."""
+    lines = list(lines)
+
+    def source(state: Any, t: float) -> np.ndarray:
+        return renderer.render(state.position, state.rotation, lines, frame_index(t))
+
+    return source
+
+
+def frame_index(t: float) -> int:
+    """The per-frame seed used for the time ``t`` (s): microseconds, wrapped to 32 bits."""
+    return int(round(abs(float(t)) * 1e6)) & 0xFFFFFFFF

@@ -152,3 +152,16 @@ def test_lines_off_the_ground_are_refused():
     bad = [WorldLine(np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]))]
     with pytest.raises(ValueError, match="ground plane"):
         ren.render(np.array([0.0, 0.0, -3.0]), np.eye(3), bad)
+
+
+def test_frame_source_for_the_camera_stream():
+    from sim_bridge.plant import PlantState
+    from sim_bridge.renderer import frame_source
+
+    cam = CameraConfig()
+    ren = Renderer(cam, StripeConfig(noise_sigma=2.0), seed=1)
+    state = PlantState(np.array([0.0, 0.2, -3.0]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))
+    src = frame_source(ren, LINES)
+    a, b = src(state, 0.5), src(state, 0.5)
+    assert a.shape == cam.shape and a.dtype == np.uint8 and np.array_equal(a, b)
+    assert not np.array_equal(a, src(state, 0.5 + 1 / 30))
