@@ -188,7 +188,7 @@ class LineExtractor:
             lines = self._refine_all(img, [(ln.n, ln.width_px / 2.0 + 0.03 * self.camera.fx) for ln in self._prev],
                                      None)
             want = cfg.expected_lines or len(self._prev)
-            self.last_used_tracking = len(lines) >= min(want, len(self._prev))
+            self.last_used_tracking = len(lines) >= want  # else detect afresh (a line may be back in view)
         if not self.last_used_tracking:
             lines = self._refine_all(img, self._coarse(small, (p1, p50, p99)), lines)
 
@@ -479,7 +479,7 @@ class PixelFeatureSource:
 
     def __init__(self, camera: CameraConfig, stripes: object, lines: list[WorldLine], seed: int = 0,
                  extractor: ExtractorConfig | None = None) -> None:
-        from sim_bridge.renderer import Renderer  # the simulator side; the flight code does not need it
+        from sim_bridge.renderer import Renderer, frame_index  # the simulator side; flight code does not need it
 
         self.camera = camera
         self.lines = list(lines)
@@ -488,11 +488,11 @@ class PixelFeatureSource:
             extractor = ExtractorConfig(expected_lines=len(self.lines), polarity=stripes.polarity)
         self.extractor = LineExtractor(camera, extractor)
         self.last_frame: np.ndarray | None = None
+        self._frame_index = frame_index
 
     def measure(self, t: float, position: np.ndarray, rotation: np.ndarray) -> LineFeatures | FeaturesLost:
-        frame_index = int(round(abs(float(t)) * 1e6)) & 0xFFFFFFFF
         try:
-            frame = self.renderer.render(position, rotation, self.lines, frame_index)
+            frame = self.renderer.render(position, rotation, self.lines, self._frame_index(t))
         except ValueError as exc:
             return FeaturesLost(t, f"render failed: {exc}")
         self.last_frame = frame
