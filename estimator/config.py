@@ -46,6 +46,17 @@ def chi2_ppf(p: float, dof: int) -> float:
     return 0.5 * (lo + hi)
 
 
+_POSITIVE = (
+    "gravity", "gyro_noise_density", "accel_noise_density", "attitude_noise", "velocity_noise",
+    "init_attitude_sigma", "init_velocity_sigma", "max_delay", "imu_gap", "imu_timeout", "max_imu_outage",
+    "attitude_timeout", "velocity_timeout", "max_attitude_sigma", "max_velocity_sigma",
+)  # fmt: skip
+_NON_NEGATIVE = (
+    "gyro_bias_random_walk", "accel_bias_random_walk", "init_gyro_bias_sigma", "init_accel_bias_sigma",
+    "gap_attitude_walk", "gap_velocity_walk",
+)  # fmt: skip
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     gravity: float = 9.80665  # m/s^2; must equal the plant's / the world's g
@@ -69,6 +80,7 @@ class EstimatorConfig:
     gap_attitude_walk: float = 0.2  # rad/sqrt(s) added over IMU gaps (unknown angular motion)
     gap_velocity_walk: float = 1.0  # m/s/sqrt(s) added over IMU gaps (unknown specific force)
     imu_timeout: float = 0.05  # s without IMU -> 'imu' missing
+    max_imu_outage: float = 2.0  # s; longer IMU silence / forward clock jumps re-anchor instead of dead-reckoning
     attitude_timeout: float = 0.25  # s without an attitude measurement -> 'attitude' source missing
     velocity_timeout: float = 0.3  # s without a velocity measurement -> 'velocity' source missing
     # robustness
@@ -79,19 +91,11 @@ class EstimatorConfig:
     max_velocity_sigma: float = 0.5  # m/s; larger 1-sigma -> 'velocity' degraded
 
     def __post_init__(self) -> None:
-        positive = [
-            "gravity", "gyro_noise_density", "accel_noise_density", "attitude_noise", "velocity_noise",
-            "init_attitude_sigma", "init_velocity_sigma", "max_delay", "imu_gap", "imu_timeout",
-            "attitude_timeout", "velocity_timeout", "max_attitude_sigma", "max_velocity_sigma",
-        ]  # fmt: skip
-        for name in positive:
+        for name in _POSITIVE:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"EstimatorConfig.{name} = {value!r}: must be finite and > 0")
-        for name in [
-            "gyro_bias_random_walk", "accel_bias_random_walk", "init_gyro_bias_sigma",
-            "init_accel_bias_sigma", "gap_attitude_walk", "gap_velocity_walk",
-        ]:  # fmt: skip
+        for name in _NON_NEGATIVE:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"EstimatorConfig.{name} = {value!r}: must be finite and >= 0")
@@ -111,18 +115,17 @@ class EstimatorConfig:
         d = cls()
         kw: dict[str, object] = {}
         kw["gravity"] = f.float("gravity", d.gravity if gravity is None else gravity, gt=0.0)
-        for name in ["gyro_noise_density", "accel_noise_density", "attitude_noise", "velocity_noise",
-                     "init_attitude_sigma", "init_velocity_sigma", "max_delay", "imu_gap", "imu_timeout",
-                     "attitude_timeout", "velocity_timeout", "max_attitude_sigma", "max_velocity_sigma"]:  # fmt: skip
+        for name in _POSITIVE[1:]:
             kw[name] = f.float(name, getattr(d, name), gt=0.0)
-        for name in ["gyro_bias_random_walk", "accel_bias_random_walk", "init_gyro_bias_sigma",
-                     "init_accel_bias_sigma", "gap_attitude_walk", "gap_velocity_walk"]:  # fmt: skip
+        for name in _NON_NEGATIVE:
             kw[name] = f.float(name, getattr(d, name), ge=0.0)
         kw["estimate_accel_bias"] = f.bool("estimate_accel_bias", d.estimate_accel_bias)
         kw["gate_probability"] = f.float("gate_probability", d.gate_probability, gt=0.5, lt=1.0)
         kw["gate_reset_count"] = f.int("gate_reset_count", d.gate_reset_count, ge=1)
         kw["clock_reset_samples"] = f.int("clock_reset_samples", d.clock_reset_samples, ge=1)
-        if kw["imu_timeout"] <= 0.0 or kw["max_delay"] < kw["imu_gap"]:  # type: ignore[operator]
+        if kw["max_delay"] < kw["imu_gap"]:  # type: ignore[operator]
             raise f.error("max_delay", kw["max_delay"], f"must be >= imu_gap = {kw['imu_gap']}")
+        if kw["max_imu_outage"] <= kw["imu_timeout"]:  # type: ignore[operator]
+            raise f.error("max_imu_outage", kw["max_imu_outage"], f"must be > imu_timeout = {kw['imu_timeout']}")
         f.done()
         return cls(**kw)  # type: ignore[arg-type]

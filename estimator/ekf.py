@@ -54,6 +54,7 @@ from estimator.models import (
 )
 
 _ZERO3 = np.zeros(3)
+_SOURCE_REORDER = 3  # consecutive older stamps from one source before its newest stamp is distrusted
 _FROZEN_SIGMA = 1e-6  # 1-sigma of b_a when estimate_accel_bias is off: b_a stays ~0, P stays positive definite
 
 
@@ -162,6 +163,8 @@ class ErrorStateEkf:
         self._last_gyro = _ZERO3
         self._imu_dt = math.nan
         self._backwards = 0
+        self._since_imu = 0  # measurements received since the newest real IMU sample
+        self._src_backwards: Counter[str] = Counter()
         self._rejects: Counter[str] = Counter()
 
     def initialize(
@@ -313,17 +316,24 @@ class ErrorStateEkf:
                 return True
             return False
         self._backwards = 0
+        if math.isfinite(self._last_imu_t) and t - last > self.cfg.max_imu_outage:
+            # a forward jump of the IMU clock (or an outage longer than we are willing to dead-reckon)
+            self.counters["imu_time_jump"] += 1
+            self._clock_reset(t, gyro, accel, lost=self.cfg.max_imu_outage)
+            return True
         if math.isfinite(self._last_imu_t):
             self._imu_dt = t - self._last_imu_t
+        self._since_imu = 0
         self._append_step(_Step(t, gyro, accel, False))
         self._last_imu_t = t
         self._last_gyro = gyro
         self.counters["imu"] += 1
         return True
 
-    def _clock_reset(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> None:
-        """Accept a new (earlier) IMU time base: keep the state, widen P over the samples lost meanwhile."""
-        lost = self._backwards * (self._imu_dt if math.isfinite(self._imu_dt) else self.cfg.imu_gap)
+    def _clock_reset(self, t: float, gyro: np.ndarray, accel: np.ndarray, lost: float | None = None) -> None:
+        """Accept a new IMU time base: keep the state, widen P over the time lost meanwhile."""
+        if lost is None:
+            lost = self._backwards * (self._imu_dt if math.isfinite(self._imu_dt) else self.cfg.imu_gap)
         q, v, bg, ba, p = self.q, self.v, self.bg, self.ba, self.kf.P
         self.counters["clock_resets"] += 1
         self._reset_bookkeeping()
@@ -370,24 +380,39 @@ class ErrorStateEkf:
             self.counters[f"{kind}_before_init"] += 1
             return "not_initialized"
         last = self._last_src.get(kind, -math.inf)
-        if t <= last:
-            self.counters[f"{kind}_{'duplicate' if t == last else 'out_of_order'}"] += 1
-            return "duplicate" if t == last else "out_of_order"
+        if t == last:
+            self.counters[f"{kind}_duplicate"] += 1
+            return "duplicate"
+        if t < last:
+            self._src_backwards[kind] += 1
+            if self._src_backwards[kind] < _SOURCE_REORDER or t <= self._steps[0].t:
+                self.counters[f"{kind}_out_of_order"] += 1
+                return "out_of_order"
+            # the source keeps sending older stamps: its newest one was the odd one (a forward glitch) -
+            # forget it (if still pending) and follow the source again
+            self._pending = [p for p in self._pending if not (p.kind == kind and p.t > t)]
+            self.counters[f"{kind}_reordered"] += 1
+        self._src_backwards[kind] = 0
         at_anchor = t == self._steps[0].t and len(self._steps) == 1
         if t <= self._steps[0].t and not at_anchor:
             self.counters[f"{kind}_too_old"] += 1
             return "too_old"
+        newest = self._steps[-1].t
+        if t - max(newest, self._last_imu_t, self._t_start) > self.cfg.max_imu_outage:
+            self.counters[f"{kind}_future"] += 1  # a stamp from the future: drop it (and keep the source order)
+            return "future"
         self._last_src[kind] = t
+        self._since_imu += 1
         m = _Meas(t, self._seq, kind, z)
         self._seq += 1
         if at_anchor:  # at the alignment time, before any IMU step: fuse right there
             self._fuse(m)
             self._store(self._steps[0])
             return m.decision or "pending"
-        newest = self._steps[-1].t
         if t > newest:
-            if t - max(self._last_imu_t, self._t_start) > self.cfg.imu_timeout:
-                # the IMU is silent: advance on a virtual step that holds the last sample
+            silent = t - max(self._last_imu_t, self._t_start) > self.cfg.imu_timeout
+            if silent and self._since_imu >= 2:
+                # the IMU is silent (and not just one odd stamp): advance on a virtual step holding the last sample
                 gyro, accel = self._held_imu()
                 self._pending.append(m)
                 self._append_step(_Step(t, gyro, accel, True))

@@ -585,3 +585,32 @@ def test_closed_loop_with_the_ekf_in_the_loop_flies_like_truth_in_the_loop():
     dev = max(np.linalg.norm(a.velocity_ned - b.velocity_ned) for a, b in zip(states, ref.states, strict=True))
     assert dev < 0.1
     assert all(e.degraded == () for e in ests[50:])
+
+
+def test_forward_time_jumps_do_not_stall_or_wreck_the_filter(flight):
+    """A future-stamped measurement is dropped (>2 s) or merely waits (<2 s); a forward IMU clock jump
+    re-anchors; either way the IMU keeps being used and the estimate recovers."""
+
+    def glitches(t, samples):
+        out = []
+        for s in samples:
+            fields = {f: getattr(s, f) for f in s.__dataclass_fields__ if f != "kind"}
+            if s.kind == "attitude" and abs(s.t - 1.0) < 1e-9:
+                fields["t"] = s.t + 100.0  # far future: dropped
+            elif s.kind == "velocity" and abs(s.t - 1.2) < 1e-9:
+                fields["t"] = s.t + 1.0  # near future: pending, must not stop the IMU
+            elif s.t >= 2.5:
+                fields["t"] = s.t + 10.0  # the whole clock jumps forward by 10 s
+            out.append(s.__class__(**fields))
+        return out
+
+    r = run_filter(flight, seed=18, fault=glitches, clock=lambda t: t + 10.0 if t >= 2.5 else t, every=5)
+    c = r.counters
+    assert _ok_cov(r)
+    assert c["attitude_future"] == 1 and c["imu_time_jump"] == 1
+    assert c["velocity_reordered"] == 1 and c["velocity_out_of_order"] == 2  # the glitch cost 2 samples
+    assert c.get("imu_late", 0) == 0 and c.get("virtual_steps", 0) == 0
+    assert c["imu"] > 0.95 * len(flight.t)
+    after = r.t > 3.1
+    assert not any(d for d, a in zip(r.degraded, after, strict=True) if a)
+    assert _recovered(r, 3.1) < 4.5
