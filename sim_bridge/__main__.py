@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import signal
 import sys
@@ -30,6 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default 1)")
     pace.add_argument("--lockstep", action="store_true", help="advance only when the app's setpoint arrives")
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=None,
+        help="wall seconds to wait for the app's setpoint before running on (default: [link] lockstep_timeout)",
+    )
     p.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's [sim] seed, else 0)")
     p.add_argument(
         "--ports",
@@ -63,6 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.speed > 0:
         print("error: --speed must be > 0", file=sys.stderr)
         return 2
+    if args.lockstep_timeout is not None:
+        if not args.lockstep_timeout > 0:
+            print("error: --lockstep-timeout must be > 0", file=sys.stderr)
+            return 2
+        cfg.link = dataclasses.replace(cfg.link, lockstep_timeout=args.lockstep_timeout)
     lc = cfg.link
     base = Ports(lc.api_port, lc.api_local_port, lc.gcs_port, lc.gcs_local_port, lc.truth_port, lc.camera_port)
     try:

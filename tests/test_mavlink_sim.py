@@ -283,15 +283,17 @@ def test_actuator_control_target_si_group_is_exact_hover():
 
 def _fly_lockstep(seed: int, steps: int) -> list[bytes]:
     """A deterministic app in lockstep: arm, offboard, a P loop on height; returns the truth datagrams."""
-    with SimProcess("--lockstep", "--seed", str(seed), "--duration", f"{steps * 0.004:.3f}") as sim:
+    args = ("--lockstep", "--lockstep-timeout", "10", "--seed", str(seed), "--duration", f"{steps * 0.004:.3f}")
+    with SimProcess(*args) as sim:
         c, truth = sim.api, sim.truth
         truth.keep_raw = True
         R = mavlink
         marker = c.recv("SYSTEM_TIME", 5.0)
         assert marker.time_boot_ms == 0
         assert c.command(SET_INTERVAL, 32, 4000).result == R.MAV_RESULT_ACCEPTED
-        c.send(rates_setpoint(c, 0.0, 0))  # attach: releases step 0
+        # commands before the first setpoint take effect at t = 0 (the sim waits to be attached)
         assert c.command(ARM, 1).result == R.MAV_RESULT_ACCEPTED
+        c.send(rates_setpoint(c, 0.0, 0))  # attach: releases step 0
         pos = None
         for k in range(1, steps):
             while True:
