@@ -83,6 +83,7 @@ class StateEstimate:
     velocity_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    position: np.ndarray | None = None  # NED, passed through by adapters that receive it (not estimated)
 
 
 class _Meas:

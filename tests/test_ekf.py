@@ -614,3 +614,81 @@ def test_forward_time_jumps_do_not_stall_or_wreck_the_filter(flight):
     after = r.t > 3.1
     assert not any(d for d, a in zip(r.degraded, after, strict=True) if a)
     assert _recovered(r, 3.1) < 4.5
+
+
+def test_telemetry_estimator_behind_the_app_interface(flight):
+    """EkfTelemetryEstimator takes app-style samples (duck-typed) and returns a VehicleState-like estimate."""
+    from dataclasses import dataclass
+
+    from estimator.telemetry import EkfTelemetryEstimator
+
+    @dataclass(frozen=True)
+    class Imu:
+        t: float
+        accel: np.ndarray
+        gyro: np.ndarray
+
+    @dataclass(frozen=True)
+    class Att:
+        t: float
+        q: np.ndarray
+        omega: np.ndarray
+
+    @dataclass(frozen=True)
+    class Pos:
+        t: float
+        position: np.ndarray
+        velocity: np.ndarray
+
+    est = EkfTelemetryEstimator(EstimatorConfig(gravity=G))
+    assert est.estimate() is None
+    for _, s in _samples(flight, SensorConfig()):
+        if s.kind == "imu":
+            est.handle(Imu(s.t, s.accel, s.gyro))
+        elif s.kind == "attitude":
+            est.handle(Att(s.t, s.quaternion, np.zeros(3)))
+        else:
+            est.handle(Pos(s.t, np.array([1.0, 2.0, -3.0]), s.velocity_ned))
+    e = est.estimate()
+    k = len(flight.t) - 1
+    assert e is not None and e.t == pytest.approx(flight.t[k])
+    assert np.degrees(np.linalg.norm(attitude_residual(flight.quaternion[k], _q(e.rotation)))) < 1.0
+    assert np.linalg.norm(e.velocity - flight.velocity_body[k]) < 0.1
+    assert np.linalg.norm(e.omega - flight.omega[k]) < 0.05
+    np.testing.assert_array_equal(e.position, [1.0, 2.0, -3.0])
+    assert e.degraded == () and est.ekf.counters["imu"] > 0.95 * len(flight.t)
+
+
+def test_telemetry_estimator_with_odometry_body_velocity(flight):
+    from dataclasses import dataclass
+
+    from estimator.telemetry import EkfTelemetryEstimator
+
+    @dataclass(frozen=True)
+    class Imu:
+        t: float
+        accel: np.ndarray
+        gyro: np.ndarray
+
+    @dataclass(frozen=True)
+    class Odom:
+        t: float
+        position: np.ndarray
+        q: np.ndarray
+        velocity_body: np.ndarray
+        omega: np.ndarray
+
+    est = EkfTelemetryEstimator(EstimatorConfig(gravity=G))
+    rng = np.random.default_rng(9)
+    for _, s in _samples(flight, SensorConfig(velocity_rate=0.0)):
+        if s.kind == "imu":
+            est.handle(Imu(s.t, s.accel, s.gyro))
+        else:  # ODOMETRY: the attitude sample plus a noisy body velocity at the same stamp
+            j = int(round(s.t / (flight.t[1] - flight.t[0])))
+            vb = flight.velocity_body[j] + 0.05 * rng.standard_normal(3)
+            est.handle(Odom(s.t, np.zeros(3), s.quaternion, vb, np.zeros(3)))
+    e = est.estimate()
+    c = est.ekf.counters
+    assert c["velocity_body"] > 150 and c.get("velocity_body_rejected", 0) < 3
+    assert np.linalg.norm(e.velocity - flight.velocity_body[-1]) < 0.1
+    assert e.degraded == ()

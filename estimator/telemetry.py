@@ -1,0 +1,90 @@
+"""``EkfTelemetryEstimator``: the EKF behind the offboard app's estimator interface (``handle`` / ``estimate``).
+
+``offboard.app`` hands every decoded telemetry sample to ``estimator.handle(sample)`` and asks
+``estimator.estimate()`` at each control step. Samples are recognised by their fields (duck typing, so this
+module does not depend on the app's classes):
+
+- ``gyro`` + ``accel`` (HIGHRES_IMU / SCALED_IMU): an IMU sample -> prediction;
+- ``q`` + ``velocity_body`` (ODOMETRY): attitude + body-velocity measurements;
+- ``q`` + ``omega`` (ATTITUDE_QUATERNION): an attitude measurement;
+- ``position`` + ``velocity`` (LOCAL_POSITION_NED): a NED velocity measurement (position is passed through).
+
+The filter starts at the first attitude sample (velocity from the newest velocity sample if any, else 0 with a
+wide 1-sigma). ``estimate()`` is the state at the newest sample time the filter has accepted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from estimator.config import EstimatorConfig
+from estimator.ekf import ErrorStateEkf, StateEstimate
+
+UNKNOWN_VELOCITY_SIGMA = 2.0  # m/s, initial 1-sigma when no velocity has been received before alignment
+
+
+class EkfTelemetryEstimator:
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        self.config = config or EstimatorConfig()
+        self.ekf = ErrorStateEkf(self.config)
+        self._t = -np.inf
+        self._vel_ned: np.ndarray | None = None
+        self._position: np.ndarray | None = None
+        self.ignored = 0  # samples of no known shape
+
+    def _stamp(self, t: float, used: bool | str) -> None:
+        if used is True or used in ("accept", "pending", "reject", "reset"):
+            self._t = max(self._t, float(t))
+
+    def _start(self, t: float, q: np.ndarray) -> None:
+        cfg = self.config
+        sig_v = cfg.init_velocity_sigma if self._vel_ned is not None else UNKNOWN_VELOCITY_SIGMA
+        sig = np.concatenate(
+            (
+                np.full(3, cfg.init_attitude_sigma),
+                np.full(3, sig_v),
+                np.full(3, cfg.init_gyro_bias_sigma),
+                np.full(3, cfg.init_accel_bias_sigma if cfg.estimate_accel_bias else 1e-6),
+            )
+        )
+        v0 = self._vel_ned if self._vel_ned is not None else np.zeros(3)
+        self.ekf.initialize(t, q, v0, covariance=np.diag(sig**2))
+        self._t = float(t)
+
+    def handle(self, sample: Any) -> None:
+        t = float(sample.t)
+        if hasattr(sample, "gyro") and hasattr(sample, "accel"):
+            if self.ekf.initialized:
+                self._stamp(t, self.ekf.push_imu(t, sample.gyro, sample.accel))
+            return
+        if hasattr(sample, "q"):
+            q = np.asarray(sample.q, dtype=float)
+            if hasattr(sample, "position"):
+                self._position = np.asarray(sample.position, dtype=float)
+            if not self.ekf.initialized:
+                if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 0.5:
+                    return
+                self._start(t, q)
+            self._stamp(t, self.ekf.push_attitude(t, q))
+            if hasattr(sample, "velocity_body"):
+                self._stamp(t, self.ekf.push_velocity_body(t, sample.velocity_body))
+            return
+        if hasattr(sample, "position") and hasattr(sample, "velocity"):
+            self._position = np.asarray(sample.position, dtype=float)
+            self._vel_ned = np.asarray(sample.velocity, dtype=float)
+            if self.ekf.initialized:
+                self._stamp(t, self.ekf.push_velocity_ned(t, sample.velocity))
+            return
+        self.ignored += 1
+
+    def estimate(self) -> StateEstimate | None:
+        """The estimate at the newest accepted sample time (None before the first attitude sample). Same
+        first four fields as ``offboard.app.VehicleState`` / ``offboard.control.StateInput``, plus
+        ``position`` (passed through from the telemetry), ``covariance``, ``degraded`` and ``missing``."""
+        if not self.ekf.initialized:
+            return None
+        est = self.ekf.estimate(max(self._t, self.ekf.t))
+        return dataclasses.replace(est, position=self._position)
