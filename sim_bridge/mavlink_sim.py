@@ -561,7 +561,7 @@ class SimServer:
         s = v.state
         lat, lon, alt, _ = self._geo()
         vn = s.velocity_ned
-        acc_mg = [int(np.clip(round(a / 9.80665 * 1000), -32768, 32767)) for a in v.imu().accel]
+        acc_mg = [int(np.clip(round(a / 9.80665 * 1000), -32768, 32767)) for a in v.specific_force]
         cm = [int(np.clip(round(x * 100), -32768, 32767)) for x in vn]
         speed = int(min(round(float(np.linalg.norm(vn)) * 100), 65535))
         t_us, t_ms = self.t_us, self.t_ms

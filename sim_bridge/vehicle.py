@@ -376,6 +376,7 @@ class Vehicle:
             if self.state.position[2] >= c.ground_z - 1e-9:
                 self._touch_down()
         self._specific_force = self._measured_specific_force()
+        self._draw_imu_noise()
 
     # -- derived quantities -------------------------------------------------------------------
     @property
@@ -409,13 +410,21 @@ class Vehicle:
         return LandedState.IN_AIR
 
     def imu(self) -> Imu:
-        """Ideal IMU plus optional white noise (seeded): specific force and body rate."""
-        acc, gyro = self._specific_force.copy(), self.state.omega.copy()
-        if self.config.accel_noise > 0.0:
-            acc = acc + self.rng.normal(0.0, self.config.accel_noise, 3)
-        if self.config.gyro_noise > 0.0:
-            gyro = gyro + self.rng.normal(0.0, self.config.gyro_noise, 3)
-        return Imu(acc, gyro)
+        """The IMU sample of the current step: true specific force and body rate plus white noise.
+
+        The noise is drawn once per physics step from the seeded generator (so the sequence depends
+        on the seed and the sim time only, not on how often telemetry asks)."""
+        return Imu(self._specific_force + self._accel_noise, self.state.omega + self._gyro_noise)
+
+    @property
+    def specific_force(self) -> np.ndarray:
+        """True specific force (body FRD, m/s^2), no noise."""
+        return self._specific_force.copy()
+
+    def _draw_imu_noise(self) -> None:
+        c = self.config
+        self._accel_noise = self.rng.normal(0.0, c.accel_noise, 3) if c.accel_noise > 0.0 else np.zeros(3)
+        self._gyro_noise = self.rng.normal(0.0, c.gyro_noise, 3) if c.gyro_noise > 0.0 else np.zeros(3)
 
     def _say(self, severity: int, text: str) -> None:
         self.statustext.append((severity, text))
@@ -708,6 +717,7 @@ class Vehicle:
                 self.t += dt
                 self.state.time = self.t
                 self._specific_force = self._measured_specific_force()
+                self._draw_imu_noise()
                 return
         self.state = self.plant.step_wrench(self.state, dt, self.thrust, self.torque)  # the achieved wrench
         self.t = self.state.time
@@ -716,6 +726,7 @@ class Vehicle:
         if self.state.position[2] >= self.config.ground_z and self.state.velocity_ned[2] >= 0.0:
             self._touch_down()
         self._specific_force = self._measured_specific_force()
+        self._draw_imu_noise()
 
 
 def _wrap(a: float) -> float:

@@ -281,13 +281,31 @@ def test_actuator_control_target_si_group_is_exact_hover():
         assert m.z == pytest.approx(-4.0, abs=1e-3) and abs(m.vz) < 1e-3
 
 
-def _fly_lockstep(seed: int, steps: int) -> list[bytes]:
-    """A deterministic app in lockstep: arm, offboard, a P loop on height; returns the truth datagrams."""
+NOISY = """
+[vehicle]
+mass = 0.6
+inertia_diag = [0.4, 0.4, 0.6]
+gravity = 10.0
+arm = 0.25
+kappa = 0.01
+rotor_thrust_min = 0.0
+rotor_thrust_max = 3.0
+
+[sim_vehicle]
+gyro_noise = 0.01
+accel_noise = 0.1
+"""
+
+
+def _fly_lockstep(scenario: str, seed: int, steps: int) -> tuple[list[bytes], list[tuple]]:
+    """A deterministic app in lockstep: arm, offboard, a P loop on height. Returns the ground-truth
+    datagrams and the (seeded, noisy) HIGHRES_IMU samples the app received."""
     args = ("--lockstep", "--lockstep-timeout", "10", "--seed", str(seed), "--duration", f"{steps * 0.004:.3f}")
-    with SimProcess(*args) as sim:
+    with SimProcess(*args, "--scenario", scenario) as sim:
         c, truth = sim.api, sim.truth
         truth.keep_raw = True
         R = mavlink
+        imu = []
         marker = c.recv("SYSTEM_TIME", 5.0)
         assert marker.time_boot_ms == 0
         assert c.command(SET_INTERVAL, 32, 4000).result == R.MAV_RESULT_ACCEPTED
@@ -297,10 +315,12 @@ def _fly_lockstep(seed: int, steps: int) -> list[bytes]:
         pos = None
         for k in range(1, steps):
             while True:
-                m = c.recv(("LOCAL_POSITION_NED", "SYSTEM_TIME"), 5.0)
+                m = c.recv(("LOCAL_POSITION_NED", "HIGHRES_IMU", "SYSTEM_TIME"), 5.0)
                 assert m is not None, f"no marker for step {k}"
                 if m.get_type() == "LOCAL_POSITION_NED":
                     pos = m
+                elif m.get_type() == "HIGHRES_IMU":
+                    imu.append((m.time_usec, m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro, m.zgyro))
                 else:
                     break
             assert m.time_boot_ms == 4 * k
@@ -310,14 +330,20 @@ def _fly_lockstep(seed: int, steps: int) -> list[bytes]:
             c.send(rates_setpoint(c, thrust, m.time_boot_ms))
         assert pos.z < -0.5  # it flew
         truth.drain(0.3)
-        return truth.raw
+        return truth.raw, imu
 
 
-def test_lockstep_determinism_same_truth_bytes():
-    a = _fly_lockstep(1, 400)
-    b = _fly_lockstep(1, 400)
-    assert len(a) > 100
-    assert a == b
+def test_lockstep_determinism_same_truth_bytes(tmp_path):
+    noisy = tmp_path / "noisy.toml"
+    noisy.write_text(NOISY)
+    truth_a, imu_a = _fly_lockstep(str(noisy), 1, 300)
+    truth_b, imu_b = _fly_lockstep(str(noisy), 1, 300)
+    truth_c, imu_c = _fly_lockstep(str(noisy), 2, 300)
+    assert len(truth_a) > 100 and len(imu_a) > 50
+    assert truth_a == truth_b  # byte for byte
+    assert imu_a == imu_b  # the seeded noise too
+    assert imu_c != imu_a  # another seed, other noise (the app ignores the IMU: same flight)
+    assert truth_c == truth_a
 
 
 def test_lockstep_runs_on_after_timeout():

@@ -235,8 +235,14 @@ def test_seeded_imu_noise_is_reproducible():
     cfg = SimVehicleConfig(gyro_noise=0.01, accel_noise=0.1)
     a, b = Vehicle(params(), config=cfg, seed=7), Vehicle(params(), config=cfg, seed=7)
     c = Vehicle(params(), config=cfg, seed=8)
+    for v in (a, b, c):
+        run(v, 0.1)
     ia, ib, ic = a.imu(), b.imu(), c.imu()
     assert np.array_equal(ia.gyro, ib.gyro) and not np.array_equal(ia.gyro, ic.gyro)
+    assert np.array_equal(a.imu().accel, ia.accel)  # one sample per step, however often it is read
+    g = np.array([a.imu().gyro for _ in range(3)])
+    assert np.all(g == g[0])
+    assert np.linalg.norm(ia.accel - a.specific_force) > 0.0
 
 
 def test_sim_toml_loads_and_scenarios_keep_their_vehicle():
