@@ -717,8 +717,8 @@ class SimServer:
         vel = None if tm & 0x38 == 0x38 else np.array([msg.vx, msg.vy, msg.vz], float)
         if pos is None and vel is None:
             return
-        yaw = None if tm & 1024 else float(msg.yaw)
-        yaw_rate = None if tm & 2048 else float(msg.yaw_rate)
+        yaw = None if tm & 1024 or not math.isfinite(msg.yaw) else float(msg.yaw)
+        yaw_rate = None if tm & 2048 or not math.isfinite(msg.yaw_rate) else float(msg.yaw_rate)
         self.vehicle.offer_setpoint(PositionTarget(pos, vel, yaw, yaw_rate))
         self._setpoint_arrived(stamp_ms=msg.time_boot_ms)
 

@@ -365,6 +365,7 @@ class Vehicle:
         self._hold_pos = self.state.position.copy()
         self._hold_yaw = self.yaw
         self._takeoff_z = 0.0
+        self._takeoff_climb = False
         self._specific_force = np.zeros(3)
         above = self.state.position[2] < c.ground_z
         if c.start in ("airborne", "auto") and above:
@@ -530,6 +531,7 @@ class Vehicle:
         self._hold_pos = self.state.position.copy()
         self._hold_yaw = self.yaw
         self._takeoff_z = self.config.ground_z - alt_above_home
+        self._takeoff_climb = self.state.position[2] > self._takeoff_z + 0.1  # else: already higher
         self._pos.integ = np.zeros(3)
 
     def _enter_land(self) -> None:
@@ -565,7 +567,10 @@ class Vehicle:
             if self.state.position[2] <= self._takeoff_z + 0.1:
                 self.mode = Mode.HOLD
                 self._enter_hold()
-                self._hold_pos[2] = self._takeoff_z
+                if self._takeoff_climb:
+                    self._hold_pos[2] = self._takeoff_z  # settle at the takeoff altitude
+                else:
+                    self._say(4, "Already higher than takeoff altitude")
         if self.on_ground and self.ground_since is not None:
             t_land, t_pre = p["COM_DISARM_LAND"], p["COM_DISARM_PRFLT"]
             grounded = self.t - self.ground_since

@@ -185,6 +185,14 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds():
     assert v.on_ground and not v.armed
 
 
+def test_takeoff_when_already_higher_holds_where_it_is():
+    v = hovering(z=-6.0)
+    assert v.takeoff() == Result.ACCEPTED
+    run(v, 3.0)
+    assert v.mode == Mode.HOLD and v.state.position[2] == pytest.approx(-6.0, abs=0.05)
+    assert any("Already higher" in text for _, text in v.statustext)
+
+
 def test_position_setpoint_goes_there():
     v = hovering()
     sp = PositionTarget(np.array([1.0, -0.5, -2.5]), None, 0.0, None)
