@@ -175,7 +175,7 @@ def renderer_frame_source(cfg: SimConfig, seed: int) -> tuple[Any, float] | None
         return None
     try:
         from offboard.camera import CameraConfig
-        from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
+        from sim_bridge.renderer import Renderer, StripeConfig, frame_source, parallel_lines
     except ImportError:
         return None
     where = f"{cfg.source}: "
@@ -189,11 +189,6 @@ def renderer_frame_source(cfg: SimConfig, seed: int) -> tuple[Any, float] | None
         t.vector("direction", 3, [1.0, 0.0, 0.0], unit=True),
         t.vector("center", 3, [0.0, 0.0, 0.0]),
     )
-    renderer = Renderer(camera, stripes, seed)
-    rate = camera.rate_hz
-
-    def source(state: PlantState, t_s: float) -> np.ndarray:
-        return renderer.render(state.position, state.rotation, lines, frame=round(t_s * rate))
-
+    source = frame_source(Renderer(camera, stripes, seed), lines)  # per-frame noise seeded from t
     source.slow = True  # type: ignore[attr-defined]  # rendered off the sim loop in real time
-    return source, rate
+    return source, camera.rate_hz

@@ -382,3 +382,23 @@ def test_camera_stream_header_seq_and_latest_wins():
         # after the pause the next frame is the newest one, not the next of a backlog
         assert fresh.seq - frames[-1].seq >= 25
         assert fresh.t_us - frames[-1].t_us >= 900_000
+
+
+def test_renderer_frame_source_from_a_pixels_scenario():
+    """--camera auto/render builds the frame source from the scenario's [camera]/[stripes]/[target]."""
+    import numpy as np
+
+    from sim_bridge.simconfig import load_sim_config, renderer_frame_source
+
+    cfg = load_sim_config("paper_ideal_pixels")
+    rendered = renderer_frame_source(cfg, seed=0)
+    assert rendered is not None
+    source, rate = rendered
+    assert rate == 30.0 and getattr(source, "slow", False)
+    state = cfg.initial_state
+    a = source(state, 0.0)
+    assert a.shape == (480, 640) and a.dtype == np.uint8
+    moved = state.copy()
+    moved.position = moved.position + np.array([0.0, 0.5, 0.0])
+    assert np.mean(np.abs(source(moved, 0.0).astype(int) - a.astype(int))) > 1.0  # the stripes moved
+    assert renderer_frame_source(load_sim_config(), seed=0) is None  # sim.toml has no [camera]
