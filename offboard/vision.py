@@ -4,17 +4,20 @@ Pipeline (Remark 2.1 of the paper, plus a sub-pixel refinement):
 
 1. **Checks** - the frame must be a 2-D uint8 array of the camera's size (3-channel BGR is converted);
    a dark or featureless frame gives :class:`~offboard.features.FeaturesLost`.
-2. **Coarse detection** - the frame is reduced (``detect_width``), undistorted (so image lines are
-   straight), and Canny + the standard Hough transform give candidate lines; near-identical ones are
-   merged. With tracking on, the previous frame's lines are tried first and the Hough stage is
-   skipped when they are all found again.
+2. **Coarse detection** - the frame is reduced (``detect_width``, 320 px by default), Canny finds
+   edges, the edge pixels are moved to an undistorted image of the whole field (so image lines are
+   straight), and the standard Hough transform gives candidate lines; lines closer than about a stripe
+   width (the two edges of one stripe) seed a single refinement. With tracking on, the previous
+   frame's lines are tried first and the Hough stage is skipped when all the expected lines are
+   found again.
 3. **Refinement** (full resolution, distortion-exact) - across each candidate, short intensity
    profiles are sampled along straight segments *of the ideal (undistorted) image plane*, mapped
    through the lens distortion to pixels. In each profile the stripe's two edges (rising then falling
-   for bright stripes) are located to sub-pixel precision, and their midpoint is one point of the
-   stripe's centre line in ideal normalised coordinates; this merges the two edges of a stripe into
-   one line. A plane through the optical centre is fitted to those rays (least squares on the unit
-   sphere, with outlier rejection): its normal is the camera-frame ``h`` up to sign.
+   for bright stripes) are found, and the first moment of the stripe's intensity between them (above
+   a linear background) is one point of the stripe's centre line, in ideal normalised coordinates:
+   this merges the two edges of a stripe into one line, with no bias from the edges' pixel phase.
+   A plane through the optical centre is fitted to those rays (least squares on the unit sphere,
+   with outlier rejection): its normal is the camera-frame ``h`` up to sign.
 4. **Selection** - duplicates (the two edges of one stripe seeded separately) are merged; the lines
    of the target are parallel in space, so their normals must all be orthogonal to one direction
    ``U``: the largest consistent set is kept (spurious edges are rejected), trimmed to the expected
@@ -25,9 +28,14 @@ Pipeline (Remark 2.1 of the paper, plus a sub-pixel refinement):
    reference, and each ``h_i`` gets its sign from ``orient_normal`` with a ray through the line.
 
 Each line's confidence in [0, 1] combines the fraction of profiles that found the stripe and the fit's
-RMS residual. The midpoint of the two edges is not exactly the image of the centre line under
-perspective: the error is second order, about ``w^2 sin(2 phi) / (8 d^2)`` rad for a stripe of width
-``w`` seen at distance ``d`` and obliquity ``phi`` (0.04 deg for 10 cm at 1.4 m, 45 deg).
+RMS residual. The centre of the stripe's image is not exactly the image of its centre line under
+perspective: the error is second order in ``w / d``, of the order of ``w^2 / (8 d^2)`` rad for a
+stripe of width ``w`` at distance ``d`` (~0.03 deg for 10 cm at 1.4 m; measured figures in
+benchmarks/bench_vision.py).
+
+Public API: :class:`ExtractorConfig`, :class:`LineExtractor` (``extract(frame, t)``, ``reset()``,
+``detect(frame)``), :class:`DetectedLine`, and :class:`PixelFeatureSource` (``measure(t, position,
+rotation)``: render from the true pose, then extract - the simulated camera).
 
 Pure computation: the time stamp comes from the caller; no I/O. The same :class:`LineExtractor` works
 on rendered frames, video files and live cameras (anything that yields uint8 grayscale or BGR arrays).
@@ -72,7 +80,9 @@ class ExtractorConfig:
 
 
 @dataclass(frozen=True)
-class _Line:
+class DetectedLine:
+    """One refined stripe (camera frame; the sign of ``n`` is arbitrary before the features are formed)."""
+
     n: np.ndarray  # unit normal of the plane through the optical centre, camera frame
     point: np.ndarray  # a ray through the line (camera frame, ideal normalised (x, y, 1))
     confidence: float
@@ -126,7 +136,7 @@ class LineExtractor:
 
     def reset(self) -> None:
         """Forget the tracked lines and the previous U."""
-        self._prev: list[_Line] = []
+        self._prev: list[DetectedLine] = []
         self._prev_U: np.ndarray | None = None
         self._prev_t: float | None = None
         self.last_used_tracking = False
@@ -144,7 +154,7 @@ class LineExtractor:
             self.reset()
             return FeaturesLost(t, f"extraction failed: {exc}")
 
-    def detect(self, frame: np.ndarray) -> list[_Line]:
+    def detect(self, frame: np.ndarray) -> list[DetectedLine]:
         """Lines (camera frame) of one frame without tracking, selection or features (for diagnostics)."""
         img, problem = self._check(frame)
         if problem:
@@ -182,7 +192,7 @@ class LineExtractor:
         tracked = bool(
             cfg.tracking and self._prev and self._prev_t is not None and 0.0 <= t - self._prev_t <= cfg.track_max_gap_s
         )
-        lines: list[_Line] = []
+        lines: list[DetectedLine] = []
         self.last_used_tracking = False
         if tracked:
             lines = self._refine_all(img, [(ln.n, ln.width_px / 2.0 + 0.03 * self.camera.fx) for ln in self._prev],
@@ -255,7 +265,7 @@ class LineExtractor:
         return [(n, half) for n in cands]
 
     def _refine_all(self, img: np.ndarray, seeds: list[tuple[np.ndarray, float]],
-                    have: list[_Line] | None) -> list[_Line]:
+                    have: list[DetectedLine] | None) -> list[DetectedLine]:
         out = list(have or [])
         for n, half in seeds:
             if any(abs(float(n @ ln.n)) > np.cos(np.radians(0.3)) for ln in out):
@@ -311,7 +321,7 @@ class LineExtractor:
         pick = slice(None)
         return pts[pick], nrm
 
-    def _refine(self, img: np.ndarray, n: np.ndarray, half_px: float) -> _Line | None:
+    def _refine(self, img: np.ndarray, n: np.ndarray, half_px: float) -> DetectedLine | None:
         """Sub-pixel centre line of the stripe near the line ``n`` (camera frame), or None."""
         cfg = self.config
         cam = self.camera
@@ -375,7 +385,7 @@ class LineExtractor:
         if rms > cfg.max_rms_px or conf < cfg.min_confidence:
             return None
         centre = rays[keep][count // 2]
-        return _Line(normal, centre / centre[2], conf, _median(width[keep]), rms, count)
+        return DetectedLine(normal, centre / centre[2], conf, _median(width[keep]), rms, count)
 
     @staticmethod
     def _polarity(prof: np.ndarray) -> int:
@@ -383,7 +393,7 @@ class LineExtractor:
         g = prof[:, 2:] - prof[:, :-2]
         return 1 if float(np.mean(np.argmax(g, axis=1) < np.argmin(g, axis=1))) >= 0.5 else -1
 
-    def _select(self, lines: list[_Line], ref_cam: np.ndarray) -> list[_Line]:
+    def _select(self, lines: list[DetectedLine], ref_cam: np.ndarray) -> list[DetectedLine]:
         """The largest set of lines sharing one direction (parallel in space), trimmed by confidence."""
         cfg = self.config
         if len(lines) < 2:
@@ -485,7 +495,13 @@ class PixelFeatureSource:
         self.lines = list(lines)
         self.renderer = Renderer(camera, stripes, seed)
         if extractor is None:
-            extractor = ExtractorConfig(expected_lines=len(self.lines), polarity=stripes.polarity)
+            # the widest stripe to expect: the painted width seen from 1 m (the region of the paper's
+            # Fig. 6 keeps the camera farther than that from the lines)
+            extractor = ExtractorConfig(
+                expected_lines=len(self.lines),
+                polarity=stripes.polarity,
+                max_stripe_px=max(8.0, camera.fx * stripes.width_m / 1.0),
+            )
         self.extractor = LineExtractor(camera, extractor)
         self.last_frame: np.ndarray | None = None
         self._frame_index = frame_index
