@@ -15,6 +15,7 @@ time per frame.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import cv2
@@ -86,7 +87,12 @@ def accuracy(cam: CameraConfig, stripes: StripeConfig, poses, seed: int = 0):
     return np.array(h_err), np.array(u_err), lost, wrong_count
 
 
-def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repeats: int = 1):
+def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repeats: int = 3):
+    """Per-frame times (ms) of ``extract`` - wall clock and this thread's CPU time - and of the renderer.
+
+    The frames are rendered first, then extracted ``repeats`` times in a row (the tracker is reset
+    between passes); on a shared machine the thread CPU time is the fairer "one core" figure.
+    """
     ren = Renderer(cam, stripes, 0)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=len(LINES), polarity=stripes.polarity, tracking=tracking))
     frames, r_times = [], []
@@ -94,14 +100,15 @@ def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repe
         t0 = time.perf_counter()
         frames.append(ren.render(pos, R, LINES, frame=k))
         r_times.append(time.perf_counter() - t0)
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
         ex.reset()
         for k, fr in enumerate(frames):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             ex.extract(fr, k / cam.rate_hz)
-            times.append(time.perf_counter() - t0)
-    return np.array(times) * 1e3, np.array(r_times) * 1e3
+            cpu.append(time.thread_time() - c0)
+            wall.append(time.perf_counter() - t0)
+    return np.array(wall) * 1e3, np.array(cpu) * 1e3, np.array(r_times) * 1e3
 
 
 def trajectory(n: int, rng: np.random.Generator):
@@ -143,17 +150,28 @@ def main() -> None:
             print(f"  h_i error deg: {_stats(h)}")
             print(f"  U   error deg: {_stats(u)}")
 
-    print("\nTiming, one thread (ms)")
+    print("\nTiming (ms per frame, cv2.setNumThreads(1), distortion on, noise 2 DN)")
     sizes = [(640, 480)] + ([] if args.quick else [(1280, 720)])
     for w, hgt in sizes:
-        cam = CameraConfig(**DISTORTED).scaled(w, hgt) if w != 640 else CameraConfig(**DISTORTED)
+        cam = CameraConfig(**DISTORTED)
+        cam = cam if w == cam.width else cam.scaled(w, hgt)
         st = StripeConfig(noise_sigma=2.0)
         poses, _ = sample_poses(cam, 200, np.random.default_rng(7))
-        cold, rend = timing(cam, st, poses, tracking=False, repeats=2)
-        track, _ = timing(cam, st, trajectory(300, np.random.default_rng(8)), tracking=True, repeats=2)
-        for name, x in (("frame->features cold", cold), ("frame->features tracking", track), ("renderer", rend)):
-            print(f"  {w}x{hgt} {name:25s} median {np.median(x):6.2f}  p99 {np.percentile(x, 99):6.2f}")
-
+        cold_w, cold_c, rend = timing(cam, st, poses, tracking=False)
+        track_w, track_c, _ = timing(cam, st, trajectory(300, np.random.default_rng(8)), tracking=True)
+        rows = (
+            ("frame->features cold, wall", cold_w),
+            ("frame->features cold, cpu", cold_c),
+            ("frame->features tracking, wall", track_w),
+            ("frame->features tracking, cpu", track_c),
+            ("renderer, wall", rend),
+        )
+        for name, x in rows:
+            print(f"  {w}x{hgt} {name:32s} median {np.median(x):6.2f}  p99 {np.percentile(x, 99):6.2f}")
+    try:
+        print(f"  load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cpus (other work inflates wall times)")
+    except OSError:
+        pass
 
 if __name__ == "__main__":
     main()
