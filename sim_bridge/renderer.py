@@ -133,7 +133,10 @@ class Renderer:
         self._xu, self._yu = low(np.gradient(x, axis=1)), low(np.gradient(y, axis=1))
         self._xv, self._yv = low(np.gradient(x, axis=0)), low(np.gradient(y, axis=0))
         self._n2 = (x * x + y * y + 1.0).astype(np.float32)  # |ray|^2, rotation invariant
-        self._tex = _texture(self.seed)
+        self._border_x = np.concatenate([x[0], x[-1], x[:, 0], x[:, -1]])
+        self._border_y = np.concatenate([y[0], y[-1], y[:, 0], y[:, -1]])
+        tile = _texture(self.seed)
+        self._tex = np.pad(tile, ((0, 1), (0, 1)), mode="wrap")  # so bilinear lookups never leave it
         self._noise: np.ndarray | None = None
         self._motion_kernel = self._make_motion_kernel()
 
@@ -175,63 +178,84 @@ class Renderer:
     def _shade(self, c: np.ndarray, r: np.ndarray, height: float, lines: list[WorldLine]) -> np.ndarray:
         st = self.stripes
         f32 = np.float32
+        aw = cv2.addWeighted  # a * alpha + b * beta + gamma in one pass (float32 in, float32 out)
         x, y = self._x, self._y
         # world direction of every pixel's ray (unnormalised, camera z component 1)
-        dx = f32(r[0, 0]) * x + f32(r[0, 1]) * y + f32(r[0, 2])
-        dy = f32(r[1, 0]) * x + f32(r[1, 1]) * y + f32(r[1, 2])
-        dz = f32(r[2, 0]) * x + f32(r[2, 1]) * y + f32(r[2, 2])
-        # ray parameter of the ground hit, clamped: rays at or above the horizon get a huge range and
-        # are sky; |ray| >= 1, so t <= max_range keeps every ground point drawn within range
-        t = np.minimum(f32(height) / np.maximum(dz, f32(1e-6)), f32(st.max_range_m))
-        ground = (dz > f32(1e-6)) & (t * t * self._n2 < f32(st.max_range_m**2))
+        dx = aw(x, r[0, 0], y, r[0, 1], r[0, 2])
+        dy = aw(x, r[1, 0], y, r[1, 1], r[1, 2])
+        dz = aw(x, r[2, 0], y, r[2, 1], r[2, 2])
+        # Does every ray hit the ground within range? The extremes are on the image border (dz is linear
+        # in the ideal coordinates, and the angle from the nadir is largest on the border).
+        bz = self._border_x * r[2, 0] + self._border_y * r[2, 1] + r[2, 2]
+        bn2 = self._border_x**2 + self._border_y**2 + 1.0
+        all_ground = bool(np.all(bz > 1e-6) and np.all(height**2 * bn2 < (st.max_range_m * bz) ** 2))
+        if all_ground:
+            t = f32(height) / dz
+            ground = None
+        else:
+            # rays at or above the horizon get a huge range and are sky; |ray| >= 1, so t <= max_range
+            # keeps every ground point drawn within range
+            t = np.minimum(f32(height) / np.maximum(dz, f32(1e-6)), f32(st.max_range_m))
+            ground = (dz > f32(1e-6)) & (t * t * self._n2 < f32(st.max_range_m**2))
         # ground coordinates relative to the point under the camera (keeps float32 precise)
         gx = t * dx
         gy = t * dy
         # pixel footprint on the ground, on the coarse grid: d g / d(x, y) = h / dz^2 (R[:, j] dz - d R[2, j]),
         # chained with d(x, y) / d(u, v); where the ray misses the ground the footprint is made huge
         xl, yl = self._xl, self._yl
-        dxl = f32(r[0, 0]) * xl + f32(r[0, 1]) * yl + f32(r[0, 2])
-        dyl = f32(r[1, 0]) * xl + f32(r[1, 1]) * yl + f32(r[1, 2])
-        dzl = f32(r[2, 0]) * xl + f32(r[2, 1]) * yl + f32(r[2, 2])
+        dxl = aw(xl, r[0, 0], yl, r[0, 1], r[0, 2])
+        dyl = aw(xl, r[1, 0], yl, r[1, 1], r[1, 2])
+        dzl = aw(xl, r[2, 0], yl, r[2, 1], r[2, 2])
         hits = dzl > 1e-6
         kl = f32(height) / np.where(hits, dzl * dzl, f32(1.0))
 
+        # world-fixed texture: texel coordinates wrapped into the (1-texel padded) tile by hand, which is
+        # much faster than remap's BORDER_WRAP
         texel = st.texture_scale_m
         n = _TEXTURE_SIZE
         ox = float(np.mod(c[0] / texel, n))
         oy = float(np.mod(c[1] / texel, n))
-        mapx = gx * f32(1.0 / texel) + f32(ox)
-        mapy = gy * f32(1.0 / texel) + f32(oy)
-        tex = cv2.remap(self._tex, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        img = f32(st.ground_level) + f32(st.texture_contrast) * tex
+        mapx = aw(gx, 1.0 / texel, gx, 0.0, ox)
+        mapy = aw(gy, 1.0 / texel, gy, 0.0, oy)
+        mapx -= f32(n) * np.floor(mapx * f32(1.0 / n))
+        mapy -= f32(n) * np.floor(mapy * f32(1.0 / n))
+        tex = cv2.remap(self._tex, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        img = aw(tex, st.texture_contrast, tex, 0.0, st.ground_level)
 
-        cover = np.zeros_like(gx)
+        cover = None
         half = f32(st.width_m / 2.0)
+        size = (self.camera.width, self.camera.height)
         for line in lines:
             u = np.asarray(line.direction, dtype=float)
             u = u / np.linalg.norm(u[:2])
             ex, ey = -u[1], u[0]  # in-ground unit normal of the line
             off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
-            s = t * (f32(ex) * dx + f32(ey) * dy) - f32(off)  # signed lateral distance from the line, m
+            s = aw(gx, ex, gy, ey, -off)  # signed lateral distance from the line, m
             a0 = f32(ex * r[0, 0] + ey * r[1, 0])
             a1 = f32(ex * r[0, 1] + ey * r[1, 1])
-            edl = f32(ex) * dxl + f32(ey) * dyl
+            edl = aw(dxl, ex, dyl, ey, 0.0)
             sx = kl * (a0 * dzl - edl * f32(r[2, 0]))
             sy = kl * (a1 * dzl - edl * f32(r[2, 1]))
             gu = sx * self._xu + sy * self._yu
             gv = sx * self._xv + sy * self._yv
             foot = np.where(hits, np.sqrt(gu * gu + gv * gv), f32(1e6)) + f32(1e-9)  # m per pixel
-            foot = cv2.resize(foot, (self.camera.width, self.camera.height), interpolation=cv2.INTER_LINEAR)
+            fh = cv2.resize(f32(0.5) * foot, size, interpolation=cv2.INTER_LINEAR)
+            inv = cv2.resize(f32(1.0) / foot, size, interpolation=cv2.INTER_LINEAR)
             # 1-D box filter of the pixel footprint across the stripe: the covered fraction of
             # [s - foot/2, s + foot/2] by [-half, half] (right for stripes thinner than a pixel too)
-            fh = f32(0.5) * foot
-            cov = (np.minimum(s + fh, half) - np.maximum(s - fh, -half)) / foot
-            np.maximum(cover, cov, out=cover)
-        img += cover * (f32(st.stripe_level) - img)
-        sky = f32(st.sky_level)
-        img -= sky
-        img *= ground
-        img += sky
+            a = np.abs(s)
+            cov = np.minimum(a + fh, half)
+            cov -= np.maximum(a - fh, -half)
+            cov *= inv
+            cover = cov if cover is None else np.maximum(cover, cov, out=cover)
+        if cover is not None:
+            np.maximum(cover, f32(0.0), out=cover)
+            img += cover * (f32(st.stripe_level) - img)
+        if ground is not None:
+            sky = f32(st.sky_level)
+            img -= sky
+            img *= ground
+            img += sky
         return img
 
     def _sensor(self, img: np.ndarray, frame: int) -> np.ndarray:
