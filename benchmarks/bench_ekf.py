@@ -136,12 +136,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="10 Monte-Carlo runs instead of 50")
     args = ap.parse_args()
-    s = bench_speed()
-    print("speed (one core, median):")
-    print(f"  predict                              {s['predict']:7.1f} us")
-    print(f"  predict+update (attitude)            {s['predict+update']:7.1f} us   goal <= 100 us")
-    print(f"  predict+update, stamp between IMU    {s['predict+update split']:7.1f} us   (step split: two predicts)")
-    print(f"  per IMU sample, default sensors      {s['per_sample_default']:7.1f} us   "
+    rounds = [bench_speed() for _ in range(5)]
+    s = {k: min(r[k] for r in rounds) for k in rounds[0]}  # the machine may be shared: best of 5 medians
+    spread = {k: max(r[k] for r in rounds) for k in rounds[0]}
+    print("speed (single thread; per item the best of 5 rounds' medians, worst round in brackets):")
+    print(f"  predict                              {s['predict']:7.1f} us  [{spread['predict']:.1f}]")
+    print(f"  predict+update (attitude)            {s['predict+update']:7.1f} us  [{spread['predict+update']:.1f}]"
+          "   goal <= 100 us")  # fmt: skip
+    print(f"  predict+update, stamp between IMU    {s['predict+update split']:7.1f} us  "
+          f"[{spread['predict+update split']:.1f}]   (step split: two predicts)")  # fmt: skip
+    print(f"  per IMU sample, default sensors      {s['per_sample_default']:7.1f} us  "
           f"(amortised, incl. {s['replays_per_s']:.0f} replays/s and the evaluation loop)")  # fmt: skip
     bench_accuracy(10 if args.quick else 50)
     bench_accel_bias_ablation(5 if args.quick else 10)

@@ -58,11 +58,6 @@ _SOURCE_REORDER = 3  # consecutive older stamps from one source before its newes
 _FROZEN_SIGMA = 1e-6  # 1-sigma of b_a when estimate_accel_bias is off: b_a stays ~0, P stays positive definite
 
 
-def _finite(a: np.ndarray) -> bool:
-    """All entries finite (a sum is finite iff no entry is NaN/inf, barring overflow - also refused)."""
-    return math.isfinite(float(np.add.reduce(a, axis=None)))
-
-
 @dataclass(frozen=True)
 class StateEstimate:
     """What the controller consumes (Remark 3.1): ``R`` (body -> NED), ``V`` (body FRD), ``Omega`` (body).
@@ -148,6 +143,7 @@ class ErrorStateEkf:
             (np.full(3, cfg.gap_attitude_walk**2), np.full(3, cfg.gap_velocity_walk**2), np.zeros(6))
         )
         self._h_zero = np.zeros(3)
+        self._x_zero = np.zeros(N_ERR)
         self._q_cache: dict[tuple[float, bool], np.ndarray] = {}
         self.initialized = False
         self._reset_bookkeeping()
@@ -214,12 +210,15 @@ class ErrorStateEkf:
     def P(self) -> np.ndarray:
         return self.kf.P
 
+    # Snapshots hold references, not copies: every operation rebinds q, v, b_g, b_a and P to new arrays
+    # (filterpy's predict/update do too), and the only in-place write (the reset in _fuse) is to the fresh P
+    # that filterpy's update has just returned. The exact-replay test guards this.
     def _store(self, s: _Step) -> None:
-        s.q, s.v, s.bg, s.ba, s.P = self.q, self.v, self.bg, self.ba, self.kf.P.copy()
+        s.q, s.v, s.bg, s.ba, s.P = self.q, self.v, self.bg, self.ba, self.kf.P
 
     def _load(self, s: _Step) -> None:
         self.q, self.v, self.bg, self.ba = s.q, s.v, s.bg, s.ba
-        self.kf.P = s.P.copy()
+        self.kf.P = s.P
 
     # -- propagation --------------------------------------------------------------------------------
     def _predict(self, dt: float, gyro: np.ndarray, accel: np.ndarray, gap: bool) -> None:
@@ -239,11 +238,11 @@ class ErrorStateEkf:
             self._q_cache[key] = q_mat
         kf.Q = q_mat
         kf.predict()
-        p = kf.P
-        kf.P = 0.5 * (p + p.T)
 
     def _run_step(self, prev: _Step, step: _Step) -> None:
-        """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order."""
+        """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order.
+        Inside the step the IMU readings are the linear interpolation of its two samples, so a sub-interval
+        uses their value at its midpoint."""
         t0, t1 = prev.t, step.t
         g1, a1 = step.gyro, step.accel
         g0 = prev.gyro if prev.gyro is not None else g1
@@ -253,8 +252,11 @@ class ErrorStateEkf:
         tc = t0
         for m in step.meas:
             if m.t > tc:
-                mid = (0.5 * (tc + m.t) - t0) / span
-                self._predict(m.t - tc, g0 + mid * (g1 - g0), a0 + mid * (a1 - a0), gap)
+                if tc == t0 and m.t == t1:
+                    self._predict(span, 0.5 * (g0 + g1), 0.5 * (a0 + a1), gap)
+                else:
+                    mid = (0.5 * (tc + m.t) - t0) / span
+                    self._predict(m.t - tc, g0 + mid * (g1 - g0), a0 + mid * (a1 - a0), gap)
                 tc = m.t
             self._fuse(m)
         if tc == t0:  # no measurement inside: the whole step with the mean of its two samples
@@ -262,6 +264,8 @@ class ErrorStateEkf:
         elif t1 > tc:
             mid = (0.5 * (tc + t1) - t0) / span
             self._predict(t1 - tc, g0 + mid * (g1 - g0), a0 + mid * (a1 - a0), gap)
+        p = self.kf.P
+        self.kf.P = 0.5 * (p + p.T)  # once per step: predictions and Joseph updates are symmetric to rounding
         self._store(step)
 
     def _append_step(self, step: _Step) -> None:
@@ -291,7 +295,7 @@ class ErrorStateEkf:
         """An IMU sample (rate rad/s and specific force m/s^2, body FRD) stamped ``t``. True if used."""
         gyro = np.asarray(gyro, dtype=float)
         accel = np.asarray(accel, dtype=float)
-        if not (math.isfinite(t) and _finite(gyro) and _finite(accel)):
+        if not (math.isfinite(t) and math.isfinite(float(gyro @ gyro) + float(accel @ accel))):
             self.counters["imu_nonfinite"] += 1
             return False
         if not self.initialized:
@@ -355,26 +359,36 @@ class ErrorStateEkf:
         return self.bg.copy(), self.ba - self.cfg.gravity * (quat_to_rot_fast(self.q).T @ E3)
 
     def push_attitude(self, t: float, quaternion: np.ndarray) -> str:
-        """An attitude quaternion (w, x, y, z; body -> NED) describing time ``t``."""
+        """An attitude quaternion (w, x, y, z; body -> NED) describing time ``t``. Returns what became of it:
+        accept / reject / reset (gated), pending (waits for the IMU sample closing its step), or why it was
+        dropped (nonfinite, invalid, duplicate, out_of_order, too_old, future, not_initialized)."""
         q = np.asarray(quaternion, dtype=float)
-        if q.shape == (4,) and _finite(q):
-            n = math.sqrt(float(q @ q))
-            if not 0.5 < n < 1.5:
-                self.counters["attitude_invalid"] += 1
-                return "invalid"
-            q = q / n
-        return self._push_meas(t, "attitude", q)
+        if q.shape != (4,):
+            self.counters["attitude_invalid"] += 1
+            return "invalid"
+        n2 = float(q @ q)
+        if math.isfinite(n2) and not 0.25 < n2 < 2.25:
+            self.counters["attitude_invalid"] += 1
+            return "invalid"
+        return self._push_meas(t, "attitude", q / math.sqrt(n2) if math.isfinite(n2) else q, n2)
 
     def push_velocity_ned(self, t: float, velocity_ned: np.ndarray) -> str:
-        """A NED velocity (m/s, LOCAL_POSITION_NED vx vy vz) describing time ``t``."""
-        return self._push_meas(t, "velocity", np.asarray(velocity_ned, dtype=float))
+        """A NED velocity (m/s, LOCAL_POSITION_NED vx vy vz) describing time ``t``; returns as push_attitude."""
+        return self._push_vec3(t, "velocity", velocity_ned)
 
     def push_velocity_body(self, t: float, velocity_body: np.ndarray) -> str:
         """A body-frame velocity (m/s, ODOMETRY-style, same noise as ``velocity_noise``) at time ``t``."""
-        return self._push_meas(t, "velocity_body", np.asarray(velocity_body, dtype=float))
+        return self._push_vec3(t, "velocity_body", velocity_body)
 
-    def _push_meas(self, t: float, kind: str, z: np.ndarray) -> str:
-        if not (math.isfinite(t) and _finite(z)):
+    def _push_vec3(self, t: float, kind: str, z: np.ndarray) -> str:
+        z = np.asarray(z, dtype=float)
+        if z.shape != (3,):
+            self.counters[f"{kind}_invalid"] += 1
+            return "invalid"
+        return self._push_meas(t, kind, z)
+
+    def _push_meas(self, t: float, kind: str, z: np.ndarray, sq: float | None = None) -> str:
+        if not (math.isfinite(t) and math.isfinite(float(z @ z) if sq is None else sq)):
             self.counters[f"{kind}_nonfinite"] += 1
             return "nonfinite"
         if not self.initialized:
@@ -449,7 +463,7 @@ class ErrorStateEkf:
             kf.P = self._inflated(p_prior, blk, y)
         if m.decision == "reject":
             return
-        kf.x = np.zeros(N_ERR)
+        kf.x = self._x_zero
         kf.update(y, HJacobian=lambda _x: h, Hx=lambda _x: self._h_zero, R=r_m)
         if m.decision is None:  # first time: NIS from filterpy's S^-1, then decide
             nis = float(y @ kf.SI @ y)
@@ -474,8 +488,8 @@ class ErrorStateEkf:
                 kf.x = np.zeros(N_ERR)
                 return
             self.counters[m.kind] += 1
-        dx = np.asarray(kf.x, dtype=float).reshape(N_ERR)
-        kf.x = np.zeros(N_ERR)
+        dx = kf.x  # filterpy rebinds x (x + K y), so _x_zero itself is never modified
+        kf.x = self._x_zero
         self.q, self.v, self.bg, self.ba = inject(self.q, self.v, self.bg, self.ba, dx)
         # reset P <- G P G^T with G = blockdiag(I - dtheta^/2, I): only the attitude rows and columns change
         g3 = reset_jacobian_attitude(dx[0:3])

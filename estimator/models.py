@@ -34,6 +34,7 @@ BG = slice(6, 9)
 BA = slice(9, 12)
 E3 = np.array([0.0, 0.0, 1.0])
 _I3 = np.eye(3)
+_EYE12 = np.eye(N_ERR)
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -192,7 +193,7 @@ def predict_step(
     jr = _rodrigues_like(1.0, -2.0 * b2, 4.0 * c2, hx, hy, hz)  # J_r(phi), K(phi) = 2 K(h)
     rm = r @ m
     mf = m @ f
-    fb = np.eye(N_ERR)
+    fb = _EYE12.copy()
     fb[0:3, 0:3] = (m @ m).T
     fb[0:3, 6:9] = -dt * jr
     fb[3:6, 0:3] = -dt * (r @ skew(mf))
