@@ -520,16 +520,23 @@ def test_ekf_state_source_is_deterministic_and_checks_gravity(flight):
         EkfStateSource(vehicle=PAPER_VEHICLE)  # default g = 9.80665 != the paper's 10
 
 
-def test_ekf_state_source_at_1khz_calls():
+@pytest.mark.parametrize("imu_rate", [1000.0, 250.0])
+def test_ekf_state_source_at_1khz_calls(imu_rate):
+    """Called at 1 kHz: with a 1 kHz IMU every call is a step; with a 250 Hz IMU the estimate between IMU
+    samples is extrapolated from the newest step (and still accurate, and not flagged)."""
     from estimator.source import EkfStateSource
 
     fl = representative_flight(duration=2.0, rate=1000.0)
-    src = EkfStateSource(SensorConfig(imu_rate=1000.0), EstimatorConfig(gravity=G), seed=5, vehicle=PAPER_VEHICLE,
+    src = EkfStateSource(SensorConfig(imu_rate=imu_rate), EstimatorConfig(gravity=G), seed=5, vehicle=PAPER_VEHICLE,
                          drag=PAPER_PERTURBATIONS.drag)  # fmt: skip
     est = _drive(src, fl)
-    assert src.counters["imu"] == len(fl.t) - 1
+    assert src.counters["imu"] == pytest.approx((len(fl.t) - 1) * imu_rate / 1000.0, abs=1)
     vel = [np.linalg.norm(e.velocity - fl.velocity_body[i]) for i, e in enumerate(est)][500:]
+    att = [np.linalg.norm(attitude_residual(fl.quaternion[i], _q(e.rotation))) for i, e in enumerate(est)][500:]
     assert np.sqrt(np.mean(np.square(vel))) < 0.05
+    assert np.sqrt(np.mean(np.square(att))) < math.radians(0.3)
+    assert all(e.degraded == () for e in est[100:])
+    assert all(e.t == s.time for e, s in zip(est, fl.states, strict=True))
 
 
 def _q(r):
