@@ -1,0 +1,1008 @@
+"""Replay of flight records: the recorded telemetry and features, in recorded order, through the app's code.
+
+A run folder (``offboard.records``) holds every packet in and out (``flight.tlog``), the feature result of
+every frame (``features.jsonl`` + ``frames.csv``, with their wall time of arrival), every control step
+(``control.csv``: its vehicle-time stamp and the mission phase), the events and the config. The app is one
+asyncio thread: a packet is recorded, then parsed and handed to the estimator, synchronously; a setpoint is
+recorded when it is sent, right after the control step that made it. So the *file order* of the tlog is
+the order in which the app's estimator saw the telemetry and made each setpoint, and the wall times
+interleave the feature results and events with it. Replay walks that merged sequence:
+
+- each received packet goes through ``offboard.app.Telemetry`` (the app's own parser) into the estimator
+  (``TelemetryEstimator`` like the app's default, or the EKF);
+- each feature result becomes the controller's latest features, as in the app's features slot;
+- each recorded setpoint is a control step: the phase it was made in comes from ``control.csv``, and the
+  step re-computes it with the same controller class (``IbvsController``), the same take-off/hold law
+  (``PoseHold``) and the same conversion (``setpoint`` + ``setpoint_message``), re-encodes the message with
+  the recorded sender, sequence number and stamp, and compares it byte for byte with the recorded packet.
+
+With the recorded config the replayed packets are identical; with ``overrides`` (another gain, lead time,
+filter setting ...) the difference is the effect of that change on the recorded inputs (open loop: the
+recorded vehicle does not respond to the new setpoints).
+
+A tlog without a run folder (QGroundControl, MAVProxy) has no features and no phases: the estimator alone
+is replayed on its IMU / attitude / velocity messages and compared with the autopilot's own estimate.
+
+Pure computation over loaded records; :func:`load_run` and :func:`write_replay` are the file edges.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from .app import (
+    GCS_OR_COMPANION_TYPES,
+    AppSettings,
+    AttitudeSample,
+    ImuSample,
+    LinkSettings,
+    OdometrySample,
+    PositionSample,
+    Telemetry,
+    TelemetryEstimator,
+    VehicleState,
+)
+from .config import ConfigError, Fields
+from .features import FeaturesLost, LineFeatures
+from .geometry import quat_to_rot, rot_to_euler
+from .mission import MissionConfig
+from .records import LINK_IN, LINK_OUT, TLOG_NAME
+from .setpoints import SetpointConfig, SetpointError, hold_setpoint, setpoint, setpoint_message
+from .takeoff import HoldGains, PoseHold
+from .tlog import TlogRecord, TlogStats, read_tlog_file
+
+SETPOINT_TYPES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET")
+Progress = Callable[[float], None] | None
+
+
+# -- loading ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FeatureRecord:
+    t_wall: float
+    features: LineFeatures | FeaturesLost
+    seq: int | None = None
+
+
+@dataclass
+class RunData:
+    """A run folder (or a bare tlog) loaded into memory."""
+
+    path: Path
+    tlog_path: Path
+    records: list[TlogRecord]
+    tlog_stats: TlogStats
+    run_folder: bool  # an offboard run folder: direction in the low timestamp bits, control.csv present
+    features: list[FeatureRecord] = field(default_factory=list)
+    control: list[dict[str, str]] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    config: dict[str, Any] | None = None
+    summary: dict[str, Any] | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+def _features_from_json(row: Mapping[str, Any]) -> LineFeatures | FeaturesLost:
+    t = float(row["t"])
+    if "h" in row and row["h"] is not None:
+        h = np.asarray(row["h"], dtype=float).reshape(-1, 3)
+        u = np.asarray(row["U"], dtype=float)
+        conf = row.get("confidence")
+        if conf is not None:
+            return LineFeatures(t, h, u, np.asarray(conf, dtype=float))
+        return LineFeatures(t, h, u)
+    return FeaturesLost(t, str(row.get("lost", "")))
+
+
+def _read_jsonl(path: Path, warnings: list[str]) -> list[dict[str, Any]]:
+    out = []
+    if not path.is_file():
+        return out
+    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            warnings.append(f"{path.name}: line {i + 1} is not JSON (cut by a crash?); skipped")
+    return out
+
+
+def _read_csv(path: Path, warnings: list[str]) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with open(path, newline="", encoding="utf-8", errors="replace") as fh:
+        rows = list(csv.DictReader(fh))
+    good = [r for r in rows if None not in r and all(v is not None for v in r.values())]
+    if len(good) != len(rows):
+        warnings.append(f"{path.name}: {len(rows) - len(good)} incomplete row(s) skipped")
+    return good
+
+
+def load_run(path: str | Path, progress: Progress = None) -> RunData:
+    """A run folder (``flight.tlog`` + the other files) or a bare ``.tlog`` file."""
+    p = Path(path)
+    if p.is_dir():
+        tlog = p / TLOG_NAME
+        if not tlog.is_file():
+            tlogs = sorted(p.glob("*.tlog"))
+            if not tlogs:
+                raise FileNotFoundError(f"{p}: no {TLOG_NAME} (or any .tlog) in this folder")
+            tlog = tlogs[0]
+        folder = p
+    elif p.is_file():
+        tlog, folder = p, None
+    else:
+        raise FileNotFoundError(f"{p}: no such run folder or tlog")
+    records, stats = read_tlog_file(tlog, progress)
+    run = RunData(p, tlog, records, stats, run_folder=folder is not None and (folder / "control.csv").is_file())
+    if stats.bad_spans:
+        run.warnings.append(f"{tlog.name}: {stats.describe()}")
+    if folder is None:
+        return run
+    w = run.warnings
+    frames = _read_csv(folder / "frames.csv", w)
+    feats = _read_jsonl(folder / "features.jsonl", w)
+    if len(frames) != len(feats):
+        w.append(
+            f"frames.csv has {len(frames)} rows, features.jsonl {len(feats)}: "
+            f"using the first {min(len(frames), len(feats))}"
+        )
+    for fr, fj in zip(frames, feats):
+        try:
+            run.features.append(FeatureRecord(float(fr["t_wall"]), _features_from_json(fj), fj.get("seq")))
+        except (KeyError, ValueError, TypeError) as exc:
+            w.append(f"features: a bad row skipped ({exc!r})")
+    run.control = _read_csv(folder / "control.csv", w)
+    run.events = _read_jsonl(folder / "events.jsonl", w)
+    for name in ("config.json", "summary.json"):
+        f = folder / name
+        if f.is_file():
+            try:
+                data = json.loads(f.read_text(encoding="utf-8"))
+            except json.JSONDecodeError as exc:
+                w.append(f"{name}: not readable JSON ({exc}); ignored")
+                continue
+            if name == "config.json":
+                run.config = data
+            else:
+                run.summary = data
+    return run
+
+
+# -- config: recorded + overrides --------------------------------------------------------------------------
+
+
+def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``, table by table (as ``extends`` merges TOML files)."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def merge_overrides(config: Mapping[str, Any] | None, overrides: Iterable[Mapping[str, Any]] = ()) -> dict[str, Any]:
+    out: dict[str, Any] = json.loads(json.dumps(config or {}))  # deep copy of plain JSON data
+    for o in overrides:
+        out = deep_merge(out, o)
+    return out
+
+
+def parse_assignment(text: str) -> dict[str, Any]:
+    """``gains.k1=0.5`` -> ``{"gains": {"k1": 0.5}}`` (the value is TOML/JSON: numbers, lists, strings)."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {text!r}: expected TABLE.KEY=VALUE, e.g. gains.k1=0.5")
+    try:
+        parsed: Any = json.loads(value)
+    except json.JSONDecodeError:
+        low = value.strip().lower()
+        parsed = {"true": True, "false": False}.get(low, value.strip().strip('"'))
+    out: dict[str, Any] = {}
+    node = out
+    parts = key.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = parsed
+    return out
+
+
+def _is_settings_dump(cfg: Mapping[str, Any]) -> bool:
+    """config.json written from an ``AppSettings`` object (not from the TOML tables)."""
+    return isinstance(cfg.get("setpoints"), Mapping) and isinstance(cfg.get("mission"), Mapping)
+
+
+def _dataclass_from(
+    cls: type, data: Mapping[str, Any], arrays: tuple[str, ...] = (), tuples: tuple[str, ...] = ()
+) -> Any:
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"config {cls.__name__}: unknown field(s) {', '.join(sorted(unknown))}")
+    kw: dict[str, Any] = {}
+    for k, v in data.items():
+        if k in arrays and v is not None:
+            v = np.asarray(v, dtype=float)
+        elif k in tuples and isinstance(v, list):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        kw[k] = v
+    try:
+        return cls(**kw)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"config {cls.__name__}: {exc}") from None
+
+
+def settings_from_config(cfg: Mapping[str, Any]) -> AppSettings:
+    """The ``AppSettings`` of a run from its config.json: the TOML tables (``[link]``, ``[app]`` ...) or a
+    dump of the settings object itself."""
+    quiet = dict(records_dir=None, status=False, handle_signals=False)
+    if not _is_settings_dump(cfg):
+        return AppSettings.from_config(cfg, "config.json", **quiet)
+    kw: dict[str, Any] = {}
+    for k, v in cfg.items():
+        if k == "link":
+            kw[k] = _dataclass_from(LinkSettings, v)
+        elif k == "setpoints":
+            kw[k] = _dataclass_from(SetpointConfig, v, arrays=("rate_lead_time", "torque_full_scale"))
+        elif k == "mission":
+            kw[k] = _dataclass_from(MissionConfig, v, tuples=("streams", "start_position"))
+        elif k == "hold_gains":
+            kw[k] = _dataclass_from(HoldGains, v)
+        elif k == "inertia":
+            kw[k] = np.asarray(v, dtype=float)
+        elif k in ("records_dir", "run_name", "config_sources", "config_data", "wall_timeout"):
+            continue
+        else:
+            kw[k] = v
+    kw.update(quiet)
+    names = {f.name for f in dataclasses.fields(AppSettings)}
+    unknown = set(kw) - names
+    if unknown:
+        raise ConfigError(f"config: unknown settings field(s) {', '.join(sorted(unknown))}")
+    try:
+        return AppSettings(**kw)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"config: {exc}") from None
+
+
+def controller_from_config(cfg: Mapping[str, Any]) -> Any | None:
+    """``IbvsController(gains, control_target, model)`` from the scenario tables of a config (``[vehicle]``,
+    ``[target]``, ``[setpoint]``, ``[gains]``), as the app is given it; None if the config has no scenario."""
+    if not all(isinstance(cfg.get(k), Mapping) for k in ("vehicle", "target", "setpoint", "gains")):
+        return None
+    from sim_bridge.plant import VehicleParams
+
+    from .control import Gains, IbvsController
+    from .scenario import Scenario, SetPoint, Target
+
+    src = "config: "
+    sc = Scenario(
+        name=str(cfg.get("scenario", {}).get("name", "replay"))
+        if isinstance(cfg.get("scenario"), Mapping)
+        else "replay",
+        path=Path("config.json"),
+        description="",
+        duration=0.0,
+        vehicle=VehicleParams.from_fields(Fields(cfg["vehicle"], "vehicle", src)),
+        perturbations=None,  # type: ignore[arg-type]  (not used by the controller)
+        target=Target.from_fields(Fields(cfg["target"], "target", src)),
+        setpoint=SetPoint.from_fields(Fields(cfg["setpoint"], "setpoint", src)),
+        gains=Gains.from_fields(Fields(cfg["gains"], "gains", src)),
+        initial=None,  # type: ignore[arg-type]
+        sensing=None,  # type: ignore[arg-type]
+        sim=None,  # type: ignore[arg-type]
+    )
+    return IbvsController(sc.gains, sc.control_target(), sc.model())
+
+
+class EkfEstimator:
+    """The app's ``Estimator`` protocol (``handle(sample)``, ``estimate()``) on ``estimator.ekf.ErrorStateEkf``:
+    IMU samples drive it, attitude and velocity telemetry are its measurements. It aligns on the first
+    attitude sample (and the newest NED velocity, if any)."""
+
+    def __init__(self, config: Any = None) -> None:
+        from estimator.config import EstimatorConfig
+        from estimator.ekf import ErrorStateEkf
+
+        self.ekf = ErrorStateEkf(config or EstimatorConfig())
+        self._v_ned = np.zeros(3)
+        self._t: float | None = None
+        self._pos: np.ndarray | None = None
+
+    def handle(self, sample: Any) -> None:
+        ekf = self.ekf
+        if isinstance(sample, (AttitudeSample, OdometrySample)) and not ekf.initialized:
+            v = self._v_ned
+            if isinstance(sample, OdometrySample):
+                v = quat_to_rot(sample.q) @ sample.velocity_body
+            ekf.initialize(sample.t, sample.q, v)
+        if isinstance(sample, ImuSample):
+            ekf.push_imu(sample.t, sample.gyro, sample.accel)
+        elif isinstance(sample, AttitudeSample):
+            ekf.push_attitude(sample.t, sample.q)
+        elif isinstance(sample, PositionSample):
+            self._v_ned, self._pos = sample.velocity, sample.position
+            if ekf.initialized:
+                ekf.push_velocity_ned(sample.t, sample.velocity)
+        elif isinstance(sample, OdometrySample):
+            self._pos = sample.position
+            ekf.push_attitude(sample.t, sample.q)
+            ekf.push_velocity_body(sample.t, sample.velocity_body)
+        self._t = sample.t if self._t is None else max(self._t, sample.t)
+
+    def estimate(self) -> VehicleState | None:
+        if not self.ekf.initialized or self._t is None:
+            return None
+        e = self.ekf.estimate(self._t)
+        return VehicleState(e.t, e.rotation, e.velocity, e.omega, self._pos)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return dict(self.ekf.counters)
+
+
+def estimator_from_config(kind: str, cfg: Mapping[str, Any]) -> Any:
+    if kind == "telemetry":
+        return TelemetryEstimator()
+    if kind == "ekf":
+        from estimator.config import EstimatorConfig
+
+        gravity = None
+        if isinstance(cfg.get("vehicle"), Mapping) and "gravity" in cfg["vehicle"]:
+            gravity = float(cfg["vehicle"]["gravity"])
+        table = cfg.get("estimator", {})
+        return EkfEstimator(EstimatorConfig.from_fields(Fields(table, "estimator", "config: "), gravity=gravity))
+    raise ConfigError(f"estimator {kind!r}: expected 'telemetry' or 'ekf'")
+
+
+# -- the host the app's Telemetry parser needs -----------------------------------------------------------------
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def time(self) -> float:
+        return self.now
+
+
+class _MissionInputs:
+    """What ``Telemetry`` hands to the mission (ACKs, parameters), recorded instead of acted on."""
+
+    def __init__(self, cfg: MissionConfig) -> None:
+        self.cfg = cfg
+        self.params: list[tuple[str, float]] = []
+        self.acks: list[tuple[int, int]] = []
+
+    def on_ack(self, command: int, result: int) -> None:
+        self.acks.append((command, result))
+
+    def on_param(self, name: str, value: float) -> None:
+        self.params.append((name, value))
+
+    def hover_thrust(self) -> float | None:
+        for name, value in self.params:
+            if name == self.cfg.hover_param and 0.0 < value < 1.0 and math.isfinite(value):
+                return float(value)
+        return None
+
+
+class _Host:
+    """The part of ``OffboardApp`` that ``offboard.app.Telemetry`` talks to."""
+
+    def __init__(self, settings: AppSettings, estimator: Any) -> None:
+        self.settings = settings
+        self.estimator = estimator
+        self.mission = _MissionInputs(settings.mission)
+        self.loop = _Clock()
+        self.events: list[tuple[str, dict[str, Any]]] = []
+
+    def on_state_sample(self, t: float) -> None:
+        pass
+
+    def on_step_marker(self, t: float) -> None:
+        pass
+
+    def wake_mission(self) -> None:
+        pass
+
+    def record_event(self, kind: str, **fields: Any) -> None:
+        self.events.append((kind, fields))
+
+
+# -- one control step, as OffboardApp._control_step makes it -----------------------------------------------------
+
+
+@dataclass
+class StepResult:
+    mode: str
+    output: Any  # controller / hold output, or None (idle)
+    setpoint: Any  # RatesSetpoint | TorqueSetpoint | None (refused)
+    message: Any  # the pymavlink message, or None
+    stamp: float
+    error: str = ""
+
+
+class ControlStepper:
+    """The app's control step (``OffboardApp._control_step`` with ``_servo_output`` and ``_hold_output``)
+    rebuilt from the same pieces: the controller object, ``PoseHold`` with the app's gains, ``setpoint`` and
+    ``setpoint_message``. Keep in step with offboard/app.py (the replay test fails when they diverge)."""
+
+    def __init__(self, settings: AppSettings, controller: Any) -> None:
+        self.settings = settings
+        self.controller = controller
+        sp = settings.setpoints
+        self.pose_hold = PoseHold(sp.mass, sp.gravity, settings.inertia, replace(settings.hold_gains, k_rate=1.0))
+        self.k_rate = 1.0 / sp.rate_lead_time
+        self.servo_started = False
+        self.last_output: Any = None
+        self.controller_errors = 0
+        self.setpoint_errors = 0
+
+    def step(
+        self,
+        est: VehicleState | None,
+        mode: str,
+        features: Any,
+        telemetry: Telemetry,
+        hover: float,
+        hold_position: np.ndarray | None,
+    ) -> StepResult:
+        s = self.settings
+        vt = telemetry.vehicle_time
+        stamp = vt if vt is not None else 0.0
+        out = None
+        err = ""
+        if mode != "servo":
+            self.servo_started = False
+        try:
+            if est is None or mode == "idle":
+                sp = hold_setpoint(est.t if est is not None else 0.0, s.setpoints)
+            else:
+                if mode == "servo":
+                    out, err = self._servo_output(est, features)
+                if out is None:
+                    out = self._hold_output(est, mode, telemetry, hold_position)
+                sp = setpoint(out, est.omega, s.setpoints, hover)
+        except SetpointError as exc:
+            self.setpoint_errors += 1
+            err = f"setpoint refused: {exc}"
+            out = self._hold_output(est, "hover", telemetry, hold_position) if est is not None else None
+            try:
+                sp = setpoint(out, est.omega, s.setpoints, hover) if out is not None and est is not None else None
+            except SetpointError:
+                sp = None
+            if sp is None:
+                return StepResult(mode, out, None, None, stamp, err)
+        if out is not None:
+            self.last_output = out
+        msg = setpoint_message(sp, s.link.target_system, s.link.target_component, stamp)
+        return StepResult(mode, out, sp, msg, stamp, err)
+
+    def _servo_output(self, est: VehicleState, features: Any) -> tuple[Any, str]:
+        s = self.settings
+        if self.controller is None:
+            return None, "no controller in the config"
+        if not self.servo_started:
+            self.servo_started = True
+            reset = getattr(self.controller, "reset", None)
+            if callable(reset):
+                thrust = float(getattr(self.last_output, "thrust", s.setpoints.mass * s.setpoints.gravity))
+                try:
+                    reset(thrust, 0.0, est.t)
+                except TypeError:
+                    reset()
+        try:
+            out = self.controller.update(est, features)
+            for name in ("t", "thrust", "tau", "torque"):
+                getattr(out, name)
+        except Exception as exc:
+            self.controller_errors += 1
+            return None, f"controller failed: {exc!r}"
+        return out, ""
+
+    def _hold_output(self, est: VehicleState, mode: str, tel: Telemetry, hold_position: np.ndarray | None) -> Any:
+        m = self.settings.mission
+        pos = tel.position if tel.position is not None else est.position
+        if pos is None:
+            pos = np.zeros(3)
+            vel = np.zeros(3)
+        else:
+            vel = tel.velocity_ned if tel.velocity_ned is not None else est.rotation @ est.velocity
+        if mode == "takeoff":
+            target, yaw = np.asarray(m.start_position, dtype=float), m.start_yaw
+        else:
+            target = hold_position if hold_position is not None else pos
+            yaw = rot_to_euler(est.rotation)[2]
+        out = self.pose_hold.update(est.t, pos, vel, est.rotation, est.omega, target, yaw, mode)
+        tau = out.tau * self.k_rate
+        inertia = self.settings.inertia
+        torque = inertia @ tau + np.cross(est.omega, inertia @ est.omega)
+        return replace(out, tau=tau, torque=torque)
+
+
+# -- the replay ------------------------------------------------------------------------------------------
+
+
+def setpoint_values(msg: Any) -> tuple[float, float, float, float]:
+    """The four recorded numbers of a setpoint message (rates + throttle, or 4 controls)."""
+    if msg.get_type() == "SET_ATTITUDE_TARGET":
+        return (float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate), float(msg.thrust))
+    c = list(msg.controls)
+    return (float(c[0]), float(c[1]), float(c[2]), float(c[3]))
+
+
+def setpoint_stamp(msg: Any) -> float:
+    if msg.get_type() == "SET_ATTITUDE_TARGET":
+        return msg.time_boot_ms * 1e-3
+    return msg.time_usec * 1e-6
+
+
+_DECODER = mavlink.MAVLink(None)
+
+
+def encode_like(msg: Any, recorded: TlogRecord) -> bytes:
+    """``msg`` packed as the recorded packet's sender would have: same sysid, compid, sequence, version."""
+    rm = recorded.msg
+    mav = mavlink.MAVLink(None, srcSystem=rm.get_srcSystem(), srcComponent=rm.get_srcComponent())
+    mav.seq = rm.get_seq()
+    return bytes(msg.pack(mav, force_mavlink1=recorded.raw[0] == 0xFE))
+
+
+@dataclass
+class ReplayStep:
+    index: int
+    t_wall: float
+    stamp: float
+    phase: str
+    recorded: tuple[float, float, float, float]
+    replayed: tuple[float, float, float, float] | None
+    identical: bool
+    status: str = ""
+    delta1_norm: float = math.nan
+    lyapunov: float = math.nan
+    thrust_n: float = math.nan
+    estimate: tuple[float, ...] = ()  # roll, pitch, yaw, vx, vy, vz (body), p, q, r
+    error: str = ""
+
+
+@dataclass
+class EstimatorPoint:
+    t: float
+    estimate: tuple[float, ...]  # roll, pitch, yaw, vn, ve, vd
+    reference: tuple[float, ...]  # the autopilot's: roll, pitch, yaw, vn, ve, vd (nan where missing)
+
+
+@dataclass
+class ReplayResult:
+    steps: list[ReplayStep]
+    estimator_points: list[EstimatorPoint]
+    mode: str  # "control" (setpoints re-computed) or "estimator" (foreign tlog: the estimator alone)
+    estimator: str
+    hover_thrust: float | None
+    overrides: list[dict[str, Any]]
+    config: dict[str, Any]
+    features_fed: int
+    packets_fed: int
+    warnings: list[str]
+    tlog: TlogStats
+    counters: dict[str, int] = field(default_factory=dict)
+
+    def diff_summary(self) -> dict[str, Any]:
+        steps = self.steps
+        comparable = [s for s in steps if s.replayed is not None]
+        out: dict[str, Any] = {
+            "mode": self.mode,
+            "estimator": self.estimator,
+            "overrides": self.overrides,
+            "hover_thrust": self.hover_thrust,
+            "setpoints_recorded": len(steps),
+            "setpoints_replayed": len(comparable),
+            "identical": sum(s.identical for s in steps),
+            "different": sum(1 for s in comparable if not s.identical),
+            "not_replayed": len(steps) - len(comparable),
+            "features_fed": self.features_fed,
+            "packets_fed": self.packets_fed,
+            "tlog": {
+                "records": self.tlog.records,
+                "bad_spans": [dataclasses.asdict(b) for b in self.tlog.bad_spans],
+                "bad_bytes": self.tlog.bad_bytes,
+            },
+            "warnings": self.warnings,
+            "counters": self.counters,
+        }
+        if comparable:
+            rec = np.array([s.recorded for s in comparable])
+            rep = np.array([s.replayed for s in comparable])
+            d = rep - rec
+            out["max_abs_diff"] = np.abs(d).max(axis=0).tolist()
+            out["rms_diff"] = np.sqrt(np.mean(d**2, axis=0)).tolist()
+            by_phase: dict[str, dict[str, int]] = {}
+            for s in comparable:
+                b = by_phase.setdefault(s.phase, {"steps": 0, "identical": 0})
+                b["steps"] += 1
+                b["identical"] += int(s.identical)
+            out["by_phase"] = by_phase
+            first = next((s for s in comparable if not s.identical), None)
+            if first is not None:
+                out["first_difference"] = {
+                    "index": first.index,
+                    "stamp": first.stamp,
+                    "phase": first.phase,
+                    "recorded": list(first.recorded),
+                    "replayed": list(first.replayed or ()),
+                }
+        if self.estimator_points:
+            est = np.array([p.estimate for p in self.estimator_points])
+            ref = np.array([p.reference for p in self.estimator_points])
+            d = est - ref
+            d[:, :3] = (d[:, :3] + math.pi) % (2.0 * math.pi) - math.pi
+            ok = np.all(np.isfinite(d), axis=1)
+            if ok.any():
+                dd = d[ok]
+                out["estimator_vs_autopilot"] = {
+                    "points": int(ok.sum()),
+                    "rms_attitude_deg": np.degrees(np.sqrt(np.mean(dd[:, :3] ** 2, axis=0))).tolist(),
+                    "rms_velocity_ned_m_s": np.sqrt(np.mean(dd[:, 3:] ** 2, axis=0)).tolist(),
+                    "max_attitude_deg": float(np.degrees(np.abs(dd[:, :3]).max())),
+                }
+        return out
+
+
+def _vehicle_of(records: list[TlogRecord]) -> tuple[int, int] | None:
+    for r in records:
+        if r.type == "HEARTBEAT" and r.msg.type not in GCS_OR_COMPANION_TYPES and r.msg.autopilot != 8:
+            return r.msg.get_srcSystem(), r.msg.get_srcComponent()
+    return None
+
+
+def _own_ids(run: RunData, settings: AppSettings) -> tuple[int, int]:
+    for r in run.records:
+        if r.link == LINK_OUT and r.type in SETPOINT_TYPES:
+            return r.msg.get_srcSystem(), r.msg.get_srcComponent()
+    return settings.link.sysid, settings.link.compid
+
+
+def _control_phases(run: RunData, outs: list[TlogRecord]) -> list[tuple[str, str]]:
+    """(phase, status) of each recorded setpoint, from the control.csv row with the same stamp, in order
+    (rows whose setpoint never reached the wire - no peer yet - have no packet and are skipped)."""
+    rows = run.control
+    out: list[tuple[str, str]] = []
+    j = 0
+    last = ("idle", "")
+    for r in outs:
+        want = setpoint_stamp(r.msg)
+        k = j
+        found = None
+        while k < len(rows):
+            try:
+                t = float(rows[k]["t"])
+            except ValueError:
+                k += 1
+                continue
+            same = (
+                round(t * 1000.0) == r.msg.time_boot_ms if r.type == "SET_ATTITUDE_TARGET" else abs(t - want) < 1.5e-6
+            )
+            if same:
+                found = k
+                break
+            k += 1
+        if found is None:
+            out.append(last)  # control.csv ends earlier (crash): the phase continues
+            continue
+        last = (rows[found].get("phase", "idle"), rows[found].get("status", ""))
+        out.append(last)
+        j = found + 1
+    return out
+
+
+def _leave_snapshots(run: RunData) -> list[float]:
+    """Wall times at which the mission entered LEAVE (the hold position is the telemetry position then)."""
+    return sorted(
+        float(e["t_wall"])
+        for e in run.events
+        if e.get("event") == "transition" and e.get("dst") == "leave" and "t_wall" in e
+    )
+
+
+def _estimate_tuple(est: VehicleState | None) -> tuple[float, ...]:
+    if est is None:
+        return ()
+    r, p, y = rot_to_euler(est.rotation)
+    return (float(r), float(p), float(y), *map(float, est.velocity), *map(float, est.omega))
+
+
+def _law_figures(out: Any) -> tuple[float, float]:
+    law = getattr(out, "law", None)
+    primary = getattr(law, "primary", None)
+    if primary is None:
+        return math.nan, math.nan
+    return float(np.linalg.norm(primary.delta1)), float(primary.lyapunov)
+
+
+def replay(
+    run: RunData,
+    overrides: Iterable[Mapping[str, Any]] = (),
+    *,
+    estimator: str | None = None,
+    controller: Any = None,
+    progress: Progress = None,
+) -> ReplayResult:
+    """Replay ``run`` (see the module docstring). ``estimator``: "telemetry" (the app's default) or "ekf";
+    default: "telemetry" for a run folder, "ekf" for a foreign tlog. ``controller`` replaces the one built
+    from the config (for runs flown with another controller object)."""
+    overrides = list(overrides)
+    cfg = merge_overrides(run.config, overrides)
+    control_mode = run.run_folder
+    kind = estimator or ("telemetry" if control_mode else "ekf")
+    if control_mode:
+        settings = settings_from_config(cfg)
+    else:
+        settings = settings_from_config({k: v for k, v in cfg.items() if k in ("vehicle", "estimator", "app")})
+        veh = _vehicle_of(run.records)
+        if veh is not None:
+            settings = replace(settings, link=replace(settings.link, target_system=veh[0], target_component=veh[1]))
+    est = estimator_from_config(kind, cfg)
+    ctl = controller if controller is not None else (controller_from_config(cfg) if control_mode else None)
+    host = _Host(settings, est)
+    tel = Telemetry(host)  # type: ignore[arg-type]  (the app's own parser)
+    stepper = ControlStepper(settings, ctl)
+    own = _own_ids(run, settings) if control_mode else None
+    outs = (
+        [
+            r
+            for r in run.records
+            if r.link == LINK_OUT
+            and r.type in SETPOINT_TYPES
+            and own is not None
+            and (r.msg.get_srcSystem(), r.msg.get_srcComponent()) == own
+        ]
+        if control_mode
+        else []
+    )
+    phases = _control_phases(run, outs) if control_mode else []
+    out_index = {id(r): i for i, r in enumerate(outs)}
+    hover_summary = (run.summary or {}).get("hover_thrust") if not overrides or not _touches_hover(overrides) else None
+    leaves = _leave_snapshots(run) if control_mode else []
+
+    # merged sequence: tlog records (file order), feature results and LEAVE snapshots by wall time
+    seq: list[tuple[float, int, int, Any]] = []
+    for i, r in enumerate(run.records):
+        seq.append((r.t, 1, i, r))
+    if control_mode:
+        for i, f in enumerate(run.features):
+            seq.append((f.t_wall, 0, i, f))
+        for i, t in enumerate(leaves):
+            seq.append((t, 2, i, None))
+    seq.sort(key=lambda x: (x[0], x[1], x[2]))
+
+    features: Any = None
+    hold_position: np.ndarray | None = None
+    steps: list[ReplayStep] = []
+    points: list[EstimatorPoint] = []
+    fed_f = fed_p = 0
+    ref_att: tuple[float, float, float] | None = None
+    ref_vel: tuple[float, float, float] | None = None
+    last_point_t = -math.inf
+    n = len(seq)
+    for k, (t_wall, kind_i, _i, item) in enumerate(seq):
+        if progress is not None and k % 2000 == 0:
+            progress(k / max(n, 1))
+        host.loop.now = t_wall
+        if kind_i == 0:
+            features = item.features
+            fed_f += 1
+            continue
+        if kind_i == 2:
+            hold_position = None if tel.position is None else np.asarray(tel.position, dtype=float).copy()
+            continue
+        r: TlogRecord = item
+        incoming = r.link == LINK_IN if control_mode else True
+        if incoming:
+            if control_mode and own is not None and (r.msg.get_srcSystem(), r.msg.get_srcComponent()) == own:
+                continue
+            tel(r.msg)
+            fed_p += 1
+            if not control_mode:
+                if r.type == "ATTITUDE_QUATERNION":
+                    q = np.array([r.msg.q1, r.msg.q2, r.msg.q3, r.msg.q4])
+                    if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
+                        ref_att = tuple(float(x) for x in rot_to_euler(quat_to_rot(q / np.linalg.norm(q))))
+                    e = est.estimate()
+                    t_att = r.msg.time_boot_ms * 1e-3
+                    if e is not None and t_att - last_point_t >= 0.02 - 1e-9:
+                        last_point_t = t_att
+                        v_ned = e.rotation @ e.velocity
+                        eul = tuple(float(x) for x in rot_to_euler(e.rotation))
+                        points.append(
+                            EstimatorPoint(
+                                t_att,
+                                (*eul, *map(float, v_ned)),
+                                (*(ref_att or (math.nan,) * 3), *(ref_vel or (math.nan,) * 3)),
+                            )
+                        )
+                elif r.type == "LOCAL_POSITION_NED":
+                    ref_vel = (float(r.msg.vx), float(r.msg.vy), float(r.msg.vz))
+            continue
+        idx = out_index.get(id(r))
+        if idx is None:
+            continue
+        phase, status = phases[idx]
+        hover = hover_summary if hover_summary is not None else host.mission.hover_thrust()
+        if hover is None:
+            hover = settings.setpoints.hover_thrust
+        e = est.estimate()
+        res = stepper.step(e, phase, features, tel, hover, hold_position)
+        recorded = setpoint_values(r.msg)
+        replayed = None
+        identical = False
+        if res.message is not None:
+            buf = encode_like(res.message, r)
+            identical = buf == r.raw
+            replayed = setpoint_values(_DECODER.decode(bytearray(buf)))  # as the vehicle would read it
+        d1, lyap = _law_figures(res.output)
+        steps.append(
+            ReplayStep(idx, r.t, setpoint_stamp(r.msg), phase, recorded, replayed, identical,
+                       getattr(res.output, "status", status), d1, lyap,
+                       float(getattr(res.output, "thrust", math.nan)), _estimate_tuple(e), res.error)
+        )  # fmt: skip
+    if progress is not None:
+        progress(1.0)
+    counters = {"controller_errors": stepper.controller_errors, "setpoint_errors": stepper.setpoint_errors,
+                "rejected_samples": tel.rejected}  # fmt: skip
+    if isinstance(est, EkfEstimator):
+        counters.update({f"ekf_{k}": v for k, v in est.counters.items()})
+    warnings = list(run.warnings)
+    if control_mode and ctl is None and any(p == "servo" for p, _ in phases):
+        warnings.append("the config has no scenario ([vehicle], [target], [setpoint], [gains]): servo steps "
+                        "are not re-computed (pass the controller to replay())")  # fmt: skip
+    return ReplayResult(
+        steps=steps,
+        estimator_points=points,
+        mode="control" if control_mode else "estimator",
+        estimator=kind,
+        hover_thrust=host.mission.hover_thrust() if hover_summary is None else hover_summary,
+        overrides=overrides,
+        config=cfg,
+        features_fed=fed_f,
+        packets_fed=fed_p,
+        warnings=warnings,
+        tlog=run.tlog_stats,
+        counters=counters,
+    )
+
+
+def _touches_hover(overrides: Iterable[Mapping[str, Any]]) -> bool:
+    for o in overrides:
+        app = o.get("app")
+        if isinstance(app, Mapping) and ("hover_thrust_default" in app or "hover_thrust_param" in app):
+            return True
+    return False
+
+
+# -- files ---------------------------------------------------------------------------------------------------
+
+REPLAY_COLUMNS = (
+    "index", "t_wall", "t", "phase", "status",
+    "rec_0", "rec_1", "rec_2", "rec_3", "rep_0", "rep_1", "rep_2", "rep_3",
+    "diff_0", "diff_1", "diff_2", "diff_3", "identical",
+    "delta1_norm", "lyapunov", "thrust_N",
+    "est_roll", "est_pitch", "est_yaw", "est_vx", "est_vy", "est_vz", "est_p", "est_q", "est_r", "error",
+)  # fmt: skip
+ESTIMATOR_COLUMNS = (
+    "t", "roll", "pitch", "yaw", "vn", "ve", "vd", "ap_roll", "ap_pitch", "ap_yaw", "ap_vn", "ap_ve", "ap_vd",
+)  # fmt: skip
+
+
+def write_replay(result: ReplayResult, out_dir: str | Path) -> dict[str, Path]:
+    """``control_replayed.csv`` (recorded beside re-computed setpoints), ``estimator_replayed.csv`` (foreign
+    tlogs) and ``diff.json`` in ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    if result.mode == "control":
+        p = out / "control_replayed.csv"
+        with open(p, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh)
+            w.writerow(REPLAY_COLUMNS)
+            for s in result.steps:
+                rep = s.replayed if s.replayed is not None else (math.nan,) * 4
+                est = s.estimate if s.estimate else (math.nan,) * 9
+                w.writerow((
+                    s.index, f"{s.t_wall:.6f}", f"{s.stamp:.6f}", s.phase, s.status,
+                    *(repr(v) for v in s.recorded), *(repr(v) for v in rep),
+                    *(repr(a - b) for a, b in zip(rep, s.recorded)), int(s.identical),
+                    repr(s.delta1_norm), repr(s.lyapunov), repr(s.thrust_n), *(repr(v) for v in est), s.error,
+                ))  # fmt: skip
+        paths["control"] = p
+    if result.estimator_points:
+        p = out / "estimator_replayed.csv"
+        with open(p, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh)
+            w.writerow(ESTIMATOR_COLUMNS)
+            for pt in result.estimator_points:
+                w.writerow((f"{pt.t:.6f}", *(repr(v) for v in pt.estimate), *(repr(v) for v in pt.reference)))
+        paths["estimator"] = p
+    p = out / "diff.json"
+    p.write_text(json.dumps(_json_safe(result.diff_summary()), indent=2) + "\n", encoding="utf-8")
+    paths["diff"] = p
+    return paths
+
+
+def _json_safe(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, Mapping):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return _json_safe(x.item())
+    return x
+
+
+def format_diff(summary: Mapping[str, Any]) -> str:
+    """A few lines for the terminal."""
+    lines = []
+    if summary.get("mode") == "estimator":
+        ev = summary.get("estimator_vs_autopilot")
+        lines.append(f"estimator-only replay ({summary['estimator']}) on {summary['packets_fed']} packets")
+        if ev:
+            att = ", ".join(f"{v:.3f}" for v in ev["rms_attitude_deg"])
+            vel = ", ".join(f"{v:.3f}" for v in ev["rms_velocity_ned_m_s"])
+            lines.append(f"  vs the autopilot's estimate ({ev['points']} points): RMS attitude [{att}] deg "
+                         f"(roll, pitch, yaw), RMS velocity [{vel}] m/s (N, E, D)")  # fmt: skip
+    else:
+        lines.append(
+            f"replayed {summary['setpoints_replayed']} of {summary['setpoints_recorded']} setpoints "
+            f"({summary['estimator']} estimator, {summary['features_fed']} feature results): "
+            f"{summary['identical']} identical, {summary['different']} different"
+        )
+        if "max_abs_diff" in summary:
+            lines.append(
+                "  max |replayed - recorded| per channel: " + ", ".join(f"{v:.3g}" for v in summary["max_abs_diff"])
+            )
+        if "first_difference" in summary:
+            fd = summary["first_difference"]
+            lines.append(f"  first difference: setpoint #{fd['index']} at t = {fd['stamp']:.3f} s ({fd['phase']})")
+        for ph, b in summary.get("by_phase", {}).items():
+            lines.append(f"  {ph}: {b['identical']}/{b['steps']} identical")
+    for w in summary.get("warnings", []):
+        lines.append(f"  warning: {w}")
+    return "\n".join(lines)
+
+
+__all__ = [
+    "ControlStepper",
+    "EkfEstimator",
+    "ReplayResult",
+    "ReplayStep",
+    "RunData",
+    "controller_from_config",
+    "encode_like",
+    "format_diff",
+    "load_run",
+    "merge_overrides",
+    "parse_assignment",
+    "replay",
+    "settings_from_config",
+    "write_replay",
+]

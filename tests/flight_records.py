@@ -1,0 +1,92 @@
+"""Real flight records for the replay / report tests: the offboard app flies a whole mission (streams,
+OFFBOARD, arm, take-off, IBVS servo on two lines, land) against the scripted PX4-like vehicle on UDP
+loopback, with the real IbvsController and exact line features from the vehicle's true pose at 30 Hz.
+The run folder is written by the app's own RunRecorder. One flight per test session (~6 s)."""
+
+from __future__ import annotations
+
+import asyncio
+import copy
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from offboard.app import AppSettings, run_app
+from offboard.config import Fields
+from offboard.features import exact_features
+from offboard.geometry import quat_to_rot
+from offboard.replay import controller_from_config
+from offboard.scenario import Target
+from tests.scripted_vehicle import Script, ScriptedVehicle
+
+START = (1.0, 0.5, 0.0)
+
+CONFIG: dict[str, Any] = {
+    "vehicle": {"mass": 0.6, "inertia_diag": [0.4, 0.4, 0.6], "gravity": 10.0, "arm": 0.25, "kappa": 0.01},
+    # two lines 2 m apart, 2 m below the start pose (z = -0.6): the goal is 2 m above them, centred
+    "target": {"direction": [1.0, 0.0, 0.0], "center": [0.0, 0.0, 1.4], "count": 2, "spacing": 2.0},
+    "setpoint": {"height": 2.0, "speed": 0.3, "lateral": 0.0, "goal_ramp_time": 1.0},
+    "gains": {"k1": 0.4, "k2": 6.0, "k3": 3.5, "k4": 2.0, "l2": 1.0, "l3": 1.0, "l4": 1.0, "c1": 1.0, "c2": 1.0,
+              "lambda_min": 0.01, "lambda_max": 5.0},
+    "link": {"connect": "udpout:127.0.0.1:9", "sysid": 7},
+    "app": {
+        "output": "rates",
+        "control_rate_hz": 250.0,
+        "clock": "wall",
+        "servo_duration": 2.5,
+        "prestream_time": 0.6,
+        "start_position": [1.0, 0.5, -0.6],
+        "takeoff_tolerance": 0.2,
+        "takeoff_speed_tolerance": 0.3,
+        "takeoff_settle": 0.2,
+        "takeoff_timeout": 15.0,
+        "status": False,
+        "streams": {"ODOMETRY": 0.0, "LOCAL_POSITION_NED": 50.0, "EXTENDED_SYS_STATE": 10.0},
+    },
+    "failsafe": {"command_timeout": 0.3, "features_lost_timeout": 0.4, "land_timeout": 10.0, "vehicle_timeout": 5.0},
+}
+
+
+async def _features(vehicle: ScriptedVehicle, lines, rate: float = 30.0):
+    while True:
+        await asyncio.sleep(1.0 / rate)
+        st = vehicle.state
+        try:
+            yield exact_features(lines, st.position.copy(), quat_to_rot(st.quaternion), st.time)
+        except ValueError:
+            continue
+
+
+async def _fly(folder: Path, config: dict[str, Any]) -> Any:
+    vehicle = ScriptedVehicle(Script(hover_param=0.42), position=START)
+    port = await vehicle.start()
+    data = copy.deepcopy(config)
+    data["link"]["connect"] = f"udpout:127.0.0.1:{port}"
+    settings = AppSettings.from_config(
+        data, records_dir=folder, run_name="flight", status=False, handle_signals=False, wall_timeout=40.0
+    )
+    lines = Target.from_fields(Fields(data["target"], "target")).lines()
+    try:
+        features = _features(vehicle, lines)
+        return await run_app(settings, controller=controller_from_config(data), feature_source=features)
+    finally:
+        await vehicle.stop()
+
+
+_CACHE: dict[str, Any] = {}
+
+
+def app_run(base: Path) -> tuple[Path, Any]:
+    """(run folder, RunSummary) of one real app flight, made once per session under ``base``."""
+    if "run" not in _CACHE:
+        summary = asyncio.run(asyncio.wait_for(_fly(base, CONFIG), 60.0))
+        assert summary.outcome == "completed", summary
+        _CACHE["run"] = (Path(summary.run_dir), summary)
+    return _CACHE["run"]
+
+
+__all__ = ["CONFIG", "app_run", "np"]

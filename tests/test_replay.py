@@ -1,0 +1,140 @@
+"""offboard.replay on a real app run (tests/flight_records.py: the app flies a whole mission against the
+scripted vehicle on UDP loopback, wall clock, real IBVS controller) and on a bare tlog."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from offboard.config import ConfigError
+from offboard.replay import load_run, parse_assignment, replay, write_replay
+from tests.flight_records import app_run
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    return app_run(tmp_path_factory.mktemp("flight"))
+
+
+@pytest.fixture(scope="module")
+def run(flight):
+    return load_run(flight[0])
+
+
+@pytest.fixture(scope="module")
+def same(run):
+    return replay(run)
+
+
+def test_replay_with_the_recorded_config_reproduces_every_setpoint_bit_for_bit(flight, run, same):
+    _, summary = flight
+    steps = same.steps
+    assert len(steps) == summary.setpoints_sent > 1000
+    assert all(s.replayed is not None for s in steps)
+    bad = [s for s in steps if not s.identical]
+    assert not bad, f"{len(bad)} setpoints differ, first: {bad[0]}"
+    # every phase of the mission was replayed, and the servo steps ran the IBVS law on the features
+    phases = {s.phase for s in steps}
+    assert {"idle", "takeoff", "servo", "hover"} <= phases
+    servo = [s for s in steps if s.phase == "servo"]
+    assert all(s.status == "servo" for s in servo)
+    assert max(s.delta1_norm for s in servo) > 0.05 and np.isfinite([s.lyapunov for s in servo]).all()
+    assert same.features_fed == summary.frames and same.hover_thrust == pytest.approx(0.42)
+    assert len({s.recorded for s in servo}) > 0.9 * len(servo)  # the setpoints really vary
+    d = same.diff_summary()
+    assert d["identical"] == d["setpoints_recorded"] and d["different"] == 0
+    assert d["max_abs_diff"] == [0.0, 0.0, 0.0, 0.0]
+
+
+def test_a_changed_gain_changes_the_servo_setpoints_only(run, same):
+    res = replay(run, [parse_assignment("gains.k1=0.3")])
+    assert len(res.steps) == len(same.steps)
+    by = res.diff_summary()["by_phase"]
+    assert by["idle"]["identical"] == by["idle"]["steps"]
+    assert by["takeoff"]["identical"] == by["takeoff"]["steps"]
+    assert by["servo"]["identical"] < 0.05 * by["servo"]["steps"]
+    diff = np.array([np.subtract(s.replayed, s.recorded) for s in res.steps if s.phase == "servo"])
+    assert np.all(np.isfinite(diff)) and np.abs(diff).max() > 1e-3
+    # the lead time of the rate loop changes the rates setpoints in servo, not the thrust
+    res = replay(run, [{"app": {"rate_lead_time": [0.06, 0.06, 0.2]}}])
+    servo = [s for s in res.steps if s.phase == "servo"]
+    assert sum(not s.identical for s in servo) > 0.9 * len(servo)
+    assert all(s.replayed[3] == s.recorded[3] for s in servo)
+
+
+def test_the_recorded_features_matter(flight, tmp_path):
+    """One feature result changed on disk: the setpoints after it differ, those before do not."""
+    folder = tmp_path / "run"
+    shutil.copytree(flight[0], folder, ignore=shutil.ignore_patterns("replay"))
+    lines = (folder / "features.jsonl").read_text().splitlines()
+    servo_t = [float(r["t"]) for r in csv.DictReader(open(folder / "control.csv")) if r["phase"] == "servo"]
+    mid = 0.5 * (servo_t[0] + servo_t[-1])
+    k = next(i for i, ln in enumerate(lines) if json.loads(ln)["t"] > mid and "h" in json.loads(ln))
+    row = json.loads(lines[k])
+    row["h"][0][1] += 0.01
+    lines[k] = json.dumps(row)
+    (folder / "features.jsonl").write_text("\n".join(lines) + "\n")
+    res = replay(load_run(folder))
+    t_wall = float(list(csv.DictReader(open(folder / "frames.csv")))[k]["t_wall"])
+    before = [s for s in res.steps if s.t_wall < t_wall]
+    after = [s for s in res.steps if s.t_wall > t_wall + 1e-3]
+    assert before and all(s.identical for s in before)
+    assert after and not after[0].identical and after[0].phase == "servo"
+
+
+def test_write_replay_files(run, same, tmp_path):
+    paths = write_replay(same, tmp_path / "replay")
+    rows = list(csv.DictReader(open(paths["control"])))
+    assert len(rows) == len(same.steps) and all(r["identical"] == "1" for r in rows)
+    assert float(rows[-1]["rec_3"]) == same.steps[-1].recorded[3]  # repr round-trips the float32 value
+    diff = json.loads(paths["diff"].read_text())
+    assert diff["identical"] == len(rows) and diff["tlog"]["bad_spans"] == []
+
+
+def test_a_truncated_tlog_replays_up_to_the_cut(flight, tmp_path):
+    folder = tmp_path / "cut"
+    shutil.copytree(flight[0], folder, ignore=shutil.ignore_patterns("replay"))
+    tlog = folder / "flight.tlog"
+    data = tlog.read_bytes()
+    tlog.write_bytes(data[: int(len(data) * 0.6) + 5])  # SIGKILL mid-record
+    run = load_run(folder)
+    assert [s.kind for s in run.tlog_stats.bad_spans] == ["truncated"]
+    assert any("truncated" in w for w in run.warnings)
+    res = replay(run)
+    assert 0.4 * flight[1].setpoints_sent < len(res.steps) < 0.7 * flight[1].setpoints_sent
+    assert all(s.identical for s in res.steps)
+
+
+def test_a_bare_tlog_replays_the_estimator_alone(flight, tmp_path):
+    bare = tmp_path / "bare.tlog"
+    shutil.copyfile(flight[0] / "flight.tlog", bare)
+    res = replay(load_run(bare))
+    assert res.mode == "estimator" and res.estimator == "ekf" and not res.steps
+    d = res.diff_summary()["estimator_vs_autopilot"]
+    assert d["points"] > 100
+    # while the scripted vehicle flies by its dynamics (not the kinematic AUTO.LAND descent), the EKF on its
+    # IMU + attitude + velocity telemetry agrees with the vehicle's own attitude and velocity
+    servo_end = max(float(r["t"]) for r in csv.DictReader(open(flight[0] / "control.csv")) if r["phase"] == "servo")
+    pts = [p for p in res.estimator_points if 0.5 < p.t < servo_end and np.all(np.isfinite(p.reference))]
+    err = np.array([np.subtract(p.estimate, p.reference) for p in pts])
+    assert len(pts) > 100
+    assert np.degrees(np.sqrt(np.mean(err[:, :2] ** 2))) < 0.05  # roll, pitch
+    assert np.sqrt(np.mean(err[:, 3:] ** 2)) < 0.02  # m/s
+    paths = write_replay(res, tmp_path / "out")
+    assert "estimator" in paths and "control" not in paths
+    # a worse filter setting shows: a 30x larger velocity noise trusts the IMU integration more
+    res2 = replay(load_run(bare), [{"estimator": {"velocity_noise": 1.5}}])
+    assert res2.diff_summary()["estimator_vs_autopilot"] != d
+
+
+def test_bad_overrides_name_the_field(run):
+    with pytest.raises(ConfigError, match="gains"):
+        replay(run, [{"gains": {"k1": 2.0}}])  # violates Lemma 3.3
+    with pytest.raises(ConfigError, match="app: unknown field"):
+        replay(run, [{"app": {"bogus": 1}}])
+    with pytest.raises(ConfigError, match=r"TABLE\.KEY=VALUE"):
+        parse_assignment("k1")
