@@ -1,8 +1,11 @@
 """Error-state (multiplicative) EKF for attitude, NED velocity, gyro bias and accelerometer bias.
 
-The covariance algebra runs on :class:`filterpy.kalman.ExtendedKalmanFilter` (12-dimensional error state,
-``x`` kept at zero between steps): :meth:`ExtendedKalmanFilter.predict` with our ``F``/``Q`` from
-:mod:`estimator.models`, and :meth:`ExtendedKalmanFilter.update` (Joseph form) with our innovation and ``H``.
+The covariance algebra runs on filterpy (12-dimensional error state, ``x`` kept at zero between steps): the
+nonlinear parts - nominal propagation, innovations, Jacobians - are ours (:mod:`estimator.models`), and what is
+left for the error state is a *linear* Kalman step, so the class that fits is
+:class:`filterpy.kalman.KalmanFilter`: ``predict(F=F, Q=Q)`` and ``update(y, R=R, H=H)`` (Joseph form), with
+``inv = numpy.linalg.inv``. (``ExtendedKalmanFilter.update`` computes the same but through callables and
+``scipy.linalg.inv``, about 10 us slower per predict+update; the algebra is identical.)
 After each update the error estimate is injected into the nominal state and ``P <- G P G^T``.
 
 Timing. Every sample is processed at its own timestamp, never at its arrival time:
@@ -32,7 +35,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
+from filterpy.kalman import KalmanFilter
 
 from estimator.config import EstimatorConfig, chi2_ppf
 from estimator.models import (
@@ -123,7 +126,8 @@ class ErrorStateEkf:
 
     def __init__(self, config: EstimatorConfig | None = None, *, record_nis: bool = False) -> None:
         self.cfg = cfg = config or EstimatorConfig()
-        self.kf = ExtendedKalmanFilter(dim_x=N_ERR, dim_z=3)
+        self.kf = KalmanFilter(dim_x=N_ERR, dim_z=3)
+        self.kf.inv = np.linalg.inv  # 3x3 innovation covariances
         self.kf.x = np.zeros(N_ERR)  # 1-D so that filterpy's x + K y stays a vector
         self.counters: Counter[str] = Counter()
         self.record_nis = record_nis
@@ -142,7 +146,6 @@ class ErrorStateEkf:
         self._gap_density = np.concatenate(
             (np.full(3, cfg.gap_attitude_walk**2), np.full(3, cfg.gap_velocity_walk**2), np.zeros(6))
         )
-        self._h_zero = np.zeros(3)
         self._x_zero = np.zeros(N_ERR)
         self._q_cache: dict[tuple[float, bool], np.ndarray] = {}
         self.initialized = False
@@ -225,7 +228,7 @@ class ErrorStateEkf:
         if dt <= 0.0:
             return
         kf = self.kf
-        self.q, self.v, kf.F = predict_step(self.q, self.v, self.bg, self.ba, gyro, accel, dt, self.cfg.gravity)
+        self.q, self.v, f_mat = predict_step(self.q, self.v, self.bg, self.ba, gyro, accel, dt, self.cfg.gravity)
         key = (dt, gap)
         q_mat = self._q_cache.get(key)
         if q_mat is None:
@@ -236,8 +239,7 @@ class ErrorStateEkf:
             if len(self._q_cache) > 64:
                 self._q_cache.clear()
             self._q_cache[key] = q_mat
-        kf.Q = q_mat
-        kf.predict()
+        kf.predict(F=f_mat, Q=q_mat)
 
     def _run_step(self, prev: _Step, step: _Step) -> None:
         """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order.
@@ -464,7 +466,7 @@ class ErrorStateEkf:
         if m.decision == "reject":
             return
         kf.x = self._x_zero
-        kf.update(y, HJacobian=lambda _x: h, Hx=lambda _x: self._h_zero, R=r_m)
+        kf.update(y, R=r_m, H=h)
         if m.decision is None:  # first time: NIS from filterpy's S^-1, then decide
             nis = float(y @ kf.SI @ y)
             m.nis = nis
@@ -479,7 +481,7 @@ class ErrorStateEkf:
                 self.counters[f"{m.kind}_gate_resets"] += 1
                 kf.P = self._inflated(p_prior, blk, y)
                 kf.x = np.zeros(N_ERR)
-                kf.update(y, HJacobian=lambda _x: h, Hx=lambda _x: self._h_zero, R=r_m)
+                kf.update(y, R=r_m, H=h)
             else:
                 m.decision = "reject"
                 self._rejects[m.kind] += 1
