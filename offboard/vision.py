@@ -6,10 +6,10 @@ Pipeline (Remark 2.1 of the paper, plus a sub-pixel refinement):
    a dark or featureless frame gives :class:`~offboard.features.FeaturesLost`.
 2. **Coarse detection** - the frame is reduced (``detect_width``, 320 px by default), Canny finds
    edges, the edge pixels are moved to an undistorted image of the whole field (so image lines are
-   straight), and the standard Hough transform gives candidate lines; lines closer than about a stripe
-   width (the two edges of one stripe) seed a single refinement. With tracking on, the previous
-   frame's lines are tried first and the Hough stage is skipped when all the expected lines are
-   found again.
+   straight), and the standard Hough transform gives candidate lines; lines that stay within half a
+   stripe width of each other across the image (the two edges of a stripe) seed a single
+   refinement. With tracking on, the previous frame's lines are tried first and the Hough stage is
+   skipped when all the expected lines are found again.
 3. **Refinement** (full resolution, distortion-exact) - across each candidate, short intensity
    profiles are sampled along straight segments *of the ideal (undistorted) image plane*, mapped
    through the lens distortion to pixels. In each profile the stripe's two edges (rising then falling
@@ -62,10 +62,9 @@ class ExtractorConfig:
     detect_width: int = 320  # width of the reduced image used by Canny + Hough
     max_candidates: int = 8  # coarse candidates refined per frame
     profiles: int = 40  # profiles sampled across each line
-    max_stripe_px: float | None = None  # widest stripe expected in the image (default 0.1 fx)
+    max_stripe_px: float | None = None  # widest stripe expected in the image (default 0.16 fx)
     min_edge: float = 6.0  # minimum edge strength, DN per pixel ...
     min_edge_rel: float = 0.12  # ... and relative to the frame's contrast (p99 - p50 or p50 - p1)
-    cluster_stripes: float = 1.3  # Hough lines within this many stripe widths seed one refinement
     min_points: int = 8  # minimum profiles with both edges found
     min_coverage: float = 0.2  # minimum fraction of the profiles with the stripe found
     fit_tol_px: float = 1.0  # residuals beyond max(this, 3 sigma) are outliers
@@ -102,7 +101,7 @@ class LineExtractor:
         self.camera = camera
         self.config = config or ExtractorConfig()
         cfg = self.config
-        self._max_stripe = cfg.max_stripe_px if cfg.max_stripe_px is not None else 0.1 * camera.fx
+        self._max_stripe = cfg.max_stripe_px if cfg.max_stripe_px is not None else 0.16 * camera.fx
         # reduced detection image: same lens scaled, then undistorted with the scaled pinhole
         if camera.width > cfg.detect_width:
             sw = int(cfg.detect_width)
@@ -245,22 +244,32 @@ class LineExtractor:
         if found is None:
             return []
         fx, fy, cx, cy = self._detect_K[0, 0], self._detect_K[1, 1], self._detect_K[0, 2], self._detect_K[1, 2]
-        # Hough lines closer than about a stripe width (the two edges of one stripe, near-duplicate
-        # peaks) seed a single refinement; found is sorted by votes
-        cos_tol = np.cos(cfg.cluster_stripes * np.arctan(self._max_stripe / self.camera.fx))
-        rho, theta = found[: 8 * cfg.max_candidates, 0, 0], found[: 8 * cfg.max_candidates, 0, 1]
+        # Hough lines that stay within about half a stripe width of each other across the image (peaks
+        # of one edge, the two edges of a stripe) seed a single refinement; found is sorted by votes.
+        m = 8 * cfg.max_candidates
+        rho, theta = found[:m, 0, 0].astype(float), found[:m, 0, 1].astype(float)
         c, s = np.cos(theta), np.sin(theta)
-        normals = np.stack([c * fx, s * fy, c * cx + s * cy - rho], axis=1)
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-        free = np.ones(len(normals), bool)
-        cands: list[np.ndarray] = []
-        while len(cands) < cfg.max_candidates:
+        centre = np.array([(sw - 1) / 2.0, (sh - 1) / 2.0])
+        foot = rho - (c * centre[0] + s * centre[1])  # signed distance of each line from the centre
+        half_len = 0.3 * float(np.hypot(sw, sh))
+        px = centre[0] + foot * c  # the line's point nearest the centre, and two points half_len away
+        py = centre[1] + foot * s
+        ptx = np.stack([px, px - half_len * s, px + half_len * s], axis=1)
+        pty = np.stack([py, py + half_len * c, py - half_len * c], axis=1)
+        tol = 0.5 * self._max_stripe * sw / self.camera.width + 3.0
+        free = np.ones(rho.size, bool)
+        picked: list[int] = []
+        while len(picked) < cfg.max_candidates:
             left = np.nonzero(free)[0]
             if left.size == 0:
                 break
-            n = normals[left[0]]
-            cands.append(n)
-            free[left] &= np.abs(normals[left] @ n) < cos_tol
+            i = int(left[0])
+            picked.append(i)
+            dist = np.abs(ptx[left] * c[i] + pty[left] * s[i] - rho[i]).max(axis=1)
+            free[left] &= dist > tol
+        idx = np.array(picked, dtype=int)
+        normals = np.stack([c[idx] * fx, s[idx] * fy, c[idx] * cx + s[idx] * cy - rho[idx]], axis=1)
+        cands = list(normals / np.linalg.norm(normals, axis=1, keepdims=True))
         half = self._max_stripe + 0.02 * self.camera.fx
         return [(n, half) for n in cands]
 
@@ -268,8 +277,9 @@ class LineExtractor:
                     have: list[DetectedLine] | None) -> list[DetectedLine]:
         out = list(have or [])
         for n, half in seeds:
-            if any(abs(float(n @ ln.n)) > np.cos(np.radians(0.3)) for ln in out):
-                continue  # already refined from another seed
+            fx = self.camera.fx
+            if any(abs(float(n @ ln.n)) > np.cos((0.5 * ln.width_px + 4.0) / fx) for ln in out):
+                continue  # a seed on (an edge of) a stripe already refined
             ln = self._refine(img, n, half)
             if ln is None:
                 continue
@@ -495,12 +505,12 @@ class PixelFeatureSource:
         self.lines = list(lines)
         self.renderer = Renderer(camera, stripes, seed)
         if extractor is None:
-            # the widest stripe to expect: the painted width seen from 1 m (the region of the paper's
+            # the widest stripe to expect: the painted width seen from 0.6 m (the region of the paper's
             # Fig. 6 keeps the camera farther than that from the lines)
             extractor = ExtractorConfig(
                 expected_lines=len(self.lines),
                 polarity=stripes.polarity,
-                max_stripe_px=max(8.0, camera.fx * stripes.width_m / 1.0),
+                max_stripe_px=max(8.0, camera.fx * stripes.width_m / 0.6),
             )
         self.extractor = LineExtractor(camera, extractor)
         self.last_frame: np.ndarray | None = None

@@ -250,3 +250,17 @@ def test_pixel_feature_source():
     assert a.last_frame is not None and a.last_frame.shape == cam.shape
     # looking at the sky (upside down): features lost, no exception
     assert isinstance(a.measure(0.6, pos, euler_to_rot(np.pi, 0.0, 0.0)), FeaturesLost)
+
+
+def test_close_wide_stripes():
+    # 0.7 m above stripes 0.8 m apart: each 10 cm stripe is ~45 px wide, both edges seed the Hough stage
+    cam = CameraConfig()
+    lines = parallel_lines(2, 0.8)
+    pos, R = np.array([0.0, 0.05, -0.7]), euler_to_rot(0.05, -0.05, 0.1)
+    img = _frame(cam, StripeConfig(noise_sigma=2.0), pos, R, lines)
+    ex = LineExtractor(cam, ExtractorConfig(expected_lines=2))
+    f = ex.extract(img, 0.0)
+    assert isinstance(f, LineFeatures) and f.count == 2
+    assert all(ln.width_px > 35 for ln in ex.detect(img))
+    eh, eu = errors(f, lines, pos, R)
+    assert max(eh) < 0.1 and eu < 0.2
