@@ -283,26 +283,26 @@ def settings_from_config(cfg: Mapping[str, Any]) -> AppSettings:
         raise ConfigError(f"config: {exc}") from None
 
 
-def controller_from_config(cfg: Mapping[str, Any]) -> Any | None:
-    """``IbvsController(gains, control_target, model)`` from the scenario tables of a config (``[vehicle]``,
-    ``[target]``, ``[setpoint]``, ``[gains]``), as the app is given it; None if the config has no scenario."""
+def scenario_from_config(cfg: Mapping[str, Any]) -> Any | None:
+    """The controller's part of a ``Scenario`` (vehicle, target, set point, gains) from the tables of a config
+    (``[vehicle]``, ``[target]``, ``[setpoint]``, ``[gains]``); None if the config has no scenario. The other
+    fields (initial state, perturbations, sensing, sim) are not needed here and are left None."""
     if not all(isinstance(cfg.get(k), Mapping) for k in ("vehicle", "target", "setpoint", "gains")):
         return None
     from sim_bridge.plant import VehicleParams
 
-    from .control import Gains, IbvsController
+    from .control import Gains
     from .scenario import Scenario, SetPoint, Target
 
     src = "config: "
-    sc = Scenario(
-        name=str(cfg.get("scenario", {}).get("name", "replay"))
-        if isinstance(cfg.get("scenario"), Mapping)
-        else "replay",
+    head = cfg.get("scenario")
+    return Scenario(
+        name=str(head.get("name", "replay")) if isinstance(head, Mapping) else "replay",
         path=Path("config.json"),
-        description="",
+        description=str(head.get("description", "")) if isinstance(head, Mapping) else "",
         duration=0.0,
         vehicle=VehicleParams.from_fields(Fields(cfg["vehicle"], "vehicle", src)),
-        perturbations=None,  # type: ignore[arg-type]  (not used by the controller)
+        perturbations=None,  # type: ignore[arg-type]
         target=Target.from_fields(Fields(cfg["target"], "target", src)),
         setpoint=SetPoint.from_fields(Fields(cfg["setpoint"], "setpoint", src)),
         gains=Gains.from_fields(Fields(cfg["gains"], "gains", src)),
@@ -310,7 +310,15 @@ def controller_from_config(cfg: Mapping[str, Any]) -> Any | None:
         sensing=None,  # type: ignore[arg-type]
         sim=None,  # type: ignore[arg-type]
     )
-    return IbvsController(sc.gains, sc.control_target(), sc.model())
+
+
+def controller_from_config(cfg: Mapping[str, Any]) -> Any | None:
+    """``IbvsController(gains, control_target, model)`` of the config's scenario, as the app is given it
+    (None without a scenario)."""
+    from .control import IbvsController
+
+    sc = scenario_from_config(cfg)
+    return None if sc is None else IbvsController(sc.gains, sc.control_target(), sc.model())
 
 
 class EkfEstimator:
@@ -1003,6 +1011,7 @@ __all__ = [
     "merge_overrides",
     "parse_assignment",
     "replay",
+    "scenario_from_config",
     "settings_from_config",
     "write_replay",
 ]
