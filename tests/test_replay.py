@@ -138,3 +138,42 @@ def test_bad_overrides_name_the_field(run):
         replay(run, [{"app": {"bogus": 1}}])
     with pytest.raises(ConfigError, match=r"TABLE\.KEY=VALUE"):
         parse_assignment("k1")
+
+
+def test_cli_replay_report_plot(flight, tmp_path, capsys):
+    import argparse
+
+    from offboard.analysis_cli import add_subcommands
+
+    parser = argparse.ArgumentParser(prog="offboard")
+    add_subcommands(parser.add_subparsers(dest="command", required=True))
+
+    def run_cli(*argv):
+        args = parser.parse_args([str(a) for a in argv])
+        return args.func(args)
+
+    folder = flight[0]
+    assert run_cli("replay", folder, "--out", tmp_path / "same", "--json") == 0
+    diff = json.loads(capsys.readouterr().out)
+    assert diff["different"] == 0 and diff["identical"] == flight[1].setpoints_sent
+    over = tmp_path / "gains.toml"
+    over.write_text("[gains]\nk1 = 0.3\n")
+    assert run_cli("replay", folder, "--config", over, "--out", tmp_path / "k1") == 0
+    assert "different" in capsys.readouterr().out
+    rows = list(csv.DictReader(open(tmp_path / "k1" / "control_replayed.csv")))
+    assert any(r["identical"] == "0" for r in rows)
+    # errors name the option, exit status 2
+    assert run_cli("replay", tmp_path / "nope") == 2
+    assert "RUN" in capsys.readouterr().err
+    assert run_cli("replay", folder, "--config", tmp_path / "missing.toml") == 2
+    assert "--config" in capsys.readouterr().err
+    assert run_cli("replay", folder, "--set", "gains.k1=2.0") == 2
+    assert "Lemma 3.3" in capsys.readouterr().err
+    assert run_cli("report", folder, "--tolerance", "-1") == 2
+    assert "--tolerance" in capsys.readouterr().err
+    assert run_cli("report", folder, "--out", tmp_path / "r.json") == 0
+    assert "setpoints:" in capsys.readouterr().out
+    assert json.loads((tmp_path / "r.json").read_text())["setpoints"]["count"] == flight[1].setpoints_sent
+    with pytest.raises(SystemExit):
+        parser.parse_args(["replay", str(folder), "--estimator", "kalman"])
+    assert "--estimator" in capsys.readouterr().err
