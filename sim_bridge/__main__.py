@@ -51,6 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="camera frames: render the scenario's [camera]/[stripes]/[target] with sim_bridge.renderer, "
         "a synthetic test pattern, or none; auto = render if the scenario has a [camera], else synthetic",
     )
+    p.add_argument(
+        "--sensors",
+        choices=("ideal", "model"),
+        default=None,
+        help="state telemetry: true state (ideal) or sim_bridge.sensors models with the scenario's [sensors] "
+        "(else configs/sensors.toml); default [sim_vehicle] sensors",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -60,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
     from sim_bridge.camera_stream import synthetic_frame_source
     from sim_bridge.mavlink_sim import Ports, SimServer, print_ready, serve
-    from sim_bridge.simconfig import load_sim_config, renderer_frame_source
+    from sim_bridge.simconfig import load_sim_config, renderer_frame_source, sensor_config
 
     try:
         cfg = load_sim_config(args.scenario)
@@ -97,6 +104,13 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if frame_source is None and args.camera in ("auto", "synthetic"):
         frame_source = synthetic_frame_source()
+    sensors = None
+    if (args.sensors or cfg.sim_vehicle.sensors) == "model":
+        try:
+            sensors = sensor_config(cfg)
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     server = SimServer(
         cfg,
         seed=seed,
@@ -105,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         ports=ports,
         frame_source=frame_source,
         camera_rate_hz=camera_hz,
+        sensors=sensors,
         duration=args.duration,
     )
 

@@ -61,9 +61,10 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.geometry import quat_to_euler
+from offboard.geometry import quat_to_euler, quat_to_rot
 from sim_bridge.camera_stream import CameraServer, FrameSource
 from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
+from sim_bridge.sensors import SensorConfig, SensorSuite
 from sim_bridge.simconfig import STREAMS, SimConfig
 from sim_bridge.vehicle import (
     FORCE_MAGIC,
@@ -235,6 +236,7 @@ class SimServer:
         ports: Ports | None = None,
         frame_source: FrameSource | None = None,
         camera_rate_hz: float | None = None,
+        sensors: SensorConfig | None = None,
         duration: float | None = None,
     ) -> None:
         self.config = config
@@ -271,6 +273,9 @@ class SimServer:
         self._render_busy = False
         self._render_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self.frames_skipped = 0
+        # sim_bridge.sensors models (None: telemetry is the true state, plus [sim_vehicle] IMU noise)
+        self.sensors = None if sensors is None else SensorSuite(sensors, np.random.default_rng([seed, 0]))
+        self._meas: dict[str, Any] = {}
         self._stopping = False
         self.steps_taken = 0
         self.wall_started = 0.0
@@ -352,10 +357,22 @@ class SimServer:
                         pacer.rebase(self.clock.t)
 
     def _step(self) -> None:
-        self.vehicle.step(self.config.sim_vehicle.dt)
+        v = self.vehicle
+        v.step(self.config.sim_vehicle.dt)
         self.clock.step += 1
         self.steps_taken += 1
+        if self.sensors is not None:
+            st = v.state
+            for sample in self.sensors.step(self.clock.t, st.quaternion, st.omega, st.velocity_ned, v.specific_force):
+                self._meas[sample.kind] = sample  # latest delivered sample of each kind
         self._publish()
+
+    def _measured(self) -> tuple[Any, Any, Any] | None:
+        """(imu, attitude, velocity) samples from the sensor models, or None if some has not arrived yet."""
+        m = self._meas
+        if "imu" not in m or "attitude" not in m or "velocity" not in m:
+            return None
+        return m["imu"], m["attitude"], m["velocity"]
 
     def _end_of_step_marker(self) -> None:
         self.api.send(self.api.mav.system_time_encode(self._unix_us(), self.t_ms))
@@ -491,19 +508,8 @@ class SimServer:
             return mav.system_time_encode(self._unix_us(), t_ms)
         if name == "EXTENDED_SYS_STATE":
             return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(v.landed_state))
-        if name == "HIGHRES_IMU":
-            imu = v.imu()
-            mag = s.rotation.T @ _MAG_NED
-            alt = self.home[2] - (s.position[2] - self.config.sim_vehicle.ground_z)
-            pressure = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588  # hPa, ISA
-            return mav.highres_imu_encode(t_us, *imu.accel, *imu.gyro, *mag, pressure, 0.0, alt, 25.0, 0x1FFF, 0)
-        if name == "ATTITUDE":
-            roll, pitch, yaw = quat_to_euler(s.quaternion)
-            return mav.attitude_encode(t_ms, roll, pitch, yaw, *s.omega)
-        if name == "ATTITUDE_QUATERNION":
-            return mav.attitude_quaternion_encode(t_ms, *s.quaternion, *s.omega)
-        if name == "LOCAL_POSITION_NED":
-            return mav.local_position_ned_encode(t_ms, *s.position, *s.velocity_ned)
+        if name in ("HIGHRES_IMU", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY"):
+            return self._state_message(mav, name)
         if name == "GLOBAL_POSITION_INT":
             lat, lon, alt, rel = self._geo()
             vn = s.velocity_ned
@@ -511,22 +517,6 @@ class SimServer:
             hdg = round(math.degrees(yaw) % 360.0 * 100) % 36000
             return mav.global_position_int_encode(
                 t_ms, lat, lon, alt, rel, *(int(np.clip(round(x * 100), -32768, 32767)) for x in vn), hdg
-            )
-        if name == "ODOMETRY":
-            nan21 = [math.nan] * 21
-            return mav.odometry_encode(
-                t_us,
-                mavlink.MAV_FRAME_LOCAL_NED,
-                mavlink.MAV_FRAME_BODY_FRD,
-                *s.position,
-                list(s.quaternion),
-                *s.velocity,
-                *s.omega,
-                nan21,
-                nan21,
-                0,
-                mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
-                100,
             )
         if name == "BATTERY_STATUS":
             volt, pct = self._battery()
@@ -545,6 +535,43 @@ class SimServer:
                 _CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x5834
             )
         return None
+
+    def _state_message(self, mav: Any, name: str) -> Any | None:
+        """The state messages: the true state, or with ``sensors`` the latest modelled samples (each
+        message then carries its sample's own time: IMU and attitude/velocity latencies show)."""
+        v, s = self.vehicle, self.vehicle.state
+        if self.sensors is None:
+            imu = v.imu()
+            t_imu, accel, gyro = self.t_us, imu.accel, imu.gyro
+            t_att, q, rates = self.t_us, s.quaternion, s.omega
+            t_vel, v_ned = self.t_us, s.velocity_ned
+        else:
+            meas = self._measured()
+            if meas is None:
+                return None
+            im, att, vel = meas
+            t_imu, accel, gyro = round(im.t * 1e6), im.accel, im.gyro
+            t_att, q, rates = round(att.t * 1e6), att.quaternion, im.gyro
+            t_vel, v_ned = round(vel.t * 1e6), vel.velocity_ned
+        if name == "HIGHRES_IMU":
+            mag = s.rotation.T @ _MAG_NED
+            alt = self.home[2] - (s.position[2] - self.config.sim_vehicle.ground_z)
+            pressure = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588  # hPa, ISA
+            return mav.highres_imu_encode(t_imu, *accel, *gyro, *mag, pressure, 0.0, alt, 25.0, 0x1FFF, 0)
+        if name == "ATTITUDE":
+            roll, pitch, yaw = quat_to_euler(q)
+            return mav.attitude_encode(t_att // 1000, roll, pitch, yaw, *rates)
+        if name == "ATTITUDE_QUATERNION":
+            return mav.attitude_quaternion_encode(t_att // 1000, *q, *rates)
+        if name == "LOCAL_POSITION_NED":
+            return mav.local_position_ned_encode(t_vel // 1000, *s.position, *v_ned)
+        # ODOMETRY: velocity in body axes of the reported attitude
+        nan21 = [math.nan] * 21
+        v_body = quat_to_rot(q).T @ np.asarray(v_ned)
+        return mav.odometry_encode(
+            t_att, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *s.position, list(q), *v_body, *rates,
+            nan21, nan21, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100,
+        )  # fmt: skip
 
     def _battery(self) -> tuple[int, int]:
         rem = self.vehicle.battery

@@ -192,3 +192,15 @@ def renderer_frame_source(cfg: SimConfig, seed: int) -> tuple[Any, float] | None
     source = frame_source(Renderer(camera, stripes, seed), lines)  # per-frame noise seeded from t
     source.slow = True  # type: ignore[attr-defined]  # rendered off the sim loop in real time
     return source, camera.rate_hz
+
+
+def sensor_config(cfg: SimConfig) -> Any:
+    """``sim_bridge.sensors.SensorConfig`` from the scenario's ``[sensors]``, else configs/sensors.toml's."""
+    from sim_bridge.sensors import SensorConfig
+
+    table = cfg.raw.get("sensors")
+    source = cfg.source
+    if not isinstance(table, Mapping):
+        path = resolve_config("sensors")
+        table, source = load_toml(path).get("sensors", {}), str(path)
+    return SensorConfig.from_fields(Fields(table, "sensors", f"{source}: "))

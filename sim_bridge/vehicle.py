@@ -252,6 +252,7 @@ class SimVehicleConfig:
     home_alt_m: float = 488.0  # AMSL of the ground plane
     gyro_noise: float = 0.0  # white noise std per sample, rad/s
     accel_noise: float = 0.0  # m/s^2
+    sensors: str = "ideal"  # telemetry: "ideal" (true state + the noise above) or "model" (sim_bridge.sensors)
 
     @classmethod
     def from_fields(cls, f: Fields) -> SimVehicleConfig:
@@ -265,8 +266,10 @@ class SimVehicleConfig:
         alt = f.float("home_alt_m", 488.0)
         gyro = f.float("gyro_noise", 0.0, ge=0.0)
         accel = f.float("accel_noise", 0.0, ge=0.0)
+        sensors = f.str("sensors", "ideal", choices=("ideal", "model"))
         f.done()
-        return cls(dt, start, (float(pos[0]), float(pos[1]), float(pos[2])), yaw, ground_z, lat, lon, alt, gyro, accel)
+        xyz = (float(pos[0]), float(pos[1]), float(pos[2]))
+        return cls(dt, start, xyz, yaw, ground_z, lat, lon, alt, gyro, accel, sensors)
 
 
 # -- setpoints ------------------------------------------------------------------------------------

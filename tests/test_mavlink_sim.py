@@ -215,52 +215,56 @@ def test_commands_acks_and_refusals(fast):
 
 
 def test_offboard_rate_hover_and_loss_failsafe_timing():
-    """Rates + thrust setpoints in OFFBOARD; when they stop, COM_OBL_RC_ACT acts after COM_OF_LOSS_T (sim time)."""
-    with SimProcess("--speed", "2") as sim:
+    """Rates + thrust setpoints in OFFBOARD; when they stop, COM_OBL_RC_ACT acts after COM_OF_LOSS_T of sim
+    time. In lockstep the sim time at which the last setpoint arrived is known exactly (the step it
+    answered); after lockstep_timeout the sim runs on in real time and the failsafe acts in sim time."""
+    with SimProcess("--lockstep", "--lockstep-timeout", "0.2") as sim:
         c = sim.api
         R = mavlink
+        assert c.recv("SYSTEM_TIME", 5.0).time_boot_ms == 0  # waiting at t = 0 to be attached
         c.send(c.mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 0.5, R.MAV_PARAM_TYPE_REAL32))
         assert c.recv("PARAM_VALUE", 2.0, cond=lambda m: m.param_id == "COM_OF_LOSS_T").param_value == 0.5
         c.send(c.mav.param_set_encode(1, 1, b"COM_OBL_RC_ACT", 4.0, R.MAV_PARAM_TYPE_INT32))  # Land
         assert c.recv("PARAM_VALUE", 2.0, cond=lambda m: m.param_id == "COM_OBL_RC_ACT")
         assert c.command(SET_INTERVAL, 0, 4000).result == R.MAV_RESULT_ACCEPTED  # HEARTBEAT each 4 ms
         assert c.command(SET_INTERVAL, 32, 4000).result == R.MAV_RESULT_ACCEPTED  # LOCAL_POSITION_NED
-        c.send(rates_setpoint(c, 0.0))
-        assert c.command(ARM, 1).result == R.MAV_RESULT_ACCEPTED  # Hold on the ground
-        c.send(rates_setpoint(c, 0.0))
-        assert c.command(SET_MODE, CUSTOM, 6, 0).result == R.MAV_RESULT_ACCEPTED
-        # climb for 1 s of sim time, then hover at MPC_THR_HOVER: the vertical speed stays constant
-        t_end, climbing = None, True
-        last_pos = None
-        while True:
-            m = c.recv("LOCAL_POSITION_NED", 2.0)
+        assert c.command(ARM, 1).result == R.MAV_RESULT_ACCEPTED  # Hold, on the ground
+        c.send(rates_setpoint(c, 0.0, 0))  # attach: releases step 0
+        lp, k = None, 0
+        while True:  # one setpoint per end-of-step marker
+            m = c.recv(("LOCAL_POSITION_NED", "SYSTEM_TIME"), 5.0)
             assert m is not None
-            if t_end is None:
-                t_end = m.time_boot_ms + 3000
-            if climbing and m.time_boot_ms > t_end - 2000:
-                climbing = False
-                v_hover = m.vz
-            c.send(rates_setpoint(c, 0.6 if climbing else 0.5))
-            last_pos = m
-            if m.time_boot_ms >= t_end:
+            if m.get_type() == "LOCAL_POSITION_NED":
+                lp = m
+                continue
+            k += 1
+            if k == 2:
+                assert c.command(SET_MODE, CUSTOM, 6, 0).result == R.MAV_RESULT_ACCEPTED
+            if m.time_boot_ms == 1000:
+                v_hover = lp.vz
+            t = m.time_boot_ms
+            c.send(rates_setpoint(c, 0.6 if t < 1000 else 0.5, t))  # climb 1 s, then MPC_THR_HOVER
+            if t >= 2000:
+                t_last = t
                 break
-        assert v_hover < -1.5  # climbed
-        assert last_pos.vz == pytest.approx(v_hover, abs=0.02)  # hover thrust: no vertical acceleration
-        hb = c.recv("HEARTBEAT", 1.0)
-        assert main_sub(hb) == (6, 0)
-        t_last = last_pos.time_boot_ms  # the last setpoint answered this sample
-        # stop streaming; find the sim time of the switch to AUTO.LAND
-        switched = None
-        while switched is None:
-            m = c.recv(("HEARTBEAT", "LOCAL_POSITION_NED"), 3.0)
-            assert m is not None
-            if m.get_type() == "HEARTBEAT" and main_sub(m) == (4, 6):
-                switched = c.recv("LOCAL_POSITION_NED", 1.0).time_boot_ms
-        after = c.drain(0.3)
-        assert hb.system_status == R.MAV_STATE_ACTIVE
-        assert (switched - t_last) / 1000 == pytest.approx(0.5, abs=0.03)
-        assert any(m.get_type() == "HEARTBEAT" and m.system_status == R.MAV_STATE_CRITICAL for m in after)
-        assert any(m.get_type() == "STATUSTEXT" and "Failsafe" in m.text for m in after)
+        assert v_hover < -1.5  # climbed at 0.2 g for 1 s
+        assert lp.vz == pytest.approx(v_hover, abs=1e-3)  # hover thrust: no vertical acceleration
+        # stop answering: collect everything (nothing is discarded) until the switch to AUTO.LAND
+        msgs, switched = [], None
+        deadline = time.monotonic() + 5.0
+        while switched is None and time.monotonic() < deadline:
+            msgs.extend(c.drain(0.05))
+            for i, m in enumerate(msgs):
+                if m.get_type() == "HEARTBEAT" and main_sub(m) == (4, 6):
+                    switched = next(x for x in msgs[i:] if x.get_type() == "LOCAL_POSITION_NED").time_boot_ms
+                    break
+        assert switched is not None
+        msgs.extend(c.drain(0.2))
+        before = [m for m in msgs if m.get_type() == "HEARTBEAT" and main_sub(m) == (6, 0)]
+        assert before and before[-1].system_status == R.MAV_STATE_ACTIVE
+        assert (switched - t_last) / 1000 == pytest.approx(0.5, abs=0.005)
+        assert any(m.get_type() == "HEARTBEAT" and m.system_status == R.MAV_STATE_CRITICAL for m in msgs)
+        assert any(m.get_type() == "STATUSTEXT" and "Failsafe" in m.text for m in msgs)
 
 
 def test_actuator_control_target_si_group_is_exact_hover():
@@ -402,3 +406,28 @@ def test_renderer_frame_source_from_a_pixels_scenario():
     moved.position = moved.position + np.array([0.0, 0.5, 0.0])
     assert np.mean(np.abs(source(moved, 0.0).astype(int) - a.astype(int))) > 1.0  # the stripes moved
     assert renderer_frame_source(load_sim_config(), seed=0) is None  # sim.toml has no [camera]
+
+
+def test_sensor_models_in_the_telemetry():
+    """--sensors model: HIGHRES_IMU, attitude and velocity come from sim_bridge.sensors (bias, noise, latency)."""
+    import numpy as np
+
+    with SimProcess("--speed", "4", "--sensors", "model", "--seed", "0") as sim:
+        c = sim.api
+        c.recv("HIGHRES_IMU", 3.0)
+        c.flush()
+        msgs = c.drain(1.0)
+    imu = [m for m in msgs if m.get_type() == "HIGHRES_IMU"]
+    att = [m for m in msgs if m.get_type() == "ATTITUDE_QUATERNION"]
+    lp = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"]
+    assert len(imu) > 50 and att and lp
+    gyro = np.array([[m.xgyro, m.ygyro, m.zgyro] for m in imu])  # at rest on the ground: bias + noise
+    white = 2.443e-4 * math.sqrt(250.0)  # configs/sensors.toml density at 250 Hz
+    assert gyro.std(axis=0) == pytest.approx([white] * 3, rel=0.25)
+    assert np.linalg.norm(gyro.mean(axis=0)) > 5 * white / math.sqrt(len(imu))  # a turn-on bias
+    q = np.array([[m.q1, m.q2, m.q3, m.q4] for m in att])
+    tilt = np.degrees(2 * np.linalg.norm(q[:, 1:3], axis=1))  # truth is level
+    assert 0.1 < np.sqrt(np.mean(tilt**2)) < 2.0  # ~0.5 deg per axis
+    # each message carries the time of its sample: attitude and velocity lag the IMU by their latencies
+    last_imu_ms = imu[-1].time_usec // 1000
+    assert last_imu_ms - att[-1].time_boot_ms >= 10 and last_imu_ms - lp[-1].time_boot_ms >= 30
