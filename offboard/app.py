@@ -89,6 +89,44 @@ DEFAULT_STREAMS: dict[str, float] = {
 }
 
 
+# -- wake-ups ------------------------------------------------------------------------------------------
+
+
+class Wakeup:
+    """A level-triggered wake-up with a timeout and no task per wait.
+
+    (``asyncio.wait_for(event.wait(), t)`` can swallow a cancellation on Python < 3.12 when the timeout
+    and the cancel coincide, which left a task running after shutdown.)
+    """
+
+    def __init__(self) -> None:
+        self._flag = False
+        self._fut: asyncio.Future[None] | None = None
+
+    def set(self) -> None:
+        self._flag = True
+        if self._fut is not None and not self._fut.done():
+            self._fut.set_result(None)
+
+    async def wait(self, timeout: float) -> None:
+        """Return when set (clearing it) or after ``timeout`` s; cancellation propagates."""
+        if not self._flag and timeout > 0:
+            loop = asyncio.get_running_loop()
+            fut = self._fut = loop.create_future()
+            handle = loop.call_later(timeout, _resolve, fut)
+            try:
+                await fut
+            finally:
+                handle.cancel()
+                self._fut = None
+        self._flag = False
+
+
+def _resolve(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
 # -- samples and state ---------------------------------------------------------------------------------
 
 
@@ -562,8 +600,8 @@ class OffboardApp:
         self.loop: asyncio.AbstractEventLoop = None  # type: ignore[assignment]
         self.link: MavLink = None  # type: ignore[assignment]
         self.telemetry = Telemetry(self)
-        self._wake_control = asyncio.Event()
-        self._wake_mission_ev = asyncio.Event()
+        self._wake_control = Wakeup()
+        self._wake_mission_ev = Wakeup()
         self._features: LineFeatures | FeaturesLost | None = None
         self._features_at: float | None = None  # loop time of the last *usable* features
         self._new_features = False
@@ -738,9 +776,7 @@ class OffboardApp:
                 self._stream_started = self.loop.time()
             if m.done:
                 break
-            self._wake_mission_ev.clear()
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._wake_mission_ev.wait(), 0.05)
+            await self._wake_mission_ev.wait(0.05)
         if self._stream_started is not None:
             self._stream_ended = self.loop.time()
         for ev in m.pop_events():
@@ -776,12 +812,13 @@ class OffboardApp:
         next_tick = loop.time()
         keepalive = 0.1  # s: with the vehicle's clock, stream at least this often (lockstep start, gaps)
         while True:
-            deadline = next_tick if s.clock == "wall" else self._last_control_wall + keepalive
-            timeout = deadline - loop.time()
-            if timeout > 0:
-                with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(self._wake_control.wait(), timeout)
-            self._wake_control.clear()
+            if not self.mission.streaming:
+                deadline = loop.time() + 0.05  # nothing to send: wait for the mission (or a wake-up)
+            elif s.clock == "wall":
+                deadline = next_tick
+            else:
+                deadline = max(self._last_control_wall, loop.time() - keepalive) + keepalive
+            await self._wake_control.wait(deadline - loop.time())
             now = loop.time()
             if not self.mission.streaming:
                 next_tick = now + period

@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,6 +76,8 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         self.torque_sp: np.ndarray | None = None
         self.ground_since: float | None = 0.0
         self._acks_dropped: dict[int, int] = {}
+        self.sent_at: dict[int, float] = {}  # state time (ms) -> perf_counter of its first telemetry message
+        self.latencies: list[float] = []  # s: telemetry for t out -> setpoint stamped t back
         self._task: asyncio.Task | None = None
 
     # -- lifecycle ------------------------------------------------------------------------------------
@@ -174,6 +177,11 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
             self.send(mavlink.MAVLink_param_value_message(b"MPC_THR_HOVER", self.script.hover_param, 9, 1, 0))
 
     def _setpoint_arrived(self, msg) -> None:
+        stamp = getattr(msg, "time_boot_ms", None)
+        stamp = round(msg.time_usec / 1000) if stamp is None else stamp
+        sent = self.sent_at.pop(stamp, None)
+        if sent is not None:
+            self.latencies.append(time.perf_counter() - sent)
         if self.last_setpoint is None or self.t - self.last_setpoint > 0.3:
             self.setpoint_since = self.t
         self.last_setpoint = self.t
@@ -238,6 +246,8 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
                 continue
             self._next_send[msg_id] = max(due + interval, self.t)
             self.send(self._message(msg_id))
+            if msg_id in (31, 105):
+                self.sent_at.setdefault(round(self.t * 1e3), time.perf_counter())
 
     def _message(self, msg_id: int):
         s = self.state
