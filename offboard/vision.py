@@ -258,20 +258,28 @@ class LineExtractor:
         pty = np.stack([py, py + half_len * c, py - half_len * c], axis=1)
         tol = 0.5 * self._max_stripe * sw / self.camera.width + 3.0
         free = np.ones(rho.size, bool)
-        picked: list[int] = []
-        while len(picked) < cfg.max_candidates:
+        seeds: list[tuple[np.ndarray, float]] = []
+        px_per_detect = self.camera.fx / fx  # full-resolution pixels per detection-image pixel
+        big = self._max_stripe + 0.02 * self.camera.fx
+        margin = 0.03 * self.camera.fx  # the Hough line's own error (2 deg bins) across the image
+        while len(seeds) < cfg.max_candidates:
             left = np.nonzero(free)[0]
             if left.size == 0:
                 break
             i = int(left[0])
-            picked.append(i)
             dist = np.abs(ptx[left] * c[i] + pty[left] * s[i] - rho[i]).max(axis=1)
-            free[left] &= dist > tol
-        idx = np.array(picked, dtype=int)
-        normals = np.stack([c[idx] * fx, s[idx] * fy, c[idx] * cx + s[idx] * cy - rho[idx]], axis=1)
-        cands = list(normals / np.linalg.norm(normals, axis=1, keepdims=True))
-        half = self._max_stripe + 0.02 * self.camera.fx
-        return [(n, half) for n in cands]
+            members = left[dist <= tol]
+            free[members] = False
+            # when the cluster holds both edges of the stripe, its spread gives the stripe's centre and
+            # width, and a narrow profile window; a lone edge needs the widest window
+            offs = ptx[members, 0] * c[i] + pty[members, 0] * s[i] - rho[i]
+            lo, hi = float(min(offs.min(), 0.0)), float(max(offs.max(), 0.0))
+            r_i = rho[i] + 0.5 * (lo + hi)
+            spread = (hi - lo) * px_per_detect
+            half = big if spread < 2.0 * px_per_detect else min(big, 0.5 * spread + margin)
+            nrm = np.array([c[i] * fx, s[i] * fy, c[i] * cx + s[i] * cy - r_i])
+            seeds.append((nrm / np.linalg.norm(nrm), half))
+        return seeds
 
     def _refine_all(self, img: np.ndarray, seeds: list[tuple[np.ndarray, float]],
                     have: list[DetectedLine] | None) -> list[DetectedLine]:
