@@ -512,6 +512,7 @@ class PixelFeatureSource:
         self.camera = camera
         self.lines = list(lines)
         self.renderer = Renderer(camera, stripes, seed)
+        self.renderer.check_lines(self.lines)  # a target the renderer cannot draw is a setup error
         if extractor is None:
             # the widest stripe to expect: the painted width seen from 0.6 m (the region of the paper's
             # Fig. 6 keeps the camera farther than that from the lines)

@@ -152,6 +152,16 @@ class Renderer:
             k[int(round(c + s * np.sin(a))), int(round(c + s * np.cos(a)))] += 1.0
         return k / k.sum()
 
+    def check_lines(self, lines: list[WorldLine]) -> None:
+        """Raise ``ValueError`` unless every line is horizontal and lies in the ground plane."""
+        for line in lines:
+            u = np.asarray(line.direction, dtype=float)
+            if abs(u[2]) > 1e-6 or abs(line.point[2] - self.stripes.ground_z) > 1e-6 or np.hypot(u[0], u[1]) < 1e-9:
+                raise ValueError(
+                    f"stripe lines must be horizontal and lie in the ground plane z = {self.stripes.ground_z}: "
+                    f"got point {line.point}, direction {line.direction}"
+                )
+
     def render(self, position: np.ndarray, rotation: np.ndarray, lines: list[WorldLine], frame: int = 0) -> np.ndarray:
         """The frame seen from the *body* pose ``(position, R)`` (the mount is applied)."""
         cam_pos, r_wc = self.camera.camera_pose(position, rotation)
@@ -164,10 +174,7 @@ class Renderer:
         st = self.stripes
         c = np.asarray(cam_position, dtype=float)
         r = np.asarray(r_wc, dtype=float)
-        for line in lines:
-            u = np.asarray(line.direction, dtype=float)
-            if abs(u[2]) > 1e-6 or abs(line.point[2] - st.ground_z) > 1e-6:
-                raise ValueError("stripe lines must be horizontal and lie in the ground plane")
+        self.check_lines(lines)
         height = st.ground_z - c[2]  # > 0 when the camera is above the ground
         if height <= 0.0:
             img = np.full(self._x.shape, np.float32(st.sky_level))

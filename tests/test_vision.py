@@ -264,3 +264,9 @@ def test_close_wide_stripes():
     assert all(ln.width_px > 35 for ln in ex.detect(img))
     eh, eu = errors(f, lines, pos, R)
     assert max(eh) < 0.1 and eu < 0.2
+
+
+def test_pixel_feature_source_refuses_a_target_off_the_ground():
+    bad = [WorldLine(np.array([0.0, -1.0, -0.5]), np.array([1.0, 0.0, 0.0])), LINES[1]]
+    with pytest.raises(ValueError, match="ground plane"):
+        PixelFeatureSource(CameraConfig(), StripeConfig(), bad)
