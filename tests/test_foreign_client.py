@@ -1,13 +1,19 @@
-"""A foreign client flies the built-in X4: MAVSDK (the native ``mavsdk`` 4.x package, no mavsdk_server
-process needed) connects on loopback as it would to PX4 SITL, reads parameters, arms, takes off, switches
-to OFFBOARD with body-rate + thrust setpoints, hovers, leaves offboard and lands."""
+"""Foreign clients fly the built-in X4.
+
+- MAVSDK (the native ``mavsdk`` 4.x package, no mavsdk_server process needed) connects on loopback as it
+  would to PX4 SITL, reads/writes parameters, arms, takes off, switches to OFFBOARD with body-rate + thrust
+  setpoints, hovers, flies a velocity setpoint, leaves offboard and lands.
+- pymavlink ``mavutil`` (what MAVProxy is built on) on the GCS port: PX4 mode names, set_mode, arm.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import os
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 from sim_harness import REPO
@@ -17,7 +23,7 @@ mavsdk = pytest.importorskip("mavsdk")
 from mavsdk import ComponentType, Configuration  # noqa: E402
 from mavsdk.asyncio import Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import AttitudeRate, OffboardAsync  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import AttitudeRate, OffboardAsync, VelocityNedYaw  # noqa: E402
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 
@@ -91,6 +97,11 @@ async def fly(port: int) -> dict:
         b = await until(tel.subscribe_position_velocity_ned(), lambda _: True, 2.0)
         out["hover_vz"] = (a.velocity.down_m_s, b.velocity.down_m_s)
         out["hover_z"] = (a.position.down_m, b.position.down_m)
+        # velocity setpoints (SET_POSITION_TARGET_LOCAL_NED) through the sim's position/velocity loop
+        await off.set_velocity_ned(VelocityNedYaw(1.0, 0.0, 0.0, 0.0))
+        await asyncio.sleep(4.0 / SPEED)
+        c = await until(tel.subscribe_position_velocity_ned(), lambda _: True, 2.0)
+        out["vel_north"] = (c.position.north_m, c.velocity.north_m_s)
         await off.stop()
         out["after_stop"] = await until(tel.subscribe_flight_mode(), lambda fm: fm != FlightMode.OFFBOARD, 5.0)
         await act.land()
@@ -110,5 +121,57 @@ def test_mavsdk_arms_takes_off_and_hovers_in_offboard_rates(sim_for_mavsdk):
     assert vz0 < -0.05  # climbing after the 0.55 burst
     assert vz1 == pytest.approx(vz0, abs=0.02)  # then constant at the hover thrust
     assert out["hover_z"][1] < out["hover_z"][0]
+    north, v_north = out["vel_north"]
+    assert north > 1.5 and v_north == pytest.approx(1.0, abs=0.15)
     assert out["after_stop"] == FlightMode.HOLD
     assert out["armed_at_end"] is False
+
+
+def test_pymavlink_mavutil_as_a_gcs_sees_px4_modes_and_flies_offboard():
+    """MAVProxy's stack (pymavlink ``mavutil``) on the GCS port: its PX4 mode decoding and ``set_mode``."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    gcs = free_udp_port()
+    cmd = [sys.executable, "-m", "sim_bridge", "--speed", "4", "--camera", "off",
+           "--ports", f"api=0,api_local=0,gcs={gcs},gcs_local=0,truth=0"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    master = None
+    try:
+        assert proc.stdout is not None and '"ready": true' in proc.stdout.readline()
+        master = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255, source_component=190)
+        hb = master.wait_heartbeat(timeout=5)
+        assert hb is not None and (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1) and master.target_system == 1
+        assert master.mavlink20()
+        assert master.flightmode == "LOITER"  # mavutil's name for AUTO.LOITER (Hold)
+
+        def setpoint(thrust: float) -> None:
+            master.mav.set_attitude_target_send(0, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, thrust)
+
+        setpoint(0.0)
+        master.set_mode("OFFBOARD")
+        ack = master.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+        assert ack.command == 176 and ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
+        master.arducopter_arm()
+        ack = master.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+        assert ack.command == 400 and ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
+        deadline = time.monotonic() + 3.0
+        z, modes = 0.0, []
+        while time.monotonic() < deadline:  # 0.55 for ~12 s of sim time at speed 4, streaming all along
+            setpoint(0.55)
+            m = master.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT"], blocking=True, timeout=0.05)
+            if m is not None and m.get_type() == "HEARTBEAT":
+                modes.append((master.flightmode, bool(master.motors_armed())))
+            elif m is not None:
+                z = m.z
+        assert modes and modes[-1] == ("OFFBOARD", True)
+        assert z < -2.0  # climbing
+    finally:
+        if master is not None:
+            master.close()
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
