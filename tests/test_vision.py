@@ -74,6 +74,8 @@ def test_accuracy_over_random_poses(distorted, noise):
     # issue #3 goals: median <= 0.1 deg, p99 <= 0.5 deg (measured ~0.01 / ~0.05 deg, see the benchmark)
     assert np.median(h_err) <= 0.1 and np.percentile(h_err, 99) <= 0.5, (np.median(h_err), h_err.max())
     assert np.median(u_err) <= 0.1 and np.percentile(u_err, 99) <= 0.5, (np.median(u_err), u_err.max())
+    # regression guard, well inside the goals (the benchmark measures ~0.006 deg and ~0.015 deg)
+    assert np.median(h_err) <= 0.03 and np.median(u_err) <= 0.05
 
 
 def test_sign_convention_and_body_frame():
