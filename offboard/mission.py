@@ -239,12 +239,14 @@ class OffboardMission:
 
     @property
     def control(self) -> str:
-        """What produces the setpoints: "idle" (zero rates/thrust), "takeoff", "servo" or "hover"."""
+        """What produces the setpoints: "idle" (zero rates/thrust: on the ground, disarmed), "takeoff",
+        "servo" or "hover" (hold ``hold_position``: while leaving OFFBOARD, and before take-off when
+        the vehicle is already armed - taking over in the air must never stream zero thrust)."""
         if self.phase == Phase.TAKEOFF:
             return "takeoff"
         if self.phase == Phase.SERVO:
             return "servo"
-        if self.phase == Phase.LEAVE and self.hold_position is not None:
+        if self.phase in (Phase.PRESTREAM, Phase.OFFBOARD, Phase.ARM, Phase.LEAVE) and self.hold_position is not None:
             return "hover"
         return "idle"
 
@@ -285,6 +287,11 @@ class OffboardMission:
             self._phase_since = v.now
         if self.done:
             return []
+        if self.phase in (Phase.PRESTREAM, Phase.OFFBOARD, Phase.ARM):
+            if v.armed and self.hold_position is None and v.position is not None:
+                self.hold_position = np.asarray(v.position, dtype=float).copy()  # armed already: in the air?
+            elif not v.armed:
+                self.hold_position = None
         if self._check_global(v):
             getattr(self, f"_step_{self.phase.value}")(v)
         return self._actions

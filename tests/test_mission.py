@@ -160,6 +160,16 @@ def test_param_fallback_and_failure():
         assert sum(isinstance(a, ParamRequest) for a in h.sent) == 2
 
 
+def test_armed_vehicle_is_held_never_given_zero_thrust():
+    h = Harness(replace(CFG, streams=()))
+    for _ in range(3):
+        h.answer(h.step())
+    assert h.m.phase == Phase.PRESTREAM and h.m.control == "idle"  # disarmed on the ground: zero is right
+    h.step(armed=True, position=np.array([5.0, 2.5, -4.0]))  # taking over a vehicle already in the air
+    assert h.m.control == "hover"
+    np.testing.assert_allclose(h.m.hold_position, [5.0, 2.5, -4.0])
+
+
 def test_telemetry_loss_in_flight_is_a_failsafe():
     h = Harness(replace(CFG, streams=(), on_failsafe="loiter"))
     h.m.phase = Phase.SERVO  # as if it got there
