@@ -161,10 +161,10 @@ def test_param_fallback_and_failure():
 
 
 def test_armed_vehicle_is_held_never_given_zero_thrust():
-    h = Harness(replace(CFG, streams=()))
-    for _ in range(3):
+    h = Harness(replace(CFG, streams=(), prestream_time=10.0))
+    while h.m.phase != Phase.PRESTREAM:
         h.answer(h.step())
-    assert h.m.phase == Phase.PRESTREAM and h.m.control == "idle"  # disarmed on the ground: zero is right
+    assert h.m.control == "idle"  # disarmed on the ground: zero is right
     h.step(armed=True, position=np.array([5.0, 2.5, -4.0]))  # taking over a vehicle already in the air
     assert h.m.control == "hover"
     np.testing.assert_allclose(h.m.hold_position, [5.0, 2.5, -4.0])
