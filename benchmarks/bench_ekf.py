@@ -2,6 +2,7 @@
 
     python benchmarks/bench_ekf.py            # speed + 50-run Monte-Carlo accuracy (about a minute)
     python benchmarks/bench_ekf.py --quick    # speed + 10 runs
+    python benchmarks/bench_ekf.py --paper 50 # + 50 runs of the paper_perturbed scenario, EKF in the loop (~2 min)
 
 Speed (single thread, BLAS threads off): median wall time of
 - ``predict``: one IMU step (``push_imu``, no measurement in the step),
@@ -34,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from estimator.config import EstimatorConfig, chi2_ppf  # noqa: E402
 from estimator.ekf import ErrorStateEkf  # noqa: E402
-from estimator.evaluation import PAPER_VEHICLE, representative_flight, run_filter  # noqa: E402
+from estimator.evaluation import PAPER_VEHICLE, NeesRecorder, representative_flight, run_filter  # noqa: E402
 
 
 def _median_us(samples: list[int]) -> float:
@@ -132,9 +133,51 @@ def bench_accel_bias_ablation(runs: int = 10, duration: float = 6.0) -> None:
               f"  velocity updates gated {rej}")  # fmt: skip
 
 
+def bench_paper_scenario(runs: int, duration: float) -> None:
+    """Monte-Carlo consistency on the project's paper_perturbed scenario itself: IBVS controller, 250 Hz control,
+    1 kHz plant, the EKF (fed by the sensor models) *in the loop*; a different sensor seed per run."""
+    from estimator.source import EkfStateSource
+    from offboard.config import Fields
+    from offboard.scenario import load_scenario
+    from sim_bridge.inprocess import run_scenario
+    from sim_bridge.sensors import SensorConfig
+
+    sc = load_scenario("paper_perturbed").with_sensing(estimator="ekf")
+    sensors = SensorConfig.from_fields(Fields(sc.raw.get("sensors", {}), "sensors"))
+    est_cfg = EstimatorConfig.from_fields(Fields(sc.raw.get("estimator", {}), "estimator"), gravity=sc.vehicle.gravity)
+    recs = []
+    for seed in range(runs):
+        rec = NeesRecorder(EkfStateSource(sensors, est_cfg, seed, vehicle=sc.vehicle, drag=sc.perturbations.drag))
+        rec.src.reset(sc.initial)
+        run_scenario(sc, duration=duration, state_source=rec)
+        recs.append(rec)
+    k = min(len(r.nees) for r in recs)
+    nees = np.mean([r.nees[:k] for r in recs], axis=0)
+    lo, hi = chi2_ppf(0.025, 12 * runs) / runs, chi2_ppf(0.975, 12 * runs) / runs
+    att = np.concatenate([r.att for r in recs])
+    vel = np.concatenate([r.vel for r in recs])
+    print(f"paper_perturbed scenario, EKF in the loop: {runs} runs x {duration:.0f} s")
+    rms_att, rms_vel = np.degrees(np.sqrt(np.mean(att**2))), np.sqrt(np.mean(vel**2))
+    print(f"  attitude RMS {rms_att:.3f} deg, velocity RMS {rms_vel:.4f} m/s")
+    print(f"  NEES (12 dof) run-average, time mean {nees.mean():6.2f}  95% bounds [{lo:.2f}, {hi:.2f}]"
+          f"  epochs inside {np.mean((nees > lo) & (nees < hi)):.1%}")  # fmt: skip
+    for kind in ("attitude", "velocity"):
+        nis = np.concatenate([r.src.ekf.nis[kind] for r in recs])
+        n = len(nis)
+        lo_n, hi_n = chi2_ppf(0.025, 3 * n) / n, chi2_ppf(0.975, 3 * n) / n
+        print(f"  NIS {kind:8s} mean {nis.mean():6.3f} over {n} updates  95% bounds [{lo_n:.3f}, {hi_n:.3f}]")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="10 Monte-Carlo runs instead of 50")
+    ap.add_argument(
+        "--paper",
+        type=int,
+        metavar="RUNS",
+        default=0,
+        help="also RUNS runs (e.g. 50) of the paper_perturbed scenario with the EKF in the loop (slow)",
+    )
     args = ap.parse_args()
     rounds = [bench_speed() for _ in range(5)]
     s = {k: min(r[k] for r in rounds) for k in rounds[0]}  # the machine may be shared: best of 5 medians
@@ -149,6 +192,8 @@ def main() -> None:
           f"(amortised, incl. {s['replays_per_s']:.0f} replays/s and the evaluation loop)")  # fmt: skip
     bench_accuracy(10 if args.quick else 50)
     bench_accel_bias_ablation(5 if args.quick else 10)
+    if args.paper:
+        bench_paper_scenario(args.paper, duration=4.0)
 
 
 if __name__ == "__main__":

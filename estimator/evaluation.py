@@ -227,3 +227,25 @@ def run_filter(
 
 
 _Z = np.zeros(3)
+
+
+class NeesRecorder:
+    """A ``StateSource`` for ``sim_bridge.inprocess.run_scenario``: EkfStateSource, plus NEES against truth."""
+
+    def __init__(self, src) -> None:
+        self.src = src
+        src.ekf.record_nis = True
+        self.nees: list[float] = []
+        self.att: list[float] = []
+        self.vel: list[float] = []
+
+    def estimate(self, truth, applied_thrust):
+        est = self.src.update(truth, applied_thrust)
+        imu = self.src.sensors.imu
+        e = state_error(truth.quaternion, truth.velocity_ned, imu.gyro_bias, imu.accel_bias,
+                        est.quaternion, est.velocity_ned, est.gyro_bias, est.accel_bias)  # fmt: skip
+        p = self.src.ekf.extrapolate(truth.time)[2]
+        self.nees.append(float(e @ np.linalg.solve(p, e)))
+        self.att.append(float(np.linalg.norm(e[0:3])))
+        self.vel.append(float(np.linalg.norm(e[3:6])))
+        return est

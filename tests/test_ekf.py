@@ -699,3 +699,34 @@ def test_telemetry_estimator_with_odometry_body_velocity(flight):
     assert c["velocity_body"] > 150 and c.get("velocity_body_rejected", 0) < 3
     assert np.linalg.norm(e.velocity - flight.velocity_body[-1]) < 0.1
     assert e.degraded == ()
+
+
+def test_mc_consistency_on_the_paper_perturbed_scenario_with_the_ekf_in_the_loop():
+    """50 runs of the project's paper_perturbed scenario (IBVS control at 250 Hz, 1 kHz plant, drag, torque
+    surge) with sensors + EKF in the loop, each with its own sensor seed: average NEES and NIS inside their
+    two-sided 95 % bounds. Short runs (1.2 s) to keep the suite fast; `benchmarks/bench_ekf.py --paper 50`
+    runs 4 s."""
+    from estimator.evaluation import NeesRecorder
+    from estimator.source import EkfStateSource
+    from offboard.scenario import load_scenario
+    from sim_bridge.inprocess import run_scenario
+
+    sc = load_scenario("paper_perturbed").with_sensing(estimator="ekf")
+    sensors = SensorConfig.from_fields(Fields(sc.raw.get("sensors", {}), "sensors"))
+    est_cfg = EstimatorConfig.from_fields(Fields(sc.raw.get("estimator", {}), "estimator"), gravity=sc.vehicle.gravity)
+    recs = []
+    for seed in range(N_MC):
+        rec = NeesRecorder(EkfStateSource(sensors, est_cfg, seed, vehicle=sc.vehicle, drag=sc.perturbations.drag))
+        rec.src.reset(sc.initial)
+        run_scenario(sc, duration=1.2, state_source=rec)
+        recs.append(rec)
+    k = min(len(r.nees) for r in recs)
+    assert k > 250
+    nees = np.mean([r.nees[:k] for r in recs], axis=0)
+    lo, hi, frac = _in_bounds(nees, 12, N_MC)
+    assert lo < nees.mean() < hi and frac > 0.75, (nees.mean(), lo, hi, frac)
+    for kind in ("attitude", "velocity"):
+        n = min(len(r.src.ekf.nis[kind]) for r in recs)
+        nis = np.mean([r.src.ekf.nis[kind][:n] for r in recs], axis=0)
+        lo, hi, frac = _in_bounds(nis, 3, N_MC)
+        assert lo < nis.mean() < hi and frac > 0.85, (kind, nis.mean(), lo, hi, frac)
