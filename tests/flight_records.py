@@ -77,16 +77,22 @@ async def _fly(folder: Path, config: dict[str, Any]) -> Any:
         await vehicle.stop()
 
 
+# the other output and clock: SET_ACTUATOR_CONTROL_TARGET (group 200: N m, N) stepped on the vehicle's clock
+CONFIG_TORQUE: dict[str, Any] = copy.deepcopy(CONFIG)
+CONFIG_TORQUE["app"].update({"output": "torque", "torque_group": 200, "clock": "vehicle", "servo_duration": 1.5})
+
 _CACHE: dict[str, Any] = {}
 
 
-def app_run(base: Path) -> tuple[Path, Any]:
-    """(run folder, RunSummary) of one real app flight, made once per session under ``base``."""
-    if "run" not in _CACHE:
-        summary = asyncio.run(asyncio.wait_for(_fly(base, CONFIG), 60.0))
+def app_run(base: Path, variant: str = "rates") -> tuple[Path, Any]:
+    """(run folder, RunSummary) of one real app flight ("rates": wall clock, SET_ATTITUDE_TARGET; "torque":
+    vehicle clock, SET_ACTUATOR_CONTROL_TARGET), made once per session under ``base``."""
+    if variant not in _CACHE:
+        cfg = CONFIG if variant == "rates" else CONFIG_TORQUE
+        summary = asyncio.run(asyncio.wait_for(_fly(base, cfg), 60.0))
         assert summary.outcome == "completed", summary
-        _CACHE["run"] = (Path(summary.run_dir), summary)
-    return _CACHE["run"]
+        _CACHE[variant] = (Path(summary.run_dir), summary)
+    return _CACHE[variant]
 
 
-__all__ = ["CONFIG", "app_run", "np"]
+__all__ = ["CONFIG", "CONFIG_TORQUE", "app_run", "np"]

@@ -177,3 +177,16 @@ def test_cli_replay_report_plot(flight, tmp_path, capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["replay", str(folder), "--estimator", "kalman"])
     assert "--estimator" in capsys.readouterr().err
+
+
+def test_torque_output_on_the_vehicle_clock_is_reproduced_too(tmp_path_factory):
+    folder, summary = app_run(tmp_path_factory.mktemp("torque"), "torque")
+    run = load_run(folder)
+    res = replay(run)
+    assert {r.type for r in run.records if r.link == 1} >= {"SET_ACTUATOR_CONTROL_TARGET"}
+    assert len(res.steps) == summary.setpoints_sent > 300
+    assert all(s.identical for s in res.steps)
+    assert {"takeoff", "servo"} <= {s.phase for s in res.steps}
+    changed = replay(run, [{"gains": {"k3": 4.0}}])
+    servo = [s for s in changed.steps if s.phase == "servo"]
+    assert sum(not s.identical for s in servo) > 0.9 * len(servo)
