@@ -15,8 +15,9 @@ SET_ACTUATOR_CONTROL_TARGET with ``time_usec >= t_k`` (us, rounded down to whole
 releases any step. (The lockstep period is at least 1 ms, so the previous step's stamp never counts.)
 Commands and parameter writes that arrive while it waits take effect at ``t_k``.
 
-- Before the first setpoint ever arrives the sim waits indefinitely at t = 0 (heartbeats still go
-  out every wall second), so the start of a run does not depend on how long the app takes to start.
+- Before the first setpoint ever arrives the sim waits indefinitely at t = 0 (the t = 0 telemetry and
+  marker are repeated every wall second), so the start of a run does not depend on how long the app
+  takes to start.
 - Once attached, if no setpoint releases a step within ``lockstep_timeout`` wall seconds, the sim
   runs on in real time (speed 1), like a vehicle whose companion has gone quiet - the offboard-loss
   failsafe then acts in sim time - until a releasing setpoint arrives again.

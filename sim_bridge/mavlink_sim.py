@@ -389,9 +389,13 @@ class SimServer:
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(self._release.wait(), 1.0)
                 if not g.released and time.monotonic() - last_beat >= 1.0:
+                    # for an app that starts late: this instant's telemetry again (same t, same
+                    # state), then the marker; stream schedules are not touched
                     for link in self.links:
-                        self._send_stream(link, "HEARTBEAT")
-                    self._end_of_step_marker()  # repeated (same t): for an app that starts late
+                        for name, st in link.streams.items():
+                            if st.interval > 0.0 and not (link is self.api and name == "SYSTEM_TIME"):
+                                self._send_stream(link, name)
+                    self._end_of_step_marker()
                     last_beat = time.monotonic()
                 continue
             wait = self.config.link.lockstep_period if g.free_running else timeout

@@ -431,3 +431,16 @@ def test_sensor_models_in_the_telemetry():
     # each message carries the time of its sample: attitude and velocity lag the IMU by their latencies
     last_imu_ms = imu[-1].time_usec // 1000
     assert last_imu_ms - att[-1].time_boot_ms >= 10 and last_imu_ms - lp[-1].time_boot_ms >= 30
+
+
+def test_lockstep_waits_at_t0_for_a_late_app_and_repeats_its_telemetry():
+    with SimProcess("--lockstep") as sim:
+        c = sim.api
+        time.sleep(1.5)  # the app starts late
+        c.flush()  # what was sent at start is gone
+        msgs = c.drain(1.2)
+        kinds = {m.get_type() for m in msgs}
+        assert {"HEARTBEAT", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SYSTEM_TIME"} <= kinds
+        assert all(m.time_boot_ms == 0 for m in msgs if hasattr(m, "time_boot_ms"))  # still at t = 0
+        c.send(rates_setpoint(c, 0.0, 0))
+        assert c.recv("SYSTEM_TIME", 2.0, cond=lambda m: m.time_boot_ms == 4) is not None
