@@ -25,8 +25,8 @@ import sys
 from offboard.config import ConfigError
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m sim_bridge", description=__doc__.split("\n\n")[0])
+def build_parser(prog: str = "python -m sim_bridge") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default=None, help="scenario name or .toml path, merged over configs/sim.toml")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default 1)")
@@ -62,8 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, prog: str = "python -m sim_bridge") -> int:
+    """The sim's entry point; ``offboard sim`` can call ``main(argv, prog="offboard sim")``."""
+    args = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
     from sim_bridge.camera_stream import synthetic_frame_source
     from sim_bridge.mavlink_sim import Ports, SimServer, print_ready, serve

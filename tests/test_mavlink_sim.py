@@ -444,3 +444,14 @@ def test_lockstep_waits_at_t0_for_a_late_app_and_repeats_its_telemetry():
         assert all(m.time_boot_ms == 0 for m in msgs if hasattr(m, "time_boot_ms"))  # still at t = 0
         c.send(rates_setpoint(c, 0.0, 0))
         assert c.recv("SYSTEM_TIME", 2.0, cond=lambda m: m.time_boot_ms == 4) is not None
+
+
+def test_cli_refuses_bad_arguments(capsys):
+    from sim_bridge.__main__ import main
+
+    assert main(["--ports", "bogus=1"]) == 2
+    assert "bogus=1" in capsys.readouterr().err
+    assert main(["--scenario", "no_such_scenario"]) == 2
+    assert "no_such_scenario" in capsys.readouterr().err
+    assert main(["--speed", "0"]) == 2
+    assert main(["--lockstep", "--lockstep-timeout", "-1"]) == 2
