@@ -19,7 +19,7 @@ from offboard.app import AppSettings, run_app
 from offboard.config import Fields
 from offboard.features import exact_features
 from offboard.geometry import quat_to_rot
-from offboard.replay import controller_from_config
+from offboard.replay import controller_from_config, estimator_from_config
 from offboard.scenario import Target
 from tests.scripted_vehicle import Script, ScriptedVehicle
 
@@ -30,8 +30,19 @@ CONFIG: dict[str, Any] = {
     # two lines 2 m apart, 2 m below the start pose (z = -0.6): the goal is 2 m above them, centred
     "target": {"direction": [1.0, 0.0, 0.0], "center": [0.0, 0.0, 1.4], "count": 2, "spacing": 2.0},
     "setpoint": {"height": 2.0, "speed": 0.3, "lateral": 0.0, "goal_ramp_time": 1.0},
-    "gains": {"k1": 0.4, "k2": 6.0, "k3": 3.5, "k4": 2.0, "l2": 1.0, "l3": 1.0, "l4": 1.0, "c1": 1.0, "c2": 1.0,
-              "lambda_min": 0.01, "lambda_max": 5.0},
+    "gains": {
+        "k1": 0.4,
+        "k2": 6.0,
+        "k3": 3.5,
+        "k4": 2.0,
+        "l2": 1.0,
+        "l3": 1.0,
+        "l4": 1.0,
+        "c1": 1.0,
+        "c2": 1.0,
+        "lambda_min": 0.01,
+        "lambda_max": 5.0,
+    },
     "link": {"connect": "udpout:127.0.0.1:9", "sysid": 7},
     "app": {
         "output": "rates",
@@ -61,7 +72,7 @@ async def _features(vehicle: ScriptedVehicle, lines, rate: float = 30.0):
             continue
 
 
-async def _fly(folder: Path, config: dict[str, Any]) -> Any:
+async def _fly(folder: Path, config: dict[str, Any], estimator: str | None = None) -> Any:
     vehicle = ScriptedVehicle(Script(hover_param=0.42), position=START)
     port = await vehicle.start()
     data = copy.deepcopy(config)
@@ -72,7 +83,8 @@ async def _fly(folder: Path, config: dict[str, Any]) -> Any:
     lines = Target.from_fields(Fields(data["target"], "target")).lines()
     try:
         features = _features(vehicle, lines)
-        return await run_app(settings, controller=controller_from_config(data), feature_source=features)
+        est = None if estimator is None else estimator_from_config(estimator, data)
+        return await run_app(settings, controller=controller_from_config(data), feature_source=features, estimator=est)
     finally:
         await vehicle.stop()
 
@@ -86,10 +98,12 @@ _CACHE: dict[str, Any] = {}
 
 def app_run(base: Path, variant: str = "rates") -> tuple[Path, Any]:
     """(run folder, RunSummary) of one real app flight ("rates": wall clock, SET_ATTITUDE_TARGET; "torque":
-    vehicle clock, SET_ACTUATOR_CONTROL_TARGET), made once per session under ``base``."""
+    vehicle clock, SET_ACTUATOR_CONTROL_TARGET; "ekf": as "rates" with the EKF (offboard.replay.EkfEstimator)
+    as the app's estimator), made once per session under ``base``."""
     if variant not in _CACHE:
-        cfg = CONFIG if variant == "rates" else CONFIG_TORQUE
-        summary = asyncio.run(asyncio.wait_for(_fly(base, cfg), 60.0))
+        cfg = CONFIG_TORQUE if variant == "torque" else CONFIG
+        est = "ekf" if variant == "ekf" else None
+        summary = asyncio.run(asyncio.wait_for(_fly(base, cfg, est), 60.0))
         assert summary.outcome == "completed", summary
         _CACHE[variant] = (Path(summary.run_dir), summary)
     return _CACHE[variant]

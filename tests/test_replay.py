@@ -190,3 +190,18 @@ def test_torque_output_on_the_vehicle_clock_is_reproduced_too(tmp_path_factory):
     changed = replay(run, [{"gains": {"k3": 4.0}}])
     servo = [s for s in changed.steps if s.phase == "servo"]
     assert sum(not s.identical for s in servo) > 0.9 * len(servo)
+
+
+def test_an_app_flight_with_the_ekf_in_the_loop_is_reproduced_with_the_ekf(tmp_path_factory):
+    folder, summary = app_run(tmp_path_factory.mktemp("ekf"), "ekf")
+    run = load_run(folder)
+    res = replay(run, estimator="ekf")
+    assert len(res.steps) == summary.setpoints_sent and all(s.identical for s in res.steps)
+    assert res.counters["ekf_imu"] > 1000 and res.counters["ekf_attitude"] > 1000
+    # the pass-through estimate is not what flew: the servo setpoints differ
+    other = replay(run, estimator="telemetry")
+    servo = [s for s in other.steps if s.phase == "servo"]
+    assert sum(not s.identical for s in servo) > 0.5 * len(servo)
+    # and a filter setting changes them
+    noisy = replay(run, [{"estimator": {"attitude_noise": 0.05}}], estimator="ekf")
+    assert sum(not s.identical for s in noisy.steps if s.phase == "servo") > 0.5 * len(servo)
