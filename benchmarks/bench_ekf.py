@@ -11,7 +11,7 @@ Speed (single thread, BLAS threads off): median wall time of
 - the same with the measurement stamped between two IMU samples (the step is split at the stamp: 2 predicts),
 - ``per IMU sample, default sensors``: everything the filter does per IMU sample with the default sensor suite
   (50 Hz attitude with 10 ms latency and 50 Hz velocity with 30 ms latency, i.e. including the replays that fuse
-  delayed measurements at their own time), amortised.
+  delayed measurements at their own time), amortised; the sensor simulation is not timed.
 
 Accuracy: RMS errors of the estimate vs truth over a representative perturbed flight
 (``estimator.evaluation.representative_flight``) against the raw measurements, and the filter's consistency
@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from estimator.config import EstimatorConfig, chi2_ppf  # noqa: E402
 from estimator.ekf import ErrorStateEkf  # noqa: E402
 from estimator.evaluation import PAPER_VEHICLE, NeesRecorder, representative_flight, run_filter  # noqa: E402
+from sim_bridge.sensors import SensorConfig, SensorSuite  # noqa: E402
 
 
 def _median_us(samples: list[int]) -> float:
@@ -70,17 +71,31 @@ def bench_speed(n: int = 5000) -> dict[str, float]:
             ekf.push_attitude(t - 0.5 * dt, q)
             ekf.push_imu(t, g, a)
             split.append(time.perf_counter_ns() - t0)
-    # amortised, default sensors (with latencies -> replays), on the representative flight
+    # amortised, default sensors (with latencies -> replays), on the representative flight: filter time only
     flight = representative_flight(4.0)
+    suite = SensorSuite(SensorConfig(), np.random.default_rng(0))
+    stream = []
+    for i, tt in enumerate(flight.t):
+        stream.extend(suite.step(float(tt), flight.quaternion[i], flight.omega[i], flight.velocity_ned[i],
+                                 flight.specific_force[i]))  # fmt: skip
+    ekf = ErrorStateEkf(cfg)
+    ekf.initialize(float(flight.t[0]), flight.quaternion[0], flight.velocity_ned[0])
     t0 = time.perf_counter_ns()
-    res = run_filter(flight, seed=0, every=10**9)
-    per_sample = (time.perf_counter_ns() - t0) / 1000.0 / len(flight.t)
+    for x in stream:
+        if x.kind == "imu":
+            ekf.push_imu(x.t, x.gyro, x.accel)
+        elif x.kind == "attitude":
+            ekf.push_attitude(x.t, x.quaternion)
+        else:
+            ekf.push_velocity_ned(x.t, x.velocity_ned)
+    per_sample = (time.perf_counter_ns() - t0) / 1000.0 / ekf.counters["imu"]
+    res_replays = ekf.counters["replays"]
     return {
         "predict": _median_us(pred),
         "predict+update": _median_us(both),
         "predict+update split": _median_us(split),
         "per_sample_default": per_sample,
-        "replays_per_s": res.counters.get("replays", 0) / float(flight.t[-1] - flight.t[0]),
+        "replays_per_s": res_replays / float(flight.t[-1] - flight.t[0]),
     }
 
 
@@ -189,7 +204,7 @@ def main() -> None:
     print(f"  predict+update, stamp between IMU    {s['predict+update split']:7.1f} us  "
           f"[{spread['predict+update split']:.1f}]   (step split: two predicts)")  # fmt: skip
     print(f"  per IMU sample, default sensors      {s['per_sample_default']:7.1f} us  "
-          f"(amortised, incl. {s['replays_per_s']:.0f} replays/s and the evaluation loop)")  # fmt: skip
+          f"(filter only, amortised, incl. {s['replays_per_s']:.0f} delayed-measurement replays/s)")  # fmt: skip
     bench_accuracy(10 if args.quick else 50)
     bench_accel_bias_ablation(5 if args.quick else 10)
     if args.paper:
