@@ -318,7 +318,7 @@ class Imu:
 
 @dataclass
 class _PosCtl:
-    integ: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    integ: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
 class Vehicle:
@@ -521,7 +521,7 @@ class Vehicle:
     def _enter_hold(self) -> None:
         self._hold_pos = self.state.position.copy()
         self._hold_yaw = self.yaw
-        self._pos.integ = np.zeros(3)
+        self._pos.integ = [0.0, 0.0, 0.0]
 
     def _enter_takeoff(self, alt_above_home: float | None) -> None:
         minimum = self.params["MIS_TAKEOFF_ALT"]
@@ -535,16 +535,16 @@ class Vehicle:
         self._hold_yaw = self.yaw
         self._takeoff_z = self.config.ground_z - alt_above_home
         self._takeoff_climb = self.state.position[2] > self._takeoff_z + 0.1  # else: already higher
-        self._pos.integ = np.zeros(3)
+        self._pos.integ = [0.0, 0.0, 0.0]
 
     def _enter_land(self) -> None:
         self._hold_pos = self.state.position.copy()
         self._hold_yaw = self.yaw
-        self._pos.integ = np.zeros(3)
+        self._pos.integ = [0.0, 0.0, 0.0]
 
     def _reset_integrators(self) -> None:
         self._rate_integ = np.zeros(3)
-        self._pos.integ = np.zeros(3)
+        self._pos.integ = [0.0, 0.0, 0.0]
 
     # -- supervision (failsafe, auto-disarm) ---------------------------------------------------------
     def _supervise(self) -> None:
@@ -608,40 +608,50 @@ class Vehicle:
     def _position_control(
         self, pos_sp: np.ndarray | None, vel_sp: np.ndarray | None, yaw_sp: float, dt: float
     ) -> tuple[np.ndarray, float]:
-        """mc_pos_control's shape: P on position, PI on velocity -> attitude and normalised thrust."""
-        p = self.params
-        pos, vel = self.state.position, self.state.velocity_ned
-        v_sp = np.zeros(3) if vel_sp is None else np.where(np.isfinite(vel_sp), vel_sp, 0.0)
+        """mc_pos_control's shape: P on position, PI on velocity -> attitude and normalised thrust.
+
+        Scalar arithmetic on purpose (this runs every physics step; numpy on 3-vectors is slower)."""
+        p = self.params.values
+        pos = self.state.position.tolist()
+        vel = self.state.velocity_ned.tolist()
+        v_sp = [0.0, 0.0, 0.0]
+        if vel_sp is not None:
+            v_sp = [float(x) if math.isfinite(x) else 0.0 for x in vel_sp]
         if pos_sp is not None:
-            kpos = np.array([p["MPC_XY_P"], p["MPC_XY_P"], p["MPC_Z_P"]])
-            ok = np.isfinite(pos_sp)
-            v_sp = v_sp + np.where(ok, kpos * (np.where(ok, pos_sp, 0.0) - pos), 0.0)
-        vxy = float(np.hypot(v_sp[0], v_sp[1]))
+            kpos = (p["MPC_XY_P"], p["MPC_XY_P"], p["MPC_Z_P"])
+            for i in range(3):
+                if math.isfinite(pos_sp[i]):
+                    v_sp[i] += kpos[i] * (float(pos_sp[i]) - pos[i])
+        vxy = math.hypot(v_sp[0], v_sp[1])
         if vxy > p["MPC_XY_VEL_MAX"]:
-            v_sp[:2] *= p["MPC_XY_VEL_MAX"] / vxy
+            scale = p["MPC_XY_VEL_MAX"] / vxy
+            v_sp[0] *= scale
+            v_sp[1] *= scale
         v_sp[2] = min(max(v_sp[2], -p["MPC_Z_VEL_MAX_UP"]), p["MPC_Z_VEL_MAX_DN"])
-        kp = np.array([p["MPC_XY_VEL_P_ACC"], p["MPC_XY_VEL_P_ACC"], p["MPC_Z_VEL_P_ACC"]])
-        ki = np.array([p["MPC_XY_VEL_I_ACC"], p["MPC_XY_VEL_I_ACC"], p["MPC_Z_VEL_I_ACC"]])
-        err = v_sp - vel
+        kp = (p["MPC_XY_VEL_P_ACC"], p["MPC_XY_VEL_P_ACC"], p["MPC_Z_VEL_P_ACC"])
+        ki = (p["MPC_XY_VEL_I_ACC"], p["MPC_XY_VEL_I_ACC"], p["MPC_Z_VEL_I_ACC"])
+        err = [v_sp[i] - vel[i] for i in range(3)]
+        integ = self._pos.integ
         if not self.on_ground:
-            self._pos.integ = np.clip(self._pos.integ + err * dt, -5.0, 5.0)
-        acc_sp = kp * err + ki * self._pos.integ
-        g = self.vp.gravity
+            integ = [min(max(integ[i] + err[i] * dt, -5.0), 5.0) for i in range(3)]
+            self._pos.integ = integ
+        acc = [kp[i] * err[i] + ki[i] * integ[i] for i in range(3)]
+        m, g = self.vp.mass, self.vp.gravity
         # m a = m g e3 - T b3  =>  T b3 = m (g e3 - a); the tilt of b3 is limited.
-        f = self.vp.mass * (g * E3 - acc_sp)
-        f[2] = max(f[2], 0.1 * self.vp.mass * g)
-        tilt_max = math.radians(p["MPC_TILTMAX_AIR"])
-        fxy = float(np.hypot(f[0], f[1]))
-        if fxy > f[2] * math.tan(tilt_max):
-            f[:2] *= f[2] * math.tan(tilt_max) / fxy
-        thrust_n = float(np.linalg.norm(f))
-        b3 = f / thrust_n
-        c = np.array([math.cos(yaw_sp), math.sin(yaw_sp), 0.0])
-        b2 = cross(b3, c)
-        b2 = b2 / np.linalg.norm(b2)
-        b1 = cross(b2, b3)
-        q_sp = rot_to_quat(np.column_stack((b1, b2, b3)))
-        return q_sp, thrust_n * self.params["MPC_THR_HOVER"] / self.hover_thrust_n
+        fx, fy, fz = -m * acc[0], -m * acc[1], max(m * (g - acc[2]), 0.1 * m * g)
+        lim = fz * math.tan(math.radians(p["MPC_TILTMAX_AIR"]))
+        fxy = math.hypot(fx, fy)
+        if fxy > lim:
+            fx, fy = fx * lim / fxy, fy * lim / fxy
+        thrust_n = math.sqrt(fx * fx + fy * fy + fz * fz)
+        b3 = (fx / thrust_n, fy / thrust_n, fz / thrust_n)
+        cy, sy = math.cos(yaw_sp), math.sin(yaw_sp)
+        b2 = (-b3[2] * sy, b3[2] * cy, b3[0] * sy - b3[1] * cy)  # b3 x (cos, sin, 0)
+        n2 = math.sqrt(b2[0] ** 2 + b2[1] ** 2 + b2[2] ** 2)
+        b2 = (b2[0] / n2, b2[1] / n2, b2[2] / n2)
+        b1 = (b2[1] * b3[2] - b2[2] * b3[1], b2[2] * b3[0] - b2[0] * b3[2], b2[0] * b3[1] - b2[1] * b3[0])
+        r = np.array([[b1[0], b2[0], b3[0]], [b1[1], b2[1], b3[1]], [b1[2], b2[2], b3[2]]])
+        return rot_to_quat(r), thrust_n * p["MPC_THR_HOVER"] / self.hover_thrust_n
 
     def _wrench_demand(self, dt: float) -> tuple[float, np.ndarray]:
         """(collective thrust N, body torque N m) the flight controller asks for at this step."""
