@@ -370,25 +370,6 @@ def test_vehicle_taking_over_is_not_fought(tmp_path):
     assert veh.armed
 
 
-def test_torque_mode_flies_the_takeoff(tmp_path):
-    async def main():
-        vehicle = ScriptedVehicle(Script(hover_param=0.5), position=(1.0, 0.5, 0.0))
-        port = await vehicle.start()
-        s = settings_for(port, tmp_path)
-        s = replace(s, setpoints=replace(s.setpoints, mode="torque", torque_group=200))
-        try:
-            summary = await run_app(s, controller=FakeController(), feature_source=features_from(vehicle))
-        finally:
-            await vehicle.stop()
-        return summary, vehicle
-
-    summary, veh = run(main())
-    assert summary.outcome == "completed", summary
-    sps = [m for _, m in veh.setpoints]
-    assert sps and all(m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and m.group_mlx == 200 for m in sps)
-    assert any(abs(m.controls[3] - 6.0) < 1e-5 for m in sps)  # N, straight from the controller
-
-
 # -- settings ------------------------------------------------------------------------------------------
 
 

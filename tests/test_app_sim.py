@@ -1,0 +1,190 @@
+"""The offboard app against the built-in simulator (``python -m sim_bridge``) as a separate process,
+over UDP loopback: the paper's scenario flown through MAVLink with the real IBVS controller, in
+``rates`` and ``torque`` modes, and the app killed and restarted mid-flight.
+
+Features here are exact (computed from the app's own telemetry, ``--sensors ideal``: the true pose) at
+30 Hz of vehicle time: the pixels path (camera stream + extractor) is the lead's integration.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+pytest.importorskip("sim_bridge.mavlink_sim")
+
+from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp
+from offboard.control import IbvsController
+from offboard.features import exact_features
+from offboard.mission import MissionConfig, px4_mode
+from offboard.records import LINK_OUT, read_tlog
+from offboard.scenario import load_scenario
+from offboard.setpoints import SetpointConfig
+from tests.sim_harness import SimProcess
+
+REPO = Path(__file__).resolve().parent.parent
+STREAMS = ((31, 250.0), (105, 250.0), (32, 250.0), (245, 5.0))
+
+
+async def exact_features_on_vehicle_clock(app: OffboardApp, lines, rate: float = 30.0):
+    last = None
+    while True:
+        await asyncio.sleep(0.0005)
+        vt, est, pos = app.telemetry.vehicle_time, app.estimator.estimate(), app.telemetry.position
+        if vt is None or est is None or pos is None or (last is not None and vt - last < 1.0 / rate - 1e-9):
+            continue
+        last = vt
+        yield FrameResult(exact_features(lines, pos, est.rotation, est.t), t_arrival=time.perf_counter())
+
+
+def app_settings(port: int, records: Path, *, mode: str = "rates", servo: float = 6.0, **mission) -> AppSettings:
+    return AppSettings(
+        link=LinkSettings(connect=f"udpin:127.0.0.1:{port}"),
+        setpoints=SetpointConfig(mode=mode, mass=0.6, gravity=10.0, torque_group=200 if mode == "torque" else 0),
+        mission=MissionConfig(
+            streams=STREAMS, start_position=(5.0, 2.5, -4.0), servo_duration=servo, takeoff_settle=0.2, **mission
+        ),
+        clock="lockstep",
+        records_dir=records,
+        status=False,
+        handle_signals=False,
+        wall_timeout=120.0,
+    )
+
+
+def start_sim(*args: str) -> tuple[SimProcess, int]:
+    sim = SimProcess("--scenario", "paper_ideal", *args).start()
+    port = sim.api.port
+    sim.api.sock.close()  # the app binds the port the sim sends its API link to
+    return sim, port
+
+
+def positions(tlog: Path) -> np.ndarray:
+    rows = read_tlog(tlog)
+    return np.array(
+        [
+            (m.time_boot_ms * 1e-3, m.x, m.y, m.z, m.vx)
+            for _, link, m in rows
+            if link == 0 and m.get_type() == "LOCAL_POSITION_NED"
+        ]
+    )
+
+
+@pytest.mark.parametrize("mode", ["rates", "torque"])
+def test_paper_ideal_through_mavlink_lockstep(tmp_path, mode):
+    sc = load_scenario("paper_ideal")
+    sim, port = start_sim("--lockstep")
+    try:
+
+        async def main():
+            # rates: the whole mission down to landing and disarming; torque: servo, then hold (faster)
+            on_stop = "land" if mode == "rates" else "loiter"
+            settings = app_settings(port, tmp_path, mode=mode, on_stop=on_stop)
+            app = OffboardApp(settings, IbvsController(sc.gains, sc.control_target(), sc.model()))
+            app.feature_source = exact_features_on_vehicle_clock(app, sc.lines)
+            return await app.run()
+
+        summary = asyncio.run(main())
+    finally:
+        sim.stop()
+    assert summary.outcome == "completed", summary
+    dsts = [d for _, d, _ in summary.transitions]
+    assert dsts[-4:] == (
+        ["leave", "landing", "disarm", "done"] if mode == "rates" else ["takeoff", "servo", "leave", "done"]
+    )
+    assert ("arm", "takeoff", "vehicle already armed") in summary.transitions  # the sim starts in the air
+    assert summary.controller_errors == 0 and summary.setpoint_errors == 0
+    tlog = Path(summary.run_dir) / "flight.tlog"
+    p = positions(tlog)
+    t_servo = p[0, 0] + 0.5
+    before = p[p[:, 0] < t_servo]
+    assert before[:, 3].max() < -3.8  # held at the start pose while switching to OFFBOARD: no sag
+    flying = p[p[:, 3] < -1.0]
+    # 6 s of the paper's servo: y from 2.5 toward 0, v_x toward 0.5 m/s (Fig. 7)
+    assert flying[-1, 2] < 1.2 and flying[:, 4].max() > 0.4
+    sent = [m for _, link, m in read_tlog(tlog) if link == LINK_OUT]
+    kind = "SET_ATTITUDE_TARGET" if mode == "rates" else "SET_ACTUATOR_CONTROL_TARGET"
+    assert sum(m.get_type() == kind for m in sent) == summary.setpoints_sent
+
+
+APP_CHILD = textwrap.dedent(
+    """
+    import asyncio, logging, sys
+    sys.path.insert(0, sys.argv[1])
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(message)s")
+    from pathlib import Path
+    from tests.test_app_sim import app_settings, exact_features_on_vehicle_clock
+    from offboard.app import OffboardApp
+    from offboard.control import IbvsController
+    from offboard.scenario import load_scenario
+
+    async def main():
+        sc = load_scenario("paper_ideal")
+        s = app_settings(int(sys.argv[2]), Path(sys.argv[3]), servo=60.0)
+        app = OffboardApp(s, IbvsController(sc.gains, sc.control_target(), sc.model()))
+        app.feature_source = exact_features_on_vehicle_clock(app, sc.lines)
+        await app.run()
+
+    asyncio.run(main())
+    """
+)
+
+
+def test_app_killed_mid_flight_vehicle_fails_safe_and_a_new_app_takes_over(tmp_path):
+    sc = load_scenario("paper_ideal")
+    sim, port = start_sim("--lockstep")
+    child = None
+    try:
+        child = subprocess.Popen(
+            [sys.executable, "-c", APP_CHILD, str(REPO), str(port), str(tmp_path / "first")],
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONPATH": str(REPO)},
+        )
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([child.stderr], [], [], 0.5)
+            if r and "-> servo" in child.stderr.readline():
+                break
+        else:
+            pytest.fail("the first app never reached servo")
+        time.sleep(1.0)
+        child.send_signal(signal.SIGKILL)
+        child.wait(5)
+        # the sim (lockstep runs on in real time without the app) fails safe: OFFBOARD -> Hold, still armed
+        sim.gcs.flush()
+        hb = sim.gcs.recv("HEARTBEAT", timeout=6.0, cond=lambda m: m.type == 2 and px4_mode(m.custom_mode) != (6, 0))
+        assert hb is not None and px4_mode(hb.custom_mode) == (4, 3) and hb.base_mode & 128
+
+        async def second():
+            s = app_settings(port, tmp_path / "second", servo=2.0, on_stop="loiter")
+            app = OffboardApp(s, IbvsController(sc.gains, sc.control_target(), sc.model()))
+            app.feature_source = exact_features_on_vehicle_clock(app, sc.lines)
+            return await app.run()
+
+        summary = asyncio.run(second())
+    finally:
+        if child is not None and child.poll() is None:
+            child.kill()
+        sim.stop()
+    assert summary.outcome == "completed", summary
+    dsts = [d for _, d, _ in summary.transitions]
+    assert "servo" in dsts and ("arm", "takeoff", "vehicle already armed") in summary.transitions
+    assert "holding in AUTO.LOITER" in summary.reason
+    # the first run's records survived the SIGKILL and read back
+    first = next((tmp_path / "first").iterdir())
+    assert len(read_tlog(first / "flight.tlog")) > 1000
+    assert json.loads((first / "events.jsonl").read_text().splitlines()[0])["event"] == "transition"
