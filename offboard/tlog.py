@@ -32,6 +32,8 @@ MAGIC_V1, MAGIC_V2 = 0xFE, 0xFD
 T_MIN_US, T_MAX_US = 946_684_800 * 10**6, 4_102_444_800 * 10**6
 MAX_BACKWARDS_US = 60 * 10**6  # resync candidates may step back at most this far (clock slew)
 MAX_FORWARDS_US = 7 * 86_400 * 10**6
+# larger steps are accepted only when the next record confirms the new time base
+SUSPECT_BACKWARDS_US, SUSPECT_FORWARDS_US = 1 * 10**6, 10 * 10**6
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,7 @@ class TlogStats:
     size: int = 0
     records: int = 0
     unknown: int = 0  # records whose message id the dialect does not know (kept, not CRC-checked)
+    clock_jumps: int = 0  # steps of the timestamps (> 1 s back or > 10 s on) confirmed by the next record
     bad_spans: list[BadSpan] = field(default_factory=list)
 
     @property
@@ -74,6 +77,8 @@ class TlogStats:
         text = f"{self.records} records, {self.size} bytes"
         if self.unknown:
             text += f", {self.unknown} of unknown message ids"
+        if self.clock_jumps:
+            text += f", {self.clock_jumps} clock jump(s)"
         if self.bad_spans:
             spans = "; ".join(
                 f"{s.kind} bytes {s.start}..{s.end} ({s.length} B: {s.reason})" for s in self.bad_spans[:5]
@@ -113,15 +118,22 @@ class _Decoder:
             raise mavlink.MAVError(f"undecodable payload: {exc!r}") from None
 
 
-def _try_record(data: bytes, p: int, dec: _Decoder, prev_us: int | None) -> tuple[int, int, Any, int] | str:
-    """Parse one record at ``p``: ``(usec, packet_len, msg, end)`` or a reason string."""
+def _try_record(
+    data: bytes,
+    p: int,
+    dec: _Decoder,
+    prev_us: int | None,
+    window: tuple[int, int] = (MAX_BACKWARDS_US, MAX_FORWARDS_US),
+) -> tuple[int, int, Any, int] | str:
+    """Parse one record at ``p``: ``(usec, packet_len, msg, end)`` or a reason string. With ``prev_us``, the
+    timestamp must lie within ``window`` (back, forwards) of it."""
     n = len(data)
     if p + 8 > n:
         return "truncated"
     usec = struct.unpack_from(">Q", data, p)[0]
     if not T_MIN_US <= usec <= T_MAX_US:
         return f"implausible timestamp {usec}"
-    if prev_us is not None and not (prev_us - MAX_BACKWARDS_US <= usec <= prev_us + MAX_FORWARDS_US):
+    if prev_us is not None and not (prev_us - window[0] <= usec <= prev_us + window[1]):
         return f"timestamp jump {usec - prev_us} us"
     if p + 8 >= n:
         return "truncated"
@@ -178,9 +190,22 @@ def iter_tlog(
         if progress is not None and p >= next_progress:
             progress(p / n)
             next_progress = p + max(n // 200, 1 << 16)
-        got = _try_record(data, p, dec, prev_us)
+        got = _try_record(data, p, dec, None)
+        if not isinstance(got, str) and prev_us is not None:
+            step = got[0] - prev_us
+            if step > SUSPECT_FORWARDS_US or step < -SUSPECT_BACKWARDS_US:
+                # a clock step (logs appended to each other, the PC's clock set) if the next record agrees
+                # with the new time base; otherwise this one timestamp is damaged
+                strict = (SUSPECT_BACKWARDS_US, SUSPECT_FORWARDS_US)
+                nxt = "truncated" if got[3] == n else _try_record(data, got[3], dec, got[0], strict)
+                if not isinstance(nxt, str) or nxt == "truncated":
+                    stats.clock_jumps += 1
+                else:
+                    got = f"timestamp jump {step} us (the next record does not follow it)"
         if isinstance(got, str):
             q = _resync(data, p + 1, dec, prev_us)
+            if q is None and prev_us is not None:  # nothing on the old time base: look for a new one
+                q = _resync(data, p + 1, dec, None)
             if q is None:
                 if got == "truncated":
                     stats.bad_spans.append(BadSpan(p, n, "truncated", "the file ends inside a record"))

@@ -168,3 +168,26 @@ def test_garbage_only_and_empty_files():
     stats = TlogStats()
     assert list(iter_tlog(bytes(range(256)) * 4, stats)) == []
     assert len(stats.bad_spans) == 1 and stats.bad_spans[0].start == 0 and stats.bad_spans[0].end == 1024
+
+
+def test_appended_logs_with_a_clock_step_are_read_whole(pymavlink_tlog):
+    data, records, _ = _clean(pymavlink_tlog)
+    hour_earlier = bytearray()
+    for r in records:
+        usec = int.from_bytes(data[r.offset : r.offset + 8], "big") - 3600 * 10**6
+        hour_earlier += usec.to_bytes(8, "big") + r.raw
+    # a single record whose timestamp is 71 minutes off (a flipped bit) is not a clock step: it is dropped
+    bad = bytearray(data)
+    bad[offsets_of(records)[130] + 3] ^= 0x01
+    stats = TlogStats()
+    got = list(iter_tlog(bytes(bad), stats))
+    assert len(got) == len(records) - 1 and stats.clock_jumps == 0
+    assert [(s.start, s.end) for s in stats.bad_spans] == [(records[130].offset, records[131].offset)]
+    stats = TlogStats()
+    got = list(iter_tlog(data + bytes(hour_earlier), stats))
+    assert len(got) == 2 * len(records) and stats.bad_spans == [] and stats.clock_jumps == 1
+    assert got[len(records)].t == pytest.approx(records[0].t - 3600.0)
+
+
+def offsets_of(records):
+    return [r.offset for r in records]
