@@ -36,6 +36,7 @@ import contextlib
 import logging
 import math
 import signal
+import struct
 import sys
 import time
 from collections.abc import AsyncIterable, AsyncIterator, Callable, Mapping
@@ -272,6 +273,56 @@ async def extract_in_thread(
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+CAMERA_HEADER = struct.Struct("<4sHHIQIII")  # the built-in sim's frame header (docs/sim.md, Camera)
+CAMERA_MAGIC = b"X4FR"
+_CHANNELS = {1: 1, 2: 3, 3: 3}  # GRAY8, RGB8, BGR8
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    t: float  # vehicle time of the exposure, s
+    seq: int
+    image: np.ndarray  # (H, W) or (H, W, 3) uint8
+    fmt: int
+
+
+async def camera_stream_frames(host: str, port: int, *, loopback_only: bool = True) -> AsyncIterator[CameraFrame]:
+    """Frames from the built-in sim's camera stream (TCP, credit-based: one byte asks for one frame).
+
+    One credit is kept outstanding: the next frame is requested as soon as one has arrived, so a slow
+    consumer gets the newest frame, never a backlog. Ends when the stream closes.
+    """
+    from .link import LinkError, is_loopback
+
+    if loopback_only and not is_loopback(host):
+        raise LinkError(f"camera host {host!r} is not a loopback address (loopback_only)")
+    reader, writer = await asyncio.open_connection(host, port)
+    try:
+        writer.write(b"\x01")
+        await writer.drain()
+        while True:
+            try:
+                head = await reader.readexactly(CAMERA_HEADER.size)
+            except asyncio.IncompleteReadError:
+                return
+            magic, _version, fmt, seq, t_us, width, height, length = CAMERA_HEADER.unpack(head)
+            if magic != CAMERA_MAGIC or fmt not in _CHANNELS or length != width * height * _CHANNELS[fmt]:
+                raise ValueError(f"camera stream: bad frame header {head!r}")
+            data = await reader.readexactly(length)
+            writer.write(b"\x01")  # ask for the next one before handing this one on
+            shape = (height, width) if _CHANNELS[fmt] == 1 else (height, width, 3)
+            yield CameraFrame(t_us * 1e-6, seq, np.frombuffer(data, np.uint8).reshape(shape), fmt)
+    finally:
+        writer.close()
+        with contextlib.suppress(Exception):
+            await writer.wait_closed()
+
+
+def extractor_function(extractor: Any) -> Callable[[Any], LineFeatures | FeaturesLost]:
+    """Adapts ``offboard.vision.LineExtractor`` (``extract(image, t)``) to ``extract_in_thread``."""
+    return lambda frame: extractor.extract(frame.image, frame.t)
 
 
 # -- settings --------------------------------------------------------------------------------------
@@ -1032,6 +1083,7 @@ async def run_app(
 __all__ = [
     "AppSettings",
     "AttitudeSample",
+    "CameraFrame",
     "ConfigError",
     "Estimator",
     "FrameResult",
@@ -1043,7 +1095,9 @@ __all__ = [
     "RunSummary",
     "TelemetryEstimator",
     "VehicleState",
+    "camera_stream_frames",
     "extract_in_thread",
+    "extractor_function",
     "load_app_settings",
     "run_app",
 ]

@@ -1,9 +1,8 @@
 """The offboard app against the built-in simulator (``python -m sim_bridge``) as a separate process,
 over UDP loopback: the paper's scenario flown through MAVLink with the real IBVS controller, in
-``rates`` and ``torque`` modes, and the app killed and restarted mid-flight.
-
-Features here are exact (computed from the app's own telemetry, ``--sensors ideal``: the true pose) at
-30 Hz of vehicle time: the pixels path (camera stream + extractor) is the lead's integration.
+``rates`` mode (exact features computed from the app's own telemetry, ``--sensors ideal``: the true
+pose) and ``torque`` mode from pixels (the sim's camera stream through offboard.vision), and the app
+killed and restarted mid-flight.
 """
 
 from __future__ import annotations
@@ -83,18 +82,48 @@ def positions(tlog: Path) -> np.ndarray:
     )
 
 
+def pixel_features(sc, camera_port: int):
+    """Frames from the sim's camera stream through the real extractor, in a worker thread."""
+    from offboard.app import camera_stream_frames, extract_in_thread, extractor_function
+    from offboard.camera import CameraConfig
+    from offboard.config import Fields
+    from offboard.vision import ExtractorConfig, LineExtractor
+    from sim_bridge.renderer import StripeConfig
+
+    cam = CameraConfig.from_fields(Fields(sc.raw.get("camera", {}), "camera"))
+    stripes = StripeConfig.from_fields(Fields(sc.raw.get("stripes", {}), "stripes"))
+    ex = LineExtractor(
+        cam,
+        ExtractorConfig(
+            expected_lines=len(sc.lines),
+            polarity=stripes.polarity,
+            max_stripe_px=max(8.0, cam.fx * stripes.width_m / 0.6),
+        ),
+    )
+    return extract_in_thread(camera_stream_frames("127.0.0.1", camera_port), extractor_function(ex))
+
+
 @pytest.mark.parametrize("mode", ["rates", "torque"])
 def test_paper_ideal_through_mavlink_lockstep(tmp_path, mode):
-    sc = load_scenario("paper_ideal")
-    sim, port = start_sim("--lockstep")
+    """rates: exact features, the whole mission down to landing and disarming (the sim's landing sped up
+    through PARAM_SET); torque: features from the sim's rendered frames, servo, then hold."""
+    pixels = mode == "torque"
+    sc = load_scenario("paper_ideal_pixels" if pixels else "paper_ideal")
+    sim = SimProcess("--scenario", sc.name, "--lockstep", camera=pixels).start()
+    port = sim.api.port
+    sim.api.sock.close()  # the app binds the port the sim sends its API link to
     try:
+        for name, value in (("MPC_LAND_SPEED", 2.0), ("MPC_Z_VEL_MAX_DN", 2.0)):
+            sim.gcs.send(sim.gcs.mav.param_set_encode(1, 1, name.encode(), value, 9))
+            assert sim.gcs.recv("PARAM_VALUE", 5.0, cond=lambda m, n=name: m.param_id == n).param_value == value
 
         async def main():
-            # rates: the whole mission down to landing and disarming; torque: servo, then hold (faster)
-            on_stop = "land" if mode == "rates" else "loiter"
-            settings = app_settings(port, tmp_path, mode=mode, on_stop=on_stop)
+            settings = app_settings(port, tmp_path, mode=mode, on_stop="loiter" if pixels else "land")
             app = OffboardApp(settings, IbvsController(sc.gains, sc.control_target(), sc.model()))
-            app.feature_source = exact_features_on_vehicle_clock(app, sc.lines)
+            if pixels:
+                app.feature_source = pixel_features(sc, sim.info["ports"]["camera"])
+            else:
+                app.feature_source = exact_features_on_vehicle_clock(app, sc.lines)
             return await app.run()
 
         summary = asyncio.run(main())
@@ -102,11 +131,12 @@ def test_paper_ideal_through_mavlink_lockstep(tmp_path, mode):
         sim.stop()
     assert summary.outcome == "completed", summary
     dsts = [d for _, d, _ in summary.transitions]
-    assert dsts[-4:] == (
-        ["leave", "landing", "disarm", "done"] if mode == "rates" else ["takeoff", "servo", "leave", "done"]
-    )
+    assert dsts[-4:] == (["takeoff", "servo", "leave", "done"] if pixels else ["leave", "landing", "disarm", "done"])
     assert ("arm", "takeoff", "vehicle already armed") in summary.transitions  # the sim starts in the air
     assert summary.controller_errors == 0 and summary.setpoint_errors == 0
+    if pixels:
+        # a few frames lose a line while the first large roll of the servo swings the camera
+        assert summary.frames > 100 and summary.features_lost < 0.1 * summary.frames
     tlog = Path(summary.run_dir) / "flight.tlog"
     p = positions(tlog)
     t_servo = p[0, 0] + 0.5
