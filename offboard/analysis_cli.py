@@ -80,6 +80,19 @@ def _overrides(args: argparse.Namespace) -> list[dict[str, Any]]:
     return out
 
 
+def _scenario(args: argparse.Namespace) -> dict[str, Any] | None:
+    """``--scenario NAME``: its tables, merged under the recorded config (for records without a scenario)."""
+    name = getattr(args, "scenario", None)
+    if not name:
+        return None
+    from .config import load_toml, resolve_config
+
+    try:
+        return load_toml(resolve_config(name))
+    except (ConfigError, FileNotFoundError, OSError) as exc:
+        raise ArgumentProblem(f"--scenario {name!r}: {exc}") from None
+
+
 def _default_out(run: Any, name: str) -> Path:
     p = Path(run.path)
     return p / name if p.is_dir() else p.with_name(f"{p.stem}-{name}")
@@ -91,7 +104,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     run = _load(args.run)
     overrides = _overrides(args)
     try:
-        result = replay(run, overrides, estimator=args.estimator, progress=progress_bar("replay"))
+        result = replay(run, overrides, estimator=args.estimator, base=_scenario(args), progress=progress_bar("replay"))
     except ConfigError as exc:
         opt = "--config/--set" if overrides else "the recorded config.json"
         raise ArgumentProblem(f"{opt}: {exc}") from None
@@ -113,7 +126,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     run = _load(args.run)
     out = Path(args.out) if args.out else _default_out(run, "plots")
-    paths = plot_run(run, out)
+    try:
+        paths = plot_run(run, out, base=_scenario(args))
+    except ConfigError as exc:
+        raise ArgumentProblem(f"--scenario or config.json: {exc}") from None
     for w in run.warnings:
         print(f"warning: {w}", file=sys.stderr)
     print("wrote " + ", ".join(str(p) for p in paths.values()))
@@ -128,7 +144,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise ArgumentProblem(f"--tolerance {args.tolerance}: must be > 0 (metres)")
     run = _load(args.run)
     try:
-        rep = flight_report(run, position_tolerance=args.tolerance, overrides=_overrides(args))
+        rep = flight_report(run, position_tolerance=args.tolerance, overrides=_overrides(args), base=_scenario(args))
     except ConfigError as exc:
         raise ArgumentProblem(f"--config/--set or config.json: {exc}") from None
     text = json.dumps(_json_safe(rep), indent=2)
@@ -153,7 +169,14 @@ def _guarded(fn: Callable[[argparse.Namespace], int], name: str) -> Callable[[ar
     return run
 
 
+def _scenario_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default=None, metavar="NAME",
+                   help="scenario (configs/NAME.toml or a path) for a record whose config.json has none: its "
+                        "[vehicle], [target], [setpoint], [gains] give the controller and the goal")  # fmt: skip
+
+
 def _overrides_args(p: argparse.ArgumentParser) -> None:
+    _scenario_arg(p)
     p.add_argument("--config", action="append", metavar="FILE.toml",
                    help="TOML merged over the recorded config.json, table by table (repeatable), e.g. a [gains] "
                         "or [estimator] table with the values to try")  # fmt: skip
@@ -192,6 +215,7 @@ def add_subcommands(sub: Any) -> None:
     )
     p.add_argument("run", metavar="RUN", help="run folder (runs/...) or a .tlog file")
     p.add_argument("--out", default=None, help="output folder (default: RUN/plots, or TLOG-plots beside a tlog)")
+    _scenario_arg(p)
     p.set_defaults(func=_guarded(cmd_plot, "plot"))
 
     p = sub.add_parser(

@@ -74,13 +74,13 @@ def paper_columns(s: FlightSeries, lyapunov: tuple[np.ndarray, np.ndarray] | Non
     return cols
 
 
-def _lyapunov_from_replay(run: RunData) -> tuple[np.ndarray, np.ndarray] | None:
+def _lyapunov_from_replay(run: RunData, base: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
     if not run.run_folder:
         return None
     from .replay import replay
 
     try:
-        res = replay(run)
+        res = replay(run, base=base)
     except Exception:  # a config the replay cannot rebuild: the figure goes without L
         return None
     pts = [(st.stamp, st.lyapunov) for st in res.steps if st.phase == "servo" and np.isfinite(st.lyapunov)]
@@ -90,8 +90,8 @@ def _lyapunov_from_replay(run: RunData) -> tuple[np.ndarray, np.ndarray] | None:
     return a[:, 0], a[:, 1]
 
 
-def flight_figure(run: RunData, s: FlightSeries, path: Path, lyapunov: Any = None) -> Path:
-    cols = paper_columns(s, lyapunov if lyapunov is not None else _lyapunov_from_replay(run))
+def flight_figure(run: RunData, s: FlightSeries, path: Path, lyapunov: Any = None, base: Any = None) -> Path:
+    cols = paper_columns(s, lyapunov if lyapunov is not None else _lyapunov_from_replay(run, base))
     setpoint = {"speed": s.goal["v_d"]} if s.goal is not None else None
     window = "servo window" if s.servo is not None else "whole record"
     trajectory_figure(cols, f"{run.path.name}: {window}, t from {cols['t'][0] if len(cols['t']) else 0:.0f}", path,
@@ -239,14 +239,14 @@ def link_figure(run: RunData, s: FlightSeries, path: Path, top: int = 7) -> Path
     return path
 
 
-def plot_run(run: RunData, out_dir: str | Path, lyapunov: Any = None) -> dict[str, Path]:
-    """All figures of a record into ``out_dir``."""
+def plot_run(run: RunData, out_dir: str | Path, lyapunov: Any = None, base: Any = None) -> dict[str, Path]:
+    """All figures of a record into ``out_dir`` (``base``: a scenario for records whose config lacks one)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    s = flight_series(run)
+    s = flight_series(run, None, base)
     paths = {"link": link_figure(run, s, out / "link.png"), "errors": errors_figure(run, s, out / "errors.png")}
     if len(s.t_pos):
-        paths["flight"] = flight_figure(run, s, out / "flight.png", lyapunov)
+        paths["flight"] = flight_figure(run, s, out / "flight.png", lyapunov, base)
     return paths
 
 

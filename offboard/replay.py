@@ -65,6 +65,10 @@ from .takeoff import HoldGains, PoseHold
 from .tlog import TlogRecord, TlogStats, read_tlog_file
 
 SETPOINT_TYPES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET")
+SCENARIO_TABLES = (
+    "scenario", "vehicle", "target", "setpoint", "gains", "initial", "perturbations", "sensing", "sim",
+    "camera", "stripes", "sensors", "estimator", "sim_vehicle", "params",
+)  # fmt: skip
 Progress = Callable[[float], None] | None
 
 
@@ -198,8 +202,15 @@ def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, An
     return out
 
 
-def merge_overrides(config: Mapping[str, Any] | None, overrides: Iterable[Mapping[str, Any]] = ()) -> dict[str, Any]:
+def merge_overrides(
+    config: Mapping[str, Any] | None,
+    overrides: Iterable[Mapping[str, Any]] = (),
+    base: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """``base`` (e.g. a scenario the record does not carry), then the recorded ``config``, then ``overrides``."""
     out: dict[str, Any] = json.loads(json.dumps(config or {}))  # deep copy of plain JSON data
+    if base:
+        out = deep_merge(json.loads(json.dumps(base)), out)
     for o in overrides:
         out = deep_merge(out, o)
     return out
@@ -269,6 +280,8 @@ def settings_from_config(cfg: Mapping[str, Any]) -> AppSettings:
         elif k == "inertia":
             kw[k] = np.asarray(v, dtype=float)
         elif k in ("records_dir", "run_name", "config_sources", "config_data", "wall_timeout"):
+            continue
+        elif k in SCENARIO_TABLES:  # a scenario merged in (--scenario): the controller's, not the app's
             continue
         else:
             kw[k] = v
@@ -752,13 +765,15 @@ def replay(
     *,
     estimator: str | None = None,
     controller: Any = None,
+    base: Mapping[str, Any] | None = None,
     progress: Progress = None,
 ) -> ReplayResult:
     """Replay ``run`` (see the module docstring). ``estimator``: "telemetry" (the app's default) or "ekf";
     default: "telemetry" for a run folder, "ekf" for a foreign tlog. ``controller`` replaces the one built
-    from the config (for runs flown with another controller object)."""
+    from the config (for runs flown with another controller object); ``base`` is merged under the recorded
+    config (a scenario, for records whose config.json does not carry one)."""
     overrides = list(overrides)
-    cfg = merge_overrides(run.config, overrides)
+    cfg = merge_overrides(run.config, overrides, base)
     control_mode = run.run_folder
     kind = estimator or ("telemetry" if control_mode else "ekf")
     if control_mode:
@@ -858,6 +873,10 @@ def replay(
         if hover is None:
             hover = settings.setpoints.hover_thrust
         e = est.estimate()
+        if phase == "servo" and ctl is None:  # nothing to re-compute them with
+            steps.append(ReplayStep(idx, r.t, setpoint_stamp(r.msg), phase, setpoint_values(r.msg), None, False,
+                                    status, estimate=_estimate_tuple(e), error="no controller"))  # fmt: skip
+            continue
         res = stepper.step(e, phase, features, tel, hover, hold_position)
         recorded = setpoint_values(r.msg)
         replayed = None
@@ -880,8 +899,10 @@ def replay(
         counters.update({f"ekf_{k}": v for k, v in est.counters.items()})
     warnings = list(run.warnings)
     if control_mode and ctl is None and any(p == "servo" for p, _ in phases):
-        warnings.append("the config has no scenario ([vehicle], [target], [setpoint], [gains]): servo steps "
-                        "are not re-computed (pass the controller to replay())")  # fmt: skip
+        warnings.append(
+            "the config has no scenario ([vehicle], [target], [setpoint], [gains]): servo steps are not "
+            "re-computed (give the scenario: --scenario NAME, or a controller to replay())"
+        )
     return ReplayResult(
         steps=steps,
         estimator_points=points,

@@ -80,7 +80,10 @@ def _vehicle_ids(run: RunData) -> tuple[int, int] | None:
     return None
 
 
-def flight_series(run: RunData, overrides: list[Mapping[str, Any]] | None = None) -> FlightSeries:
+def flight_series(
+    run: RunData, overrides: list[Mapping[str, Any]] | None = None, base: Mapping[str, Any] | None = None
+) -> FlightSeries:
+    """The series of ``run``; ``base`` (a scenario) is merged under the recorded config, ``overrides`` over it."""
     veh = _vehicle_ids(run)
     pos_t, pos, vel = [], [], []
     att_t, quat = [], []
@@ -138,7 +141,7 @@ def flight_series(run: RunData, overrides: list[Mapping[str, Any]] | None = None
                 ctl_cols[k].append(float(row[k]))
             except (KeyError, ValueError):
                 ctl_cols[k].append(math.nan)
-    cfg = merge_overrides(run.config, overrides or [])
+    cfg = merge_overrides(run.config, overrides or [], base)
     sc = scenario_from_config(cfg)
     goal = None
     if sc is not None:
@@ -294,8 +297,9 @@ def flight_report(
     fractions: tuple[float, ...] = (0.01, 0.1),
     position_tolerance: float = 0.1,
     overrides: list[Mapping[str, Any]] | None = None,
+    base: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    s = flight_series(run, overrides)
+    s = flight_series(run, overrides, base)
     rep: dict[str, Any] = {"run": str(run.path), "warnings": list(run.warnings)}
     if run.summary:
         rep["outcome"] = {k: run.summary.get(k) for k in ("outcome", "reason", "final_phase", "servo_time")}
@@ -344,6 +348,7 @@ def flight_report(
         sp: dict[str, Any] = {
             "count": int(len(s.t_sp_wall)),
             "rate_hz": (len(s.t_sp_wall) - 1) / span if span > 0 else None,
+            "rate_vehicle_hz": (len(s.t_sp) - 1) / (s.t_sp[-1] - s.t_sp[0]) if s.t_sp[-1] > s.t_sp[0] else None,
             "interval": _percentiles_ms(dt),
             "gaps_over_50ms": int(np.sum(dt > 0.05)),
         }
@@ -419,7 +424,8 @@ def format_report(rep: Mapping[str, Any]) -> str:
     sp = rep.get("setpoints")
     if sp:
         iv = sp["interval"]
-        out.append(f"  setpoints: {sp['count']} at {_fmt(sp['rate_hz'], '.1f')} Hz "
+        out.append(f"  setpoints: {sp['count']} at {_fmt(sp['rate_hz'], '.1f')} Hz of wall time, "
+                   f"{_fmt(sp.get('rate_vehicle_hz'), '.1f')} Hz of vehicle time "
                    f"(servo {_fmt(sp.get('servo_rate_hz'), '.1f')} Hz); interval p50 {iv['p50_ms']:.2f} ms, "
                    f"p99 {iv['p99_ms']:.2f} ms, max {iv['max_ms']:.1f} ms; "
                    f"{sp['gaps_over_50ms']} gaps > 50 ms")  # fmt: skip

@@ -15,12 +15,15 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from offboard.app import AppSettings, run_app
+from offboard.app import AppSettings, LinkSettings, OffboardApp, run_app
 from offboard.config import Fields
+from offboard.control import IbvsController
 from offboard.features import exact_features
 from offboard.geometry import quat_to_rot
+from offboard.mission import MissionConfig
 from offboard.replay import controller_from_config, estimator_from_config
-from offboard.scenario import Target
+from offboard.scenario import Target, load_scenario
+from offboard.setpoints import SetpointConfig
 from tests.scripted_vehicle import Script, ScriptedVehicle
 
 START = (1.0, 0.5, 0.0)
@@ -96,6 +99,61 @@ CONFIG_TORQUE["app"].update({"output": "torque", "torque_group": 200, "clock": "
 _CACHE: dict[str, Any] = {}
 
 
+async def _vehicle_clock_features(app: OffboardApp, lines, rate: float = 30.0):
+    """Exact features from the app's own telemetry at ``rate`` Hz of vehicle time (the sim, --sensors ideal)."""
+    last = None
+    while True:
+        await asyncio.sleep(0.0005)
+        vt, est, pos = app.telemetry.vehicle_time, app.estimator.estimate(), app.telemetry.position
+        if vt is None or est is None or pos is None or (last is not None and vt - last < 1.0 / rate - 1e-9):
+            continue
+        last = vt
+        yield exact_features(lines, pos, est.rotation, est.t)
+
+
+def sim_run(base: Path) -> tuple[Path, Any]:
+    """(run folder, RunSummary) of the app flying paper_ideal against ``python -m sim_bridge --lockstep`` (a
+    separate process, UDP loopback), settings built in code (config.json is then a dump of AppSettings and
+    carries no scenario), 2 s of servo, then AUTO.LOITER. Made once per session."""
+    if "sim" in _CACHE:
+        return _CACHE["sim"]
+    from tests.sim_harness import SimProcess
+
+    sc = load_scenario("paper_ideal")
+    sim = SimProcess("--scenario", "paper_ideal", "--lockstep").start()
+    port = sim.api.port
+    sim.api.sock.close()  # the app binds the port the sim sends its API link to
+    settings = AppSettings(
+        link=LinkSettings(connect=f"udpin:127.0.0.1:{port}"),
+        setpoints=SetpointConfig(mass=0.6, gravity=10.0),
+        mission=MissionConfig(
+            streams=((31, 250.0), (105, 250.0), (32, 250.0), (245, 5.0)),
+            start_position=(5.0, 2.5, -4.0),
+            servo_duration=2.0,
+            takeoff_settle=0.2,
+            on_stop="loiter",
+        ),
+        clock="lockstep",
+        records_dir=base,
+        status=False,
+        handle_signals=False,
+        wall_timeout=60.0,
+    )
+
+    async def main():
+        app = OffboardApp(settings, IbvsController(sc.gains, sc.control_target(), sc.model()))
+        app.feature_source = _vehicle_clock_features(app, sc.lines)
+        return await app.run()
+
+    try:
+        summary = asyncio.run(asyncio.wait_for(main(), 90.0))
+    finally:
+        sim.stop()
+    assert summary.outcome == "completed", summary
+    _CACHE["sim"] = (Path(summary.run_dir), summary)
+    return _CACHE["sim"]
+
+
 def app_run(base: Path, variant: str = "rates") -> tuple[Path, Any]:
     """(run folder, RunSummary) of one real app flight ("rates": wall clock, SET_ATTITUDE_TARGET; "torque":
     vehicle clock, SET_ACTUATOR_CONTROL_TARGET; "ekf": as "rates" with the EKF (offboard.replay.EkfEstimator)
@@ -109,4 +167,4 @@ def app_run(base: Path, variant: str = "rates") -> tuple[Path, Any]:
     return _CACHE[variant]
 
 
-__all__ = ["CONFIG", "CONFIG_TORQUE", "app_run", "np"]
+__all__ = ["CONFIG", "CONFIG_TORQUE", "app_run", "np", "sim_run"]

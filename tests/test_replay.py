@@ -205,3 +205,25 @@ def test_an_app_flight_with_the_ekf_in_the_loop_is_reproduced_with_the_ekf(tmp_p
     # and a filter setting changes them
     noisy = replay(run, [{"estimator": {"attitude_noise": 0.05}}], estimator="ekf")
     assert sum(not s.identical for s in noisy.steps if s.phase == "servo") > 0.5 * len(servo)
+
+
+def test_a_lockstep_flight_against_the_built_in_sim_is_reproduced(tmp_path_factory, tmp_path, capsys):
+    from offboard.analysis_cli import main
+    from tests.flight_records import sim_run
+
+    folder, summary = sim_run(tmp_path_factory.mktemp("sim"))
+    run = load_run(folder)
+    assert "setpoints" in run.config and "gains" not in run.config  # a dump of AppSettings, no scenario
+    # without a scenario the servo steps cannot be re-computed, and say so; the other phases still are
+    res = replay(run)
+    servo = [s for s in res.steps if s.phase == "servo"]
+    assert servo and all(s.replayed is None for s in servo) and any("no scenario" in w for w in res.warnings)
+    assert all(s.identical for s in res.steps if s.phase != "servo")
+    # with the scenario it flew (--scenario), every setpoint is reproduced
+    assert main(["replay", str(folder), "--scenario", "paper_ideal", "--out", str(tmp_path), "--json"]) == 0
+    diff = json.loads(capsys.readouterr().out)
+    assert diff["identical"] == summary.setpoints_sent and diff["by_phase"]["servo"]["identical"] == len(servo)
+    assert main(["report", str(folder), "--scenario", "paper_ideal", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["servo"]["delta1_final"] < rep["servo"]["delta1_initial"]
+    assert rep["setpoints"]["rate_vehicle_hz"] == pytest.approx(250.0, rel=0.05)  # lockstep: one per sim step
