@@ -2,6 +2,7 @@
 
     python benchmarks/bench_vision.py            # all figures (about a minute)
     python benchmarks/bench_vision.py --poses 200 --quick
+    python benchmarks/bench_vision.py --timing-only
 
 Accuracy: random poses with the camera 1-6 m above two stripes 2 m apart (y = -1, +1, along world x),
 tilt <= 25 deg, yaw <= 30 deg, kept when both lines are visible over >= 150 px (the extractor cannot
@@ -95,10 +96,11 @@ def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repe
     """
     ren = Renderer(cam, stripes, 0)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=len(LINES), polarity=stripes.polarity, tracking=tracking))
-    frames, r_times = [], []
+    frames, r_times, r_cpu = [], [], []
     for k, (pos, R) in enumerate(poses):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         frames.append(ren.render(pos, R, LINES, frame=k))
+        r_cpu.append(time.thread_time() - c0)
         r_times.append(time.perf_counter() - t0)
     wall, cpu = [], []
     for _ in range(repeats):
@@ -108,7 +110,7 @@ def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repe
             ex.extract(fr, k / cam.rate_hz)
             cpu.append(time.thread_time() - c0)
             wall.append(time.perf_counter() - t0)
-    return np.array(wall) * 1e3, np.array(cpu) * 1e3, np.array(r_times) * 1e3
+    return np.array(wall) * 1e3, np.array(cpu) * 1e3, np.array(r_times) * 1e3, np.array(r_cpu) * 1e3
 
 
 def trajectory(n: int, rng: np.random.Generator):
@@ -134,12 +136,13 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=500)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="skip the 1280x720 timings")
+    ap.add_argument("--timing-only", action="store_true", help="skip the accuracy figures")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     print(f"OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}")
 
     base = CameraConfig()
-    for dist in (False, True):
+    for dist in () if args.timing_only else (False, True):
         cam = CameraConfig(**DISTORTED) if dist else base
         poses, acc = sample_poses(cam, args.poses, np.random.default_rng(args.seed))
         for noise in (0.0, 3.0):
@@ -157,14 +160,15 @@ def main() -> None:
         cam = cam if w == cam.width else cam.scaled(w, hgt)
         st = StripeConfig(noise_sigma=2.0)
         poses, _ = sample_poses(cam, 200, np.random.default_rng(7))
-        cold_w, cold_c, rend = timing(cam, st, poses, tracking=False)
-        track_w, track_c, _ = timing(cam, st, trajectory(300, np.random.default_rng(8)), tracking=True)
+        cold_w, cold_c, rend, rend_c = timing(cam, st, poses, tracking=False)
+        track_w, track_c, _, _ = timing(cam, st, trajectory(300, np.random.default_rng(8)), tracking=True)
         rows = (
             ("frame->features cold, wall", cold_w),
             ("frame->features cold, cpu", cold_c),
             ("frame->features tracking, wall", track_w),
             ("frame->features tracking, cpu", track_c),
             ("renderer, wall", rend),
+            ("renderer, cpu", rend_c),
         )
         for name, x in rows:
             print(f"  {w}x{hgt} {name:32s} median {np.median(x):6.2f}  p99 {np.percentile(x, 99):6.2f}")

@@ -272,3 +272,15 @@ def test_pixel_feature_source_refuses_a_target_off_the_ground():
     bad = [WorldLine(np.array([0.0, -1.0, -0.5]), np.array([1.0, 0.0, 0.0])), LINES[1]]
     with pytest.raises(ValueError, match="ground plane"):
         PixelFeatureSource(CameraConfig(), StripeConfig(), bad)
+
+
+def test_tilted_mount_gives_body_frame_features():
+    # camera pitched 20 deg toward the nose and rolled 5 deg: the features are still body-frame h_i, U
+    from offboard.config import Fields
+
+    cam = CameraConfig.from_fields(Fields({"mount_rpy_deg": [5.0, 20.0, 0.0], "k1": -0.05}, "camera"))
+    pos, R = np.array([0.0, 0.3, -3.0]), euler_to_rot(0.05, -0.3, 0.2)
+    f = LineExtractor(cam, ExtractorConfig(expected_lines=2)).extract(_frame(cam, StripeConfig(), pos, R), 0.0)
+    assert isinstance(f, LineFeatures) and f.count == 2
+    eh, eu = errors(f, LINES, pos, R)
+    assert max(eh) < 0.1 and eu < 0.2
