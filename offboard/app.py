@@ -939,7 +939,7 @@ class OffboardApp:
         if out is not None:
             self._last_output = out
         if self.recorder is not None:
-            self.recorder.control(stamp, mode, out, sp.values())
+            self.recorder.control(stamp, mode, out, sp.values(), self.telemetry.position)
 
     def _servo_output(self, est: VehicleState) -> Any:
         s = self.settings

@@ -56,6 +56,10 @@ CONTROL_COLUMNS = (
     "sp_2",
     "sp_3",
     "status",
+    "x",
+    "y",
+    "z",
+    "delta1_norm",
 )
 
 
@@ -169,13 +173,24 @@ class RunRecorder:
         self._features.write(json.dumps(row) + "\n")
         self.flush_if_due()
 
-    def control(self, t: float, phase: str, output: Any, setpoint: Iterable[float] | None) -> None:
+    def control(
+        self,
+        t: float,
+        phase: str,
+        output: Any,
+        setpoint: Iterable[float] | None,
+        position: np.ndarray | None = None,
+    ) -> None:
+        """One control step: vehicle time, phase, controller output, the 4 setpoint values sent
+        (rates + throttle, or torque + thrust), the vehicle's NED position and |delta1| when known."""
         if self.closed:
             return
         tau = np.asarray(getattr(output, "tau", (np.nan,) * 3), dtype=float)
         torque = np.asarray(getattr(output, "torque", (np.nan,) * 3), dtype=float)
         sp = list(setpoint) if setpoint is not None else []
         sp = (sp + [float("nan")] * 4)[:4]
+        pos = np.full(3, np.nan) if position is None else np.asarray(position, dtype=float)
+        d1 = getattr(getattr(getattr(output, "law", None), "primary", None), "delta1", None)
         self._control.writerow(
             (
                 f"{t:.6f}",
@@ -185,6 +200,8 @@ class RunRecorder:
                 *(f"{v:.6g}" for v in torque),
                 *(f"{float(v):.6g}" for v in sp),
                 getattr(output, "status", ""),
+                *(f"{v:.4f}" for v in pos),
+                "" if d1 is None else f"{float(np.linalg.norm(d1)):.6g}",
             )
         )
         self.flush_if_due()

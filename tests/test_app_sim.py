@@ -145,6 +145,12 @@ def test_paper_ideal_through_mavlink_lockstep(tmp_path, mode):
     flying = p[p[:, 3] < -1.0]
     # 6 s of the paper's servo: y from 2.5 toward 0, v_x toward 0.5 m/s (Fig. 7)
     assert flying[-1, 2] < 1.2 and flying[:, 4].max() > 0.4
+    # the image error |delta1| the controller saw, from the run's control.csv: it shrinks during servo
+    import csv
+
+    with open(Path(summary.run_dir) / "control.csv", newline="") as fh:
+        d1 = [float(r["delta1_norm"]) for r in csv.DictReader(fh) if r["phase"] == "servo" and r["delta1_norm"]]
+    assert len(d1) > 500 and d1[-1] < 0.6 * d1[0]
     sent = [m for _, link, m in read_tlog(tlog) if link == LINK_OUT]
     kind = "SET_ATTITUDE_TARGET" if mode == "rates" else "SET_ACTUATOR_CONTROL_TARGET"
     assert sum(m.get_type() == kind for m in sent) == summary.setpoints_sent

@@ -407,3 +407,43 @@ def test_settings_take_vehicle_and_start_pose_from_a_scenario():
     assert s.setpoints.mass == 0.9 and s.setpoints.gravity == 10.0
     assert s.mission.start_position == (5.0, 2.5, -4.0)
     np.testing.assert_allclose(np.diag(s.inertia), [0.4, 0.4, 0.6])
+
+
+# -- small pieces --------------------------------------------------------------------------------------
+
+
+def test_status_line_and_meters():
+    from offboard.status import LatencyMeter, RateMeter, StatusLine
+
+    line = StatusLine("servo", "OFFBOARD", True, 0.1234, 0.5, 2, 30.0, 250.0, 0.8, 12.5).format()
+    for part in ("servo", "OFFBOARD", "ARMED", "|d1|=0.123", "vx=+0.50", "lines=2", "fps=30.0", "ctl=250.0Hz"):
+        assert part in line
+    assert "|d1|=-" in StatusLine("wait_vehicle", "-", False, None, None, None, 0.0, 0.0, float("nan"), None).format()
+    rm = RateMeter(window=1.0)
+    for i in range(101):
+        rm.tick(i * 0.004)
+    assert rm.rate(0.4) == pytest.approx(250.0)
+    lm = LatencyMeter()
+    for x in range(100):
+        lm.add(x * 1e-4)
+    assert lm.percentile_ms(50) == pytest.approx(4.95)
+
+
+def test_wakeup_is_level_triggered_and_cancellable():
+    from offboard.app import Wakeup
+
+    async def main():
+        w = Wakeup()
+        w.set()
+        t0 = asyncio.get_running_loop().time()
+        await w.wait(1.0)  # already set: returns at once
+        await w.wait(0.02)  # not set: times out
+        dt = asyncio.get_running_loop().time() - t0
+        task = asyncio.create_task(w.wait(10.0))
+        await asyncio.sleep(0.01)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        return dt
+
+    assert 0.015 < asyncio.run(main()) < 0.5

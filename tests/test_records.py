@@ -96,7 +96,7 @@ def test_frames_features_events_config(tmp_path):
         rec.frame(FeaturesLost(1.033, "dark frame"), seq=4)
         rec.event("transition", src="a", dst="b", reason="because")
         rec.config({"link": {"connect": "udpin:127.0.0.1:14540"}, "v": np.arange(3)})
-        rec.control(1.0, "servo", None, [0.1, 0.2, 0.3, 0.4])
+        rec.control(1.0, "servo", None, [0.1, 0.2, 0.3, 0.4], np.array([5.0, 2.5, -4.0]))
         rec.summary({"outcome": "ok", "nan": float("nan")})
     frames = (tmp_path / "frames.csv").read_text().splitlines()
     assert frames[0] == "t,seq,t_wall,lines,status,extract_ms"
@@ -108,6 +108,11 @@ def test_frames_features_events_config(tmp_path):
     assert ev["event"] == "transition" and ev["reason"] == "because"
     assert json.loads((tmp_path / "config.json").read_text())["v"] == [0, 1, 2]
     assert json.loads((tmp_path / "summary.json").read_text()) == {"outcome": "ok", "nan": None}
+    control = (tmp_path / "control.csv").read_text().splitlines()
+    assert control[0].endswith(",status,x,y,z,delta1_norm")
+    assert control[1].startswith("1.000000,servo,nan,") and control[1].endswith(
+        ",0.1,0.2,0.3,0.4,,5.0000,2.5000,-4.0000,"
+    )
 
 
 def test_new_run_dir_is_unique(tmp_path):
