@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import heapq
 import json
 import math
 import os
@@ -806,16 +807,22 @@ def replay(
     hover_summary = (run.summary or {}).get("hover_thrust") if not overrides or not _touches_hover(overrides) else None
     leaves = _leave_snapshots(run) if control_mode else []
 
-    # merged sequence: tlog records (file order), feature results and LEAVE snapshots by wall time
-    seq: list[tuple[float, int, int, Any]] = []
-    for i, r in enumerate(run.records):
-        seq.append((r.t, 1, i, r))
+    # merged sequence: each stream keeps its own file order (a wall-clock step cannot reorder the tlog);
+    # a feature result goes before the first packet recorded after it, a LEAVE snapshot after the packets
+    # of its own wall time
+    side: list[tuple[float, int, int, Any]] = []
     if control_mode:
-        for i, f in enumerate(run.features):
-            seq.append((f.t_wall, 0, i, f))
-        for i, t in enumerate(leaves):
-            seq.append((t, 2, i, None))
-    seq.sort(key=lambda x: (x[0], x[1], x[2]))
+        feats = [(f.t_wall, 0, i, f) for i, f in enumerate(run.features)]
+        snaps = [(t, 2, i, None) for i, t in enumerate(leaves)]
+        side = list(heapq.merge(feats, snaps, key=lambda x: (x[0], x[1])))
+    seq: list[tuple[float, int, int, Any]] = []
+    j = 0
+    for i, r in enumerate(run.records):
+        while j < len(side) and (side[j][0] < r.t or (side[j][0] == r.t and side[j][1] == 0)):
+            seq.append(side[j])
+            j += 1
+        seq.append((r.t, 1, i, r))
+    seq.extend(side[j:])
 
     features: Any = None
     hold_position: np.ndarray | None = None
