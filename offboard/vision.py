@@ -74,8 +74,9 @@ class ExtractorConfig:
     parallel_deg: float = 1.0  # tolerance of the common-direction (vanishing point) test
     min_dynamic_range: float = 12.0  # p99 - p1 of a usable frame, DN
     min_brightness: float = 15.0  # p99 of a usable frame, DN
-    tracking: bool = True
+    tracking: bool = True  # False: every frame is processed alone (U's sign from the body x axis)
     track_max_gap_s: float = 0.5  # beyond this gap the previous lines are not used as seeds
+    u_reference_gap_s: float = 1.0  # the last U (even across lost frames) fixes U's sign for this long
 
 
 @dataclass(frozen=True)
@@ -140,18 +141,29 @@ class LineExtractor:
         self._prev_t: float | None = None
         self.last_used_tracking = False
 
+    def _lost(self, t: float, reason: str) -> FeaturesLost:
+        """Drop the tracked lines; the last U stays the sign reference for ``u_reference_gap_s``."""
+        self._prev = []
+        self.last_used_tracking = False
+        return FeaturesLost(t, reason)
+
+    def _reference_U(self, t: float) -> np.ndarray | None:
+        if not self.config.tracking or self._prev_U is None or self._prev_t is None:
+            return None
+        if not 0.0 <= t - self._prev_t <= self.config.u_reference_gap_s:
+            return None
+        return self._prev_U
+
     # -- public ---------------------------------------------------------------------------------
     def extract(self, frame: object, t: float) -> LineFeatures | FeaturesLost:
         """Features of one frame taken at time ``t`` (s); never raises for a bad frame."""
         try:
             img, problem = self._check(frame)
             if problem:
-                self.reset()
-                return FeaturesLost(t, problem)
+                return self._lost(t, problem)
             return self._extract(img, float(t))
         except (cv2.error, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
-            self.reset()
-            return FeaturesLost(t, f"extraction failed: {exc}")
+            return self._lost(t, f"extraction failed: {exc}")
 
     def detect(self, frame: np.ndarray) -> list[DetectedLine]:
         """Lines (camera frame) of one frame without tracking, selection or features (for diagnostics)."""
@@ -183,8 +195,7 @@ class LineExtractor:
             small = cv2.resize(img, self._small_size, interpolation=cv2.INTER_AREA)
         p1, p50, p99 = _percentiles(small)
         if p99 < cfg.min_brightness or p99 - p1 < cfg.min_dynamic_range:
-            self.reset()
-            return FeaturesLost(t, f"dark or featureless frame (p1={p1}, p99={p99})")
+            return self._lost(t, f"dark or featureless frame (p1={p1}, p99={p99})")
 
         contrast = max(float(max(p99 - p50, p50 - p1)), 1.0)
         self._edge_thr = max(cfg.min_edge, cfg.min_edge_rel * contrast)
@@ -201,18 +212,18 @@ class LineExtractor:
         if not self.last_used_tracking:
             lines = self._refine_all(img, self._coarse(small, (p1, p50, p99)), lines)
 
-        ref_cam = self._ref_cam_default if self._prev_U is None else self.camera.body_to_camera(self._prev_U)
+        prev_U = self._reference_U(t)
+        ref_cam = self._ref_cam_default if prev_U is None else self.camera.body_to_camera(prev_U)
         lines = self._select(lines, ref_cam)
         if len(lines) < cfg.min_lines:
-            self.reset()
             expected = f" (expected {cfg.expected_lines})" if cfg.expected_lines else ""
-            return FeaturesLost(t, f"{len(lines)} usable line(s) found{expected}")
+            return self._lost(t, f"{len(lines)} usable line(s) found{expected}")
 
         # sort left to right in the image (deterministic order)
         lines.sort(key=lambda ln: ln.point[0] / ln.point[2])
         R_bc = self.camera.mount_rotation
         normals_b = np.array([R_bc @ ln.n for ln in lines])
-        ref = self._prev_U if self._prev_U is not None else np.array([1.0, 0.0, 0.0])
+        ref = prev_U if prev_U is not None else np.array([1.0, 0.0, 0.0])
         U = q2_normalized(normals_b, ref)
         h = np.array([orient_normal(nb, U, R_bc @ ln.point) for nb, ln in zip(normals_b, lines, strict=True)])
         conf = np.array([ln.confidence for ln in lines])

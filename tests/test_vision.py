@@ -284,3 +284,26 @@ def test_tilted_mount_gives_body_frame_features():
     assert isinstance(f, LineFeatures) and f.count == 2
     eh, eu = errors(f, LINES, pos, R)
     assert max(eh) < 0.1 and eu < 0.2
+
+
+def test_u_sign_stays_continuous_across_a_lost_frame():
+    # yawing through 90 deg relative to the lines, with a black frame at 90 deg: with tracking, U keeps
+    # the sign of the track (the true u = +x), where the body-x reference alone would flip it
+    cam = CameraConfig()
+    ren = Renderer(cam, StripeConfig(noise_sigma=2.0), seed=2)
+    ex = LineExtractor(cam, ExtractorConfig(expected_lines=2, tracking=True))
+    pos = np.array([0.0, 0.0, -4.0])
+    for k in range(31):
+        t, yaw = k / 30.0, np.radians(60.0 + 2.0 * k)
+        R = euler_to_rot(0.0, 0.0, yaw)
+        frame = np.zeros(cam.shape, np.uint8) if k == 15 else ren.render(pos, R, LINES, frame=k)
+        f = ex.extract(frame, t)
+        if k == 15:
+            assert isinstance(f, FeaturesLost)
+            continue
+        assert isinstance(f, LineFeatures) and f.count == 2, k
+        eh, eu = errors(f, LINES, pos, R)
+        assert eu < 0.2 and max(eh) < 0.2, (k, eu)
+    # processed alone (no tracking), the same last frame takes U's sign from the body x axis
+    f = LineExtractor(cam, ExtractorConfig(expected_lines=2, tracking=False)).extract(frame, t)
+    assert isinstance(f, LineFeatures) and f.U[0] > 0 and errors(f, LINES, pos, R)[1] > 179.0
