@@ -182,6 +182,7 @@ class Link:
     send_errors: int = 0
     remote_sysid: int = 255
     remote_compid: int = 0
+    last_heartbeat_wall: float = 0.0
 
     def __post_init__(self) -> None:
         self.mav = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
@@ -343,6 +344,7 @@ class SimServer:
                     break
                 for _ in range(n):
                     self._step()
+                self._heartbeat_keepalive()
             else:
                 self._step()
                 delay = pacer.delay(self.clock.t)
@@ -586,6 +588,19 @@ class SimServer:
         msg = self._message(link, name)
         if msg is not None:
             link.send(msg)
+            if name == "HEARTBEAT":
+                link.last_heartbeat_wall = time.monotonic()
+
+    def _heartbeat_keepalive(self) -> None:
+        """Lockstep only: a HEARTBEAT at least every wall second on each link, whatever the sim rate.
+
+        With a slow app the sim may run far below real time, and the 1 Hz-of-sim-time heartbeat would
+        then look like a lost vehicle to a wall-clock watchdog (QGC, MAVSDK, the app). The extra
+        heartbeats describe the current step's state; they do not touch the ground truth."""
+        now = time.monotonic()
+        for link in self.links:
+            if now - link.last_heartbeat_wall >= 1.0 and link.streams["HEARTBEAT"].interval > 0.0:
+                self._send_stream(link, "HEARTBEAT")
 
     def _send_truth(self) -> None:
         v, mav = self.vehicle, self.truth.mav

@@ -455,3 +455,22 @@ def test_cli_refuses_bad_arguments(capsys):
     assert "no_such_scenario" in capsys.readouterr().err
     assert main(["--speed", "0"]) == 2
     assert main(["--lockstep", "--lockstep-timeout", "-1"]) == 2
+
+
+def test_lockstep_heartbeat_keepalive_in_wall_time_when_the_app_is_slow():
+    with SimProcess("--lockstep", "--lockstep-timeout", "10") as sim:
+        c = sim.api
+        c.recv("SYSTEM_TIME", 5.0)
+        c.send(rates_setpoint(c, 0.0, 0))
+        beats, t0, t_sim = 0, time.monotonic(), 0
+        while time.monotonic() - t0 < 2.5:  # a slow app: one step per 0.1 s wall (0.04x real time)
+            m = c.recv(("SYSTEM_TIME", "HEARTBEAT"), 2.0)
+            assert m is not None
+            if m.get_type() == "HEARTBEAT":
+                beats += 1
+                continue
+            t_sim = m.time_boot_ms
+            time.sleep(0.1)
+            c.send(rates_setpoint(c, 0.0, t_sim))
+        assert 0 < t_sim < 200  # < 0.2 s of sim time: no 1 Hz-of-sim-time heartbeat due yet
+        assert beats >= 2  # yet one per wall second
