@@ -662,6 +662,7 @@ class OffboardApp:
         self._marker_time: float | None = None  # newest lockstep end-of-step marker
         self._marker_done: float | None = None  # marker answered last
         self._last_control_wall = -math.inf
+        self._first_control_wall: float | None = None
         self._servo_started = False
         self._last_output: Any = None
         self._controller_fail_since: float | None = None
@@ -675,8 +676,6 @@ class OffboardApp:
         self.lat_frame = LatencyMeter()
         self.control_meter = RateMeter()
         self.frame_meter = RateMeter()
-        self._stream_started: float | None = None
-        self._stream_ended: float | None = None
         self._aborted: str | None = None
         self._stop_count = 0
 
@@ -823,13 +822,9 @@ class OffboardApp:
                 self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
                 if ev.kind == "transition" and ev.dst == Phase.SERVO.value:
                     self._servo_started = False
-            if m.streaming and self._stream_started is None:
-                self._stream_started = self.loop.time()
             if m.done:
                 break
             await self._wake_mission_ev.wait(0.05)
-        if self._stream_started is not None:
-            self._stream_ended = self.loop.time()
         for ev in m.pop_events():
             self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
         if self._aborted is not None:
@@ -930,6 +925,8 @@ class OffboardApp:
         self.control_meter.tick(now)
         self._last_control_wall = now
         self._last_control_vt = vt
+        if self._first_control_wall is None:
+            self._first_control_wall = now
         if self._state_trigger is not None:
             self.lat_state.add(t_sent - self._state_trigger)
             self._state_trigger = None
@@ -1034,7 +1031,8 @@ class OffboardApp:
         outcome, reason = m.outcome or ("failed" if m.phase == Phase.FAILED else ""), m.reason
         if self._aborted is not None:
             outcome, reason = "aborted", self._aborted
-        span = (self._stream_ended or self.loop.time()) - (self._stream_started or self.loop.time())
+        # over the streaming time: first to last control step
+        span = self._last_control_wall - self._first_control_wall if self._first_control_wall is not None else 0.0
         st: LinkStats = self.link.stats
         return RunSummary(
             outcome=outcome,
@@ -1045,7 +1043,7 @@ class OffboardApp:
             wall_time=wall,
             servo_time=m.servo_time,
             control_steps=self.control_steps,
-            control_rate_hz=self.control_steps / span if span > 0 else 0.0,
+            control_rate_hz=(self.control_steps - 1) / span if span > 0 else 0.0,
             setpoints_sent=self.setpoints_sent,
             setpoint_errors=self.setpoint_errors,
             controller_errors=self.controller_errors,
