@@ -9,7 +9,7 @@ the order in which the app's estimator saw the telemetry and made each setpoint,
 interleave the feature results and events with it. Replay walks that merged sequence:
 
 - each received packet goes through ``offboard.app.Telemetry`` (the app's own parser) into the estimator
-  (``TelemetryEstimator`` like the app's default, or the EKF);
+  (``TelemetryEstimator`` like the app's default, or ``estimator.telemetry.EkfTelemetryEstimator``);
 - each feature result becomes the controller's latest features, as in the app's features slot;
 - each recorded setpoint is a control step: the phase it was made in comes from ``control.csv``, and the
   step re-computes it with the same controller class (``IbvsController``), the same take-off/hold law
@@ -47,11 +47,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from .app import (
     GCS_OR_COMPANION_TYPES,
     AppSettings,
-    AttitudeSample,
-    ImuSample,
     LinkSettings,
-    OdometrySample,
-    PositionSample,
     Telemetry,
     TelemetryEstimator,
     VehicleState,
@@ -335,63 +331,23 @@ def controller_from_config(cfg: Mapping[str, Any]) -> Any | None:
     return None if sc is None else IbvsController(sc.gains, sc.control_target(), sc.model())
 
 
-class EkfEstimator:
-    """The app's ``Estimator`` protocol (``handle(sample)``, ``estimate()``) on ``estimator.ekf.ErrorStateEkf``:
-    IMU samples drive it, attitude and velocity telemetry are its measurements. It aligns on the first
-    attitude sample (and the newest NED velocity, if any)."""
-
-    def __init__(self, config: Any = None) -> None:
-        from estimator.config import EstimatorConfig
-        from estimator.ekf import ErrorStateEkf
-
-        self.ekf = ErrorStateEkf(config or EstimatorConfig())
-        self._v_ned = np.zeros(3)
-        self._t: float | None = None
-        self._pos: np.ndarray | None = None
-
-    def handle(self, sample: Any) -> None:
-        ekf = self.ekf
-        if isinstance(sample, (AttitudeSample, OdometrySample)) and not ekf.initialized:
-            v = self._v_ned
-            if isinstance(sample, OdometrySample):
-                v = quat_to_rot(sample.q) @ sample.velocity_body
-            ekf.initialize(sample.t, sample.q, v)
-        if isinstance(sample, ImuSample):
-            ekf.push_imu(sample.t, sample.gyro, sample.accel)
-        elif isinstance(sample, AttitudeSample):
-            ekf.push_attitude(sample.t, sample.q)
-        elif isinstance(sample, PositionSample):
-            self._v_ned, self._pos = sample.velocity, sample.position
-            if ekf.initialized:
-                ekf.push_velocity_ned(sample.t, sample.velocity)
-        elif isinstance(sample, OdometrySample):
-            self._pos = sample.position
-            ekf.push_attitude(sample.t, sample.q)
-            ekf.push_velocity_body(sample.t, sample.velocity_body)
-        self._t = sample.t if self._t is None else max(self._t, sample.t)
-
-    def estimate(self) -> VehicleState | None:
-        if not self.ekf.initialized or self._t is None:
-            return None
-        e = self.ekf.estimate(self._t)
-        return VehicleState(e.t, e.rotation, e.velocity, e.omega, self._pos)
-
-    @property
-    def counters(self) -> dict[str, int]:
-        return dict(self.ekf.counters)
-
-
 def estimator_from_config(kind: str, cfg: Mapping[str, Any]) -> Any:
+    """The app's estimator: ``TelemetryEstimator`` (pass-through, the app's default) or the EKF behind the
+    app's interface (``estimator.telemetry.EkfTelemetryEstimator``) with the config's ``[estimator]`` table
+    (gravity defaulting to ``[vehicle] gravity``)."""
     if kind == "telemetry":
         return TelemetryEstimator()
     if kind == "ekf":
         from estimator.config import EstimatorConfig
+        from estimator.telemetry import EkfTelemetryEstimator
 
         gravity = None
         if isinstance(cfg.get("vehicle"), Mapping) and "gravity" in cfg["vehicle"]:
             gravity = float(cfg["vehicle"]["gravity"])
         table = cfg.get("estimator", {})
-        return EkfEstimator(EstimatorConfig.from_fields(Fields(table, "estimator", "config: "), gravity=gravity))
+        return EkfTelemetryEstimator(
+            EstimatorConfig.from_fields(Fields(table, "estimator", "config: "), gravity=gravity)
+        )
     raise ConfigError(f"estimator {kind!r}: expected 'telemetry' or 'ekf'")
 
 
@@ -902,8 +858,9 @@ def replay(
         progress(1.0)
     counters = {"controller_errors": stepper.controller_errors, "setpoint_errors": stepper.setpoint_errors,
                 "rejected_samples": tel.rejected}  # fmt: skip
-    if isinstance(est, EkfEstimator):
-        counters.update({f"ekf_{k}": v for k, v in est.counters.items()})
+    ekf = getattr(est, "ekf", None)
+    if ekf is not None:
+        counters.update({f"ekf_{k}": v for k, v in dict(ekf.counters).items()})
     warnings = list(run.warnings)
     if control_mode and ctl is None and any(p == "servo" for p, _ in phases):
         warnings.append(
@@ -1028,7 +985,6 @@ def format_diff(summary: Mapping[str, Any]) -> str:
 
 __all__ = [
     "ControlStepper",
-    "EkfEstimator",
     "ReplayResult",
     "ReplayStep",
     "RunData",

@@ -156,8 +156,8 @@ def sim_run(base: Path) -> tuple[Path, Any]:
 
 def app_run(base: Path, variant: str = "rates") -> tuple[Path, Any]:
     """(run folder, RunSummary) of one real app flight ("rates": wall clock, SET_ATTITUDE_TARGET; "torque":
-    vehicle clock, SET_ACTUATOR_CONTROL_TARGET; "ekf": as "rates" with the EKF (offboard.replay.EkfEstimator)
-    as the app's estimator), made once per session under ``base``."""
+    vehicle clock, SET_ACTUATOR_CONTROL_TARGET; "ekf": as "rates" with the EKF
+    (estimator.telemetry.EkfTelemetryEstimator) as the app's estimator), made once per session under ``base``."""
     if variant not in _CACHE:
         cfg = CONFIG_TORQUE if variant == "torque" else CONFIG
         est = "ekf" if variant == "ekf" else None

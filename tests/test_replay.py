@@ -100,12 +100,15 @@ def test_a_truncated_tlog_replays_up_to_the_cut(flight, tmp_path):
     shutil.copytree(flight[0], folder, ignore=shutil.ignore_patterns("replay"))
     tlog = folder / "flight.tlog"
     data = tlog.read_bytes()
-    tlog.write_bytes(data[: int(len(data) * 0.6) + 5])  # SIGKILL mid-record
+    full = load_run(flight[0]).records
+    cut = full[int(len(full) * 0.6)].offset + 5  # SIGKILL mid-record
+    tlog.write_bytes(data[:cut])
     run = load_run(folder)
-    assert [s.kind for s in run.tlog_stats.bad_spans] == ["truncated"]
+    assert [(s.kind, s.start, s.end) for s in run.tlog_stats.bad_spans] == [("truncated", cut - 5, cut)]
     assert any("truncated" in w for w in run.warnings)
     res = replay(run)
-    assert 0.4 * flight[1].setpoints_sent < len(res.steps) < 0.7 * flight[1].setpoints_sent
+    kept = [r for r in full if r.link == 1 and r.type == "SET_ATTITUDE_TARGET" and r.offset + 8 + len(r.raw) <= cut]
+    assert 0 < len(res.steps) == len(kept) < flight[1].setpoints_sent
     assert all(s.identical for s in res.steps)
 
 
