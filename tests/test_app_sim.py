@@ -11,6 +11,7 @@ import asyncio
 import json
 import os
 import select
+import shutil
 import signal
 import subprocess
 import sys
@@ -154,6 +155,12 @@ def test_paper_ideal_through_mavlink_lockstep(tmp_path, mode):
     sent = [m for _, link, m in read_tlog(tlog) if link == LINK_OUT]
     kind = "SET_ATTITUDE_TARGET" if mode == "rates" else "SET_ACTUATOR_CONTROL_TARGET"
     assert sum(m.get_type() == kind for m in sent) == summary.setpoints_sent
+    tool = shutil.which("mavlogdump.py")
+    if tool is not None and mode == "rates":  # pymavlink's own tool reads every setpoint back
+        out = subprocess.run(
+            [sys.executable, tool, "--types", kind, str(tlog)], capture_output=True, text=True, timeout=60
+        )
+        assert out.returncode == 0 and out.stdout.count(kind) == summary.setpoints_sent
 
 
 APP_CHILD = textwrap.dedent(

@@ -300,6 +300,32 @@ def test_tcp_client_both_ways():
     assert req.get_type() == "PARAM_REQUEST_READ" and req.param_id == "MPC_THR_HOVER"
 
 
+def test_tcpin_accepts_a_client_and_the_newest_client_wins():
+    async def main():
+        link = MavLink("tcpin:127.0.0.1:0", heartbeat_hz=0)
+        await link.open()
+        port = link.local_address[1]
+        enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        parser = mavlink.MAVLink(None)
+        try:
+            _r1, w1 = await asyncio.open_connection("127.0.0.1", port)
+            w1.write(bytes(vehicle_heartbeat().pack(enc)))
+            hb = await link.recv_match("HEARTBEAT", timeout=2.0)
+            r2, w2 = await asyncio.open_connection("127.0.0.1", port)  # a second client replaces the first
+            await asyncio.sleep(0.1)
+            link.send_heartbeat()
+            data = await asyncio.wait_for(r2.read(1024), 2.0)
+            w1.close()
+            w2.close()
+        finally:
+            await link.close()
+        return hb, parser.parse_buffer(data)
+
+    hb, msgs = run(main())
+    assert hb is not None
+    assert msgs and msgs[0].get_type() == "HEARTBEAT" and msgs[0].get_srcComponent() == 191
+
+
 def test_serial_over_a_pty():
     async def main():
         master, slave = os.openpty()
