@@ -692,13 +692,18 @@ def _control_phases(run: RunData, outs: list[TlogRecord]) -> list[tuple[str, str
     return out
 
 
-def _leave_snapshots(run: RunData) -> list[float]:
-    """Wall times at which the mission entered LEAVE (the hold position is the telemetry position then)."""
-    return sorted(
-        float(e["t_wall"])
-        for e in run.events
-        if e.get("event") == "transition" and e.get("dst") == "leave" and "t_wall" in e
-    )
+def _leave_snapshots(run: RunData) -> list[tuple[float, np.ndarray | None]]:
+    """``(wall time, position or None)`` of each moment the mission's hold position was set: an event that
+    carries it (``hold_position``: exact), or the transition into LEAVE (None: the telemetry position then)."""
+    out = []
+    for e in run.events:
+        if "t_wall" not in e:
+            continue
+        if isinstance(e.get("hold_position"), list) and len(e["hold_position"]) == 3:
+            out.append((float(e["t_wall"]), np.asarray(e["hold_position"], dtype=float)))
+        elif e.get("event") == "transition" and e.get("dst") == "leave":
+            out.append((float(e["t_wall"]), None))
+    return sorted(out, key=lambda x: x[0])
 
 
 def _estimate_tuple(est: VehicleState | None) -> tuple[float, ...]:
@@ -769,7 +774,7 @@ def replay(
     side: list[tuple[float, int, int, Any]] = []
     if control_mode:
         feats = [(f.t_wall, 0, i, f) for i, f in enumerate(run.features)]
-        snaps = [(t, 2, i, None) for i, t in enumerate(leaves)]
+        snaps = [(t, 2, i, pos) for i, (t, pos) in enumerate(leaves)]
         side = list(heapq.merge(feats, snaps, key=lambda x: (x[0], x[1])))
     seq: list[tuple[float, int, int, Any]] = []
     j = 0
@@ -782,6 +787,9 @@ def replay(
 
     features: Any = None
     hold_position: np.ndarray | None = None
+    hold_fresh = False
+    holds_guessed = 0
+    prev_phase = ""
     steps: list[ReplayStep] = []
     points: list[EstimatorPoint] = []
     fed_f = fed_p = 0
@@ -798,7 +806,11 @@ def replay(
             fed_f += 1
             continue
         if kind_i == 2:
-            hold_position = None if tel.position is None else np.asarray(tel.position, dtype=float).copy()
+            if item is not None:
+                hold_position = item.copy()
+            else:
+                hold_position = None if tel.position is None else np.asarray(tel.position, dtype=float).copy()
+            hold_fresh = True
             continue
         r: TlogRecord = item
         incoming = r.link == LINK_IN if control_mode else True
@@ -832,6 +844,14 @@ def replay(
         if idx is None:
             continue
         phase, status = phases[idx]
+        if phase != prev_phase:
+            if phase == "hover" and not hold_fresh:
+                # the mission set its hold position (armed before take-off: in the air) without an event
+                # saying where: the telemetry position now is the best guess (exact for a vehicle at rest)
+                hold_position = None if tel.position is None else np.asarray(tel.position, dtype=float).copy()
+                holds_guessed += 1
+            hold_fresh = False
+            prev_phase = phase
         hover = hover_summary if hover_summary is not None else host.mission.hover_thrust()
         if hover is None:
             hover = settings.setpoints.hover_thrust
@@ -857,7 +877,7 @@ def replay(
     if progress is not None:
         progress(1.0)
     counters = {"controller_errors": stepper.controller_errors, "setpoint_errors": stepper.setpoint_errors,
-                "rejected_samples": tel.rejected}  # fmt: skip
+                "rejected_samples": tel.rejected, "hold_positions_guessed": holds_guessed}  # fmt: skip
     ekf = getattr(est, "ekf", None)
     if ekf is not None:
         counters.update({f"ekf_{k}": v for k, v in dict(ekf.counters).items()})
