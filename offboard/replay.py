@@ -998,6 +998,10 @@ def format_diff(summary: Mapping[str, Any]) -> str:
             lines.append(f"  first difference: setpoint #{fd['index']} at t = {fd['stamp']:.3f} s ({fd['phase']})")
         for ph, b in summary.get("by_phase", {}).items():
             lines.append(f"  {ph}: {b['identical']}/{b['steps']} identical")
+    guessed = summary.get("counters", {}).get("hold_positions_guessed", 0)
+    if guessed:
+        lines.append(f"  note: {guessed} hold position(s) not in the records, taken from the telemetry position "
+                     "when the hover phase began (exact for a vehicle at rest)")  # fmt: skip
     for w in summary.get("warnings", []):
         lines.append(f"  warning: {w}")
     return "\n".join(lines)
