@@ -91,10 +91,6 @@ class DetectedLine:
     inliers: int
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
-
-
 class LineExtractor:
     """Extracts the stripes' line features from frames of one camera (stateful only when tracking)."""
 
@@ -132,6 +128,7 @@ class LineExtractor:
             self._maps = (np.clip(np.rint(fxn * xn - x0 * fxn), 0, sw - 1).astype(np.intp),
                           np.clip(np.rint(fyn * yn - y0 * fyn), 0, sh - 1).astype(np.intp))
         self._ref_cam_default = camera.body_to_camera(np.array([1.0, 0.0, 0.0]))
+        self._edge_thr = self.config.min_edge  # set from each frame's contrast
         self.reset()
 
     def reset(self) -> None:
@@ -170,7 +167,15 @@ class LineExtractor:
         img, problem = self._check(frame)
         if problem:
             return []
-        return self._refine_all(img, self._coarse(img), None)
+        small = cv2.resize(img, self._small_size, interpolation=cv2.INTER_AREA)
+        levels = _percentiles(small)
+        self._edge_thr = self._edge_threshold(levels)
+        return self._refine_all(img, self._coarse(small, levels), None)
+
+    def _edge_threshold(self, levels: tuple[int, int, int]) -> float:
+        p1, p50, p99 = levels
+        contrast = max(float(max(p99 - p50, p50 - p1)), 1.0)
+        return max(self.config.min_edge, self.config.min_edge_rel * contrast)
 
     # -- stages -------------------------------------------------------------------------------------
     def _check(self, frame: object) -> tuple[np.ndarray, str]:
@@ -197,8 +202,7 @@ class LineExtractor:
         if p99 < cfg.min_brightness or p99 - p1 < cfg.min_dynamic_range:
             return self._lost(t, f"dark or featureless frame (p1={p1}, p99={p99})")
 
-        contrast = max(float(max(p99 - p50, p50 - p1)), 1.0)
-        self._edge_thr = max(cfg.min_edge, cfg.min_edge_rel * contrast)
+        self._edge_thr = self._edge_threshold((p1, p50, p99))
         tracked = bool(
             cfg.tracking and self._prev and self._prev_t is not None and 0.0 <= t - self._prev_t <= cfg.track_max_gap_s
         )
@@ -346,9 +350,7 @@ class LineExtractor:
         span_px = np.hypot(u[idx[-1]] - u[idx[0]], v[idx[-1]] - v[idx[0]])
         if span_px < 4.0 * self.config.min_points:
             return None
-        pts = p0[None, :] + lam_in[:, None] * d[None, :]
-        pick = slice(None)
-        return pts[pick], nrm
+        return p0[None, :] + lam_in[:, None] * d[None, :], nrm
 
     def _refine(self, img: np.ndarray, n: np.ndarray, half_px: float) -> DetectedLine | None:
         """Sub-pixel centre line of the stripe near the line ``n`` (camera frame), or None."""
@@ -375,7 +377,7 @@ class LineExtractor:
         ib = np.argmin(g, axis=1)
         rows = np.arange(g.shape[0])
         strength = np.minimum(g[rows, ia], -g[rows, ib])
-        thr = getattr(self, "_edge_thr", cfg.min_edge)
+        thr = self._edge_thr
         width = (ib - ia) * scale
         ok = (ia < ib) & (strength > thr) & (width < 2.0 * self._max_stripe + 4.0)
         if np.count_nonzero(ok) < cfg.min_points:
