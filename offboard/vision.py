@@ -78,6 +78,20 @@ class ExtractorConfig:
     track_max_gap_s: float = 0.5  # beyond this gap the previous lines are not used as seeds
     u_reference_gap_s: float = 1.0  # the last U (even across lost frames) fixes U's sign for this long
 
+    @classmethod
+    def for_target(cls, camera: CameraConfig, stripes: object, line_count: int, **overrides: object) -> ExtractorConfig:
+        """The settings for a target of ``line_count`` stripes drawn as ``stripes`` (a
+        ``sim_bridge.renderer.StripeConfig`` or anything with ``polarity`` and ``width_m``): the expected
+        count, the stripes' polarity and the widest stripe to expect, the painted width seen from 0.6 m
+        (the region of the paper's Fig. 6 keeps the camera farther than that from the lines)."""
+        kw: dict[str, object] = {
+            "expected_lines": int(line_count),
+            "polarity": int(stripes.polarity),
+            "max_stripe_px": max(8.0, camera.fx * float(stripes.width_m) / 0.6),
+        }
+        kw.update(overrides)
+        return cls(**kw)
+
 
 @dataclass(frozen=True)
 class DetectedLine:
@@ -527,13 +541,7 @@ class PixelFeatureSource:
         self.renderer = Renderer(camera, stripes, seed)
         self.renderer.check_lines(self.lines)  # a target the renderer cannot draw is a setup error
         if extractor is None:
-            # the widest stripe to expect: the painted width seen from 0.6 m (the region of the paper's
-            # Fig. 6 keeps the camera farther than that from the lines)
-            extractor = ExtractorConfig(
-                expected_lines=len(self.lines),
-                polarity=stripes.polarity,
-                max_stripe_px=max(8.0, camera.fx * stripes.width_m / 0.6),
-            )
+            extractor = ExtractorConfig.for_target(camera, stripes, len(self.lines))
         self.extractor = LineExtractor(camera, extractor)
         self.last_frame: np.ndarray | None = None
         self._frame_index = frame_index

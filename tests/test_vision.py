@@ -268,6 +268,12 @@ def test_close_wide_stripes():
     assert max(eh) < 0.1 and eu < 0.2
 
 
+def test_extractor_config_for_target():
+    cfg = ExtractorConfig.for_target(CameraConfig(), StripeConfig(stripe_level=20.0, width_m=0.2), 3, tracking=False)
+    assert cfg.expected_lines == 3 and cfg.polarity == -1 and not cfg.tracking
+    assert np.isclose(cfg.max_stripe_px, 320.0 * 0.2 / 0.6)
+
+
 def test_pixel_feature_source_refuses_a_target_off_the_ground():
     bad = [WorldLine(np.array([0.0, -1.0, -0.5]), np.array([1.0, 0.0, 0.0])), LINES[1]]
     with pytest.raises(ValueError, match="ground plane"):
