@@ -262,6 +262,7 @@ class SimServer:
         self.truth = Link("truth", (HOST, self.ports.truth), self, {})
         self.links = (self.api, self.gcs)
         self.gate = LockstepGate()
+        self._free_pacer = RealTimePacer(1.0)  # lockstep's run-on (real time) after a timeout
         self._release = asyncio.Event()
         self.frame_source = frame_source
         self.camera: CameraServer | None = None
@@ -400,13 +401,18 @@ class SimServer:
                     self._end_of_step_marker()
                     last_beat = time.monotonic()
                 continue
-            wait = self.config.link.lockstep_period if g.free_running else timeout
+            if g.free_running:
+                # running on in real time: the next block is due when the wall clock says so
+                wait = max(self._free_pacer.delay(self.clock.t + self.config.link.lockstep_period), 0.0)
+            else:
+                wait = timeout
             try:
                 await asyncio.wait_for(self._release.wait(), wait)
             except asyncio.TimeoutError:
                 if not g.free_running:
                     g.timeouts += 1
                     g.free_running = True
+                    self._free_pacer.rebase(self.clock.t)
                     self._statustext(4, "Lockstep: no setpoint from the app, running on in real time")
                 return
 

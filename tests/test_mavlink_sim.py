@@ -361,7 +361,9 @@ def test_lockstep_runs_on_after_timeout():
         for m in c.drain(0.5):
             if m.get_type() == "SYSTEM_TIME":
                 last = m.time_boot_ms
-        assert last is not None and 400 <= last <= 1500
+        # 1.5 + 0.5 s of wall time, 0.5 s of which were the timeout: about 1.5 s of sim time, paced
+        # by the wall clock (never faster than real time; a loaded machine may fall a bit behind)
+        assert last is not None and 300 <= last <= 1700
 
 
 def test_camera_stream_header_seq_and_latest_wins():
