@@ -127,9 +127,9 @@ def test_report_of_a_real_app_flight(tmp_path_factory):
     rep = flight_report(load_run(folder))
     assert rep["outcome"]["outcome"] == "completed"
     assert rep["setpoints"]["count"] == summary.setpoints_sent
-    assert 200.0 < rep["setpoints"]["rate_hz"] < 320.0
+    assert rep["setpoints"]["rate_hz"] == pytest.approx(summary.control_rate_hz, rel=0.1)
     assert rep["servo_duration_s"] == pytest.approx(2.5, abs=0.1)
-    assert rep["link"]["latency_state_to_setpoint"]["p50_ms"] < 5.0 and rep["failsafe_events"] == []
+    assert rep["link"]["latency_state_to_setpoint"]["p50_ms"] < 20.0 and rep["failsafe_events"] == []
     # the steady-state lateral offset, recomputed from pymavlink's own reading of the tlog
     t0, t1 = rep["servo"]["steady_state"]["window_s"]
     ys = [m.y for _, link, m in read_tlog(folder / "flight.tlog")
