@@ -26,3 +26,20 @@ def test_continuous_scenarios_refuse_sampled_sensing():
         load_scenario("paper_ideal").with_sensing(estimator="ekf")
     with pytest.raises(ConfigError, match="camera_rate_hz"):
         load_scenario("paper_ideal").with_sensing(features="pixels")
+
+
+@pytest.mark.parametrize("name", ["paper_ideal_pixels", "paper_perturbed_pixels"])
+def test_pixel_scenarios_reach_the_exact_feature_final_state(name):
+    """Features from rendered 640x480 frames at 30 Hz against exact features, same scenario, same seed.
+
+    Tolerances: final position within 1 cm (ideal) / 3 cm (perturbed), forward speed within 1 %.
+    """
+    duration = 40.0
+    sc = load_scenario(name)
+    pixels = summarize(run_scenario(sc, duration=duration))
+    exact = summarize(run_scenario(sc.with_sensing(features="exact"), duration=duration))
+    tol = 0.01 if "ideal" in name else 0.03
+    for axis in ("y", "z"):
+        assert pixels["final_state"][axis] == pytest.approx(exact["final_state"][axis], abs=tol)
+    assert pixels["steady_state_mean"]["v_forward"] == pytest.approx(exact["steady_state_mean"]["v_forward"], rel=0.01)
+    assert pixels["delta1_final"] < 0.05 * pixels["delta1_initial"]
