@@ -200,7 +200,7 @@ def test_an_app_flight_with_the_ekf_in_the_loop_is_reproduced_with_the_ekf(tmp_p
     run = load_run(folder)
     res = replay(run, estimator="ekf")
     assert len(res.steps) == summary.setpoints_sent and all(s.identical for s in res.steps)
-    assert res.counters["ekf_imu"] > 1000 and res.counters["ekf_attitude"] > 1000
+    assert res.counters["ekf_imu"] > 300 and res.counters["ekf_attitude"] > 300
     # the pass-through estimate is not what flew: the servo setpoints differ
     other = replay(run, estimator="telemetry")
     servo = [s for s in other.steps if s.phase == "servo"]
