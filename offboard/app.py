@@ -677,6 +677,7 @@ class OffboardApp:
         self.control_meter = RateMeter()
         self.frame_meter = RateMeter()
         self._aborted: str | None = None
+        self._recorded_hold: np.ndarray | None = None
         self._stop_count = 0
 
     # -- callbacks from the telemetry -----------------------------------------------------------------
@@ -822,6 +823,10 @@ class OffboardApp:
                 self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
                 if ev.kind == "transition" and ev.dst == Phase.SERVO.value:
                     self._servo_started = False
+            if m.hold_position is not self._recorded_hold:  # where "hover" holds: exact, for replays
+                self._recorded_hold = m.hold_position
+                if m.hold_position is not None:
+                    self.record_event("hold", text="hold position set", hold_position=m.hold_position.tolist())
             if m.done:
                 break
             await self._wake_mission_ev.wait(0.05)

@@ -4,6 +4,7 @@ on real UDP loopback sockets (ephemeral ports)."""
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import time
 from dataclasses import dataclass, replace
@@ -346,6 +347,9 @@ def test_stop_in_servo_leaves_to_loiter_and_does_not_disarm_in_the_air(tmp_path)
     assert veh.mode == LOITER and veh.armed
     assert not any(c.command == 400 and c.param1 == 0.0 for c in veh.commands)
     assert "holding in AUTO.LOITER" in summary.reason
+    events = [json.loads(x) for x in open(os.path.join(summary.run_dir, "events.jsonl"))]
+    holds = [e["hold_position"] for e in events if e["event"] == "hold"]
+    assert holds and holds[-1][2] < -0.4  # where it held while leaving OFFBOARD, recorded exactly
 
 
 def test_features_lost_triggers_failsafe_land(tmp_path):
