@@ -142,6 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, default=161, help="grid points per axis")
     p.add_argument("--trajectory", default=None, help="trajectory.csv of a run to overlay")
     p.set_defaults(func=cmd_region)
+
+    from .analysis_cli import add_subcommands
+
+    add_subcommands(sub)
     return parser
 
 
