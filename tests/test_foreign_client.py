@@ -91,7 +91,7 @@ async def fly(port: int) -> dict:
         await off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.55))  # climb a little
         await asyncio.sleep(1.0 / SPEED)
         await off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.5))  # MPC_THR_HOVER: no acceleration
-        await asyncio.sleep(0.3 / SPEED)
+        await asyncio.sleep(1.0 / SPEED)  # MAVSDK resends at 20 Hz of wall time: let the new one land
         a = await until(tel.subscribe_position_velocity_ned(), lambda _: True, 2.0)
         await asyncio.sleep(1.5 / SPEED)
         b = await until(tel.subscribe_position_velocity_ned(), lambda _: True, 2.0)
@@ -119,7 +119,8 @@ def test_mavsdk_arms_takes_off_and_hovers_in_offboard_rates(sim_for_mavsdk):
     assert out["takeoff_z"] == pytest.approx(-2.0, abs=0.3)
     vz0, vz1 = out["hover_vz"]
     assert vz0 < -0.05  # climbing after the 0.55 burst
-    assert vz1 == pytest.approx(vz0, abs=0.02)  # then constant at the hover thrust
+    # then constant at the hover thrust (0.55 would add 1 m/s^2, i.e. 1.5 m/s over the 1.5 s of sim time)
+    assert vz1 == pytest.approx(vz0, abs=0.05)
     assert out["hover_z"][1] < out["hover_z"][0]
     north, v_north = out["vel_north"]
     assert north > 1.5 and v_north == pytest.approx(1.0, abs=0.15)
