@@ -103,8 +103,11 @@ def test_stream_rates_within_10_percent_and_set_message_interval(realtime):
     assert r["ATTITUDE"] == pytest.approx(50, rel=0.10) and r["LOCAL_POSITION_NED"] == pytest.approx(50, rel=0.10)
     # the GCS link kept its own rates throughout
     realtime.gcs.flush()
-    g = Counter(m.get_type() for m in realtime.gcs.drain(1.0))
-    assert g["ATTITUDE"] == pytest.approx(20, rel=0.15) and g["HIGHRES_IMU"] == 0
+    g = Counter(m.get_type() for m in realtime.gcs.drain(2.0))
+    assert g["ATTITUDE"] / 2.0 == pytest.approx(20, rel=0.10) and g["LOCAL_POSITION_NED"] / 2.0 == pytest.approx(
+        10, rel=0.10
+    )
+    assert g["HIGHRES_IMU"] == 0 and g["ODOMETRY"] == 0
 
 
 def test_request_message_timesync_and_unsupported(realtime):
