@@ -479,3 +479,39 @@ def test_lockstep_heartbeat_keepalive_in_wall_time_when_the_app_is_slow():
             c.send(rates_setpoint(c, 0.0, t_sim))
         assert 0 < t_sim < 200  # < 0.2 s of sim time: no 1 Hz-of-sim-time heartbeat due yet
         assert beats >= 2  # yet one per wall second
+
+
+def test_attitude_and_normalised_actuator_setpoints_over_mavlink():
+    """SET_ATTITUDE_TARGET type_mask 7 (attitude + thrust) and SET_ACTUATOR_CONTROL_TARGET group 0, in
+    lockstep from the paper's airborne start (armed, Hold at 4 m)."""
+    from offboard.geometry import euler_to_quat
+
+    with SimProcess("--lockstep", "--lockstep-timeout", "10", "--scenario", "paper_ideal") as sim:
+        c = sim.api
+        assert c.recv("SYSTEM_TIME", 5.0).time_boot_ms == 0
+        assert c.command(SET_INTERVAL, 30, 4000).result == mavlink.MAV_RESULT_ACCEPTED  # ATTITUDE each step
+        q = [float(x) for x in euler_to_quat(math.radians(5.0), 0.0, 0.0)]
+
+        def attitude(t_ms):
+            return c.mav.set_attitude_target_encode(t_ms, 1, 1, 7, q, 0.0, 0.0, 0.0, 0.5)
+
+        c.send(attitude(0))
+        att = None
+        for k in range(1, 751):  # 3 s
+            while (m := c.recv(("ATTITUDE", "SYSTEM_TIME"), 5.0)).get_type() == "ATTITUDE":
+                att = m
+            if k == 1:
+                assert c.command(SET_MODE, CUSTOM, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
+            c.send(attitude(m.time_boot_ms))
+        assert math.degrees(att.roll) == pytest.approx(5.0, abs=0.3) and abs(math.degrees(att.pitch)) < 0.3
+        # group 0: normalised controls; thrust 0.5 of T_max = m g / MPC_THR_HOVER (= 12 N) is hover,
+        # a pitch control of +0.01 of (d T_max / 2 = 1.5 N m) pitches the nose up at 0.0375 rad/s^2
+        for k in range(250):  # 1 s
+            while (m := c.recv(("ATTITUDE", "SYSTEM_TIME"), 5.0)).get_type() == "ATTITUDE":
+                att = m
+            if k == 0:
+                q_rate0 = att.pitchspeed
+            c.send(
+                c.mav.set_actuator_control_target_encode(m.time_boot_ms * 1000, 0, 1, 1, [0, 0.01, 0, 0.5, 0, 0, 0, 0])
+            )
+        assert (att.pitchspeed - q_rate0) == pytest.approx(0.0375, rel=0.05)
