@@ -119,6 +119,27 @@ def cmd_region(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fly(args: argparse.Namespace) -> int:
+    from .fly import fly
+
+    return fly(args.scenario, mode=args.mode, estimator=args.estimator, lockstep=args.speed is None,
+               speed=args.speed or 1.0, duration=args.duration, records=Path(args.out), api_port=args.api_port,
+               status=not args.quiet)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .fly import run
+
+    return run(args.connect, args.camera, args.scenario, mode=args.mode, estimator=args.estimator,
+               duration=args.duration, records=Path(args.out), link_config=args.config)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from sim_bridge.__main__ import main as sim_main
+
+    return int(sim_main(args.sim_args, prog="offboard sim") or 0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="offboard",
@@ -143,6 +164,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectory", default=None, help="trajectory.csv of a run to overlay")
     p.set_defaults(func=cmd_region)
 
+    p = sub.add_parser("fly", help="the main job: start the built-in simulator and fly a scenario from its camera")
+    p.add_argument("--scenario", default="paper_ideal_pixels", help="a scenario with a [camera] (default: %(default)s)")
+    p.add_argument("--mode", choices=("rates", "torque"), default="rates",
+                   help="setpoints: body rates + thrust (PX4/ArduPilot standard) or torque + thrust (built-in sim)")
+    p.add_argument("--estimator", choices=("ekf", "telemetry"), default="ekf",
+                   help="our EKF on the sim's sensor models, or the vehicle's own estimate")
+    p.add_argument("--speed", type=float, default=None,
+                   help="run the sim in real time times SPEED instead of lockstep")
+    p.add_argument("--duration", type=float, default=None, help="servo seconds (default: [app] servo_duration)")
+    p.add_argument("--out", default="runs", help="where run folders are created (default: %(default)s)")
+    p.add_argument("--api-port", type=int, default=None,
+                   help="UDP port of the offboard API link (default 14540, PX4 SITL's; 0 = any free port)")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.set_defaults(func=cmd_fly)
+
+    p = sub.add_parser("run", help="fly against an autopilot (PX4, ArduPilot, the built-in sim)")
+    p.add_argument("--connect", required=True,
+                   help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device")
+    p.add_argument("--camera", required=True, help="sim:PORT (the built-in simulator's camera stream)")
+    p.add_argument("--scenario", default="paper_ideal_pixels", help="target, gains, vehicle and camera")
+    p.add_argument("--config", default="link", help="link/app/failsafe config (default: configs/link.toml)")
+    p.add_argument("--mode", choices=("rates", "torque"), default="rates")
+    p.add_argument("--estimator", choices=("ekf", "telemetry"), default="ekf")
+    p.add_argument("--duration", type=float, default=None, help="servo seconds")
+    p.add_argument("--out", default="runs")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("sim", help="the built-in X4 as a MAVLink vehicle (same arguments as python -m sim_bridge)",
+                       add_help=False)
+    p.add_argument("sim_args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_sim)
+
     from .analysis_cli import add_subcommands
 
     add_subcommands(sub)
@@ -159,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("offboard: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:
+        print(f"offboard: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,0 +1,210 @@
+"""``offboard fly`` and ``offboard run``: the app flying a scenario, against the built-in simulator or any autopilot.
+
+``fly`` reads top to bottom like a MAVSDK example: start the simulator process (``python -m sim_bridge``,
+lockstep by default) → build the app's settings from the scenario and ``configs/link.toml`` → features from
+the sim's camera stream through the extractor → the IBVS controller and the EKF → ``run_app`` (wait for the
+vehicle, request streams, stream setpoints, OFFBOARD, arm, take off, servo, leave) → figures and report of
+the run folder. Everything else lives in the modules it names.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import select
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .config import ConfigError, Fields, load_toml, resolve_config
+from .scenario import Scenario, load_scenario
+
+HOST = "127.0.0.1"
+
+
+def free_udp_port() -> int:
+    """A UDP port on loopback that nothing is bound to right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((HOST, 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class SimulatorProcess:
+    """The built-in X4 (``python -m sim_bridge``) as a child process; its stderr goes to ``log_path``."""
+
+    scenario: str
+    lockstep: bool = True
+    speed: float = 1.0
+    sensors: str = "ideal"  # "ideal" (true state) or "model" (IMU/attitude/velocity sensor models)
+    camera: str = "auto"
+    api_port: int = 14540  # where the sim sends the offboard API link (the app listens here)
+    gcs_port: int = 14550  # QGroundControl's port: a GCS on this machine sees the flight too
+    truth_port: int = 14560
+    log_path: Path | None = None
+    proc: subprocess.Popen[str] | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def start(self, timeout: float = 60.0) -> dict[str, Any]:
+        ports = f"api={self.api_port},api_local=0,gcs={self.gcs_port},gcs_local=0,truth={self.truth_port},camera=0"
+        cmd = [sys.executable, "-m", "sim_bridge", "--scenario", self.scenario, "--ports", ports,
+               "--sensors", self.sensors, "--camera", self.camera]  # fmt: skip
+        cmd += ["--lockstep"] if self.lockstep else ["--speed", str(self.speed)]
+        err = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL  # closed in stop()
+        self._err = err
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            ready, _, _ = select.select([self.proc.stdout], [], [], 0.5)
+            if ready:
+                line = self.proc.stdout.readline()
+                if line.startswith("{"):
+                    self.info = json.loads(line)
+                    break
+        if not self.info.get("ready"):
+            self.stop()
+            where = f" (see {self.log_path})" if self.log_path else ""
+            raise RuntimeError(f"the simulator did not start{where}")
+        return self.info
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        err = getattr(self, "_err", None)
+        if err not in (None, subprocess.DEVNULL):
+            err.close()
+
+    def __enter__(self) -> SimulatorProcess:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def pixel_feature_source(sc: Scenario, camera_port: int):
+    """Frames from the sim's camera stream through the line extractor, in a worker thread."""
+    from sim_bridge.renderer import StripeConfig
+
+    from .app import camera_stream_frames, extract_in_thread, extractor_function
+    from .camera import CameraConfig
+    from .vision import ExtractorConfig, LineExtractor
+
+    where = f"{sc.path}: "
+    camera = CameraConfig.from_fields(Fields(sc.raw.get("camera", {}), "camera", where))
+    stripes = StripeConfig.from_fields(Fields(sc.raw.get("stripes", {}), "stripes", where))
+    extractor = LineExtractor(camera, ExtractorConfig.for_target(camera, stripes, len(sc.lines)))
+    return extract_in_thread(camera_stream_frames(HOST, camera_port), extractor_function(extractor))
+
+
+def make_estimator(kind: str, sc: Scenario):
+    """``telemetry``: the autopilot's own estimate passed through; ``ekf``: our EKF on the raw telemetry."""
+    if kind == "telemetry":
+        return None
+    from estimator.config import EstimatorConfig
+    from estimator.telemetry import EkfTelemetryEstimator
+
+    f = Fields(sc.raw.get("estimator", {}), "estimator", f"{sc.path}: ")
+    return EkfTelemetryEstimator(EstimatorConfig.from_fields(f, gravity=sc.vehicle.gravity))
+
+
+def app_settings(sc: Scenario, connect: str, mode: str, clock: str, duration: float | None, records: Path,
+                 link_config: str = "link", **overrides: Any):
+    """The app's settings: ``configs/link.toml`` ([link], [app], [failsafe]) with the scenario's vehicle."""
+    from .app import AppSettings
+
+    link_path = resolve_config(link_config)
+    data = {**load_toml(sc.path), **load_toml(link_path)}
+    settings = AppSettings.from_config(data, str(link_path), clock=clock, records_dir=records,
+                                       config_sources=(str(sc.path), str(link_path)), **overrides)
+    setpoints = dataclasses.replace(settings.setpoints, mode=mode,
+                                    torque_group=200 if mode == "torque" else settings.setpoints.torque_group)
+    mission = settings.mission
+    if duration is not None:
+        mission = dataclasses.replace(mission, servo_duration=duration)
+    link = dataclasses.replace(settings.link, connect=connect)
+    return dataclasses.replace(settings, setpoints=setpoints, mission=mission, link=link)
+
+
+def _controller(sc: Scenario):
+    from .control import IbvsController
+
+    return IbvsController(sc.gains, sc.control_target(), sc.model())
+
+
+def _finish(summary: Any, sc: Scenario) -> int:
+    """Figures and report of the run folder; one paragraph on stdout."""
+    from .flightplots import plot_run
+    from .replay import load_run
+    from .report import flight_report, format_report
+
+    print(f"outcome: {summary.outcome} ({summary.reason})")
+    if summary.run_dir is None:
+        return 0 if summary.ok else 1
+    run = load_run(summary.run_dir)
+    figures = plot_run(run, summary.run_dir)
+    report = flight_report(run)
+    (Path(summary.run_dir) / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    print(format_report(report))
+    print(f"run folder: {summary.run_dir} (figures: {', '.join(p.name for p in figures.values())})")
+    return 0 if summary.ok else 1
+
+
+def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep: bool = True, speed: float = 1.0,
+        duration: float | None = None, records: Path = Path("runs"), api_port: int | None = None,
+        status: bool = True) -> int:
+    """Start the built-in simulator, fly ``scenario`` from its camera, write the run folder and figures."""
+    from .app import run_app
+
+    sc = load_scenario(scenario)
+    if "camera" not in sc.raw:
+        raise ConfigError(f"{sc.path}: no [camera] table: `offboard fly` flies from pixels "
+                          "(try paper_ideal_pixels or paper_perturbed_pixels)")
+    records.mkdir(parents=True, exist_ok=True)
+    port = free_udp_port() if api_port == 0 else (api_port or 14540)
+    sim = SimulatorProcess(str(sc.path), lockstep=lockstep, speed=speed,
+                           sensors="model" if estimator == "ekf" else "ideal", api_port=port,
+                           log_path=records / f"sim-{sc.name}.log")
+    settings = app_settings(sc, f"udpin:{HOST}:{port}", mode, "lockstep" if lockstep else "wall", duration, records,
+                            status=status)
+    print(f"offboard fly: {sc.name} ({sc.description}); {mode} setpoints, estimator {estimator}, "
+          f"{'lockstep' if lockstep else f'real time x{speed}'}")
+    with sim:
+        print(f"simulator up: API link on udp {port}, GCS on udp {sim.gcs_port}, "
+              f"camera on tcp {sim.info['ports']['camera']}")
+        summary = asyncio.run(run_app(settings, controller=_controller(sc),
+                                      feature_source=pixel_feature_source(sc, sim.info["ports"]["camera"]),
+                                      estimator=make_estimator(estimator, sc)))
+    return _finish(summary, sc)
+
+
+def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estimator: str = "ekf",
+        duration: float | None = None, records: Path = Path("runs"), link_config: str = "link") -> int:
+    """Fly against any autopilot at ``connect``, with features from ``camera``.
+
+    ``camera``: ``sim:PORT`` (the built-in simulator's camera stream on loopback) or an OpenCV VideoCapture
+    source (device index, file, URL) through :func:`offboard.app.videocapture_frames` when available.
+    """
+    from .app import run_app
+
+    sc = load_scenario(scenario)
+    settings = app_settings(sc, connect, mode, "wall", duration, records, link_config)
+    if camera.startswith("sim:"):
+        features = pixel_feature_source(sc, int(camera.split(":", 1)[1]))
+    else:
+        raise ConfigError(f"--camera {camera!r}: only the built-in simulator's stream (sim:PORT) is supported yet")
+    summary = asyncio.run(run_app(settings, controller=_controller(sc), feature_source=features,
+                                  estimator=make_estimator(estimator, sc)))
+    return _finish(summary, sc)
+
