@@ -40,7 +40,7 @@ import struct
 import sys
 import time
 from collections.abc import AsyncIterable, AsyncIterator, Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -48,7 +48,7 @@ import numpy as np
 
 from .config import ConfigError, Fields
 from .features import FeaturesLost, LineFeatures
-from .geometry import quat_to_rot, rot_to_euler
+from .geometry import quat_to_rot
 from .link import MAV_COMP_ID_ONBOARD_COMPUTER, LinkStats, MavLink, message_id, parse_endpoint
 from .mission import (
     Command,
@@ -63,14 +63,11 @@ from .mission import (
 from .records import RunRecorder, new_run_dir
 from .setpoints import (
     SetpointConfig,
-    SetpointError,
-    hold_setpoint,
-    setpoint,
     setpoint_config_from_fields,
-    setpoint_message,
 )
 from .status import LatencyMeter, RateMeter, StatusLine
-from .takeoff import HoldGains, PoseHold
+from .step import ControlStep
+from .takeoff import HoldGains
 
 log = logging.getLogger(__name__)
 
@@ -511,21 +508,48 @@ class RunSummary:
 # -- the app ---------------------------------------------------------------------------------------
 
 
-class Telemetry:
-    """Link listener: parses the vehicle's messages into samples and status (latest-value slots)."""
+class TelemetryListener:
+    """What :class:`Telemetry` hands on, and the clock it stamps arrivals with: a small explicit interface
+    (``OffboardApp`` acts on it; ``offboard.replay`` feeds the estimator and keeps the parameters). Every
+    method is a no-op here."""
 
-    def __init__(self, app: OffboardApp) -> None:
-        self.app = app
-        s = app.settings.link
-        self.target = (s.target_system, s.target_component)
-        self.heartbeat_at: float | None = None  # loop time
+    def time(self) -> float:
+        """Now on the host's clock (the event loop's), for ``heartbeat_at`` / ``attitude_at``."""
+        return 0.0
+
+    def on_sample(self, sample: Sample, state: bool) -> None:
+        """A finite sample for the estimator; ``state``: a state message (not position-only)."""
+
+    def on_step_marker(self, t: float) -> None:
+        """SYSTEM_TIME with a boot time: the built-in sim's end-of-step marker in lockstep."""
+
+    def on_heartbeat(self) -> None: ...
+
+    def on_ack(self, command: int, result: int) -> None: ...
+
+    def on_param(self, name: str, value: float) -> None: ...
+
+    def on_statustext(self, severity: int, text: str) -> None: ...
+
+
+class Telemetry:
+    """Link listener: parses the vehicle's messages into samples and status (latest-value slots).
+
+    Pure parsing: no I/O and no clock of its own; what it finds goes to ``listener`` (a
+    :class:`TelemetryListener`). Only messages from ``target`` = (system, component; 0 = any) count.
+    """
+
+    def __init__(self, target: tuple[int, int], listener: TelemetryListener) -> None:
+        self.listener = listener
+        self.target = (int(target[0]), int(target[1]))
+        self.heartbeat_at: float | None = None  # listener time
         self.armed = False
         self.main_mode = self.sub_mode = 0
         self.autopilot: int | None = None
         self.landed: bool | None = None
         self.position: np.ndarray | None = None
         self.velocity_ned: np.ndarray | None = None
-        self.attitude_at: float | None = None  # loop time of the last attitude sample
+        self.attitude_at: float | None = None  # listener time of the last attitude sample
         self.vehicle_time: float | None = None  # newest vehicle timestamp seen
         self.rejected = 0
         self.statustext: list[str] = []
@@ -549,28 +573,24 @@ class Telemetry:
             self.rejected += 1
             return False
         self._clock(sample.t)
-        self.app.estimator.handle(sample)
-        if state:
-            self.app.on_state_sample(sample.t)
+        self.listener.on_sample(sample, state)
         return True
 
     def _on_heartbeat(self, msg: Any) -> None:
         if msg.type in GCS_OR_COMPANION_TYPES:
             return
-        self.heartbeat_at = self.app.loop.time()
+        self.heartbeat_at = self.listener.time()
         self.autopilot = msg.autopilot
         self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         self.main_mode, self.sub_mode = px4_mode(msg.custom_mode)
-        self.app.wake_mission()
+        self.listener.on_heartbeat()
 
     def _on_command_ack(self, msg: Any) -> None:
-        self.app.mission.on_ack(msg.command, msg.result)
-        self.app.wake_mission()
+        self.listener.on_ack(msg.command, msg.result)
 
     def _on_param_value(self, msg: Any) -> None:
         name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
-        self.app.mission.on_param(name, float(msg.param_value))
-        self.app.wake_mission()
+        self.listener.on_param(name, float(msg.param_value))
 
     def _on_extended_sys_state(self, msg: Any) -> None:
         self.landed = msg.landed_state == MAV_LANDED_STATE_ON_GROUND
@@ -578,13 +598,12 @@ class Telemetry:
     def _on_statustext(self, msg: Any) -> None:
         text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else str(msg.text)
         self.statustext.append(text)
-        self.app.record_event("statustext", severity=int(msg.severity), text=text)
-        log.info("vehicle: %s", text)
+        self.listener.on_statustext(int(msg.severity), text)
 
     def _on_system_time(self, msg: Any) -> None:
         if msg.time_boot_ms:
             self._clock(msg.time_boot_ms * 1e-3)
-            self.app.on_step_marker(msg.time_boot_ms * 1e-3)
+            self.listener.on_step_marker(msg.time_boot_ms * 1e-3)
 
     def _on_highres_imu(self, msg: Any) -> None:
         t = msg.time_usec * 1e-6
@@ -601,7 +620,7 @@ class Telemetry:
             self.rejected += 1
             return
         if self._sample(AttitudeSample(t, q / n, np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])), state=True):
-            self.attitude_at = self.app.loop.time()
+            self.attitude_at = self.listener.time()
 
     def _on_local_position_ned(self, msg: Any) -> None:
         t = msg.time_boot_ms * 1e-3
@@ -624,9 +643,42 @@ class Telemetry:
             vel = quat_to_rot(q).T @ vel  # given in the local frame
         sample = OdometrySample(t, pos, q, vel, np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
         if self._sample(sample, state=True):
-            self.attitude_at = self.app.loop.time()
+            self.attitude_at = self.listener.time()
             if self.position is None:
                 self.position, self.velocity_ned = pos, quat_to_rot(q) @ vel
+
+
+class _AppListener(TelemetryListener):
+    """``Telemetry`` -> the app: samples to its estimator, ACKs and parameters to its mission."""
+
+    def __init__(self, app: OffboardApp) -> None:
+        self.app = app
+
+    def time(self) -> float:
+        return self.app.loop.time()
+
+    def on_sample(self, sample: Sample, state: bool) -> None:
+        self.app.estimator.handle(sample)
+        if state:
+            self.app.on_state_sample(sample.t)
+
+    def on_step_marker(self, t: float) -> None:
+        self.app.on_step_marker(t)
+
+    def on_heartbeat(self) -> None:
+        self.app.wake_mission()
+
+    def on_ack(self, command: int, result: int) -> None:
+        self.app.mission.on_ack(command, result)
+        self.app.wake_mission()
+
+    def on_param(self, name: str, value: float) -> None:
+        self.app.mission.on_param(name, value)
+        self.app.wake_mission()
+
+    def on_statustext(self, severity: int, text: str) -> None:
+        self.app.record_event("statustext", severity=severity, text=text)
+        log.info("vehicle: %s", text)
 
 
 class OffboardApp:
@@ -645,12 +697,10 @@ class OffboardApp:
         self.estimator: Estimator = estimator or TelemetryEstimator()
         self.mission = OffboardMission(settings.mission)
         self.recorder = recorder
-        sp = settings.setpoints
-        self.pose_hold = PoseHold(sp.mass, sp.gravity, settings.inertia, replace(settings.hold_gains, k_rate=1.0))
-        self._k_rate = 1.0 / sp.rate_lead_time  # per axis: the rates setpoint is then exactly w_d
+        self.stepper = ControlStep(settings, controller)  # the pure control step (offboard.step)
         self.loop: asyncio.AbstractEventLoop = None  # type: ignore[assignment]
         self.link: MavLink = None  # type: ignore[assignment]
-        self.telemetry = Telemetry(self)
+        self.telemetry = Telemetry((settings.link.target_system, settings.link.target_component), _AppListener(self))
         self._wake_control = Wakeup()
         self._wake_mission_ev = Wakeup()
         self._features: LineFeatures | FeaturesLost | None = None
@@ -663,13 +713,9 @@ class OffboardApp:
         self._marker_done: float | None = None  # marker answered last
         self._last_control_wall = -math.inf
         self._first_control_wall: float | None = None
-        self._servo_started = False
-        self._last_output: Any = None
         self._controller_fail_since: float | None = None
         self.control_steps = 0
         self.setpoints_sent = 0
-        self.setpoint_errors = 0
-        self.controller_errors = 0
         self.frames = 0
         self.features_lost = 0
         self.lat_state = LatencyMeter()
@@ -822,7 +868,7 @@ class OffboardApp:
             for ev in m.pop_events():
                 self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
                 if ev.kind == "transition" and ev.dst == Phase.SERVO.value:
-                    self._servo_started = False
+                    self.stepper.restart_servo()
             if m.hold_position is not self._recorded_hold:  # where "hover" holds: exact, for replays
                 self._recorded_hold = m.hold_position
                 if m.hold_position is not None:
@@ -894,36 +940,44 @@ class OffboardApp:
             if run:
                 self._control_step(self.estimator.estimate())
 
+    # counters and the last output live in the pure step (offboard.step.ControlStep)
+    @property
+    def controller_errors(self) -> int:
+        return self.stepper.controller_errors
+
+    @property
+    def setpoint_errors(self) -> int:
+        return self.stepper.setpoint_errors
+
+    @property
+    def _last_output(self) -> Any:
+        return self.stepper.last_output
+
     def _control_step(self, est: VehicleState | None) -> None:
         s = self.settings
         m = self.mission
+        tel = self.telemetry
         now = self.loop.time()
         self._new_features = False
-        vt = self.telemetry.vehicle_time
-        stamp = vt if vt is not None else 0.0
+        vt = tel.vehicle_time
         mode = m.control
-        out = None
         hover = m.hover_thrust if m.hover_thrust is not None else s.setpoints.hover_thrust
-        try:
-            if est is None or mode == "idle":
-                sp = hold_setpoint(est.t if est is not None else 0.0, s.setpoints)
-            else:
-                if mode == "servo":
-                    out = self._servo_output(est)
-                if out is None:  # takeoff/hover, or the controller failed this step
-                    out = self._hold_output(est, mode)
-                sp = setpoint(out, est.omega, s.setpoints, hover)
-        except SetpointError as exc:
-            self.setpoint_errors += 1
-            log.debug("setpoint refused: %s", exc)
-            out = self._hold_output(est, "hover") if est is not None else None
-            try:
-                sp = setpoint(out, est.omega, s.setpoints, hover) if out is not None and est is not None else None
-            except SetpointError:
-                sp = None
-            if sp is None:
-                return
-        self.link.send(setpoint_message(sp, s.link.target_system, s.link.target_component, stamp))
+        res = self.stepper.step(est, mode, self._features, tel.position, tel.velocity_ned, m.hold_position, hover, vt)
+        if res.controller_error is not None:
+            exc = res.controller_error
+            if self._controller_fail_since is None:
+                self._controller_fail_since = now
+                log.warning("controller failed: %r (holding position meanwhile)", exc)
+            if now - self._controller_fail_since > s.controller_error_limit:
+                self.mission.failsafe(f"controller failing for {now - self._controller_fail_since:.2f} s: {exc!r}")
+                self.wake_mission()
+        elif res.controller_ran:
+            self._controller_fail_since = None
+        if res.error.startswith("setpoint refused"):
+            log.debug("%s", res.error)
+        if res.message is None:
+            return
+        self.link.send(res.message)
         t_sent = time.perf_counter()
         self.setpoints_sent += 1
         self.control_steps += 1
@@ -938,58 +992,8 @@ class OffboardApp:
         if self._frame_trigger is not None:
             self.lat_frame.add(t_sent - self._frame_trigger)
             self._frame_trigger = None
-        if out is not None:
-            self._last_output = out
         if self.recorder is not None:
-            self.recorder.control(stamp, mode, out, sp.values(), self.telemetry.position)
-
-    def _servo_output(self, est: VehicleState) -> Any:
-        s = self.settings
-        now = self.loop.time()
-        if not self._servo_started:
-            self._servo_started = True
-            reset = getattr(self.controller, "reset", None)
-            if callable(reset):
-                thrust = float(getattr(self._last_output, "thrust", s.setpoints.mass * s.setpoints.gravity))
-                try:
-                    reset(thrust, 0.0, est.t)
-                except TypeError:
-                    reset()
-        try:
-            out = self.controller.update(est, self._features)
-            for name in ("t", "thrust", "tau", "torque"):
-                getattr(out, name)
-        except Exception as exc:
-            self.controller_errors += 1
-            if self._controller_fail_since is None:
-                self._controller_fail_since = now
-                log.warning("controller failed: %r (holding position meanwhile)", exc)
-            if now - self._controller_fail_since > s.controller_error_limit:
-                self.mission.failsafe(f"controller failing for {now - self._controller_fail_since:.2f} s: {exc!r}")
-                self.wake_mission()
-            return None
-        self._controller_fail_since = None
-        return out
-
-    def _hold_output(self, est: VehicleState, mode: str) -> Any:
-        tel = self.telemetry
-        m = self.mission
-        pos = tel.position if tel.position is not None else est.position
-        if pos is None:
-            pos = np.zeros(3)
-            vel = np.zeros(3)
-        else:
-            vel = tel.velocity_ned if tel.velocity_ned is not None else est.rotation @ est.velocity
-        if mode == "takeoff":
-            target, yaw = np.asarray(m.cfg.start_position, dtype=float), m.cfg.start_yaw
-        else:
-            target = m.hold_position if m.hold_position is not None else pos
-            yaw = rot_to_euler(est.rotation)[2]
-        out = self.pose_hold.update(est.t, pos, vel, est.rotation, est.omega, target, yaw, mode)
-        # PoseHold ran with k_rate = 1: scale to 1 / T_lead per axis so that the rates setpoint is w_d
-        tau = out.tau * self._k_rate
-        torque = self.settings.inertia @ tau + np.cross(est.omega, self.settings.inertia @ est.omega)
-        return replace(out, tau=tau, torque=torque)
+            self.recorder.control(res.stamp, mode, res.output, res.setpoint.values(), tel.position)
 
     async def _status_task(self) -> None:
         s = self.settings

@@ -12,9 +12,10 @@ interleave the feature results and events with it. Replay walks that merged sequ
   (``TelemetryEstimator`` like the app's default, or ``estimator.telemetry.EkfTelemetryEstimator``);
 - each feature result becomes the controller's latest features, as in the app's features slot;
 - each recorded setpoint is a control step: the phase it was made in comes from ``control.csv``, and the
-  step re-computes it with the same controller class (``IbvsController``), the same take-off/hold law
-  (``PoseHold``) and the same conversion (``setpoint`` + ``setpoint_message``), re-encodes the message with
-  the recorded sender, sequence number and stamp, and compares it byte for byte with the recorded packet.
+  app's own step (``offboard.step.ControlStep``: the controller, the take-off/hold law ``PoseHold`` and the
+  conversion ``setpoint`` + ``setpoint_message``) re-computes it with the same controller class
+  (``IbvsController``); the message is re-encoded with the recorded sender, sequence number and stamp and
+  compared byte for byte with the recorded packet.
 
 With the recorded config the replayed packets are identical; with ``overrides`` (another gain, lead time,
 filter setting ...) the difference is the effect of that change on the recorded inputs (open loop: the
@@ -50,6 +51,7 @@ from .app import (
     LinkSettings,
     Telemetry,
     TelemetryEstimator,
+    TelemetryListener,
     VehicleState,
 )
 from .config import ConfigError, Fields
@@ -57,8 +59,9 @@ from .features import FeaturesLost, LineFeatures
 from .geometry import quat_to_rot, rot_to_euler
 from .mission import MissionConfig
 from .records import LINK_IN, LINK_OUT, TLOG_NAME
-from .setpoints import SetpointConfig, SetpointError, hold_setpoint, setpoint, setpoint_message
-from .takeoff import HoldGains, PoseHold
+from .setpoints import SetpointConfig
+from .step import ControlStep
+from .takeoff import HoldGains
 from .tlog import TlogRecord, TlogStats, read_tlog_file
 
 SETPOINT_TYPES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET")
@@ -351,24 +354,25 @@ def estimator_from_config(kind: str, cfg: Mapping[str, Any]) -> Any:
     raise ConfigError(f"estimator {kind!r}: expected 'telemetry' or 'ekf'")
 
 
-# -- the host the app's Telemetry parser needs -----------------------------------------------------------------
+# -- what the app's Telemetry parser hands on -----------------------------------------------------------------
 
 
-class _Clock:
-    def __init__(self) -> None:
+class _ReplayListener(TelemetryListener):
+    """``offboard.app.Telemetry`` -> the replay: samples to the estimator; ACKs and parameters kept (the
+    mission is not replayed, its phases come from control.csv); the clock is the record's wall time."""
+
+    def __init__(self, mission: MissionConfig, estimator: Any) -> None:
+        self.cfg = mission
+        self.estimator = estimator
         self.now = 0.0
+        self.params: list[tuple[str, float]] = []
+        self.acks: list[tuple[int, int]] = []
 
     def time(self) -> float:
         return self.now
 
-
-class _MissionInputs:
-    """What ``Telemetry`` hands to the mission (ACKs, parameters), recorded instead of acted on."""
-
-    def __init__(self, cfg: MissionConfig) -> None:
-        self.cfg = cfg
-        self.params: list[tuple[str, float]] = []
-        self.acks: list[tuple[int, int]] = []
+    def on_sample(self, sample: Any, state: bool) -> None:
+        self.estimator.handle(sample)
 
     def on_ack(self, command: int, result: int) -> None:
         self.acks.append((command, result))
@@ -377,144 +381,11 @@ class _MissionInputs:
         self.params.append((name, value))
 
     def hover_thrust(self) -> float | None:
+        """The hover throttle the mission took from the autopilot's parameter (as ``OffboardMission``)."""
         for name, value in self.params:
             if name == self.cfg.hover_param and 0.0 < value < 1.0 and math.isfinite(value):
                 return float(value)
         return None
-
-
-class _Host:
-    """The part of ``OffboardApp`` that ``offboard.app.Telemetry`` talks to."""
-
-    def __init__(self, settings: AppSettings, estimator: Any) -> None:
-        self.settings = settings
-        self.estimator = estimator
-        self.mission = _MissionInputs(settings.mission)
-        self.loop = _Clock()
-        self.events: list[tuple[str, dict[str, Any]]] = []
-
-    def on_state_sample(self, t: float) -> None:
-        pass
-
-    def on_step_marker(self, t: float) -> None:
-        pass
-
-    def wake_mission(self) -> None:
-        pass
-
-    def record_event(self, kind: str, **fields: Any) -> None:
-        self.events.append((kind, fields))
-
-
-# -- one control step, as OffboardApp._control_step makes it -----------------------------------------------------
-
-
-@dataclass
-class StepResult:
-    mode: str
-    output: Any  # controller / hold output, or None (idle)
-    setpoint: Any  # RatesSetpoint | TorqueSetpoint | None (refused)
-    message: Any  # the pymavlink message, or None
-    stamp: float
-    error: str = ""
-
-
-class ControlStepper:
-    """The app's control step (``OffboardApp._control_step`` with ``_servo_output`` and ``_hold_output``)
-    rebuilt from the same pieces: the controller object, ``PoseHold`` with the app's gains, ``setpoint`` and
-    ``setpoint_message``. Keep in step with offboard/app.py (the replay test fails when they diverge)."""
-
-    def __init__(self, settings: AppSettings, controller: Any) -> None:
-        self.settings = settings
-        self.controller = controller
-        sp = settings.setpoints
-        self.pose_hold = PoseHold(sp.mass, sp.gravity, settings.inertia, replace(settings.hold_gains, k_rate=1.0))
-        self.k_rate = 1.0 / sp.rate_lead_time
-        self.servo_started = False
-        self.last_output: Any = None
-        self.controller_errors = 0
-        self.setpoint_errors = 0
-
-    def step(
-        self,
-        est: VehicleState | None,
-        mode: str,
-        features: Any,
-        telemetry: Telemetry,
-        hover: float,
-        hold_position: np.ndarray | None,
-    ) -> StepResult:
-        s = self.settings
-        vt = telemetry.vehicle_time
-        stamp = vt if vt is not None else 0.0
-        out = None
-        err = ""
-        if mode != "servo":
-            self.servo_started = False
-        try:
-            if est is None or mode == "idle":
-                sp = hold_setpoint(est.t if est is not None else 0.0, s.setpoints)
-            else:
-                if mode == "servo":
-                    out, err = self._servo_output(est, features)
-                if out is None:
-                    out = self._hold_output(est, mode, telemetry, hold_position)
-                sp = setpoint(out, est.omega, s.setpoints, hover)
-        except SetpointError as exc:
-            self.setpoint_errors += 1
-            err = f"setpoint refused: {exc}"
-            out = self._hold_output(est, "hover", telemetry, hold_position) if est is not None else None
-            try:
-                sp = setpoint(out, est.omega, s.setpoints, hover) if out is not None and est is not None else None
-            except SetpointError:
-                sp = None
-            if sp is None:
-                return StepResult(mode, out, None, None, stamp, err)
-        if out is not None:
-            self.last_output = out
-        msg = setpoint_message(sp, s.link.target_system, s.link.target_component, stamp)
-        return StepResult(mode, out, sp, msg, stamp, err)
-
-    def _servo_output(self, est: VehicleState, features: Any) -> tuple[Any, str]:
-        s = self.settings
-        if self.controller is None:
-            return None, "no controller in the config"
-        if not self.servo_started:
-            self.servo_started = True
-            reset = getattr(self.controller, "reset", None)
-            if callable(reset):
-                thrust = float(getattr(self.last_output, "thrust", s.setpoints.mass * s.setpoints.gravity))
-                try:
-                    reset(thrust, 0.0, est.t)
-                except TypeError:
-                    reset()
-        try:
-            out = self.controller.update(est, features)
-            for name in ("t", "thrust", "tau", "torque"):
-                getattr(out, name)
-        except Exception as exc:
-            self.controller_errors += 1
-            return None, f"controller failed: {exc!r}"
-        return out, ""
-
-    def _hold_output(self, est: VehicleState, mode: str, tel: Telemetry, hold_position: np.ndarray | None) -> Any:
-        m = self.settings.mission
-        pos = tel.position if tel.position is not None else est.position
-        if pos is None:
-            pos = np.zeros(3)
-            vel = np.zeros(3)
-        else:
-            vel = tel.velocity_ned if tel.velocity_ned is not None else est.rotation @ est.velocity
-        if mode == "takeoff":
-            target, yaw = np.asarray(m.start_position, dtype=float), m.start_yaw
-        else:
-            target = hold_position if hold_position is not None else pos
-            yaw = rot_to_euler(est.rotation)[2]
-        out = self.pose_hold.update(est.t, pos, vel, est.rotation, est.omega, target, yaw, mode)
-        tau = out.tau * self.k_rate
-        inertia = self.settings.inertia
-        torque = inertia @ tau + np.cross(est.omega, inertia @ est.omega)
-        return replace(out, tau=tau, torque=torque)
 
 
 # -- the replay ------------------------------------------------------------------------------------------
@@ -747,9 +618,9 @@ def replay(
             settings = replace(settings, link=replace(settings.link, target_system=veh[0], target_component=veh[1]))
     est = estimator_from_config(kind, cfg)
     ctl = controller if controller is not None else (controller_from_config(cfg) if control_mode else None)
-    host = _Host(settings, est)
-    tel = Telemetry(host)  # type: ignore[arg-type]  (the app's own parser)
-    stepper = ControlStepper(settings, ctl)
+    host = _ReplayListener(settings.mission, est)
+    tel = Telemetry((settings.link.target_system, settings.link.target_component), host)  # the app's parser
+    stepper = ControlStep(settings, ctl)  # the app's control step
     own = _own_ids(run, settings) if control_mode else None
     outs = (
         [
@@ -800,7 +671,7 @@ def replay(
     for k, (t_wall, kind_i, _i, item) in enumerate(seq):
         if progress is not None and k % 2000 == 0:
             progress(k / max(n, 1))
-        host.loop.now = t_wall
+        host.now = t_wall
         if kind_i == 0:
             features = item.features
             fed_f += 1
@@ -852,7 +723,7 @@ def replay(
                 holds_guessed += 1
             hold_fresh = False
             prev_phase = phase
-        hover = hover_summary if hover_summary is not None else host.mission.hover_thrust()
+        hover = hover_summary if hover_summary is not None else host.hover_thrust()
         if hover is None:
             hover = settings.setpoints.hover_thrust
         e = est.estimate()
@@ -860,7 +731,7 @@ def replay(
             steps.append(ReplayStep(idx, r.t, setpoint_stamp(r.msg), phase, setpoint_values(r.msg), None, False,
                                     status, estimate=_estimate_tuple(e), error="no controller"))  # fmt: skip
             continue
-        res = stepper.step(e, phase, features, tel, hover, hold_position)
+        res = stepper.step(e, phase, features, tel.position, tel.velocity_ned, hold_position, hover, tel.vehicle_time)
         recorded = setpoint_values(r.msg)
         replayed = None
         identical = False
@@ -892,7 +763,7 @@ def replay(
         estimator_points=points,
         mode="control" if control_mode else "estimator",
         estimator=kind,
-        hover_thrust=host.mission.hover_thrust() if hover_summary is None else hover_summary,
+        hover_thrust=host.hover_thrust() if hover_summary is None else hover_summary,
         overrides=overrides,
         config=cfg,
         features_fed=fed_f,
@@ -1008,7 +879,6 @@ def format_diff(summary: Mapping[str, Any]) -> str:
 
 
 __all__ = [
-    "ControlStepper",
     "ReplayResult",
     "ReplayStep",
     "RunData",
