@@ -40,7 +40,7 @@ import struct
 import sys
 import time
 from collections.abc import AsyncIterable, AsyncIterator, Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -376,6 +376,7 @@ class AppSettings:
     handle_signals: bool = True  # SIGINT/SIGTERM: first = leave offboard and land, second = abort
     config_sources: tuple[str, ...] = ()  # TOML files copied into the run folder
     config_data: Mapping[str, Any] | None = None  # the merged config, written as config.json
+    scenario: str | Path | None = None  # the scenario the controller was made from (recorded with its tables)
 
     def __post_init__(self) -> None:
         if self.clock not in ("wall", "vehicle", "lockstep"):
@@ -473,6 +474,83 @@ def load_app_settings(path: str | Path, **overrides: Any) -> AppSettings:
 
     p = resolve_config(path)
     return AppSettings.from_config(load_toml(p), str(p), **overrides)
+
+
+# -- what flew (config.json "flown") ----------------------------------------------------------------
+
+SCENARIO_TABLES = (
+    "scenario", "vehicle", "target", "setpoint", "gains", "initial", "perturbations", "sensing", "sim",
+    "camera", "stripes", "sensors", "estimator", "sim_vehicle", "params",
+)  # fmt: skip
+_NOT_FLOWN = ("config_data", "config_sources", "records_dir", "run_name", "status", "status_interval", "handle_signals")
+
+
+def _class_name(obj: Any) -> str:
+    cls = type(obj)
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def describe_controller(controller: Any) -> dict[str, Any]:
+    """The controller's class and parameters (for ``IbvsController``: gains, target, model, feature_timeout,
+    hold gains), as far as the object has them."""
+    out: dict[str, Any] = {"class": _class_name(controller)}
+    for name in ("gains", "target", "model", "feature_timeout", "hold"):
+        if hasattr(controller, name):
+            out[name] = getattr(controller, name)
+    return out
+
+
+def describe_estimator(estimator: Any) -> dict[str, Any]:
+    """``kind``: "telemetry" (the pass-through), "ekf" (``estimator.telemetry.EkfTelemetryEstimator``) or
+    "other"; its class and its config when it has one."""
+    if isinstance(estimator, TelemetryEstimator):
+        kind = "telemetry"
+    elif type(estimator).__name__ == "EkfTelemetryEstimator":
+        kind = "ekf"
+    else:
+        kind = "other"
+    out: dict[str, Any] = {"kind": kind, "class": _class_name(estimator)}
+    config = getattr(estimator, "config", None)
+    if config is not None:
+        out["config"] = config
+    return out
+
+
+def describe_scenario(settings: AppSettings) -> dict[str, Any] | None:
+    """Name, path and tables of the scenario: ``settings.scenario`` (read from its file), else the scenario
+    tables of ``settings.config_data`` (a scenario merged into the config); None if neither."""
+    from .config import load_toml, resolve_config
+
+    data: Mapping[str, Any] = settings.config_data if isinstance(settings.config_data, Mapping) else {}
+    path: str | None = None
+    if settings.scenario is not None:
+        try:
+            p = resolve_config(settings.scenario)
+            data = load_toml(p)
+        except (ConfigError, OSError) as exc:
+            log.warning("scenario %s not recorded: %s", settings.scenario, exc)
+            return {"name": str(settings.scenario), "path": None, "error": str(exc)}
+        path = str(p)
+    elif all(isinstance(data.get(k), Mapping) for k in ("vehicle", "target", "setpoint", "gains")):
+        path = str(settings.config_sources[0]) if settings.config_sources else None
+    else:
+        return None
+    head = data.get("scenario")
+    name = head.get("name") if isinstance(head, Mapping) else None
+    if name is None:
+        name = Path(path).stem if path else None
+    return {"name": name, "path": path, "tables": {k: data[k] for k in SCENARIO_TABLES if k in data}}
+
+
+def flight_record(settings: AppSettings, controller: Any, estimator: Any) -> dict[str, Any]:
+    """What flew, for config.json's ``flown``: the effective settings (including what was set in code after
+    the config was read), the scenario, the controller and the estimator (``offboard.replay`` reads it)."""
+    return {
+        "settings": {f.name: getattr(settings, f.name) for f in fields(settings) if f.name not in _NOT_FLOWN},
+        "scenario": describe_scenario(settings),
+        "controller": describe_controller(controller),
+        "estimator": describe_estimator(estimator),
+    }
 
 
 # -- summary ---------------------------------------------------------------------------------------
@@ -768,7 +846,11 @@ class OffboardApp:
             self.recorder = RunRecorder(new_run_dir(s.records_dir, s.run_name))
             own_recorder = True
         if self.recorder is not None:
-            self.recorder.config(s.config_data if s.config_data is not None else s, s.config_sources)
+            self.recorder.config(
+                s.config_data if s.config_data is not None else s,
+                s.config_sources,
+                flown=flight_record(s, self.controller, self.estimator),
+            )
         self.link = MavLink(
             s.link.connect,
             sysid=s.link.sysid,

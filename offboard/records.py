@@ -213,9 +213,13 @@ class RunRecorder:
         self._events.write(json.dumps(row) + "\n")
         self.flush_if_due()
 
-    def config(self, settings: Any, sources: Iterable[str | Path] = ()) -> None:
-        """The config used: ``config.json`` from the settings, and copies of the TOML sources."""
-        (self.folder / "config.json").write_text(json.dumps(_jsonable(settings), indent=2) + "\n", encoding="utf-8")
+    def config(self, settings: Any, sources: Iterable[str | Path] = (), flown: Mapping[str, Any] | None = None) -> None:
+        """The config used: ``config.json`` from the settings (+ ``flown``: what flew, e.g. the effective
+        settings, scenario, controller and estimator, under that key), and copies of the TOML sources."""
+        data = _jsonable(settings)
+        if flown is not None and isinstance(data, dict):
+            data = {**data, "flown": _jsonable(flown)}
+        (self.folder / "config.json").write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
         for i, src in enumerate(sources):
             src = Path(src)
             if src.is_file():

@@ -47,6 +47,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .app import (
     GCS_OR_COMPANION_TYPES,
+    SCENARIO_TABLES,
     AppSettings,
     LinkSettings,
     Telemetry,
@@ -65,10 +66,7 @@ from .takeoff import HoldGains
 from .tlog import TlogRecord, TlogStats, read_tlog_file
 
 SETPOINT_TYPES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET")
-SCENARIO_TABLES = (
-    "scenario", "vehicle", "target", "setpoint", "gains", "initial", "perturbations", "sensing", "sim",
-    "camera", "stripes", "sensors", "estimator", "sim_vehicle", "params",
-)  # fmt: skip
+IBVS_CONTROLLER = "offboard.control.IbvsController"
 Progress = Callable[[float], None] | None
 
 
@@ -207,8 +205,13 @@ def merge_overrides(
     overrides: Iterable[Mapping[str, Any]] = (),
     base: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """``base`` (e.g. a scenario the record does not carry), then the recorded ``config``, then ``overrides``."""
+    """``base`` (e.g. a scenario the record does not carry), then the recorded ``config``, then ``overrides``.
+    Without ``base``, the scenario the record says it flew (config.json ``flown.scenario.tables``) is the base."""
     out: dict[str, Any] = json.loads(json.dumps(config or {}))  # deep copy of plain JSON data
+    if base is None:
+        sc = flown_record(out).get("scenario")
+        tables = sc.get("tables") if isinstance(sc, Mapping) else None
+        base = tables if isinstance(tables, Mapping) else None
     if base:
         out = deep_merge(json.loads(json.dumps(base)), out)
     for o in overrides:
@@ -279,7 +282,7 @@ def settings_from_config(cfg: Mapping[str, Any]) -> AppSettings:
             kw[k] = _dataclass_from(HoldGains, v)
         elif k == "inertia":
             kw[k] = np.asarray(v, dtype=float)
-        elif k in ("records_dir", "run_name", "config_sources", "config_data", "wall_timeout"):
+        elif k in ("records_dir", "run_name", "config_sources", "config_data", "wall_timeout", "flown"):
             continue
         elif k in SCENARIO_TABLES:  # a scenario merged in (--scenario): the controller's, not the app's
             continue
@@ -294,6 +297,103 @@ def settings_from_config(cfg: Mapping[str, Any]) -> AppSettings:
         return AppSettings(**kw)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"config: {exc}") from None
+
+
+def flown_record(cfg: Mapping[str, Any] | None) -> Mapping[str, Any]:
+    """config.json's ``flown`` (what the app recorded as flown: settings, scenario, controller, estimator), or {}."""
+    f = cfg.get("flown") if isinstance(cfg, Mapping) else None
+    return f if isinstance(f, Mapping) else {}
+
+
+_NOT_REPLAYED = ("records_dir", "run_name", "status", "status_interval", "handle_signals", "config_sources",
+                 "config_data", "wall_timeout", "scenario")  # fmt: skip
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return a is not None and b is not None and np.shape(a) == np.shape(b) and bool(np.array_equal(a, b))
+    return bool(a == b)
+
+
+def _code_settings(wanted: Any, from_config: Any, flown: Any, top: bool = True) -> Any:
+    """``wanted`` with each field the app had set in code (``flown`` differs from what the recorded config
+    alone gives, ``from_config``) taken from ``flown`` - unless an override changed that field."""
+    kw: dict[str, Any] = {}
+    for f in dataclasses.fields(flown):
+        if top and f.name in _NOT_REPLAYED:
+            continue
+        e, r, o = getattr(flown, f.name), getattr(from_config, f.name), getattr(wanted, f.name)
+        if dataclasses.is_dataclass(e) and not isinstance(e, type) and type(e) is type(r) is type(o):
+            sub = _code_settings(o, r, e, top=False)
+            if sub is not o:
+                kw[f.name] = sub
+        elif not _same(e, r) and _same(o, r):
+            kw[f.name] = e
+    if not kw:
+        return wanted
+    try:
+        return replace(wanted, **kw)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"config: the recorded settings with the overrides: {exc}") from None
+
+
+def replay_settings(
+    config: Mapping[str, Any] | None, cfg: Mapping[str, Any], base: Mapping[str, Any] | None
+) -> AppSettings:
+    """The settings the run flew with, overrides applied: ``cfg`` (the recorded config + ``overrides``) through
+    :func:`settings_from_config`, plus what the app set in code after reading its config (``flown.settings``)."""
+    settings = settings_from_config(cfg)
+    flown = flown_record(config).get("settings")
+    if not isinstance(flown, Mapping) or not config or _is_settings_dump(config):
+        return settings
+    recorded = settings_from_config(merge_overrides(config, (), base))
+    return _code_settings(settings, recorded, settings_from_config(flown))
+
+
+def controller_from_record(flown: Mapping[str, Any], cfg: Mapping[str, Any]) -> Any | None:
+    """``IbvsController`` rebuilt from config.json's ``flown.controller`` (gains, target, model,
+    feature_timeout, hold gains; ``cfg``'s ``[gains]`` on top of the recorded gains); None if not recorded."""
+    c = flown.get("controller")
+    if not isinstance(c, Mapping) or c.get("class") != IBVS_CONTROLLER:
+        return None
+    from .control import ControlTarget, Gains, IbvsController, ModelParams
+    from .control import HoldGains as ControllerHoldGains
+
+    try:
+        over = cfg.get("gains") if isinstance(cfg.get("gains"), Mapping) else {}
+        gains = Gains.from_fields(Fields({**c["gains"], **over}, "gains", "config: "))
+        t, m = c["target"], c["model"]
+        q0 = t.get("q_start_world")
+        target = ControlTarget(
+            np.asarray(t["q_star_world"], dtype=float),
+            float(t["v_d"]),
+            float(t.get("ramp_time", 0.0)),
+            None if q0 is None else np.asarray(q0, dtype=float),
+            float(t.get("t0", 0.0)),
+        )
+        model = ModelParams(float(m["mass"]), float(m["gravity"]), np.asarray(m["inertia"], dtype=float))
+        hold = ControllerHoldGains(**c.get("hold", {}))
+        return IbvsController(gains, target, model, float(c.get("feature_timeout", 0.5)), hold)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"config.json flown.controller: {exc!r}") from None
+
+
+def _with_recorded_extras(ctl: Any, flown: Mapping[str, Any]) -> Any:
+    """A controller built from scenario tables, with the recorded parameters the scenario does not hold."""
+    c = flown.get("controller")
+    if ctl is None or not isinstance(c, Mapping) or c.get("class") != IBVS_CONTROLLER:
+        return ctl
+    from .control import HoldGains as ControllerHoldGains
+
+    if "feature_timeout" in c:
+        ctl.feature_timeout = float(c["feature_timeout"])
+    if isinstance(c.get("hold"), Mapping):
+        ctl.hold = ControllerHoldGains(**c["hold"])
+    return ctl
+
+
+def _touches(overrides: Iterable[Mapping[str, Any]], tables: tuple[str, ...]) -> bool:
+    return any(k in o for o in overrides for k in tables)
 
 
 def scenario_from_config(cfg: Mapping[str, Any]) -> Any | None:
@@ -608,16 +708,32 @@ def replay(
     overrides = list(overrides)
     cfg = merge_overrides(run.config, overrides, base)
     control_mode = run.run_folder
-    kind = estimator or ("telemetry" if control_mode else "ekf")
+    flown = flown_record(run.config) if control_mode else {}
+    rec_est = flown.get("estimator") if isinstance(flown.get("estimator"), Mapping) else {}
+    rec_kind = rec_est.get("kind") if rec_est.get("kind") in ("telemetry", "ekf") else None
+    kind = estimator or rec_kind or ("telemetry" if control_mode else "ekf")
     if control_mode:
-        settings = settings_from_config(cfg)
+        settings = replay_settings(run.config, cfg, base)
     else:
         settings = settings_from_config({k: v for k, v in cfg.items() if k in ("vehicle", "estimator", "app")})
         veh = _vehicle_of(run.records)
         if veh is not None:
             settings = replace(settings, link=replace(settings.link, target_system=veh[0], target_component=veh[1]))
-    est = estimator_from_config(kind, cfg)
-    ctl = controller if controller is not None else (controller_from_config(cfg) if control_mode else None)
+    est_cfg = cfg
+    if kind == "ekf" and rec_kind == "ekf" and isinstance(rec_est.get("config"), Mapping):
+        # the EKF's config as it flew, the [estimator] overrides on top
+        table = cfg.get("estimator") if isinstance(cfg.get("estimator"), Mapping) else {}
+        est_cfg = {**cfg, "estimator": {**rec_est["config"], **table}}
+    est = estimator_from_config(kind, est_cfg)
+    ctl = controller
+    if ctl is None and control_mode:
+        rebuilt = controller_from_record(flown, cfg)
+        if rebuilt is not None and base is None and not _touches(overrides, ("vehicle", "target", "setpoint")):
+            ctl = rebuilt  # the recorded controller (gains overrides applied)
+        else:  # a scenario given (--scenario), or its tables overridden: the controller from the tables
+            ctl = _with_recorded_extras(controller_from_config(cfg), flown)
+            if ctl is None:
+                ctl = rebuilt
     host = _ReplayListener(settings.mission, est)
     tel = Telemetry((settings.link.target_system, settings.link.target_component), host)  # the app's parser
     stepper = ControlStep(settings, ctl)  # the app's control step
@@ -755,8 +871,8 @@ def replay(
     warnings = list(run.warnings)
     if control_mode and ctl is None and any(p == "servo" for p, _ in phases):
         warnings.append(
-            "the config has no scenario ([vehicle], [target], [setpoint], [gains]): servo steps are not "
-            "re-computed (give the scenario: --scenario NAME, or a controller to replay())"
+            "the config has no scenario ([vehicle], [target], [setpoint], [gains]) and records no controller: "
+            "servo steps are not re-computed (give the scenario: --scenario NAME, or a controller to replay())"
         )
     return ReplayResult(
         steps=steps,
@@ -883,12 +999,15 @@ __all__ = [
     "ReplayStep",
     "RunData",
     "controller_from_config",
+    "controller_from_record",
     "encode_like",
+    "flown_record",
     "format_diff",
     "load_run",
     "merge_overrides",
     "parse_assignment",
     "replay",
+    "replay_settings",
     "scenario_from_config",
     "settings_from_config",
     "write_replay",

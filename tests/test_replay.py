@@ -86,6 +86,23 @@ def test_the_recorded_features_matter(flight, tmp_path):
     assert after and not after[0].identical and after[0].phase == "servo"
 
 
+def test_settings_set_in_code_after_the_config_are_replayed_as_flown(flight, tmp_path):
+    """A caller may change the settings after reading the config (offboard.fly sets the output mode): the
+    record's ``flown.settings`` is what flew, and wins over the config tables for those fields."""
+    folder = tmp_path / "run"
+    shutil.copytree(flight[0], folder, ignore=shutil.ignore_patterns("replay"))
+    cfg = json.loads((folder / "config.json").read_text())
+    assert cfg["flown"]["settings"]["setpoints"]["mode"] == "rates"
+    cfg["app"]["output"] = "torque"  # as if set to rates in code after reading a config that says torque
+    cfg["app"]["servo_duration"] = 9.0
+    (folder / "config.json").write_text(json.dumps(cfg))
+    res = replay(load_run(folder))
+    assert len(res.steps) == flight[1].setpoints_sent and all(s.identical for s in res.steps)
+    # an override of another field still applies on top
+    res = replay(load_run(folder), [{"app": {"rate_lead_time": [0.06, 0.06, 0.2]}}])
+    assert sum(not s.identical for s in res.steps if s.phase == "servo") > 0
+
+
 def test_write_replay_files(run, same, tmp_path):
     paths = write_replay(same, tmp_path / "replay")
     rows = list(csv.DictReader(open(paths["control"])))
@@ -200,6 +217,10 @@ def test_an_app_flight_with_the_ekf_in_the_loop_is_reproduced_with_the_ekf(tmp_p
     run = load_run(folder)
     res = replay(run, estimator="ekf")
     assert len(res.steps) == summary.setpoints_sent and all(s.identical for s in res.steps)
+    # the record says which estimator flew (and its config): no --estimator needed
+    assert run.config["flown"]["estimator"]["kind"] == "ekf"
+    recorded = replay(run)
+    assert recorded.estimator == "ekf" and all(s.identical for s in recorded.steps)
     assert res.counters["ekf_imu"] > 300 and res.counters["ekf_attitude"] > 300
     # the pass-through estimate is not what flew: the servo setpoints differ
     other = replay(run, estimator="telemetry")
@@ -217,12 +238,31 @@ def test_a_lockstep_flight_against_the_built_in_sim_is_reproduced(tmp_path_facto
     folder, summary = sim_run(tmp_path_factory.mktemp("sim"))
     run = load_run(folder)
     assert "setpoints" in run.config and "gains" not in run.config  # a dump of AppSettings, no scenario
-    # without a scenario the servo steps cannot be re-computed, and say so; the other phases still are
+    # the app recorded the controller it was given (class and parameters) and its estimator: every setpoint is
+    # reproduced from the record alone
+    flown = run.config["flown"]
+    assert flown["controller"]["class"] == "offboard.control.IbvsController" and flown["scenario"] is None
+    assert flown["estimator"]["kind"] == "telemetry"
     res = replay(run)
+    servo = [s for s in res.steps if s.phase == "servo"]
+    assert servo and len(res.steps) == summary.setpoints_sent and all(s.identical for s in res.steps)
+    # the sim starts in the air, armed: the hover before take-off holds where the mission said (an event)
+    assert "hover" in {s.phase for s in res.steps} and res.counters["hold_positions_guessed"] == 0
+    # a record without it (made before the app recorded what flew): without a scenario the servo steps cannot
+    # be re-computed, and say so; the other phases still are
+    old = tmp_path / "old"
+    shutil.copytree(folder, old)
+    cfg = json.loads((old / "config.json").read_text())
+    del cfg["flown"]
+    (old / "config.json").write_text(json.dumps(cfg))
+    res = replay(load_run(old))
     servo = [s for s in res.steps if s.phase == "servo"]
     assert servo and all(s.replayed is None for s in servo) and any("no scenario" in w for w in res.warnings)
     assert all(s.identical for s in res.steps if s.phase != "servo")
     # with the scenario it flew (--scenario), every setpoint is reproduced
+    assert main(["replay", str(old), "--scenario", "paper_ideal", "--out", str(tmp_path / "o"), "--json"]) == 0
+    diff = json.loads(capsys.readouterr().out)
+    assert diff["identical"] == summary.setpoints_sent and diff["by_phase"]["servo"]["identical"] == len(servo)
     assert main(["replay", str(folder), "--scenario", "paper_ideal", "--out", str(tmp_path), "--json"]) == 0
     diff = json.loads(capsys.readouterr().out)
     assert diff["identical"] == summary.setpoints_sent and diff["by_phase"]["servo"]["identical"] == len(servo)
