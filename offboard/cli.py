@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="fly against an autopilot (PX4, ArduPilot, the built-in sim)")
     p.add_argument("--connect", required=True,
                    help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device")
-    p.add_argument("--camera", required=True, help="sim:PORT (the built-in simulator's camera stream)")
+    p.add_argument("--camera", required=True, help="sim:PORT (the built-in simulator's camera stream) or a video file")
     p.add_argument("--scenario", default="paper_ideal_pixels", help="target, gains, vehicle and camera")
     p.add_argument("--config", default="link", help="link/app/failsafe config (default: configs/link.toml)")
     p.add_argument("--mode", choices=("rates", "torque"), default="rates")

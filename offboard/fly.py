@@ -95,17 +95,22 @@ class SimulatorProcess:
 
 def pixel_feature_source(sc: Scenario, camera_port: int):
     """Frames from the sim's camera stream through the line extractor, in a worker thread."""
+    from .app import camera_stream_frames, extract_in_thread, extractor_function
+
+    return extract_in_thread(camera_stream_frames(HOST, camera_port), extractor_function(_extractor(sc)))
+
+
+def _extractor(sc: Scenario):
+    """The line extractor for the scenario's [camera], [stripes] and target."""
     from sim_bridge.renderer import StripeConfig
 
-    from .app import camera_stream_frames, extract_in_thread, extractor_function
     from .camera import CameraConfig
     from .vision import ExtractorConfig, LineExtractor
 
     where = f"{sc.path}: "
     camera = CameraConfig.from_fields(Fields(sc.raw.get("camera", {}), "camera", where))
     stripes = StripeConfig.from_fields(Fields(sc.raw.get("stripes", {}), "stripes", where))
-    extractor = LineExtractor(camera, ExtractorConfig.for_target(camera, stripes, len(sc.lines)))
-    return extract_in_thread(camera_stream_frames(HOST, camera_port), extractor_function(extractor))
+    return LineExtractor(camera, ExtractorConfig.for_target(camera, stripes, len(sc.lines)))
 
 
 def make_estimator(kind: str, sc: Scenario):
@@ -193,17 +198,23 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
         duration: float | None = None, records: Path = Path("runs"), link_config: str = "link") -> int:
     """Fly against any autopilot at ``connect``, with features from ``camera``.
 
-    ``camera``: ``sim:PORT`` (the built-in simulator's camera stream on loopback) or an OpenCV VideoCapture
-    source (device index, file, URL) through :func:`offboard.app.videocapture_frames` when available.
+    ``camera``: ``sim:PORT`` (the built-in simulator's camera stream on loopback) or a video file (read through
+    OpenCV VideoCapture, paced at its own frame times from the vehicle time 0). Live devices and URLs need the
+    host-to-vehicle clock mapping (TIMESYNC), which is not wired yet, and are refused.
     """
-    from .app import run_app
+    from .app import extract_in_thread, extractor_function, run_app
+    from .camera_sources import is_file, parse_source, videocapture_frames
 
     sc = load_scenario(scenario)
     settings = app_settings(sc, connect, mode, "wall", duration, records, link_config)
     if camera.startswith("sim:"):
         features = pixel_feature_source(sc, int(camera.split(":", 1)[1]))
+    elif is_file(parse_source(camera)):
+        extractor = _extractor(sc)
+        features = extract_in_thread(videocapture_frames(camera, realtime=True), extractor_function(extractor))
     else:
-        raise ConfigError(f"--camera {camera!r}: only the built-in simulator's stream (sim:PORT) is supported yet")
+        raise ConfigError(f"--camera {camera!r}: live cameras need the TIMESYNC clock mapping, not wired yet; "
+                          "use sim:PORT or a video file")
     summary = asyncio.run(run_app(settings, controller=_controller(sc), feature_source=features,
                                   estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)
