@@ -1,0 +1,239 @@
+"""Closed-loop lockstep speed of ``offboard fly``: real-time factor, where the wall time goes, latency.
+
+    python benchmarks/bench_closed_loop.py                       # 5 s of servo, paper_ideal_pixels, EKF
+    python benchmarks/bench_closed_loop.py --servo 10 --no-profile
+    python benchmarks/bench_closed_loop.py --scenario paper_perturbed_pixels --estimator telemetry
+
+What it runs is ``offboard fly`` (offboard/fly.py) piece by piece: the built-in simulator as a child
+process in lockstep (``SimulatorProcess``), the app's settings (``app_settings``, clock "lockstep"),
+features from the sim's camera stream through the extractor (``pixel_feature_source``), the IBVS
+controller, the estimator (``make_estimator``) and ``offboard.app.run_app``; no figures or report.
+
+Figures:
+
+- RTF: sim seconds of servo per wall second of servo (from the run folder: the servo window of
+  ``control.csv``, the sim and wall stamps of the frames in ``frames.csv``), and over the whole run
+  (take-off included);
+- latency frame -> setpoint (the app's ``RunSummary.latency_frame_ms``: from the arrival of a camera
+  frame in the app to the ``sendto`` of the first setpoint computed from its features, extraction
+  included) and telemetry -> setpoint (``latency_telemetry_ms``);
+- where the wall time goes: the app's event loop under cProfile in this process (the extractor's
+  worker thread is not in it: its time is the frames' ``extract_ms``), and the sim under cProfile
+  (``python -m cProfile -m sim_bridge``; it writes its profile when it exits on SIGTERM), both as
+  the top functions by own time and a few named totals (render, physics step, MAVLink send).
+
+``--no-profile`` runs without cProfile (profiling slows both processes down by 1.3-2x); RTF and
+latency should be quoted from such a run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import cProfile
+import csv
+import io
+import json
+import os
+import pstats
+import select
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from offboard.fly import (  # noqa: E402
+    HOST,
+    SimulatorProcess,
+    _controller,
+    app_settings,
+    free_udp_port,
+    make_estimator,
+    pixel_feature_source,
+)
+from offboard.scenario import load_scenario  # noqa: E402
+
+
+class ProfiledSimulator(SimulatorProcess):
+    """``SimulatorProcess`` whose child runs under cProfile (``profile_path``) when given one."""
+
+    profile_path: Path | None = None
+
+    def start(self, timeout: float = 60.0) -> dict:
+        if self.profile_path is None:
+            return super().start(timeout)
+        ports = f"api={self.api_port},api_local=0,gcs={self.gcs_port},gcs_local=0,truth={self.truth_port},camera=0"
+        cmd = [sys.executable, "-m", "cProfile", "-o", str(self.profile_path), "-m", "sim_bridge",
+               "--scenario", self.scenario, "--ports", ports, "--sensors", self.sensors, "--camera", self.camera,
+               "--lockstep"]  # fmt: skip
+        self._err = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._err, text=True)
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            ready, _, _ = select.select([self.proc.stdout], [], [], 0.5)
+            if ready:
+                line = self.proc.stdout.readline()
+                if line.startswith("{"):
+                    self.info = json.loads(line)
+                    break
+        if not self.info.get("ready"):
+            self.stop()
+            raise RuntimeError("the simulator did not start")
+        return self.info
+
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def servo_rtf(run_dir: Path) -> tuple[float, float, float]:
+    """(sim s, wall s, RTF) of the servo window, from control.csv phases and frames.csv stamps."""
+    t_servo = [float(r["t"]) for r in _csv(run_dir / "control.csv") if r["phase"] == "servo"]
+    frames = [(float(r["t"]), float(r["t_wall"])) for r in _csv(run_dir / "frames.csv")]
+    if not t_servo or not frames:
+        return float("nan"), float("nan"), float("nan")
+    t0, t1 = min(t_servo), max(t_servo)
+    inside = [(t, w) for t, w in frames if t0 <= t <= t1]
+    if len(inside) < 2:
+        return float("nan"), float("nan"), float("nan")
+    sim = inside[-1][0] - inside[0][0]
+    wall = inside[-1][1] - inside[0][1]
+    return sim, wall, sim / wall
+
+
+def _top(stats: pstats.Stats, n: int, title: str) -> str:
+    out = io.StringIO()
+    stats.stream = out
+    print(f"--- {title}: top {n} by own time ---", file=out)
+    stats.sort_stats("tottime").print_stats(n)
+    lines = [ln for ln in out.getvalue().splitlines() if ln.strip()]
+    keep = [ln for ln in lines if "ncalls" in ln or ln.startswith("---") or ln.lstrip()[:1].isdigit()]
+    return "\n".join(keep)
+
+
+def _cum(stats: pstats.Stats, needles: dict[str, tuple[str, str]]) -> dict[str, tuple[int, float]]:
+    """Cumulative (calls, s) of functions named by (file suffix, function name)."""
+    out = {}
+    for label, (suffix, fn) in needles.items():
+        calls, cum = 0, 0.0
+        for (file, _line, name), (cc, _nc, _tt, ct, _callers) in stats.stats.items():
+            if name == fn and file.endswith(suffix):
+                calls += cc
+                cum += ct
+        out[label] = (calls, cum)
+    return out
+
+
+SIM_NEEDLES = {
+    "render (frame_source)": ("renderer.py", "source"),
+    "  Renderer._shade": ("renderer.py", "_shade"),
+    "  Renderer._sensor": ("renderer.py", "_sensor"),
+    "camera publish (pack + copy)": ("camera_stream.py", "publish"),
+    "physics Vehicle.step": ("vehicle.py", "step"),
+    "sensor models": ("sensors.py", "step"),
+    "telemetry _publish (all)": ("mavlink_sim.py", "_publish"),
+    "  _send_stream": ("mavlink_sim.py", "_send_stream"),
+    "  _send_truth": ("mavlink_sim.py", "_send_truth"),
+    "  Link.send (pack + sendto)": ("mavlink_sim.py", "send"),
+    "lockstep wait (idle)": ("mavlink_sim.py", "_lockstep_wait"),
+    "input Link.received": ("mavlink_sim.py", "received"),
+    "event loop select (idle)": ("selectors.py", "select"),
+}
+APP_NEEDLES = {
+    "event loop select (idle)": ("selectors.py", "select"),
+    "controller": ("control.py", "compute"),
+    "mavlink parse": ("mavutil.py", "recv_match"),
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenario", default="paper_ideal_pixels")
+    ap.add_argument("--servo", type=float, default=5.0, help="servo seconds (sim time)")
+    ap.add_argument("--mode", default="rates", choices=("rates", "torque"))
+    ap.add_argument("--estimator", default="ekf", choices=("ekf", "telemetry"))
+    ap.add_argument("--no-profile", action="store_true", help="no cProfile (quote RTF and latency from this)")
+    ap.add_argument("--top", type=int, default=18)
+    ap.add_argument("--json", type=Path, help="write the figures here")
+    args = ap.parse_args()
+
+    sc = load_scenario(args.scenario)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_closed_loop-"))
+    port = free_udp_port()
+    sim = ProfiledSimulator(str(sc.path), lockstep=True, sensors="model" if args.estimator == "ekf" else "ideal",
+                            api_port=port, gcs_port=free_udp_port(), truth_port=free_udp_port(),
+                            log_path=tmp / "sim.log")
+    sim.profile_path = None if args.no_profile else tmp / "sim.prof"
+    settings = app_settings(sc, f"udpin:{HOST}:{port}", args.mode, "lockstep", args.servo, tmp, status=False)
+    prof = None if args.no_profile else cProfile.Profile()
+    with sim:
+        features = pixel_feature_source(sc, sim.info["ports"]["camera"])
+        from offboard.app import run_app
+
+        coro = run_app(settings, controller=_controller(sc), feature_source=features,
+                       estimator=make_estimator(args.estimator, sc))
+        t0 = time.perf_counter()
+        if prof is not None:
+            prof.enable()
+        summary = asyncio.run(coro)
+        if prof is not None:
+            prof.disable()
+        wall = time.perf_counter() - t0
+    print(f"outcome: {summary.outcome} ({summary.reason}); run folder {summary.run_dir}")
+    sim_s, servo_wall, rtf = servo_rtf(Path(summary.run_dir)) if summary.run_dir else (np.nan, np.nan, np.nan)
+    ex = [float(r["extract_ms"]) for r in _csv(Path(summary.run_dir) / "frames.csv") if r["extract_ms"]]
+    total_sim = summary.servo_time  # (servo only; the whole-run RTF uses the last control stamp)
+    t_last = max(float(r["t"]) for r in _csv(Path(summary.run_dir) / "control.csv"))
+    lf, lt = summary.latency_frame_ms, summary.latency_telemetry_ms
+    figures = {
+        "scenario": sc.name, "profiled": not args.no_profile, "servo_sim_s": sim_s, "servo_wall_s": servo_wall,
+        "rtf_servo": rtf, "run_sim_s": t_last, "run_wall_s": wall, "rtf_run": t_last / wall,
+        "control_steps": summary.control_steps, "frames": summary.frames, "features_lost": summary.features_lost,
+        "latency_frame_ms": lf, "latency_telemetry_ms": lt,
+        "extract_ms_p50": float(np.median(ex)) if ex else None,
+        "extract_ms_p99": float(np.percentile(ex, 99)) if ex else None,
+        "load_average": os.getloadavg()[0],
+    }  # fmt: skip
+    print(f"servo: {sim_s:.2f} sim s in {servo_wall:.2f} wall s -> RTF {rtf:.2f}"
+          f"{'  (profiled: slower than unprofiled)' if prof else ''}")
+    print(f"whole run (take-off included): {t_last:.2f} sim s in {wall:.2f} wall s -> RTF {t_last / wall:.2f}; "
+          f"servo {total_sim:.2f} s, {summary.control_steps} control steps, {summary.frames} frames "
+          f"({summary.features_lost} lost)")
+    for name, d in (("frame -> setpoint", lf), ("telemetry -> setpoint", lt)):
+        if d:
+            print(f"latency {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in d.items() if isinstance(v, float)))
+    if ex:
+        print(f"extraction (worker thread): p50 {np.median(ex):.2f} ms, p99 {np.percentile(ex, 99):.2f} ms")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cpus")
+
+    if prof is not None:
+        st = pstats.Stats(prof)
+        print(f"\n=== app (this process, event loop thread): {st.total_tt:.2f} s profiled ===")
+        for label, (calls, cum) in _cum(st, APP_NEEDLES).items():
+            print(f"  {label:32s} {cum:7.2f} s  ({calls} calls)")
+        print(_top(st, args.top, "app"))
+        if sim.profile_path is not None and sim.profile_path.exists():
+            ss = pstats.Stats(str(sim.profile_path))
+            print(f"\n=== sim (child process): {ss.total_tt:.2f} s profiled (includes start-up) ===")
+            for label, (calls, cum) in _cum(ss, SIM_NEEDLES).items():
+                per = f", {cum / calls * 1e3:.3f} ms/call" if calls else ""
+                print(f"  {label:32s} {cum:7.2f} s  ({calls} calls{per})")
+                figures[f"sim_{label.strip()}_s"] = cum
+            print(_top(ss, args.top, "sim"))
+        else:
+            print("(no sim profile written)")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2, default=float) + "\n")
+    return 0 if summary.ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
