@@ -8,6 +8,11 @@
     mission task (20 Hz + on ACK/PARAM): OffboardMission.step -> COMMAND_LONG / PARAM_REQUEST_READ  or ACTUATOR_CONTROL
     status task: one line on stderr; records: every packet, frame, control step and event
 
+The control step itself is :class:`offboard.step.ControlStep` (pure; ``offboard.replay`` runs the same
+one), and :class:`Telemetry` is a pure parser behind a :class:`TelemetryListener`. The run folder's
+config.json records what flew under ``flown`` (:func:`flight_record`: effective settings, scenario,
+controller, estimator).
+
 Tasks exchange small dataclasses through latest-value slots (no queues: a slow consumer sees the
 newest value, never a backlog). Injected objects:
 
@@ -1170,6 +1175,7 @@ async def run_app(
 
 
 __all__ = [
+    "SCENARIO_TABLES",
     "AppSettings",
     "AttitudeSample",
     "CameraFrame",
@@ -1182,11 +1188,17 @@ __all__ = [
     "OffboardApp",
     "PositionSample",
     "RunSummary",
+    "Telemetry",
     "TelemetryEstimator",
+    "TelemetryListener",
     "VehicleState",
     "camera_stream_frames",
+    "describe_controller",
+    "describe_estimator",
+    "describe_scenario",
     "extract_in_thread",
     "extractor_function",
+    "flight_record",
     "load_app_settings",
     "run_app",
 ]

@@ -17,6 +17,11 @@ interleave the feature results and events with it. Replay walks that merged sequ
   (``IbvsController``); the message is re-encoded with the recorded sender, sequence number and stamp and
   compared byte for byte with the recorded packet.
 
+What to replay with comes from the record: config.json's ``flown`` section (written by the app) holds the
+effective settings, the scenario (name, path, tables), the controller's class and parameters and the
+estimator's kind and config, so a record replays without ``--scenario`` / ``--estimator`` (those, and
+``controller=``, remain overrides). Records made before ``flown`` existed need them as before.
+
 With the recorded config the replayed packets are identical; with ``overrides`` (another gain, lead time,
 filter setting ...) the difference is the effect of that change on the recorded inputs (open loop: the
 recorded vehicle does not respond to the new setpoints).
