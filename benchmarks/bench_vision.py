@@ -3,6 +3,7 @@
     python benchmarks/bench_vision.py            # all figures (about a minute)
     python benchmarks/bench_vision.py --poses 200 --quick
     python benchmarks/bench_vision.py --timing-only
+    python benchmarks/bench_vision.py --method raycast   # the renderer's exact ray-cast path
 
 Accuracy: random poses with the camera 1-6 m above two stripes 2 m apart (y = -1, +1, along world x),
 tilt <= 25 deg, yaw <= 30 deg, kept when both lines are visible over >= 150 px (the extractor cannot
@@ -137,16 +138,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="skip the 1280x720 timings")
     ap.add_argument("--timing-only", action="store_true", help="skip the accuracy figures")
+    ap.add_argument("--method", default="auto", choices=("auto", "homography", "raycast"),
+                    help="the renderer's StripeConfig.method")
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    print(f"OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}")
+    print(f"OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}, renderer method {args.method}")
 
     base = CameraConfig()
     for dist in () if args.timing_only else (False, True):
         cam = CameraConfig(**DISTORTED) if dist else base
         poses, acc = sample_poses(cam, args.poses, np.random.default_rng(args.seed))
         for noise in (0.0, 3.0):
-            st = StripeConfig(noise_sigma=noise)
+            st = StripeConfig(noise_sigma=noise, method=args.method)
             h, u, lost, wrong = accuracy(cam, st, poses, seed=args.seed)
             print(f"\n640x480 distortion={'on ' if dist else 'off'} noise_sigma={noise:.0f} DN  "
                   f"poses={len(poses)} (acceptance {acc:.0%})  lost={lost}  wrong_count={wrong}")
@@ -158,7 +161,7 @@ def main() -> None:
     for w, hgt in sizes:
         cam = CameraConfig(**DISTORTED)
         cam = cam if w == cam.width else cam.scaled(w, hgt)
-        st = StripeConfig(noise_sigma=2.0)
+        st = StripeConfig(noise_sigma=2.0, method=args.method)
         poses, _ = sample_poses(cam, 200, np.random.default_rng(7))
         cold_w, cold_c, rend, rend_c = timing(cam, st, poses, tracking=False)
         track_w, track_c, _, _ = timing(cam, st, trajectory(300, np.random.default_rng(8)), tracking=True)

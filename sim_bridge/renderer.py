@@ -13,6 +13,27 @@ moves with the ground, not with the image). After shading: optional optical blur
 motion blur, brightness gain (with optional per-frame jitter), Gaussian sensor noise, then
 quantisation to uint8.
 
+Two implementations of that model, selected by ``StripeConfig.method``:
+
+- ``"homography"`` (fast, ~2-3 ms per 640x480 frame on one core): everything drawn lies in the ground
+  plane, so through a pinhole the ground is a homography of the image. The frame is first drawn on an
+  *ideal* (undistorted) pinhole canvas with the camera's ``fx, fy``, large enough to hold every pixel's
+  undistorted position: the texture by one ``cv2.warpPerspective`` of the periodic tile
+  (``BORDER_WRAP``); each stripe edge projects to a straight line, so the signed pixel distance to it is
+  affine in the canvas pixel and the anti-aliased coverage (the same 1-D box filter of one pixel across
+  the edge) is computed exactly, only in the band of pixels near the stripe; sky / beyond-range pixels
+  from the ray directions (a linear and a quadratic form of the canvas pixel). Lens distortion is then
+  one precomputed ``cv2.remap`` from the canvas to the sensor (identity without distortion: the canvas
+  is the image). Blur, brightness, noise and quantisation follow as below.
+- ``"raycast"`` (exact per-pixel ray casting, ~10-15 ms): every pixel's distorted ray is intersected with
+  the ground; the stripe footprint comes from the analytic ray derivatives on a 4x coarser grid.
+- ``"auto"`` (default): the homography unless the undistorted canvas would exceed
+  ``_MAX_CANVAS_AREA`` times the image area (a very wide or strongly distorted lens), then the ray cast.
+
+Both honour every option of :class:`StripeConfig`; their frames differ by the resampling of the
+distortion remap (a sub-pixel bilinear blur) and the texture/edge sampling, well inside the extractor's
+accuracy budget (benchmarks/bench_vision.py).
+
 Deterministic: the texture comes from ``seed`` and the per-frame randomness from ``(seed, frame)``.
 Pure computation, no I/O, no clock.
 """
@@ -32,6 +53,8 @@ from offboard.features import WorldLine
 
 _TEXTURE_SIZE = 512
 _FOOTPRINT_DECIMATION = 4
+_MAX_CANVAS_AREA = 3.0  # "auto": the homography path when its undistorted canvas is at most this x the image
+METHODS = ("auto", "homography", "raycast")
 
 
 @dataclass(frozen=True)
@@ -52,6 +75,11 @@ class StripeConfig:
     brightness_gain: float = 1.0
     brightness_jitter: float = 0.0  # relative std of a per-frame random gain
     noise_sigma: float = 0.0  # Gaussian sensor noise std
+    method: str = "auto"  # "homography" (fast), "raycast" (exact per-pixel rays) or "auto" (see the module doc)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"StripeConfig.method must be one of {', '.join(METHODS)}, got {self.method!r}")
 
     @property
     def polarity(self) -> int:
@@ -77,6 +105,7 @@ class StripeConfig:
             brightness_gain=f.float("brightness_gain", d.brightness_gain, ge=0.0, le=10.0),
             brightness_jitter=f.float("brightness_jitter", d.brightness_jitter, ge=0.0, le=1.0),
             noise_sigma=f.float("noise_sigma", d.noise_sigma, ge=0.0, le=100.0),
+            method=f.str("method", d.method, choices=METHODS),
         )
         f.done()
         if abs(out.stripe_level - out.ground_level) < 1.0:
@@ -119,6 +148,17 @@ class Renderer:
         self.seed = int(seed)
         u, v = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
         x, y = camera.pixel_to_normalized(u, v)
+        self._noise: np.ndarray | None = None
+        self._motion_kernel = self._make_motion_kernel()
+        tile = _texture(self.seed)
+        self.method = self._setup_canvas(x, y, stripes.method)
+        if self.method == "homography":
+            # the tile repeated 2 x 2: every homography is shifted by whole periods so that the ground under
+            # the canvas centre falls in its middle, and remap's slow BORDER_WRAP path is only taken by
+            # footprints wider than a period (~20 m at the default texel size)
+            tex = np.float32(stripes.ground_level) + np.float32(stripes.texture_contrast) * tile
+            self._tex_dn = np.ascontiguousarray(np.tile(tex.astype(np.float32), (2, 2)))
+            return
         self._x = x.astype(np.float32)  # ideal normalised coordinates of every pixel (ray = (x, y, 1))
         self._y = y.astype(np.float32)
         # d(x, y) / d(u, v) of the (undistorted) normalised coordinates, for the anti-aliasing footprint
@@ -135,10 +175,43 @@ class Renderer:
         self._n2 = (x * x + y * y + 1.0).astype(np.float32)  # |ray|^2, rotation invariant
         self._border_x = np.concatenate([x[0], x[-1], x[:, 0], x[:, -1]])
         self._border_y = np.concatenate([y[0], y[-1], y[:, 0], y[:, -1]])
-        tile = _texture(self.seed)
         self._tex = np.pad(tile, ((0, 1), (0, 1)), mode="wrap")  # so bilinear lookups never leave it
-        self._noise: np.ndarray | None = None
-        self._motion_kernel = self._make_motion_kernel()
+
+    def _setup_canvas(self, x: np.ndarray, y: np.ndarray, method: str) -> str:
+        """The undistorted pinhole canvas of the homography path (and the remap from it to the sensor);
+        returns the method actually used ("auto" resolved)."""
+        cam = self.camera
+        if method == "raycast":
+            return method
+        if not cam.has_distortion:
+            self._cw, self._ch, self._ccx, self._ccy = cam.width, cam.height, cam.cx, cam.cy
+            self._map = None
+        else:
+            us, vs = cam.fx * x, cam.fy * y  # ideal pixel offsets from the principal point
+            finite = bool(np.all(np.isfinite(us)) and np.all(np.isfinite(vs)))
+            u0, v0 = (np.floor(us.min()) - 2.0, np.floor(vs.min()) - 2.0) if finite else (0.0, 0.0)
+            cw = int(np.ceil(us.max()) - u0) + 3 if finite else 1 << 30
+            ch = int(np.ceil(vs.max()) - v0) + 3 if finite else 1 << 30
+            if cw * ch > _MAX_CANVAS_AREA * cam.width * cam.height:
+                if method == "homography":
+                    raise ValueError(
+                        f"StripeConfig.method = 'homography': the undistorted canvas of this lens would be "
+                        f"{cw}x{ch} px (> {_MAX_CANVAS_AREA}x the image); use 'raycast' or 'auto'"
+                    )
+                return "raycast"
+            self._cw, self._ch, self._ccx, self._ccy = cw, ch, -u0, -v0
+            # sensor pixel -> canvas pixel (float maps: faster here than the fixed-point CV_16SC2 ones)
+            self._map = ((us - u0).astype(np.float32), (vs - v0).astype(np.float32))
+        cw, ch = self._cw, self._ch
+        self._cu = np.arange(cw, dtype=np.float64)
+        self._cv = np.arange(ch, dtype=np.float64)
+        self._cxn = ((self._cu - self._ccx) / cam.fx).astype(np.float32)  # canvas normalised coordinates
+        self._cyn = ((self._cv - self._ccy) / cam.fy).astype(np.float32)
+        bu = np.concatenate([self._cu, self._cu, np.zeros(ch), np.full(ch, cw - 1.0)])
+        bv = np.concatenate([np.zeros(cw), np.full(cw, ch - 1.0), self._cv, self._cv])
+        self._border_x = (bu - self._ccx) / cam.fx
+        self._border_y = (bv - self._ccy) / cam.fy
+        return "homography"
 
     def _make_motion_kernel(self) -> np.ndarray | None:
         length = self.stripes.motion_blur_px
@@ -176,11 +249,104 @@ class Renderer:
         r = np.asarray(r_wc, dtype=float)
         self.check_lines(lines)
         height = st.ground_z - c[2]  # > 0 when the camera is above the ground
+        if self.method == "homography":
+            if height <= 0.0:
+                img = np.full(self.camera.shape, np.float32(st.sky_level))
+            else:
+                img = self._shade_homography(c, r, height, lines)
+                if self._map is not None:
+                    img = cv2.remap(img, self._map[0], self._map[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            return self._sensor_fast(img, frame)
         if height <= 0.0:
             img = np.full(self._x.shape, np.float32(st.sky_level))
         else:
             img = self._shade(c, r, height, lines)
         return self._sensor(img, frame)
+
+    def _all_ground(self, r: np.ndarray, height: float) -> bool:
+        """Does every ray of the (canvas or image) border hit the ground within range? (dz is linear in
+        the ideal coordinates, and the angle from the nadir is largest on the border.)"""
+        bx, by = self._border_x, self._border_y
+        bz = bx * r[2, 0] + by * r[2, 1] + r[2, 2]
+        bn2 = bx * bx + by * by + 1.0
+        return bool(np.all(bz > 1e-6) and np.all(height**2 * bn2 < (self.stripes.max_range_m * bz) ** 2))
+
+    def _shade_homography(self, c: np.ndarray, r: np.ndarray, height: float, lines: list[WorldLine]) -> np.ndarray:
+        """The undistorted canvas: texture by a homography of the tile, stripes by their edge lines, sky."""
+        st, cam = self.stripes, self.camera
+        f32 = np.float32
+        cw, ch = self._cw, self._ch
+        kinv = np.array([[1.0 / cam.fx, 0.0, -self._ccx / cam.fx], [0.0, 1.0 / cam.fy, -self._ccy / cam.fy],
+                         [0.0, 0.0, 1.0]])  # fmt: skip
+        q = r @ kinv  # rows: the world ray (x, y, z) as linear forms of the canvas pixel (u, v, 1)
+        texel, n = st.texture_scale_m, _TEXTURE_SIZE
+        ox, oy = float(np.mod(c[0] / texel, n)), float(np.mod(c[1] / texel, n))
+        m = np.empty((3, 3))
+        m[0] = (height / texel) * q[0] + ox * q[2]  # texel coordinates (projective) of the ground point
+        m[1] = (height / texel) * q[1] + oy * q[2]
+        m[2] = q[2]
+        centre = m @ np.array([(cw - 1) / 2.0, (ch - 1) / 2.0, 1.0])
+        if centre[2] > 1e-9:  # whole periods (the texture is periodic): the centre to the middle of the 2x2 tile
+            m[0] += n * np.round((n - centre[0] / centre[2]) / n) * q[2]
+            m[1] += n * np.round((n - centre[1] / centre[2]) / n) * q[2]
+        m /= np.abs(m).max()
+        img = cv2.warpPerspective(self._tex_dn, m, (cw, ch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_WRAP)  # fmt: skip
+
+        half = st.width_m / 2.0
+        cover: np.ndarray | None = None  # full-canvas coverage (lines without a narrow band)
+        bands: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for line in lines:
+            u = np.asarray(line.direction, dtype=float)
+            u = u / np.linalg.norm(u[:2])
+            ex, ey = -u[1], u[0]  # in-ground unit normal of the line
+            off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
+            e = ex * q[0] + ey * q[1]
+            # (s + half) dz and (half - s) dz, linear in the canvas pixel; dz > 0 on the ground, so their
+            # zero lines are the stripe's edges and, normalised, the signed pixel distances to them
+            fa = height * e + (half - off) * q[2]
+            fb = -height * e + (half + off) * q[2]
+            na, nb = float(np.hypot(fa[0], fa[1])), float(np.hypot(fb[0], fb[1]))
+            if na < 1e-15 or nb < 1e-15:
+                continue  # an edge at infinity (the camera's optical centre on the edge's vertical plane ...)
+            fa, fb = fa / na, fb / nb
+            band = _stripe_band(fa, fb, cw, ch)
+            if band is None:  # no narrow band (near the vanishing point): the whole canvas
+                a = (f32(fa[0]) * self._cu.astype(f32))[None, :] + (fa[1] * self._cv + fa[2]).astype(f32)[:, None]
+                b = (f32(fb[0]) * self._cu.astype(f32))[None, :] + (fb[1] * self._cv + fb[2]).astype(f32)[:, None]
+                np.minimum(a, f32(0.5), out=a)
+                np.minimum(b, f32(0.5), out=b)
+                a += b
+                np.maximum(a, f32(0.0), out=a)
+                cover = a if cover is None else np.maximum(cover, a, out=cover)
+            elif band[0].size:
+                bands.append(band)
+        level = f32(st.stripe_level)
+        if cover is not None:
+            for vi, ui, cb in bands:
+                cover[vi, ui] = np.maximum(cover[vi, ui], cb)
+            tmp = level - img
+            tmp *= cover
+            img += tmp
+        elif bands:
+            if len(bands) == 1:
+                vi, ui, cb = bands[0]
+            else:  # overlapping stripes: the largest coverage, as the ray cast does
+                acc = np.zeros((ch, cw), np.float32)
+                for bvi, bui, bcb in bands:
+                    acc[bvi, bui] = np.maximum(acc[bvi, bui], bcb)
+                vi = np.concatenate([b_[0].ravel() for b_ in bands])
+                ui = np.concatenate([b_[1].ravel() for b_ in bands])
+                cb = acc[vi, ui]
+            vals = img[vi, ui]
+            img[vi, ui] = vals + cb * (level - vals)
+
+        if not self._all_ground(r, height):
+            dz = (f32(q[2, 0]) * self._cu.astype(f32))[None, :] + (q[2, 1] * self._cv + q[2, 2]).astype(f32)[:, None]
+            n2 = self._cxn[None, :] ** 2 + (self._cyn**2 + f32(1.0))[:, None]
+            sky = (dz <= f32(1e-6)) | (f32(height**2) * n2 >= f32(st.max_range_m**2) * dz * dz)
+            img[sky] = f32(st.sky_level)
+        return img
 
     def _shade(self, c: np.ndarray, r: np.ndarray, height: float, lines: list[WorldLine]) -> np.ndarray:
         st = self.stripes
@@ -290,12 +456,78 @@ class Renderer:
         np.clip(img, 0.0, 255.0, out=img)
         return np.rint(img).astype(np.uint8)
 
+    def _sensor_fast(self, img: np.ndarray, frame: int) -> np.ndarray:
+        """:meth:`_sensor` with fewer passes: noise by ``cv2.scaleAdd``, gain and rounding to uint8 (half to
+        even, saturated) by one ``cv2.convertScaleAbs`` on the non-negative image."""
+        st = self.stripes
+        if st.psf_sigma_px > 0.0:
+            img = cv2.GaussianBlur(img, (0, 0), st.psf_sigma_px)
+        if self._motion_kernel is not None:
+            img = cv2.filter2D(img, -1, self._motion_kernel, borderType=cv2.BORDER_REPLICATE)
+        gain = st.brightness_gain
+        if st.brightness_jitter > 0.0 or st.noise_sigma > 0.0:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, int(frame) & 0xFFFFFFFF]))
+            if st.brightness_jitter > 0.0:
+                gain *= max(0.0, 1.0 + st.brightness_jitter * float(rng.standard_normal()))
+            if st.noise_sigma > 0.0:
+                h, w = img.shape
+                oy, ox = int(rng.integers(0, h)), int(rng.integers(0, w))
+                window = self._noise_bank()[oy : oy + h, ox : ox + w]
+                if gain > 0.0:  # gain * (img + noise sigma / gain) = gain img + sigma noise
+                    img = cv2.scaleAdd(window, st.noise_sigma / gain, img)
+                else:
+                    img, gain = window * np.float32(st.noise_sigma), 1.0
+        np.maximum(img, np.float32(0.0), out=img)
+        return cv2.convertScaleAbs(img, alpha=gain)
+
     def _noise_bank(self) -> np.ndarray:
         if self._noise is None:
-            h, w = self._x.shape
+            h, w = self.camera.shape
             rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, 0x401CE]))
             self._noise = rng.standard_normal((2 * h, 2 * w), dtype=np.float32)
         return self._noise
+
+
+def _stripe_band(
+    fa: np.ndarray, fb: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The canvas pixels where a stripe's coverage can be > 0, and that coverage.
+
+    ``fa``, ``fb``: the signed pixel distances ``a, b`` to the stripe's two edges (positive inside) as
+    linear forms of ``(u, v, 1)``; coverage ``max(0, min(a, 1/2) + min(b, 1/2))`` (the overlap of the
+    pixel's unit box across the edges with the stripe). Returns ``(v, u, coverage)`` index arrays, or
+    None when the stripe has no narrow band along rows or columns (e.g. at the vanishing point)."""
+    by_rows = abs(fa[0]) + abs(fb[0]) >= abs(fa[1]) + abs(fb[1])
+    if by_rows:  # i = u along the row, j = v the row
+        ka, la, kb, lb, n_along, n_across = fa[0], fa[1], fb[0], fb[1], width, height
+    else:
+        ka, la, kb, lb, n_along, n_across = fa[1], fa[0], fb[1], fb[0], height, width
+    if ka * kb >= 0.0:
+        return None
+    j = np.arange(n_across, dtype=np.float64)
+    edge_a = (-0.5 - la * j - fa[2]) / ka  # a > -1/2 on one side of it ...
+    edge_b = (-0.5 - lb * j - fb[2]) / kb  # ... b > -1/2 on the other
+    lo, hi = (edge_a, edge_b) if ka > 0.0 else (edge_b, edge_a)
+    lo = np.maximum(np.ceil(np.clip(lo, -1.0, n_along)), 0.0)
+    hi = np.minimum(np.floor(np.clip(hi, -1.0, n_along)), n_along - 1.0)
+    ok = hi >= lo
+    if not ok.any():
+        e = np.zeros(0, np.intp)
+        return e, e, np.zeros(0, np.float32)
+    j, lo, hi = j[ok], lo[ok].astype(np.intp), hi[ok].astype(np.intp)
+    span = int((hi - lo).max()) + 1
+    if span > max(8, n_along // 3):
+        return None
+    i = np.minimum(lo[:, None] + np.arange(span), hi[:, None])
+    jj = np.broadcast_to(j[:, None], i.shape)
+    ui, vi = (i, jj) if by_rows else (jj, i)
+    a = fa[0] * ui + fa[1] * vi + fa[2]
+    b = fb[0] * ui + fb[1] * vi + fb[2]
+    cov = np.minimum(a, 0.5) + np.minimum(b, 0.5)
+    np.maximum(cov, 0.0, out=cov)
+    iu = ui.astype(np.intp)
+    iv = np.ascontiguousarray(vi).astype(np.intp)
+    return iv, iu, cov.astype(np.float32)
 
 
 def render(

@@ -165,3 +165,51 @@ def test_frame_source_for_the_camera_stream():
     a, b = src(state, 0.5), src(state, 0.5)
     assert a.shape == cam.shape and a.dtype == np.uint8 and np.array_equal(a, b)
     assert not np.array_equal(a, src(state, 0.5 + 1 / 30))
+
+
+def test_method_is_validated_and_auto_resolves():
+    with pytest.raises(ValueError, match="method"):
+        StripeConfig(method="fast")
+    with pytest.raises(ConfigError, match="method"):
+        StripeConfig.from_fields(Fields({"method": "gpu"}, "stripes"))
+    assert StripeConfig.from_fields(Fields({"method": "raycast"}, "stripes")).method == "raycast"
+    assert Renderer(CameraConfig(), StripeConfig()).method == "homography"
+    assert Renderer(CameraConfig(k1=-0.12, k2=0.02), StripeConfig()).method == "homography"
+    assert Renderer(CameraConfig(), StripeConfig(method="raycast")).method == "raycast"
+    # a lens whose undistorted canvas would be huge: auto falls back to the ray cast, homography refuses
+    wide = CameraConfig(fx=80.0, fy=80.0, k1=-0.08, k2=0.002)
+    assert Renderer(wide, StripeConfig()).method == "raycast"
+    with pytest.raises(ValueError, match="canvas"):
+        Renderer(wide, StripeConfig(method="homography"))
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_homography_and_raycast_draw_the_same_frame(distorted):
+    cam = CameraConfig(k1=-0.12, k2=0.02, p1=0.0005, p2=-0.0003) if distorted else CameraConfig()
+    lines = [*LINES, WorldLine(np.array([2.0, 0.0, 0.0]), np.array([0.3, 1.0, 0.0]))]  # one crossing the others
+    for pos, R, horizon in (
+        (np.array([0.3, 0.2, -2.5]), euler_to_rot(0.08, -0.1, 0.25), False),
+        (np.array([-1.0, 0.7, -5.0]), euler_to_rot(-0.3, 0.2, -0.5), False),
+        (np.array([0.0, 0.0, -2.0]), euler_to_rot(0.0, np.radians(80.0), 0.3), True),
+    ):
+        a = Renderer(cam, StripeConfig(method="homography"), seed=4).render(pos, R, lines).astype(float)
+        b = Renderer(cam, StripeConfig(method="raycast"), seed=4).render(pos, R, lines).astype(float)
+        d = np.abs(a - b)
+        sky_a, sky_b = np.count_nonzero(a == 200), np.count_nonzero(b == 200)
+        assert abs(sky_a - sky_b) <= 0.01 * cam.width * cam.height
+        if distorted:  # the canvas -> sensor remap resamples (a sub-pixel bilinear blur; the horizon's step)
+            assert d.mean() < (1.5 if horizon else 0.5)
+            assert horizon or np.percentile(d, 99) <= 6.0
+        else:  # the same samples; only the far stripes' footprint differs (exact here, linearised there)
+            assert d.mean() < 0.01 and d.max() <= (10.0 if horizon else 2.0)
+
+
+def test_raycast_path_draws_stripes_where_the_lines_project():
+    cam = CameraConfig(k1=-0.12, k2=0.02)
+    img = Renderer(cam, StripeConfig(texture_contrast=0.0, psf_sigma_px=0.0, method="raycast")).render(
+        np.array([0.3, 0.2, -2.5]), euler_to_rot(0.08, -0.1, 0.25), LINES
+    )
+    fast = Renderer(cam, PLAIN).render(np.array([0.3, 0.2, -2.5]), euler_to_rot(0.08, -0.1, 0.25), LINES)
+    for v in range(40, cam.height - 40, 40):
+        a, b = _row_centroids(img[v], PLAIN.ground_level + 1.0), _row_centroids(fast[v], PLAIN.ground_level + 1.0)
+        assert len(a) == len(b) == 2 and max(abs(p - q) for p, q in zip(a, b, strict=True)) < 0.1
