@@ -1,0 +1,65 @@
+"""`offboard fly`, the README's main job, end to end: the simulator process, the app over UDP loopback,
+features from the sim's rendered camera, the EKF on the sim's sensor models, lockstep. Each flight is
+compared with the in-process closed loop of the same scenario at the same servo time.
+
+Tolerances (30 s of servo): torque mode is the paper-exact input, so the MAVLink flight must land within
+2 cm of the in-process position and 10 % of its |delta1|; rates mode adds the vehicle's inner rate loop
+(a first-order lag the law does not model), so 5 cm and 20 %.
+"""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from offboard.scenario import load_scenario
+from sim_bridge.inprocess import run_scenario
+
+SERVO = 30.0
+
+
+def fly(tmp_path, scenario, mode):
+    res = subprocess.run(
+        [sys.executable, "-m", "offboard.cli", "fly", "--scenario", scenario, "--mode", mode,
+         "--duration", str(SERVO), "--api-port", "0", "--out", str(tmp_path), "--quiet"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    (run_dir,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    return res.stdout, run_dir
+
+
+def servo_rows(run_dir):
+    with open(run_dir / "control.csv") as fh:
+        return [r for r in csv.DictReader(fh) if r["phase"] == "servo"]
+
+
+@pytest.mark.parametrize(
+    ("scenario", "mode", "pos_tol", "d1_rel"),
+    [("paper_perturbed_pixels", "torque", 0.02, 0.10), ("paper_ideal_pixels", "rates", 0.05, 0.20)],
+)
+def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_tol, d1_rel):
+    out, run_dir = fly(tmp_path, scenario, mode)
+    assert "outcome: completed" in out and "landed and disarmed" in out
+    for name in ("flight.tlog", "control.csv", "frames.csv", "features.jsonl", "events.jsonl", "config.json",
+                 "report.json", "flight.png", "errors.png", "link.png"):
+        assert (run_dir / name).stat().st_size > 0, name
+    rows = servo_rows(run_dir)
+    servo_time = float(rows[-1]["t"]) - float(rows[0]["t"])
+    assert servo_time == pytest.approx(SERVO, abs=0.05)
+    assert len(rows) == pytest.approx(SERVO * 250, rel=0.01)  # one setpoint per 4 ms lockstep step
+
+    reference = run_scenario(load_scenario(scenario).with_sensing(features="exact"), duration=servo_time)
+    last = rows[-1]
+    assert float(last["y"]) == pytest.approx(reference.column("y")[-1], abs=pos_tol)
+    assert float(last["z"]) == pytest.approx(reference.column("z")[-1], abs=pos_tol)
+    assert float(last["delta1_norm"]) == pytest.approx(reference.column("delta1_norm")[-1], rel=d1_rel)
+
+    report = json.loads((run_dir / "report.json").read_text())
+    v_ref = float(np.mean(reference.column("v_forward")[-250:]))  # last 5 s of the 50 Hz log
+    assert report["servo"]["steady_state"]["v_forward_mean"] == pytest.approx(v_ref, rel=0.03)
+    frames = report["frames"]
+    assert frames["count"] > 25 * SERVO
