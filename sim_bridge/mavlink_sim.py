@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import contextlib
 import json
 import logging
 import math
@@ -264,6 +263,8 @@ class SimServer:
         self.gate = LockstepGate()
         self._free_pacer = RealTimePacer(1.0)  # lockstep's run-on (real time) after a timeout
         self._release = asyncio.Event()
+        self._release_waiter: asyncio.Future[bool] | None = None  # the lockstep wait's (cheap) future
+        self._next_publish = -math.inf  # no stream, truth or camera tick is due before this sim time
         self.frame_source = frame_source
         self.camera: CameraServer | None = None
         self._truth_interval = 1.0 / lc.truth_rate_hz
@@ -317,7 +318,30 @@ class SimServer:
 
     def stop(self) -> None:
         self._stopping = True
+        self._signal_release()
+
+    def _signal_release(self) -> None:
         self._release.set()
+        w = self._release_waiter
+        if w is not None and not w.done():
+            w.set_result(True)
+
+    async def _wait_release(self, timeout: float) -> bool:
+        """Until the release event is set (True) or ``timeout`` wall seconds pass (False).
+
+        What ``asyncio.wait_for(event.wait(), timeout)`` does, without a task and a timeout context per
+        lockstep block (one future and one timer handle)."""
+        if self._release.is_set():
+            return True
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[bool] = loop.create_future()
+        self._release_waiter = fut
+        timer = loop.call_later(timeout, _resolve, fut, False)
+        try:
+            return await fut
+        finally:
+            timer.cancel()
+            self._release_waiter = None
 
     # -- time ------------------------------------------------------------------------------------
     @property
@@ -389,8 +413,7 @@ class SimServer:
         while not g.released and not self._stopping:
             if not g.attached:
                 # Not attached yet: wait indefinitely, with a heartbeat each wall second.
-                with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(self._release.wait(), 1.0)
+                await self._wait_release(1.0)
                 if not g.released and time.monotonic() - last_beat >= 1.0:
                     # for an app that starts late: this instant's telemetry again (same t, same
                     # state), then the marker; stream schedules are not touched
@@ -406,9 +429,7 @@ class SimServer:
                 wait = max(self._free_pacer.delay(self.clock.t + self.config.link.lockstep_period), 0.0)
             else:
                 wait = timeout
-            try:
-                await asyncio.wait_for(self._release.wait(), wait)
-            except asyncio.TimeoutError:
+            if not await self._wait_release(wait):
                 if not g.free_running:
                     g.timeouts += 1
                     g.free_running = True
@@ -420,24 +441,31 @@ class SimServer:
     def _publish(self, first: bool = False) -> None:
         t = self.clock.t
         eps = 1e-9
-        for link in self.links:
-            for name, s in link.streams.items():
-                if s.interval <= 0.0 or (self.lockstep and link is self.api and name == "SYSTEM_TIME"):
-                    continue  # in lockstep SYSTEM_TIME on the API link is the end-of-step marker only
-                if first or t >= s.next_due - eps:
-                    self._send_stream(link, name)
-                    s.next_due = (t if first else s.next_due) + s.interval
-                    if s.next_due < t - eps:
-                        s.next_due = t + s.interval
-        if first or t >= self._truth_due - eps:
-            self._send_truth()
-            self._truth_due = (t if first else self._truth_due) + self._truth_interval
-        if self.camera is not None and self._camera_interval > 0.0 and (first or t >= self._camera_due - eps):
-            self._camera_due = (t if first else self._camera_due) + self._camera_interval
-            tick = self._camera_tick
-            self._camera_tick += 1
-            if self.camera.has_readers and self.frame_source is not None:
-                self._render(tick, t)
+        if first or t >= self._next_publish - eps:  # else nothing is due: skip the schedule scan
+            nxt = math.inf
+            for link in self.links:
+                for name, s in link.streams.items():
+                    if s.interval <= 0.0 or (self.lockstep and link is self.api and name == "SYSTEM_TIME"):
+                        continue  # in lockstep SYSTEM_TIME on the API link is the end-of-step marker only
+                    if first or t >= s.next_due - eps:
+                        self._send_stream(link, name)
+                        s.next_due = (t if first else s.next_due) + s.interval
+                        if s.next_due < t - eps:
+                            s.next_due = t + s.interval
+                    nxt = min(nxt, s.next_due)
+            if first or t >= self._truth_due - eps:
+                self._send_truth()
+                self._truth_due = (t if first else self._truth_due) + self._truth_interval
+            nxt = min(nxt, self._truth_due)
+            if self.camera is not None and self._camera_interval > 0.0:
+                if first or t >= self._camera_due - eps:
+                    self._camera_due = (t if first else self._camera_due) + self._camera_interval
+                    tick = self._camera_tick
+                    self._camera_tick += 1
+                    if self.camera.has_readers and self.frame_source is not None:
+                        self._render(tick, t)
+                nxt = min(nxt, self._camera_due)
+            self._next_publish = nxt
         while self.vehicle.statustext:
             severity, text = self.vehicle.statustext.popleft()
             self._statustext(severity, text)
@@ -613,18 +641,17 @@ class SimServer:
         s = v.state
         lat, lon, alt, _ = self._geo()
         vn = s.velocity_ned
-        acc_mg = [int(np.clip(round(a / 9.80665 * 1000), -32768, 32767)) for a in v.specific_force]
-        cm = [int(np.clip(round(x * 100), -32768, 32767)) for x in vn]
-        speed = int(min(round(float(np.linalg.norm(vn)) * 100), 65535))
+        # plain floats and scalar arithmetic: this runs at the truth rate, numpy on 3-vectors is slower
+        vn = vn.tolist()
+        q, w, pos = s.quaternion.tolist(), s.omega.tolist(), s.position.tolist()
+        acc_mg = [_int16(a / 9.80665 * 1000) for a in v.specific_force.tolist()]
+        cm = [_int16(x * 100) for x in vn]
+        speed = min(round(math.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + vn[2] * vn[2]) * 100), 65535)
         t_us, t_ms = self.t_us, self.t_ms
-        self.truth.send(
-            mav.hil_state_quaternion_encode(
-                t_us, list(s.quaternion), *s.omega, lat, lon, alt, *cm, speed, speed, *acc_mg
-            )
-        )
-        self.truth.send(mav.local_position_ned_encode(t_ms, *s.position, *vn))
-        self.truth.send(mav.attitude_quaternion_encode(t_ms, *s.quaternion, *s.omega))
-        act = [float(x) for x in v.rotor_thrusts] + [0.0] * 28
+        self.truth.send(mav.hil_state_quaternion_encode(t_us, q, *w, lat, lon, alt, *cm, speed, speed, *acc_mg))
+        self.truth.send(mav.local_position_ned_encode(t_ms, *pos, *vn))
+        self.truth.send(mav.attitude_quaternion_encode(t_ms, *q, *w))
+        act = np.asarray(v.rotor_thrusts, dtype=float).tolist() + [0.0] * 28
         self.truth.send(mav.actuator_output_status_encode(t_us, 0xF if v.armed else 0, act))
 
     # -- input ---------------------------------------------------------------------------------
@@ -722,13 +749,14 @@ class SimServer:
         else:
             s.interval = interval_us * 1e-6
         s.next_due = self.clock.t
+        self._next_publish = -math.inf  # the schedule changed: scan it at the next step
         return Result.ACCEPTED
 
     # setpoints
     def _setpoint_arrived(self, stamp_ms: int | None = None, stamp_us: int | None = None) -> None:
         released = self.gate.offer_us(stamp_us) if stamp_us is not None else self.gate.offer_ms(stamp_ms or 0)
         if released:
-            self._release.set()
+            self._signal_release()
 
     def _on_set_attitude_target(self, link: Link, msg: Any) -> None:
         if not self._for_me(msg):
@@ -846,6 +874,15 @@ def _param_id(raw: Any) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode(errors="replace")
     return str(raw).split("\x00", 1)[0]
+
+
+def _int16(x: float) -> int:
+    return min(max(round(x), -32768), 32767)
+
+
+def _resolve(fut: asyncio.Future[bool], value: bool) -> None:
+    if not fut.done():
+        fut.set_result(value)
 
 
 async def serve(server: SimServer, ready: Callable[[dict[str, int]], None] | None = None) -> None:
