@@ -591,7 +591,8 @@ class Vehicle:
         w = self.state.omega
         err = rates_sp - w
         if not self.on_ground and not self.saturated:
-            self._rate_integ = np.clip(self._rate_integ + err * dt, -0.5, 0.5)
+            # (np.minimum / np.maximum: the same values as np.clip, several times cheaper on 3-vectors)
+            self._rate_integ = np.minimum(np.maximum(self._rate_integ + err * dt, -0.5), 0.5)
         inertia = self.vp.inertia
         return inertia @ (kp * err + ki * self._rate_integ) + cross(w, inertia @ w)
 
@@ -603,7 +604,7 @@ class Vehicle:
         k = np.array([p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_YAW_P"]])
         rates = 2.0 * k * qe[1:] + rates_ff
         lim = np.radians([p["MC_ROLLRATE_MAX"], p["MC_PITCHRATE_MAX"], p["MC_YAWRATE_MAX"]])
-        return np.clip(rates, -lim, lim)
+        return np.minimum(np.maximum(rates, -lim), lim)
 
     def _position_control(
         self, pos_sp: np.ndarray | None, vel_sp: np.ndarray | None, yaw_sp: float, dt: float
