@@ -109,11 +109,11 @@ def servo_rtf(run_dir: Path) -> tuple[float, float, float]:
     return sim, wall, sim / wall
 
 
-def _top(stats: pstats.Stats, n: int, title: str) -> str:
+def _top(stats: pstats.Stats, n: int, title: str, sort: str = "tottime") -> str:
     out = io.StringIO()
     stats.stream = out
-    print(f"--- {title}: top {n} by own time ---", file=out)
-    stats.sort_stats("tottime").print_stats(n)
+    print(f"--- {title}: top {n} by {sort} ---", file=out)
+    stats.sort_stats(sort).print_stats(n)
     lines = [ln for ln in out.getvalue().splitlines() if ln.strip()]
     keep = [ln for ln in lines if "ncalls" in ln or ln.startswith("---") or ln.lstrip()[:1].isdigit()]
     return "\n".join(keep)
@@ -149,8 +149,14 @@ SIM_NEEDLES = {
 }
 APP_NEEDLES = {
     "event loop select (idle)": ("selectors.py", "select"),
-    "controller": ("control.py", "compute"),
-    "mavlink parse": ("mavutil.py", "recv_match"),
+    "link _feed (parse + dispatch)": ("offboard/link.py", "_feed"),
+    "  pymavlink parse_buffer": ("ardupilotmega.py", "parse_buffer"),
+    "  EKF _run_step (per sample)": ("estimator/ekf.py", "_run_step"),
+    "control step (offboard/step.py)": ("offboard/step.py", "step"),
+    "  IbvsController.update": ("offboard/control.py", "update"),
+    "link send (encode + sendto)": ("offboard/link.py", "send"),
+    "  socket sendto": ("~", "<method 'sendto' of '_socket.socket' objects>"),
+    "records (Recorder.packet)": ("offboard/records.py", "packet"),
 }
 
 
@@ -161,6 +167,8 @@ def main() -> int:
     ap.add_argument("--mode", default="rates", choices=("rates", "torque"))
     ap.add_argument("--estimator", default="ekf", choices=("ekf", "telemetry"))
     ap.add_argument("--no-profile", action="store_true", help="no cProfile (quote RTF and latency from this)")
+    ap.add_argument("--profile", default="both", choices=("both", "app", "sim"), help="which process to profile")
+    ap.add_argument("--sort", default="tottime", choices=("tottime", "cumulative"), help="order of the top lists")
     ap.add_argument("--top", type=int, default=18)
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args()
@@ -171,9 +179,9 @@ def main() -> int:
     sim = ProfiledSimulator(str(sc.path), lockstep=True, sensors="model" if args.estimator == "ekf" else "ideal",
                             api_port=port, gcs_port=free_udp_port(), truth_port=free_udp_port(),
                             log_path=tmp / "sim.log")
-    sim.profile_path = None if args.no_profile else tmp / "sim.prof"
+    sim.profile_path = None if args.no_profile or args.profile == "app" else tmp / "sim.prof"
     settings = app_settings(sc, f"udpin:{HOST}:{port}", args.mode, "lockstep", args.servo, tmp, status=False)
-    prof = None if args.no_profile else cProfile.Profile()
+    prof = None if args.no_profile or args.profile == "sim" else cProfile.Profile()
     with sim:
         features = pixel_feature_source(sc, sim.info["ports"]["camera"])
         from offboard.app import run_app
@@ -219,15 +227,16 @@ def main() -> int:
         print(f"\n=== app (this process, event loop thread): {st.total_tt:.2f} s profiled ===")
         for label, (calls, cum) in _cum(st, APP_NEEDLES).items():
             print(f"  {label:32s} {cum:7.2f} s  ({calls} calls)")
-        print(_top(st, args.top, "app"))
-        if sim.profile_path is not None and sim.profile_path.exists():
+        print(_top(st, args.top, "app", args.sort))
+    if sim.profile_path is not None:
+        if sim.profile_path.exists():
             ss = pstats.Stats(str(sim.profile_path))
             print(f"\n=== sim (child process): {ss.total_tt:.2f} s profiled (includes start-up) ===")
             for label, (calls, cum) in _cum(ss, SIM_NEEDLES).items():
                 per = f", {cum / calls * 1e3:.3f} ms/call" if calls else ""
                 print(f"  {label:32s} {cum:7.2f} s  ({calls} calls{per})")
                 figures[f"sim_{label.strip()}_s"] = cum
-            print(_top(ss, args.top, "sim"))
+            print(_top(ss, args.top, "sim", args.sort))
         else:
             print("(no sim profile written)")
     if args.json:
