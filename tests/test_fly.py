@@ -64,3 +64,21 @@ def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_to
     assert report["servo"]["steady_state"]["v_forward_mean"] == pytest.approx(v_ref, rel=0.03)
     frames = report["frames"]
     assert frames["count"] > 25 * SERVO
+
+
+def test_fly_in_real_time_holds_the_lines(tmp_path):
+    """Speed 1 (wall clock, no lockstep): 20 s of servo from the paper's start pose holds the lines."""
+    res = subprocess.run(
+        [sys.executable, "-m", "offboard.cli", "fly", "--speed", "1", "--duration", "20", "--api-port", "0",
+         "--out", str(tmp_path), "--quiet"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    (run_dir,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    report = json.loads((run_dir / "report.json").read_text())
+    servo = report["servo"]
+    assert servo["delta1_final"] < 0.15 * servo["delta1_initial"]
+    steady = servo["steady_state"]
+    assert abs(steady["lateral"]["mean"]) < 0.05 and steady["lateral"]["max_abs"] < 0.15
+    assert steady["v_forward_mean"] == pytest.approx(0.5, abs=0.03)
+    assert report["setpoints"]["rate_hz"] > 200  # the 250 Hz control loop kept up in real time
