@@ -14,28 +14,11 @@ import numpy as np
 from .config import ConfigError
 
 
-def _progress(label: str):
-    """A one-line progress bar on stderr, only on a terminal."""
-    if not sys.stderr.isatty():
-        return None
-    last = [0.0]
-
-    def show(fraction: float) -> None:
-        now = time.monotonic()
-        if now - last[0] < 0.2 and fraction < 1.0:
-            return
-        last[0] = now
-        n = int(30 * min(max(fraction, 0.0), 1.0))
-        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * fraction:5.1f}%")
-        sys.stderr.flush()
-
-    return show
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
     from sim_bridge.inprocess import LOG_COLUMNS, run_scenario, summarize
 
     from .analysis import drag_steady_pitch, drag_steady_speed
+    from .analysis_cli import progress_bar
     from .plots import trajectory_figure
     from .scenario import load_scenario
 
@@ -45,10 +28,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out = Path(args.out or Path("runs") / sc.name)
     out.mkdir(parents=True, exist_ok=True)
     wall = time.monotonic()
-    result = run_scenario(sc, duration=args.duration, progress=_progress(sc.name))
+    result = run_scenario(sc, duration=args.duration, progress=progress_bar(sc.name))
     wall = time.monotonic() - wall
-    if sys.stderr.isatty():
-        sys.stderr.write("\n")
     summary = summarize(result)
     summary["wall_time_s"] = wall
     setpoint = None
