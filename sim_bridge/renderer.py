@@ -295,7 +295,7 @@ class Renderer:
 
         half = st.width_m / 2.0
         cover: np.ndarray | None = None  # full-canvas coverage (lines without a narrow band)
-        bands: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        bands: list[tuple[np.ndarray, np.ndarray]] = []
         for line in lines:
             u = np.asarray(line.direction, dtype=float)
             u = u / np.linalg.norm(u[:2])
@@ -322,24 +322,25 @@ class Renderer:
             elif band[0].size:
                 bands.append(band)
         level = f32(st.stripe_level)
+        flat_img = img.reshape(-1)  # warpPerspective's output is contiguous: a view
         if cover is not None:
-            for vi, ui, cb in bands:
-                cover[vi, ui] = np.maximum(cover[vi, ui], cb)
+            flat_cover = cover.reshape(-1)
+            for idx, cb in bands:
+                flat_cover[idx] = np.maximum(flat_cover[idx], cb)
             tmp = level - img
             tmp *= cover
             img += tmp
         elif bands:
             if len(bands) == 1:
-                vi, ui, cb = bands[0]
+                idx, cb = bands[0]
             else:  # overlapping stripes: the largest coverage, as the ray cast does
-                acc = np.zeros((ch, cw), np.float32)
-                for bvi, bui, bcb in bands:
-                    acc[bvi, bui] = np.maximum(acc[bvi, bui], bcb)
-                vi = np.concatenate([b_[0].ravel() for b_ in bands])
-                ui = np.concatenate([b_[1].ravel() for b_ in bands])
-                cb = acc[vi, ui]
-            vals = img[vi, ui]
-            img[vi, ui] = vals + cb * (level - vals)
+                acc = np.zeros(ch * cw, np.float32)
+                for bidx, bcb in bands:
+                    acc[bidx] = np.maximum(acc[bidx], bcb)
+                idx = np.concatenate([b_[0] for b_ in bands])
+                cb = acc[idx]
+            vals = flat_img[idx]
+            flat_img[idx] = vals + cb * (level - vals)
 
         if not self._all_ground(r, height):
             dz = (f32(q[2, 0]) * self._cu.astype(f32))[None, :] + (q[2, 1] * self._cv + q[2, 2]).astype(f32)[:, None]
@@ -488,15 +489,14 @@ class Renderer:
         return self._noise
 
 
-def _stripe_band(
-    fa: np.ndarray, fb: np.ndarray, width: int, height: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def _stripe_band(fa: np.ndarray, fb: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
     """The canvas pixels where a stripe's coverage can be > 0, and that coverage.
 
     ``fa``, ``fb``: the signed pixel distances ``a, b`` to the stripe's two edges (positive inside) as
     linear forms of ``(u, v, 1)``; coverage ``max(0, min(a, 1/2) + min(b, 1/2))`` (the overlap of the
-    pixel's unit box across the edges with the stripe). Returns ``(v, u, coverage)`` index arrays, or
-    None when the stripe has no narrow band along rows or columns (e.g. at the vanishing point)."""
+    pixel's unit box across the edges with the stripe). Returns ``(flat pixel indices, coverage)``
+    (float32), or None when the stripe has no narrow band along rows or columns (e.g. at the vanishing
+    point). Indices may repeat (with the same coverage) where the band is clipped."""
     by_rows = abs(fa[0]) + abs(fb[0]) >= abs(fa[1]) + abs(fb[1])
     if by_rows:  # i = u along the row, j = v the row
         ka, la, kb, lb, n_along, n_across = fa[0], fa[1], fb[0], fb[1], width, height
@@ -512,22 +512,24 @@ def _stripe_band(
     hi = np.minimum(np.floor(np.clip(hi, -1.0, n_along)), n_along - 1.0)
     ok = hi >= lo
     if not ok.any():
-        e = np.zeros(0, np.intp)
-        return e, e, np.zeros(0, np.float32)
+        return np.zeros(0, np.intp), np.zeros(0, np.float32)
     j, lo, hi = j[ok], lo[ok].astype(np.intp), hi[ok].astype(np.intp)
     span = int((hi - lo).max()) + 1
     if span > max(8, n_along // 3):
         return None
     i = np.minimum(lo[:, None] + np.arange(span), hi[:, None])
-    jj = np.broadcast_to(j[:, None], i.shape)
-    ui, vi = (i, jj) if by_rows else (jj, i)
-    a = fa[0] * ui + fa[1] * vi + fa[2]
-    b = fb[0] * ui + fb[1] * vi + fb[2]
-    cov = np.minimum(a, 0.5) + np.minimum(b, 0.5)
-    np.maximum(cov, 0.0, out=cov)
-    iu = ui.astype(np.intp)
-    iv = np.ascontiguousarray(vi).astype(np.intp)
-    return iv, iu, cov.astype(np.float32)
+    ji = j.astype(np.intp)[:, None]
+    flat = ji * width + i if by_rows else i * width + ji
+    fi = i.astype(np.float32)
+    a = fi * np.float32(ka)
+    a += (la * j + fa[2]).astype(np.float32)[:, None]
+    b = fi * np.float32(kb)
+    b += (lb * j + fb[2]).astype(np.float32)[:, None]
+    np.minimum(a, np.float32(0.5), out=a)
+    np.minimum(b, np.float32(0.5), out=b)
+    a += b
+    np.maximum(a, np.float32(0.0), out=a)
+    return flat.ravel(), a.ravel()
 
 
 def render(
