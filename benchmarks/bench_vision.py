@@ -175,6 +175,16 @@ def main() -> None:
         )
         for name, x in rows:
             print(f"  {w}x{hgt} {name:32s} median {np.median(x):6.2f}  p99 {np.percentile(x, 99):6.2f}")
+    cam = CameraConfig()  # the flight scenarios' lens (no distortion): renderer only
+    poses, _ = sample_poses(cam, 200, np.random.default_rng(7))
+    ren = Renderer(cam, StripeConfig(noise_sigma=2.0, method=args.method), 0)
+    cpu = []
+    for k, (pos, R) in enumerate(poses):
+        c0 = time.thread_time()
+        ren.render(pos, R, LINES, frame=k)
+        cpu.append((time.thread_time() - c0) * 1e3)
+    name = "renderer, cpu, no distortion"
+    print(f"  640x480 {name:32s} median {np.median(cpu):6.2f}  p99 {np.percentile(cpu, 99):6.2f}")
     try:
         print(f"  load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cpus (other work inflates wall times)")
     except OSError:
