@@ -36,8 +36,6 @@ import io
 import json
 import os
 import pstats
-import select
-import subprocess
 import sys
 import tempfile
 import time
@@ -68,25 +66,7 @@ class ProfiledSimulator(SimulatorProcess):
     def start(self, timeout: float = 60.0) -> dict:
         if self.profile_path is None:
             return super().start(timeout)
-        ports = f"api={self.api_port},api_local=0,gcs={self.gcs_port},gcs_local=0,truth={self.truth_port},camera=0"
-        cmd = [sys.executable, "-m", "cProfile", "-o", str(self.profile_path), "-m", "sim_bridge",
-               "--scenario", self.scenario, "--ports", ports, "--sensors", self.sensors, "--camera", self.camera,
-               "--lockstep"]  # fmt: skip
-        self._err = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._err, text=True)
-        assert self.proc.stdout is not None
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and self.proc.poll() is None:
-            ready, _, _ = select.select([self.proc.stdout], [], [], 0.5)
-            if ready:
-                line = self.proc.stdout.readline()
-                if line.startswith("{"):
-                    self.info = json.loads(line)
-                    break
-        if not self.info.get("ready"):
-            self.stop()
-            raise RuntimeError("the simulator did not start")
-        return self.info
+        return super().start(timeout, python=("-m", "cProfile", "-o", str(self.profile_path)))
 
 
 def _csv(path: Path) -> list[dict[str, str]]:

@@ -51,14 +51,17 @@ class SimulatorProcess:
     proc: subprocess.Popen[str] | None = None
     info: dict[str, Any] = field(default_factory=dict)
 
-    def start(self, timeout: float = 60.0) -> dict[str, Any]:
+    def command(self, python: tuple[str, ...] = ()) -> list[str]:
+        """The child's command line; ``python`` adds interpreter options (e.g. ``-m cProfile -o FILE``)."""
         ports = f"api={self.api_port},api_local=0,gcs={self.gcs_port},gcs_local=0,truth={self.truth_port},camera=0"
-        cmd = [sys.executable, "-m", "sim_bridge", "--scenario", self.scenario, "--ports", ports,
+        cmd = [sys.executable, *python, "-m", "sim_bridge", "--scenario", self.scenario, "--ports", ports,
                "--sensors", self.sensors, "--camera", self.camera]  # fmt: skip
-        cmd += ["--lockstep"] if self.lockstep else ["--speed", str(self.speed)]
+        return cmd + (["--lockstep"] if self.lockstep else ["--speed", str(self.speed)])
+
+    def start(self, timeout: float = 60.0, python: tuple[str, ...] = ()) -> dict[str, Any]:
         err = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL  # closed in stop()
         self._err = err
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
+        self.proc = subprocess.Popen(self.command(python), stdout=subprocess.PIPE, stderr=err, text=True)
         assert self.proc.stdout is not None
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and self.proc.poll() is None:
