@@ -90,7 +90,11 @@ def quat_times_exp(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
     else:
         th = math.sqrt(h2)
         dw, a = math.cos(th), math.sin(th) / th
-    dx, dy, dz = a * hx, a * hy, a * hz
+    return _times_unit(q, dw, a * hx, a * hy, a * hz)
+
+
+def _times_unit(q: np.ndarray, dw: float, dx: float, dy: float, dz: float) -> np.ndarray:
+    """``q * (dw, dx, dy, dz)`` renormalised with ``w >= 0``, in floats (the filter's hot path)."""
     qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
     ow = qw * dw - qx * dx - qy * dy - qz * dz
     ox = qw * dx + qx * dw + qy * dz - qz * dy
@@ -202,16 +206,7 @@ def predict_step(
     v_next = v + dt * (r @ mf)
     v_next[2] += dt * gravity
     # q * Exp(phi); the quaternion of Exp(phi) is (cos|h|, sin|h| h / |h|)
-    dw, dx_, dy, dz = ch, a * hx, a * hy, a * hz
-    qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-    ow = qw * dw - qx * dx_ - qy * dy - qz * dz
-    ox = qw * dx_ + qx * dw + qy * dz - qz * dy
-    oy = qw * dy - qx * dz + qy * dw + qz * dx_
-    oz = qw * dz + qx * dy - qy * dx_ + qz * dw
-    inv = 1.0 / math.sqrt(ow * ow + ox * ox + oy * oy + oz * oz)
-    if ow < 0.0:
-        inv = -inv
-    return np.array([ow * inv, ox * inv, oy * inv, oz * inv]), v_next, fb
+    return _times_unit(q, ch, a * hx, a * hy, a * hz), v_next, fb
 
 
 def process_noise(
