@@ -26,7 +26,9 @@ newest value, never a backlog). Injected objects:
   Default :class:`TelemetryEstimator` passes the autopilot's own estimate through.
 - ``feature_source`` (optional): an async iterable of ``LineFeatures | FeaturesLost`` or of
   :class:`FrameResult`; feature time ``.t`` must be on the vehicle clock (the built-in sim stamps frames
-  with sim time). :func:`extract_in_thread` turns frames + an extractor into one.
+  with sim time). :func:`extract_in_thread` turns frames + an extractor into one. If it has
+  ``attach_link(link)``, that is called with the app's :class:`MavLink` before the link opens (add a
+  listener, send on it: ``offboard.timesync.TimesyncSource`` runs TIMESYNC this way).
 
 Clock: ``clock = "wall"`` runs the control loop on a wall-clock timer (plus one step as soon as new
 features arrive); ``clock = "vehicle"`` runs one step per ``1 / control_rate_hz`` of *vehicle* time as
@@ -865,6 +867,9 @@ class OffboardApp:
             loopback_only=s.link.loopback_only,
         )
         self.link.add_listener(self.telemetry)
+        attach = getattr(self.feature_source, "attach_link", None)
+        if attach is not None:  # e.g. offboard.timesync.TimesyncSource: its listener and requests on our link
+            attach(self.link)
         installed = self._install_signals() if s.handle_signals else []
         tasks: list[asyncio.Task[Any]] = []
         try:
