@@ -112,7 +112,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .fly import run
 
     return run(args.connect, args.camera, args.scenario, mode=args.mode, estimator=args.estimator,
-               duration=args.duration, records=Path(args.out), link_config=args.config)
+               duration=args.duration, records=Path(args.out), link_config=args.config,
+               camera_latency=args.camera_latency)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -163,7 +164,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="fly against an autopilot (PX4, ArduPilot, the built-in sim)")
     p.add_argument("--connect", required=True,
                    help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device")
-    p.add_argument("--camera", required=True, help="sim:PORT (the built-in simulator's camera stream) or a video file")
+    p.add_argument("--camera", required=True,
+                   help="sim:PORT (the built-in simulator's camera stream), a video file, or a live camera: a device "
+                        "index (0) or a URL (rtsp://...), stamped on the vehicle clock measured with TIMESYNC")
+    p.add_argument("--camera-latency", type=float, default=0.0, metavar="S",
+                   help="live camera: seconds from exposure to frame arrival, subtracted from its stamp (default 0)")
     p.add_argument("--scenario", default="paper_ideal_pixels", help="target, gains, vehicle and camera")
     p.add_argument("--config", default="link", help="link/app/failsafe config (default: configs/link.toml)")
     p.add_argument("--mode", choices=("rates", "torque"), default="rates")

@@ -104,6 +104,22 @@ def pixel_feature_source(sc: Scenario, camera_port: int):
     return extract_in_thread(camera_stream_frames(HOST, camera_port), extractor_function(_extractor(sc)))
 
 
+def live_feature_source(sc: Scenario, camera: str, latency: float = 0.0):
+    """A live camera (device index or URL) on the TIMESYNC vehicle clock, through the line extractor.
+
+    The returned source runs TIMESYNC on the app's link (``run_app`` calls its ``attach_link``).
+    """
+    from .app import extract_in_thread, extractor_function
+    from .camera_sources import parse_source, videocapture_frames
+    from .timesync import TimesyncEstimator, TimesyncSource, VehicleClock, frame_clock, synced_frames
+
+    if not latency >= 0.0:
+        raise ConfigError(f"--camera-latency {latency!r}: must be >= 0 s")
+    sync = TimesyncEstimator()
+    frames = videocapture_frames(parse_source(camera), clock=frame_clock(VehicleClock(sync)), latency=latency)
+    return TimesyncSource(extract_in_thread(synced_frames(frames), extractor_function(_extractor(sc))), sync)
+
+
 def _extractor(sc: Scenario):
     """The line extractor for the scenario's [camera], [stripes] and target."""
     from sim_bridge.renderer import StripeConfig
@@ -204,12 +220,14 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
 
 
 def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estimator: str = "ekf",
-        duration: float | None = None, records: Path = Path("runs"), link_config: str = "link") -> int:
+        duration: float | None = None, records: Path = Path("runs"), link_config: str = "link",
+        camera_latency: float = 0.0) -> int:
     """Fly against any autopilot at ``connect``, with features from ``camera``.
 
-    ``camera``: ``sim:PORT`` (the built-in simulator's camera stream on loopback) or a video file (read through
-    OpenCV VideoCapture, paced at its own frame times from the vehicle time 0). Live devices and URLs need the
-    host-to-vehicle clock mapping (TIMESYNC), which is not wired yet, and are refused.
+    ``camera``: ``sim:PORT`` (the built-in simulator's camera stream on loopback), a video file (read through
+    OpenCV VideoCapture, paced at its own frame times from the vehicle time 0), or a live device index / URL:
+    its frames are stamped at arrival on the vehicle clock that TIMESYNC on the app's link measures
+    (:mod:`offboard.timesync`), minus ``camera_latency`` s; frames before the first reply are dropped.
     """
     from .app import extract_in_thread, extractor_function, run_app
     from .camera_sources import is_file, parse_source, videocapture_frames
@@ -222,8 +240,7 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
         extractor = _extractor(sc)
         features = extract_in_thread(videocapture_frames(camera, realtime=True), extractor_function(extractor))
     else:
-        raise ConfigError(f"--camera {camera!r}: live cameras need the TIMESYNC clock mapping, not wired yet; "
-                          "use sim:PORT or a video file")
+        features = live_feature_source(sc, camera, camera_latency)
     summary = asyncio.run(run_app(settings, controller=_controller(sc), feature_source=features,
                                   estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)

@@ -191,3 +191,37 @@ def test_timesync_source_on_the_app_link_against_the_sim():
     assert len(recent) >= 50
     errors = _telemetry_error_ms(clock, recent)
     assert -3.0 < statistics.median(errors) < 6.0
+
+
+# -- offboard run's live camera path ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def live_video(tmp_path_factory):
+    """A video file opened through a ``file://`` URL: OpenCV reads it, ``offboard run`` treats it as live."""
+    import cv2
+    import numpy as np
+
+    path = tmp_path_factory.mktemp("live") / "stripes.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (640, 480))
+    image = np.zeros((480, 640, 3), np.uint8)
+    image[:, 200:260] = 255
+    for _ in range(240):
+        writer.write(image)
+    writer.release()
+    return f"file://{path}"
+
+
+def test_live_source_without_a_link_stamps_nothing(live_video):
+    from offboard.config import ConfigError
+    from offboard.fly import live_feature_source
+    from offboard.scenario import load_scenario
+
+    sc = load_scenario("paper_ideal_pixels")
+    with pytest.raises(ConfigError, match="camera-latency"):
+        live_feature_source(sc, live_video, -0.01)
+
+    async def main():
+        return [item async for item in live_feature_source(sc, live_video)]
+
+    assert asyncio.run(main()) == []  # no TIMESYNC, no vehicle time: frames are dropped, never guessed
