@@ -263,6 +263,8 @@ async def extract_in_thread(
     task = asyncio.create_task(pump())
     try:
         while True:
+            if finished and not latest:  # the source ended while the last frame was being extracted
+                return
             await ready.wait()
             ready.clear()
             if not latest:

@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import time
 from collections.abc import AsyncIterator, Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -69,12 +70,14 @@ async def videocapture_frames(
     if not file and clock is None:
         raise ConfigError(f"camera {source!r}: a live source needs a clock mapping host time to vehicle time")
     cap = open_capture(source)
-    loop = asyncio.get_running_loop()
     start = time.monotonic()
     seq = 0
+    reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="videocapture")
+    reading: Future | None = None
     try:
         while True:
-            ok, image = await loop.run_in_executor(None, cap.read)
+            reading = reader.submit(cap.read)
+            ok, image = await asyncio.wrap_future(reading)
             if not ok or image is None:
                 return
             if file:
@@ -89,5 +92,11 @@ async def videocapture_frames(
             yield CameraFrame(t, seq, _gray(image), GRAY8)
             seq += 1
     finally:
-        with contextlib.suppress(Exception):
-            cap.release()
+        # never release the capture under a read still running in the worker thread (cancelled mid-read):
+        # the worker releases it when that read returns
+        if reading is not None and not reading.done():
+            reading.add_done_callback(lambda _: cap.release())
+        else:
+            with contextlib.suppress(Exception):
+                cap.release()
+        reader.shutdown(wait=False)
