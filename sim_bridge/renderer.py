@@ -432,52 +432,54 @@ class Renderer:
             img += sky
         return img
 
-    def _sensor(self, img: np.ndarray, frame: int) -> np.ndarray:
-        """Optics, exposure, noise and quantisation of a shaded float32 image."""
-        st = self.stripes
-        if st.psf_sigma_px > 0.0:
-            img = cv2.GaussianBlur(img, (0, 0), st.psf_sigma_px)
+    def _optics(self, img: np.ndarray) -> np.ndarray:
+        """Optical blur (Gaussian PSF) and linear motion blur of a shaded float32 image."""
+        if self.stripes.psf_sigma_px > 0.0:
+            img = cv2.GaussianBlur(img, (0, 0), self.stripes.psf_sigma_px)
         if self._motion_kernel is not None:
             img = cv2.filter2D(img, -1, self._motion_kernel, borderType=cv2.BORDER_REPLICATE)
-        gain = st.brightness_gain
+        return img
+
+    def _exposure(self, frame: int, shape: tuple[int, int]) -> tuple[float, np.ndarray | None]:
+        """The frame's brightness gain and its unit-variance noise image (None without noise), seeded by frame.
+
+        The noise is a window at a random offset of a fixed bank of Gaussian samples (drawing 0.3 M normal
+        samples per frame would cost more than the rest of the rendering).
+        """
+        st = self.stripes
+        gain, window = st.brightness_gain, None
         if st.brightness_jitter > 0.0 or st.noise_sigma > 0.0:
             rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, int(frame) & 0xFFFFFFFF]))
             if st.brightness_jitter > 0.0:
                 gain *= max(0.0, 1.0 + st.brightness_jitter * float(rng.standard_normal()))
-            if gain != 1.0:
-                img = img * np.float32(gain)
             if st.noise_sigma > 0.0:
-                # a window at a random offset of a fixed bank of Gaussian samples (drawing 0.3 M normal
-                # samples per frame would cost more than the rest of the rendering)
-                h, w = img.shape
+                h, w = shape
                 oy, ox = int(rng.integers(0, h)), int(rng.integers(0, w))
-                img = img + self._noise_bank()[oy : oy + h, ox : ox + w] * np.float32(st.noise_sigma)
-        elif gain != 1.0:
+                window = self._noise_bank()[oy : oy + h, ox : ox + w]
+        return gain, window
+
+    def _sensor(self, img: np.ndarray, frame: int) -> np.ndarray:
+        """Optics, exposure, noise and quantisation of a shaded float32 image."""
+        img = self._optics(img)
+        gain, window = self._exposure(frame, img.shape)
+        if gain != 1.0:
             img = img * np.float32(gain)
+        if window is not None:
+            img = img + window * np.float32(self.stripes.noise_sigma)
         np.clip(img, 0.0, 255.0, out=img)
         return np.rint(img).astype(np.uint8)
 
     def _sensor_fast(self, img: np.ndarray, frame: int) -> np.ndarray:
         """:meth:`_sensor` with fewer passes: noise by ``cv2.scaleAdd``, gain and rounding to uint8 (half to
         even, saturated) by one ``cv2.convertScaleAbs`` on the non-negative image."""
-        st = self.stripes
-        if st.psf_sigma_px > 0.0:
-            img = cv2.GaussianBlur(img, (0, 0), st.psf_sigma_px)
-        if self._motion_kernel is not None:
-            img = cv2.filter2D(img, -1, self._motion_kernel, borderType=cv2.BORDER_REPLICATE)
-        gain = st.brightness_gain
-        if st.brightness_jitter > 0.0 or st.noise_sigma > 0.0:
-            rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, int(frame) & 0xFFFFFFFF]))
-            if st.brightness_jitter > 0.0:
-                gain *= max(0.0, 1.0 + st.brightness_jitter * float(rng.standard_normal()))
-            if st.noise_sigma > 0.0:
-                h, w = img.shape
-                oy, ox = int(rng.integers(0, h)), int(rng.integers(0, w))
-                window = self._noise_bank()[oy : oy + h, ox : ox + w]
-                if gain > 0.0:  # gain * (img + noise sigma / gain) = gain img + sigma noise
-                    img = cv2.scaleAdd(window, st.noise_sigma / gain, img)
-                else:
-                    img, gain = window * np.float32(st.noise_sigma), 1.0
+        img = self._optics(img)
+        gain, window = self._exposure(frame, img.shape)
+        sigma = self.stripes.noise_sigma
+        if window is not None:
+            if gain > 0.0:  # gain * (img + noise sigma / gain) = gain img + sigma noise
+                img = cv2.scaleAdd(window, sigma / gain, img)
+            else:
+                img, gain = window * np.float32(sigma), 1.0
         np.maximum(img, np.float32(0.0), out=img)
         return cv2.convertScaleAbs(img, alpha=gain)
 
