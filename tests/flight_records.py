@@ -99,7 +99,7 @@ CONFIG_TORQUE["app"].update({"output": "torque", "torque_group": 200, "clock": "
 _CACHE: dict[str, Any] = {}
 
 
-async def _vehicle_clock_features(app: OffboardApp, lines, rate: float = 30.0):
+async def vehicle_clock_features(app: OffboardApp, lines, rate: float = 30.0):
     """Exact features from the app's own telemetry at ``rate`` Hz of vehicle time (the sim, --sensors ideal)."""
     last = None
     while True:
@@ -142,7 +142,7 @@ def sim_run(base: Path) -> tuple[Path, Any]:
 
     async def main():
         app = OffboardApp(settings, IbvsController(sc.gains, sc.control_target(), sc.model()))
-        app.feature_source = _vehicle_clock_features(app, sc.lines)
+        app.feature_source = vehicle_clock_features(app, sc.lines)
         return await app.run()
 
     try:

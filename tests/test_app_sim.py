@@ -28,11 +28,11 @@ pytest.importorskip("sim_bridge.mavlink_sim")
 
 from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp
 from offboard.control import IbvsController
-from offboard.features import exact_features
 from offboard.mission import MissionConfig, px4_mode
 from offboard.records import LINK_OUT, read_tlog
 from offboard.scenario import load_scenario
 from offboard.setpoints import SetpointConfig
+from tests.flight_records import vehicle_clock_features
 from tests.sim_harness import SimProcess
 
 REPO = Path(__file__).resolve().parent.parent
@@ -40,14 +40,9 @@ STREAMS = ((31, 250.0), (105, 250.0), (32, 250.0), (245, 5.0))
 
 
 async def exact_features_on_vehicle_clock(app: OffboardApp, lines, rate: float = 30.0):
-    last = None
-    while True:
-        await asyncio.sleep(0.0005)
-        vt, est, pos = app.telemetry.vehicle_time, app.estimator.estimate(), app.telemetry.position
-        if vt is None or est is None or pos is None or (last is not None and vt - last < 1.0 / rate - 1e-9):
-            continue
-        last = vt
-        yield FrameResult(exact_features(lines, pos, est.rotation, est.t), t_arrival=time.perf_counter())
+    """:func:`tests.flight_records.vehicle_clock_features` with each result's arrival time (for latency)."""
+    async for features in vehicle_clock_features(app, lines, rate):
+        yield FrameResult(features, t_arrival=time.perf_counter())
 
 
 def app_settings(port: int, records: Path, *, mode: str = "rates", servo: float = 6.0, **mission) -> AppSettings:
