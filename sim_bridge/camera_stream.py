@@ -22,7 +22,8 @@ Each frame is ``HEADER`` (32 bytes, little-endian) followed by ``length`` payloa
 
 Frames are rendered at ``camera_rate_hz`` of sim time from the true pose by a ``frame_source``:
 ``frame_source(state, t) -> numpy uint8 array (H, W) or (H, W, 3) RGB``. :func:`synthetic_frame_source`
-is a test pattern; the renderer (``sim_bridge.renderer``) plugs in the same way.
+is a test pattern; the renderer (``sim_bridge.renderer``) plugs in the same way. The sim announces
+each published frame with a MAVLink CAMERA_TRIGGER (``time_usec`` = ``t_us``, ``seq``) on the API link.
 """
 
 from __future__ import annotations
@@ -107,7 +108,17 @@ def synthetic_frame_source(width: int = 160, height: int = 120) -> FrameSource:
     return source
 
 
+_HIGH_WATER = 8 << 20  # bytes queued in a reader's transport above which frames wait for it to drain
+
+
 class _Reader:
+    """One connected reader: its credits and the newest frame it has not had.
+
+    A frame that finds a credit is written into the reader's transport at once (inside
+    :meth:`CameraServer.publish`), so in lockstep it is on its way before the step's marker. Only a
+    reader that has let more than ``_HIGH_WATER`` bytes pile up waits, in :meth:`pump`, for its
+    transport to drain; meanwhile newer frames replace the waiting one."""
+
     def __init__(self, writer: asyncio.StreamWriter) -> None:
         self.writer = writer
         self.latest: bytes | None = None
@@ -118,26 +129,30 @@ class _Reader:
 
     def offer(self, packet: bytes) -> None:
         self.latest = packet  # newest wins
-        self.event.set()
+        self._send()
 
     def grant(self, n: int) -> None:
         self.credits += n
-        self.event.set()
+        self._send()
+
+    def _send(self) -> None:
+        if self.credits <= 0 or self.latest is None or self.writer.is_closing():
+            return
+        if self.writer.transport.get_write_buffer_size() > _HIGH_WATER:
+            self.event.set()  # pump: drain first
+            return
+        packet, self.latest = self.latest, None
+        self.credits -= 1
+        self.writer.write(packet)
+        self.sent += 1
 
     async def pump(self) -> None:
         try:
             while True:
                 await self.event.wait()
                 self.event.clear()
-                if self.credits <= 0 or self.latest is None:
-                    continue
-                packet, self.latest = self.latest, None
-                self.credits -= 1
-                self.writer.write(packet)
                 await self.writer.drain()
-                self.sent += 1
-                if self.credits > 0 and self.latest is not None:
-                    self.event.set()
+                self._send()
         except (ConnectionError, asyncio.CancelledError):
             pass
         finally:

@@ -6,7 +6,8 @@ Sockets (all on 127.0.0.1; ports from ``[link]`` of configs/sim.toml or ``--port
 link            sim binds -> sends to      traffic
 ==============  =========================  ==========================================================
 offboard API    14580 -> 14540 (app)       full MAVLink: telemetry (``api_rates``), commands, params,
-                                           setpoints; lockstep marker SYSTEM_TIME
+                                           setpoints; lockstep marker SYSTEM_TIME; CAMERA_TRIGGER
+                                           (seq, t_us) for each camera frame published
 GCS             18570 -> 14550 (QGC)       same protocol, GCS rates (``gcs_rates``)
 ground truth    ephemeral -> 14560         send-only: HIL_STATE_QUATERNION, LOCAL_POSITION_NED and
                                            ATTITUDE_QUATERNION (float, true state), ACTUATOR_OUTPUT_STATUS
@@ -61,7 +62,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.geometry import quat_to_euler, quat_to_rot
-from sim_bridge.camera_stream import CameraServer, FrameSource
+from sim_bridge.camera_stream import CameraServer, Frame, FrameSource
 from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
 from sim_bridge.sensors import SensorConfig, SensorSuite
 from sim_bridge.simconfig import STREAMS, SimConfig
@@ -479,7 +480,7 @@ class SimServer:
         assert self.camera is not None and self.frame_source is not None
         t_us = self.t_us
         if self.lockstep or not getattr(self.frame_source, "slow", False):
-            self.camera.publish(t_us, self.frame_source(self.vehicle.state, t), seq=tick)
+            self._frame_out(self.camera.publish(t_us, self.frame_source(self.vehicle.state, t), seq=tick))
             return
         if self._render_busy:
             self.frames_skipped += 1
@@ -493,11 +494,16 @@ class SimServer:
         def done(f: asyncio.Future[Any], tick: int = tick, t_us: int = t_us) -> None:
             self._render_busy = False
             if not f.cancelled() and f.exception() is None and self.camera is not None:
-                self.camera.publish(t_us, f.result(), seq=tick)
+                self._frame_out(self.camera.publish(t_us, f.result(), seq=tick))
             elif not f.cancelled():
                 log.error("frame source failed: %r", f.exception())
 
         fut.add_done_callback(done)
+
+    def _frame_out(self, frame: Frame) -> None:
+        """A frame has been handed to the camera readers: CAMERA_TRIGGER on the API link, as PX4 sends when
+        its camera trigger fires, with the frame's header ``t_us`` (sim time of the pose) and ``seq``."""
+        self.api.send(self.api.mav.camera_trigger_encode(frame.t_us, frame.seq))
 
     def _statustext(self, severity: int, text: str) -> None:
         for link in self.links:
