@@ -13,6 +13,10 @@ bound; the window bounds what clock drift adds). A run of replies that disagree 
 more than ``reset_ns`` (a vehicle reboot) restarts it. :class:`VehicleClock` maps host time (s) to
 vehicle time (s, the clock of the message timestamps), or None while the estimate is not valid.
 
+:class:`TimesyncResponder` answers the vehicle's own requests the same way, as a companion must (PX4 and
+ArduPilot send them to estimate the companion's clock; MAVSDK answers them too): a request ``tc1 = 0``
+gets ``TIMESYNC(tc1 = host time ns, ts1 = echoed)`` at once.
+
 :class:`TimesyncSource` is the app side: a feature-source wrapper that ``run_app`` hands its link
 (``attach_link``); while it is iterated it sends requests on that link (every ``fast_period`` s until
 ``fast_count`` replies are in, then every ``period`` s) and feeds the replies to the estimator.
@@ -158,6 +162,20 @@ class VehicleClock:
         h = self.host() if host_time is None else host_time
         v = self.estimator.vehicle_ns(round(h * 1e9))
         return None if v is None else v * 1e-9
+
+
+class TimesyncResponder:
+    """Link listener answering TIMESYNC requests (``tc1 == 0``) with our ``host_ns()`` clock."""
+
+    def __init__(self, link: Any, host_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self.link = link
+        self.host_ns = host_ns
+        self.answered = 0
+
+    def __call__(self, msg: Any) -> None:
+        if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:
+            self.link.send(self.link.mav.timesync_encode(self.host_ns(), msg.ts1))
+            self.answered += 1
 
 
 class TimesyncSource:

@@ -12,7 +12,7 @@ from sim_harness import SimProcess
 
 from offboard.fly import HOST, SimulatorProcess, free_udp_port
 from offboard.link import MavLink
-from offboard.timesync import TimesyncEstimator, TimesyncSource, VehicleClock
+from offboard.timesync import TimesyncEstimator, TimesyncResponder, TimesyncSource, VehicleClock
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -191,6 +191,37 @@ def test_timesync_source_on_the_app_link_against_the_sim():
     assert len(recent) >= 50
     errors = _telemetry_error_ms(clock, recent)
     assert -3.0 < statistics.median(errors) < 6.0
+
+
+def test_responder_answers_the_vehicles_requests_over_udp():
+    """A vehicle's TIMESYNC request (tc1 = 0) gets tc1 = our clock, ts1 echoed; replies are not answered."""
+
+    async def main():
+        app = MavLink(f"udpin:{HOST}:0", heartbeat_hz=0.0)
+        await app.open()
+        responder = TimesyncResponder(app)
+        app.add_listener(responder)
+        vehicle = MavLink(f"udpout:{HOST}:{app.local_address[1]}", heartbeat_hz=0.0)
+        await vehicle.open()
+        try:
+            replies = []
+            for ts1 in (1234567890, 42):
+                before = time.monotonic_ns()
+                vehicle.send(vehicle.mav.timesync_encode(0, ts1))
+                reply = await vehicle.recv_match("TIMESYNC", timeout=5.0)
+                replies.append((ts1, before, reply, time.monotonic_ns()))
+            vehicle.send(vehicle.mav.timesync_encode(99, 7))  # a reply to somebody: no answer
+            extra = await vehicle.recv_match("TIMESYNC", timeout=0.3)
+        finally:
+            await vehicle.close()
+            await app.close()
+        return replies, extra, responder.answered
+
+    replies, extra, answered = asyncio.run(main())
+    for ts1, before, reply, after in replies:
+        assert reply is not None and reply.ts1 == ts1
+        assert before <= reply.tc1 <= after
+    assert extra is None and answered == 2
 
 
 # -- offboard run's live camera path ---------------------------------------------------------------
