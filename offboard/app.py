@@ -32,8 +32,15 @@ newest value, never a backlog). Injected objects:
 
 Clock: ``clock = "wall"`` runs the control loop on a wall-clock timer (plus one step as soon as new
 features arrive); ``clock = "vehicle"`` runs one step per ``1 / control_rate_hz`` of *vehicle* time as
-telemetry arrives (the built-in sim's lockstep: its end-of-step SYSTEM_TIME marker triggers the step
-and the setpoint carries that time). Inside the math, time is always the message timestamps.
+telemetry arrives. ``clock = "lockstep"`` (the built-in sim's lockstep, docs/sim.md): every end-of-step
+SYSTEM_TIME marker, from the first (t = 0) to the end of the run, is answered where it is parsed by one
+mission step when due (at 20 Hz of vehicle time and after an ACK/PARAM/heartbeat: its commands act at that
+marker) and one control step whose setpoint carries the marker's time (outside the streaming phases an
+"idle" setpoint, which the sim ignores outside OFFBOARD but which releases the step). A frame the vehicle
+announced with CAMERA_TRIGGER for a time <= the marker's holds the answer until its features are in
+(or ``frame_wait_timeout`` wall s, counted and logged), so the same scenario flies the same setpoints run
+after run. The mission's clock is then vehicle time too; only its link watchdogs (heartbeat, telemetry
+age) stay on the wall clock. Inside the math, time is always the message timestamps.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ import signal
 import struct
 import sys
 import time
+from collections import deque
 from collections.abc import AsyncIterable, AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -84,6 +92,9 @@ MAV_FRAME_BODY_FRD = 12
 MAV_FRAME_BODY_NED = 8
 MAV_FRAME_LOCAL_FRD = 20
 GCS_OR_COMPANION_TYPES = {6, 18, 26, 27}  # GCS, ONBOARD_CONTROLLER, GIMBAL, ADSB: not a vehicle
+
+MISSION_PERIOD = 0.05  # s between mission steps (vehicle time in lockstep), plus one per ACK/PARAM/heartbeat
+LOCKSTEP_STALL = 2.0  # wall s without a marker after which, in lockstep, the mission steps by itself (watchdogs)
 
 DEFAULT_STREAMS: dict[str, float] = {
     "HIGHRES_IMU": 250.0,
@@ -382,6 +393,7 @@ class AppSettings:
     status: bool = True  # one-line status on stderr
     status_interval: float = 0.5  # s
     wall_timeout: float | None = None  # s: request a stop after this long (tests, benchmarks)
+    frame_wait_timeout: float = 0.25  # lockstep: wall s to wait for an announced frame's features, then go on
     handle_signals: bool = True  # SIGINT/SIGTERM: first = leave offboard and land, second = abort
     config_sources: tuple[str, ...] = ()  # TOML files copied into the run folder
     config_data: Mapping[str, Any] | None = None  # the merged config, written as config.json
@@ -586,6 +598,8 @@ class RunSummary:
     latency_frame_ms: dict[str, float]  # frame/features arrival -> setpoint on the wire
     link: dict[str, Any]
     run_dir: str | None
+    frame_triggers: int = 0  # frames the vehicle announced (CAMERA_TRIGGER)
+    frame_wait_timeouts: int = 0  # lockstep: markers answered without an announced frame's features
 
     @property
     def ok(self) -> bool:
@@ -608,7 +622,10 @@ class TelemetryListener:
         """A finite sample for the estimator; ``state``: a state message (not position-only)."""
 
     def on_step_marker(self, t: float) -> None:
-        """SYSTEM_TIME with a boot time: the built-in sim's end-of-step marker in lockstep."""
+        """SYSTEM_TIME: the built-in sim's end-of-step marker in lockstep (``t`` may be 0: the first one)."""
+
+    def on_camera_trigger(self, seq: int, t: float) -> None:
+        """CAMERA_TRIGGER: frame ``seq`` of the pose at vehicle time ``t`` exists (the built-in sim's camera)."""
 
     def on_heartbeat(self) -> None: ...
 
@@ -688,9 +705,12 @@ class Telemetry:
         self.listener.on_statustext(int(msg.severity), text)
 
     def _on_system_time(self, msg: Any) -> None:
-        if msg.time_boot_ms:
-            self._clock(msg.time_boot_ms * 1e-3)
-            self.listener.on_step_marker(msg.time_boot_ms * 1e-3)
+        t = msg.time_boot_ms * 1e-3
+        self._clock(t)
+        self.listener.on_step_marker(t)
+
+    def _on_camera_trigger(self, msg: Any) -> None:
+        self.listener.on_camera_trigger(int(msg.seq), msg.time_usec * 1e-6)
 
     def _on_highres_imu(self, msg: Any) -> None:
         t = msg.time_usec * 1e-6
@@ -752,6 +772,9 @@ class _AppListener(TelemetryListener):
     def on_step_marker(self, t: float) -> None:
         self.app.on_step_marker(t)
 
+    def on_camera_trigger(self, seq: int, t: float) -> None:
+        self.app.on_camera_trigger(seq, t)
+
     def on_heartbeat(self) -> None:
         self.app.wake_mission()
 
@@ -796,8 +819,15 @@ class OffboardApp:
         self._frame_trigger: float | None = None  # perf_counter of the newest unconsumed frame
         self._state_trigger: float | None = None  # perf_counter of the newest unconsumed state sample
         self._last_control_vt: float | None = None
-        self._marker_time: float | None = None  # newest lockstep end-of-step marker
-        self._marker_done: float | None = None  # marker answered last
+        self._marker_time: float | None = None  # newest lockstep end-of-step marker (vehicle time)
+        self._marker_wall = -math.inf  # loop time it arrived
+        self._marker_waiting = False  # lockstep: the newest marker waits for an announced frame's features
+        self._frame_wait: asyncio.TimerHandle | None = None  # ... until this wall-clock safety timeout
+        self._triggers: deque[tuple[int, float]] = deque()  # announced frames (seq, t) whose features are not in
+        self._frames_done: tuple[int | None, float] = (None, -math.inf)  # (seq, t) of the newest features in
+        self._mission_due = True  # lockstep: step the mission at the next marker (ACK, heartbeat, param, stop)
+        self._mission_next = -math.inf  # lockstep: vehicle time of the next periodic mission step
+        self._t_start = 0.0
         self._last_control_wall = -math.inf
         self._first_control_wall: float | None = None
         self._controller_fail_since: float | None = None
@@ -805,6 +835,8 @@ class OffboardApp:
         self.setpoints_sent = 0
         self.frames = 0
         self.features_lost = 0
+        self.frame_triggers = 0  # frames the vehicle announced (CAMERA_TRIGGER)
+        self.frame_wait_timeouts = 0  # lockstep: markers answered without the announced frame's features
         self.lat_state = LatencyMeter()
         self.lat_frame = LatencyMeter()
         self.control_meter = RateMeter()
@@ -821,13 +853,76 @@ class OffboardApp:
             self._wake_control.set()
 
     def on_step_marker(self, t: float) -> None:
-        """SYSTEM_TIME from the vehicle: in lockstep, the end of a sim step (all its telemetry is in)."""
-        if self.settings.clock == "lockstep" and (self._marker_time is None or t > self._marker_time):
-            self._marker_time = t
-            self._state_trigger = time.perf_counter()
-            self._wake_control.set()
+        """SYSTEM_TIME from the vehicle: in lockstep, the end of a sim block (all its telemetry is in).
+
+        Answered at once (mission step when due, control step, setpoint), unless a frame announced for a
+        time <= ``t`` has no features yet: then when they are in, or after ``frame_wait_timeout`` s."""
+        if self.settings.clock != "lockstep" or (self._marker_time is not None and t <= self._marker_time):
+            return
+        self._marker_time = t
+        self._marker_wall = self.loop.time()
+        self._state_trigger = time.perf_counter()
+        if self._triggers and self._triggers[0][1] <= t + 1e-9:
+            self._marker_waiting = True
+            self._frame_wait = self.loop.call_later(self.settings.frame_wait_timeout, self._frame_wait_expired)
+            return
+        self._answer_marker()
+
+    def on_camera_trigger(self, seq: int, t: float) -> None:
+        self.frame_triggers += 1
+        if self.settings.clock != "lockstep" or self.feature_source is None:
+            return
+        done_seq, done_t = self._frames_done
+        if not ((done_seq is not None and seq <= done_seq) or t <= done_t + 1e-9):  # features not in already
+            self._triggers.append((seq, t))
+
+    def _frames_in(self, seq: int | None, t: float) -> None:
+        """Features of frame ``seq`` (or of time ``t``) are in: the frames announced up to it are done (their
+        CAMERA_TRIGGER may come after the frame itself: another socket)."""
+        self._frames_done = (seq, t)
+        trig = self._triggers
+        while trig and ((seq is not None and trig[0][0] <= seq) or trig[0][1] <= t + 1e-9):
+            trig.popleft()
+        if self._marker_waiting and not (trig and trig[0][1] <= self._marker_time + 1e-9):
+            self._answer_marker()
+
+    def _frame_wait_expired(self) -> None:
+        self._frame_wait = None
+        if not self._marker_waiting:
+            return
+        self.frame_wait_timeouts += 1
+        trig = self._triggers
+        late = []
+        while trig and trig[0][1] <= self._marker_time + 1e-9:
+            late.append(trig.popleft()[0])
+        log.warning("lockstep: no features of frame(s) %s after %.2f s: going on without them (%d so far)",
+                    late, self.settings.frame_wait_timeout, self.frame_wait_timeouts)
+        self.record_event("frame_wait_timeout", text=f"no features of frame(s) {late}", seq=late,
+                          t=self._marker_time)
+        self._answer_marker()
+
+    def _answer_marker(self) -> None:
+        """Lockstep: the mission's step when due (its commands act at this marker), then the control step."""
+        self._marker_waiting = False
+        if self._frame_wait is not None:
+            self._frame_wait.cancel()
+            self._frame_wait = None
+        t = self._marker_time
+        assert t is not None
+        m = self.mission
+        if not m.done and self._aborted is None and (self._mission_due or t >= self._mission_next - 1e-9):
+            self._mission_due = False
+            self._mission_next = t + MISSION_PERIOD
+            self._mission_step()
+            if m.done:
+                self._wake_mission_ev.set()
+        if not m.done and self._aborted is None:
+            # outside the streaming phases too: the built-in sim uses setpoints only in OFFBOARD, but any
+            # one for this step releases it (docs/sim.md, Clock)
+            self._control_step(self.estimator.estimate(), m.control if m.streaming else "idle")
 
     def wake_mission(self) -> None:
+        self._mission_due = True
         self._wake_mission_ev.set()
 
     def record_event(self, kind: str, **fields: Any) -> None:
@@ -849,7 +944,7 @@ class OffboardApp:
     async def run(self, stop: asyncio.Event | None = None) -> RunSummary:
         self.loop = asyncio.get_running_loop()
         s = self.settings
-        t_start = self.loop.time()
+        t_start = self._t_start = self.loop.time()
         own_recorder = False
         if self.recorder is None and s.records_dir is not None:
             self.recorder = RunRecorder(new_run_dir(s.records_dir, s.run_name))
@@ -876,10 +971,9 @@ class OffboardApp:
         tasks: list[asyncio.Task[Any]] = []
         try:
             await self.link.open()
-            tasks = [
-                asyncio.create_task(self._control_task(), name="control"),
-                asyncio.create_task(self._status_task(), name="status"),
-            ]
+            tasks = [asyncio.create_task(self._status_task(), name="status")]
+            if s.clock != "lockstep":  # lockstep: each marker is answered where it is parsed (on_step_marker)
+                tasks.append(asyncio.create_task(self._control_task(), name="control"))
             if self.feature_source is not None:
                 tasks.append(asyncio.create_task(self._features_task(), name="features"))
             if self.recorder is not None:
@@ -890,6 +984,8 @@ class OffboardApp:
                 tasks.append(asyncio.create_task(self._watch_timeout(s.wall_timeout), name="timeout"))
             await self._mission_task()
         finally:
+            if self._frame_wait is not None:
+                self._frame_wait.cancel()
             for task in tasks:
                 task.cancel()
             for task in tasks:
@@ -931,45 +1027,63 @@ class OffboardApp:
         self._aborted = "wall timeout: the mission did not end after the stop request"
         self.wake_mission()
 
+    def _mission_clock(self) -> float:
+        """The mission's ``now``: in lockstep the newest marker's vehicle time (phase times and command
+        timeouts in sim time, so that a run is reproducible; wall seconds since the start before the first
+        marker), else the loop's clock."""
+        if self.settings.clock == "lockstep":
+            return self._marker_time if self._marker_time is not None else self.loop.time() - self._t_start
+        return self.loop.time()
+
     def _view(self) -> VehicleView:
         tel = self.telemetry
-        now = self.loop.time()
+        now = self._mission_clock()
+        wall = self.loop.time()  # the link watchdogs (heartbeat, telemetry) stay on the wall clock
         return VehicleView(
             now=now,
-            heartbeat_age=None if tel.heartbeat_at is None else now - tel.heartbeat_at,
+            heartbeat_age=None if tel.heartbeat_at is None else wall - tel.heartbeat_at,
             armed=tel.armed,
             main_mode=tel.main_mode,
             sub_mode=tel.sub_mode,
             landed=tel.landed,
             position=tel.position,
             velocity=tel.velocity_ned,
-            telemetry_age=None if tel.attitude_at is None else now - tel.attitude_at,
+            telemetry_age=None if tel.attitude_at is None else wall - tel.attitude_at,
             features_age=None if self._features_at is None else now - self._features_at,
             vehicle_time=tel.vehicle_time,
         )
 
-    async def _mission_task(self) -> None:
+    def _mission_step(self) -> None:
         s = self.settings.link
         m = self.mission
+        for action in m.step(self._view()):
+            if isinstance(action, Command):
+                self.link.mav.command_long_send(
+                    s.target_system, s.target_component, action.command, action.confirmation, *action.params
+                )
+            elif isinstance(action, ParamRequest):
+                self.link.mav.param_request_read_send(s.target_system, s.target_component, action.name.encode(), -1)
+        for ev in m.pop_events():
+            self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
+            if ev.kind == "transition" and ev.dst == Phase.SERVO.value:
+                self.stepper.restart_servo()
+        if m.hold_position is not self._recorded_hold:  # where "hover" holds: exact, for replays
+            self._recorded_hold = m.hold_position
+            if m.hold_position is not None:
+                self.record_event("hold", text="hold position set", hold_position=m.hold_position.tolist())
+
+    async def _mission_task(self) -> None:
+        """Wall and vehicle clocks: the mission steps here, at 20 Hz and on ACK/PARAM/heartbeat. Lockstep:
+        it steps with the markers (``_answer_marker``); here only when the vehicle has been silent for
+        ``LOCKSTEP_STALL`` s (so that the link watchdogs still fire)."""
+        m = self.mission
+        lockstep = self.settings.clock == "lockstep"
         while not m.done and self._aborted is None:
-            for action in m.step(self._view()):
-                if isinstance(action, Command):
-                    self.link.mav.command_long_send(
-                        s.target_system, s.target_component, action.command, action.confirmation, *action.params
-                    )
-                elif isinstance(action, ParamRequest):
-                    self.link.mav.param_request_read_send(s.target_system, s.target_component, action.name.encode(), -1)
-            for ev in m.pop_events():
-                self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
-                if ev.kind == "transition" and ev.dst == Phase.SERVO.value:
-                    self.stepper.restart_servo()
-            if m.hold_position is not self._recorded_hold:  # where "hover" holds: exact, for replays
-                self._recorded_hold = m.hold_position
-                if m.hold_position is not None:
-                    self.record_event("hold", text="hold position set", hold_position=m.hold_position.tolist())
-            if m.done:
-                break
-            await self._wake_mission_ev.wait(0.05)
+            if not lockstep or self.loop.time() - max(self._marker_wall, self._t_start) > LOCKSTEP_STALL:
+                self._mission_step()
+                if m.done:
+                    break
+            await self._wake_mission_ev.wait(MISSION_PERIOD if not lockstep else LOCKSTEP_STALL / 4)
         for ev in m.pop_events():
             self.record_event(ev.kind, text=ev.text, src=ev.src, dst=ev.dst)
         if self._aborted is not None:
@@ -987,14 +1101,17 @@ class OffboardApp:
             self.frame_meter.tick(self.loop.time())
             self._features = feats
             if isinstance(feats, LineFeatures):
-                self._features_at = self.loop.time()
+                self._features_at = feats.t if self.settings.clock == "lockstep" else self.loop.time()
             else:
                 self.features_lost += 1
             self._frame_trigger = arrival if arrival is not None else now_pc
             self._new_features = True
-            self._wake_control.set()
             if self.recorder is not None:
                 self.recorder.frame(feats, seq=seq, extract_ms=extract_ms)
+            if self.settings.clock == "lockstep":
+                self._frames_in(seq, feats.t)
+            else:
+                self._wake_control.set()
 
     async def _control_task(self) -> None:
         s = self.settings
@@ -1023,14 +1140,10 @@ class OffboardApp:
                     next_tick += period
                     if next_tick < now:  # fell behind (GC, slow step): do not burst to catch up
                         next_tick = now + period
-            elif s.clock == "vehicle":
+            else:  # vehicle
                 vt = self.telemetry.vehicle_time
                 due = vt is not None and (self._last_control_vt is None or vt - self._last_control_vt >= period - 1e-6)
                 run = due or self._new_features or now - self._last_control_wall >= keepalive
-            else:  # lockstep: one setpoint per end-of-step marker, nothing in between (determinism)
-                fresh = self._marker_time is not None and self._marker_time != self._marker_done
-                run = fresh or now - self._last_control_wall >= keepalive
-                self._marker_done = self._marker_time
             if run:
                 self._control_step(self.estimator.estimate())
 
@@ -1047,23 +1160,24 @@ class OffboardApp:
     def _last_output(self) -> Any:
         return self.stepper.last_output
 
-    def _control_step(self, est: VehicleState | None) -> None:
+    def _control_step(self, est: VehicleState | None, mode: str | None = None) -> None:
         s = self.settings
         m = self.mission
         tel = self.telemetry
         now = self.loop.time()
         self._new_features = False
         vt = tel.vehicle_time
-        mode = m.control
+        mode = m.control if mode is None else mode
         hover = m.hover_thrust if m.hover_thrust is not None else s.setpoints.hover_thrust
         res = self.stepper.step(est, mode, self._features, tel.position, tel.velocity_ned, m.hold_position, hover, vt)
         if res.controller_error is not None:
             exc = res.controller_error
+            t_fail = self._mission_clock()
             if self._controller_fail_since is None:
-                self._controller_fail_since = now
+                self._controller_fail_since = t_fail
                 log.warning("controller failed: %r (holding position meanwhile)", exc)
-            if now - self._controller_fail_since > s.controller_error_limit:
-                self.mission.failsafe(f"controller failing for {now - self._controller_fail_since:.2f} s: {exc!r}")
+            if t_fail - self._controller_fail_since > s.controller_error_limit:
+                self.mission.failsafe(f"controller failing for {t_fail - self._controller_fail_since:.2f} s: {exc!r}")
                 self.wake_mission()
         elif res.controller_ran:
             self._controller_fail_since = None
@@ -1165,6 +1279,8 @@ class OffboardApp:
                 "rejected_samples": self.telemetry.rejected,
             },
             run_dir=str(self.recorder.folder) if self.recorder is not None else None,
+            frame_triggers=self.frame_triggers,
+            frame_wait_timeouts=self.frame_wait_timeouts,
         )
 
 
