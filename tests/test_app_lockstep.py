@@ -1,0 +1,143 @@
+"""The app's lockstep answer, against a scripted vehicle on UDP loopback: every end-of-step marker is answered
+(from t = 0, in every phase), and a marker waits for the features of the frames CAMERA_TRIGGER announced up to
+its time (or for ``frame_wait_timeout``)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp
+from offboard.features import FeaturesLost
+from offboard.mission import MissionConfig
+
+HOST = "127.0.0.1"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((HOST, 0))
+        return int(s.getsockname()[1])
+
+
+class Vehicle:
+    """Sends SYSTEM_TIME markers and CAMERA_TRIGGERs to the app's port; collects its setpoints."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((HOST, 0))
+        self.sock.setblocking(False)
+        self.app = (HOST, port)
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mavlink.MAVLink(None)
+
+    def send(self, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.app)
+
+    def marker(self, t_ms: int) -> None:
+        self.send(mavlink.MAVLink_system_time_message(0, t_ms))
+
+    def trigger(self, t_us: int, seq: int) -> None:
+        self.send(mavlink.MAVLink_camera_trigger_message(t_us, seq))
+
+    async def setpoint(self, timeout: float) -> tuple[int, float] | None:
+        """(time_boot_ms of the next SET_ATTITUDE_TARGET, wall time it arrived), or None after ``timeout``."""
+        loop = asyncio.get_running_loop()
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                data = await asyncio.wait_for(loop.sock_recv(self.sock, 65535), left)
+            except asyncio.TimeoutError:
+                return None
+            for m in self.rx.parse_buffer(data) or []:
+                if m.get_type() == "SET_ATTITUDE_TARGET":
+                    return m.time_boot_ms, time.monotonic()
+        return None
+
+
+async def _fly(script, frame_wait_timeout: float = 0.3):
+    port = free_port()
+    results: asyncio.Queue = asyncio.Queue()
+
+    async def features():
+        while True:
+            yield await results.get()
+
+    settings = AppSettings(
+        link=LinkSettings(connect=f"udpin:{HOST}:{port}", heartbeat_hz=0.0),
+        mission=MissionConfig(streams=(), vehicle_timeout=30.0),
+        clock="lockstep",
+        records_dir=None,
+        status=False,
+        handle_signals=False,
+        frame_wait_timeout=frame_wait_timeout,
+    )
+    app = OffboardApp(settings, controller=None, feature_source=features())
+    run = asyncio.create_task(app.run())
+    await asyncio.sleep(0.2)  # the app's link is bound
+    vehicle = Vehicle(port)
+    try:
+        await script(vehicle, results)
+    finally:
+        app.request_stop("test over")  # waiting for a vehicle: the mission ends at once
+        summary = await asyncio.wait_for(run, 10.0)
+        vehicle.sock.close()
+    return app, summary
+
+
+def lost(t: float, seq: int) -> FrameResult:
+    return FrameResult(FeaturesLost(t, "test"), seq=seq, t_arrival=time.perf_counter())
+
+
+def test_every_marker_is_answered_from_t0_in_any_phase():
+    async def script(v: Vehicle, results):
+        for k in range(20):  # the mission is still waiting for a heartbeat: idle setpoints release the steps
+            v.marker(4 * k)
+            assert (await v.setpoint(2.0))[0] == 4 * k
+
+    app, summary = asyncio.run(_fly(script))
+    assert app.mission.phase.value in ("wait_vehicle", "done") and summary.setpoints_sent == 20
+
+
+def test_a_marker_waits_for_the_announced_frame_and_goes_on_when_its_features_are_in():
+    async def script(v: Vehicle, results):
+        v.marker(0)
+        assert (await v.setpoint(2.0))[0] == 0
+        v.trigger(3000, 7)  # frame 7 of t = 3 ms, rendered in the block ending at 4 ms
+        v.marker(4)
+        assert await v.setpoint(0.1) is None  # held: no features of frame 7 yet
+        await results.put(lost(0.003, 7))  # the extractor's answer (lost features count as in)
+        t_ms, _ = await v.setpoint(2.0)
+        assert t_ms == 4
+        v.marker(8)  # nothing announced up to 8 ms: at once
+        assert (await v.setpoint(2.0))[0] == 8
+        # the features of frame 8 are in before its trigger arrives (camera socket vs. MAVLink): no wait
+        await results.put(lost(0.010, 8))
+        await asyncio.sleep(0.05)
+        v.trigger(10000, 8)
+        v.marker(12)
+        assert (await v.setpoint(0.2))[0] == 12
+
+    app, summary = asyncio.run(_fly(script))
+    assert summary.frame_wait_timeouts == 0 and summary.frame_triggers == 2 and summary.frames == 2
+
+
+def test_a_frame_that_never_comes_holds_its_marker_for_the_timeout_only():
+    async def script(v: Vehicle, results):
+        v.marker(0)
+        assert (await v.setpoint(2.0))[0] == 0
+        v.trigger(2000, 3)
+        v.marker(4)
+        t0 = time.monotonic()
+        t_ms, t1 = await v.setpoint(3.0)
+        assert t_ms == 4 and 0.25 <= t1 - t0 < 1.0  # frame_wait_timeout = 0.3 s
+        v.marker(8)  # frame 3 is given up: the next marker is not held for it
+        assert (await v.setpoint(0.2))[0] == 8
+
+    app, summary = asyncio.run(_fly(script))
+    assert summary.frame_wait_timeouts == 1
