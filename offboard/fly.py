@@ -48,6 +48,7 @@ class SimulatorProcess:
     gcs_port: int = 14550  # QGroundControl's port: a GCS on this machine sees the flight too
     truth_port: int = 14560
     log_path: Path | None = None
+    lockstep_timeout: float | None = None  # wall s the lockstep sim waits for a setpoint (None: its config's)
     proc: subprocess.Popen[str] | None = None
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -56,7 +57,10 @@ class SimulatorProcess:
         ports = f"api={self.api_port},api_local=0,gcs={self.gcs_port},gcs_local=0,truth={self.truth_port},camera=0"
         cmd = [sys.executable, *python, "-m", "sim_bridge", "--scenario", self.scenario, "--ports", ports,
                "--sensors", self.sensors, "--camera", self.camera]  # fmt: skip
-        return cmd + (["--lockstep"] if self.lockstep else ["--speed", str(self.speed)])
+        if not self.lockstep:
+            return [*cmd, "--speed", str(self.speed)]
+        timeout = [] if self.lockstep_timeout is None else ["--lockstep-timeout", str(self.lockstep_timeout)]
+        return [*cmd, "--lockstep", *timeout]
 
     def start(self, timeout: float = 60.0, python: tuple[str, ...] = ()) -> dict[str, Any]:
         err = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL  # closed in stop()
