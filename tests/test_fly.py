@@ -1,10 +1,14 @@
 """`offboard fly`, the README's main job, end to end: the simulator process, the app over UDP loopback,
 features from the sim's rendered camera, the EKF on the sim's sensor models, lockstep. Each flight is
-compared with the in-process closed loop of the same scenario at the same servo time.
+compared with the in-process closed loop of the same scenario at the same servo time, on exact features
+and with the same estimator: the EKF on the same sensor models (other noise draws). Against the true
+state the EKF alone moves the ideal scenario's height by about 3 cm at 30 s (in process as over MAVLink),
+so the comparison with the truth would measure the estimator, not the MAVLink path.
 
 Tolerances (30 s of servo): torque mode is the paper-exact input, so the MAVLink flight must land within
 2 cm of the in-process position and 10 % of its |delta1|; rates mode adds the vehicle's inner rate loop
-(a first-order lag the law does not model), so 5 cm and 20 %.
+(a first-order lag the law does not model; it also rejects the perturbed scenario's torque surge, which
+the law meets in torque mode), so 5 cm, 20 % and 5 % on the forward speed (3 % in torque mode).
 """
 
 import csv
@@ -38,10 +42,15 @@ def servo_rows(run_dir):
 
 
 @pytest.mark.parametrize(
-    ("scenario", "mode", "pos_tol", "d1_rel"),
-    [("paper_perturbed_pixels", "torque", 0.02, 0.10), ("paper_ideal_pixels", "rates", 0.05, 0.20)],
+    ("scenario", "mode", "pos_tol", "d1_rel", "v_rel"),
+    [
+        ("paper_ideal_pixels", "torque", 0.02, 0.10, 0.03),
+        ("paper_perturbed_pixels", "torque", 0.02, 0.10, 0.03),
+        ("paper_ideal_pixels", "rates", 0.05, 0.20, 0.05),
+        ("paper_perturbed_pixels", "rates", 0.05, 0.20, 0.05),
+    ],
 )
-def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_tol, d1_rel):
+def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_tol, d1_rel, v_rel):
     out, run_dir = fly(tmp_path, scenario, mode)
     assert "outcome: completed" in out and "landed and disarmed" in out
     for name in ("flight.tlog", "control.csv", "frames.csv", "features.jsonl", "events.jsonl", "config.json",
@@ -53,7 +62,8 @@ def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_to
     assert SERVO <= servo_time < SERVO + 1.0
     assert len(rows) == pytest.approx(servo_time * 250, rel=0.01)  # one setpoint per 4 ms lockstep step
 
-    reference = run_scenario(load_scenario(scenario).with_sensing(features="exact"), duration=servo_time)
+    reference = run_scenario(load_scenario(scenario).with_sensing(features="exact", estimator="ekf"),
+                             duration=servo_time)
     last = rows[-1]
     assert float(last["y"]) == pytest.approx(reference.column("y")[-1], abs=pos_tol)
     assert float(last["z"]) == pytest.approx(reference.column("z")[-1], abs=pos_tol)
@@ -61,7 +71,7 @@ def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_to
 
     report = json.loads((run_dir / "report.json").read_text())
     v_ref = float(np.mean(reference.column("v_forward")[-250:]))  # last 5 s of the 50 Hz log
-    assert report["servo"]["steady_state"]["v_forward_mean"] == pytest.approx(v_ref, rel=0.03)
+    assert report["servo"]["steady_state"]["v_forward_mean"] == pytest.approx(v_ref, rel=v_rel)
     frames = report["frames"]
     assert frames["count"] > 25 * SERVO
 
