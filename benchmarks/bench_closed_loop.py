@@ -3,6 +3,8 @@
     python benchmarks/bench_closed_loop.py                       # 5 s of servo, paper_ideal_pixels, EKF
     python benchmarks/bench_closed_loop.py --servo 10 --no-profile
     python benchmarks/bench_closed_loop.py --scenario paper_perturbed_pixels --estimator telemetry
+    python benchmarks/bench_closed_loop.py --no-profile --timers          # the app's CPU per 4 ms block
+    python benchmarks/bench_closed_loop.py --no-profile --speed 1         # real time instead of lockstep
 
 What it runs is ``offboard fly`` (offboard/fly.py) piece by piece: the built-in simulator as a child
 process in lockstep (``SimulatorProcess``), the app's settings (``app_settings``, clock "lockstep"),
@@ -23,7 +25,10 @@ Figures:
   the top functions by own time and a few named totals (render, physics step, MAVLink send).
 
 ``--no-profile`` runs without cProfile (profiling slows both processes down by 1.3-2x); RTF and
-latency should be quoted from such a run.
+latency should be quoted from such a run. ``--timers`` (with ``--no-profile``) times the app's own work per
+lockstep block with the thread's CPU clock around the named pieces (exclusive: a piece's time excludes the pieces it
+calls), and the event-loop thread's CPU time as a whole (the rest is the event loop itself). ``--speed X``
+runs the sim in real time x X (the app on its wall-clock control loop) instead of lockstep.
 """
 
 from __future__ import annotations
@@ -140,6 +145,56 @@ APP_NEEDLES = {
 }
 
 
+class Timers:
+    """Exclusive CPU time (``time.thread_time``: the calling thread's, so preemption by the sim and the other
+    processes on the machine is not counted) of wrapped methods; a nested wrapped call is charged to its own
+    label."""
+
+    def __init__(self) -> None:
+        self.total: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._stack: list[float] = []  # per active call: time spent in wrapped children
+
+    def wrap(self, owner: type, name: str, label: str) -> None:
+        fn = getattr(owner, name)
+        timers = self
+        self.total.setdefault(label, 0.0)
+        self.calls.setdefault(label, 0)
+
+        def timed(*args, **kwargs):
+            t0 = time.thread_time()
+            timers._stack.append(0.0)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dt = time.thread_time() - t0
+                child = timers._stack.pop()
+                timers.total[label] += dt - child
+                timers.calls[label] += 1
+                if timers._stack:
+                    timers._stack[-1] += dt
+
+        setattr(owner, name, timed)
+
+
+def install_timers(estimator: object) -> Timers:
+    from offboard import app, link, records, step
+
+    t = Timers()
+    t.wrap(link.MavLink, "_feed", "parse + dispatch (link._feed, Telemetry)")
+    if estimator is not None:
+        t.wrap(type(estimator), "handle", "EKF handle (not the app's)")
+        t.wrap(type(estimator), "estimate", "EKF estimate (not the app's)")
+    t.wrap(app.OffboardApp, "_mission_step", "mission step")
+    t.wrap(app.OffboardApp, "_control_step", "control step bookkeeping (app)")
+    t.wrap(step.ControlStep, "step", "control law + setpoint (ControlStep.step)")
+    t.wrap(link.MavLink, "send", "setpoint encode + send (MavLink.send)")
+    for name in ("packet", "control", "frame", "event"):
+        t.wrap(records.RunRecorder, name, "records (RunRecorder)")
+    t.wrap(app.OffboardApp, "status_line", "status line")
+    return t
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="paper_ideal_pixels")
@@ -151,29 +206,37 @@ def main() -> int:
     ap.add_argument("--sort", default="tottime", choices=("tottime", "cumulative"), help="order of the top lists")
     ap.add_argument("--top", type=int, default=18)
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--timers", action="store_true", help="time the app's pieces per lockstep block (unprofiled)")
+    ap.add_argument("--speed", type=float, help="real time x SPEED instead of lockstep")
     args = ap.parse_args()
 
     sc = load_scenario(args.scenario)
     tmp = Path(tempfile.mkdtemp(prefix="bench_closed_loop-"))
     port = free_udp_port()
-    sim = ProfiledSimulator(str(sc.path), lockstep=True, sensors="model" if args.estimator == "ekf" else "ideal",
+    lockstep = args.speed is None
+    sim = ProfiledSimulator(str(sc.path), lockstep=lockstep, speed=args.speed or 1.0,
+                            sensors="model" if args.estimator == "ekf" else "ideal",
                             api_port=port, gcs_port=free_udp_port(), truth_port=free_udp_port(),
                             log_path=tmp / "sim.log")
     sim.profile_path = None if args.no_profile or args.profile == "app" else tmp / "sim.prof"
-    settings = app_settings(sc, f"udpin:{HOST}:{port}", args.mode, "lockstep", args.servo, tmp, status=False)
+    settings = app_settings(sc, f"udpin:{HOST}:{port}", args.mode, "lockstep" if lockstep else "wall", args.servo,
+                            tmp, status=False)
     prof = None if args.no_profile or args.profile == "sim" else cProfile.Profile()
+    estimator = make_estimator(args.estimator, sc)
+    timers = install_timers(estimator) if args.timers and prof is None else None
     with sim:
         features = pixel_feature_source(sc, sim.info["ports"]["camera"])
         from offboard.app import run_app
 
-        coro = run_app(settings, controller=_controller(sc), feature_source=features,
-                       estimator=make_estimator(args.estimator, sc))
+        coro = run_app(settings, controller=_controller(sc), feature_source=features, estimator=estimator)
         t0 = time.perf_counter()
+        cpu0 = time.thread_time()
         if prof is not None:
             prof.enable()
         summary = asyncio.run(coro)
         if prof is not None:
             prof.disable()
+        cpu = time.thread_time() - cpu0
         wall = time.perf_counter() - t0
     print(f"outcome: {summary.outcome} ({summary.reason}); run folder {summary.run_dir}")
     sim_s, servo_wall, rtf = servo_rtf(Path(summary.run_dir)) if summary.run_dir else (np.nan, np.nan, np.nan)
@@ -185,6 +248,9 @@ def main() -> int:
         "scenario": sc.name, "profiled": not args.no_profile, "servo_sim_s": sim_s, "servo_wall_s": servo_wall,
         "rtf_servo": rtf, "run_sim_s": t_last, "run_wall_s": wall, "rtf_run": t_last / wall,
         "control_steps": summary.control_steps, "frames": summary.frames, "features_lost": summary.features_lost,
+        "frame_triggers": summary.frame_triggers, "frames_dropped": summary.frame_triggers - summary.frames,
+        "frame_wait_timeouts": summary.frame_wait_timeouts, "lockstep": lockstep, "speed": args.speed,
+        "app_thread_cpu_ms_per_step": cpu / summary.control_steps * 1e3 if summary.control_steps else None,
         "latency_frame_ms": lf, "latency_telemetry_ms": lt,
         "extract_ms_p50": float(np.median(ex)) if ex else None,
         "extract_ms_p99": float(np.percentile(ex, 99)) if ex else None,
@@ -194,7 +260,10 @@ def main() -> int:
           f"{'  (profiled: slower than unprofiled)' if prof else ''}")
     print(f"whole run (take-off included): {t_last:.2f} sim s in {wall:.2f} wall s -> RTF {t_last / wall:.2f}; "
           f"servo {total_sim:.2f} s, {summary.control_steps} control steps, {summary.frames} frames "
-          f"({summary.features_lost} lost)")
+          f"({summary.features_lost} without features)")
+    print(f"frames: {summary.frame_triggers} announced by the sim, {summary.frames} extracted "
+          f"({summary.frame_triggers - summary.frames} dropped), "
+          f"{summary.frame_wait_timeouts} lockstep waits timed out")
     for name, d in (("frame -> setpoint", lf), ("telemetry -> setpoint", lt)):
         if d:
             print(f"latency {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in d.items() if isinstance(v, float)))
@@ -202,6 +271,17 @@ def main() -> int:
         print(f"extraction (worker thread): p50 {np.median(ex):.2f} ms, p99 {np.percentile(ex, 99):.2f} ms")
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cpus")
 
+    if timers is not None and summary.control_steps:
+        n = summary.control_steps
+        print(f"\n=== app event-loop thread per control step ({n} steps): {cpu / n * 1e3:.3f} ms CPU ===")
+        for label, total in timers.total.items():
+            print(f"  {label:44s} {total / n * 1e3:7.3f} ms  ({timers.calls[label] / n:.2f} calls/step)")
+            figures[f"timer_{label}_ms_per_step"] = total / n * 1e3
+        own = cpu - sum(v for k, v in timers.total.items() if "not the app's" in k)
+        rest = cpu - sum(timers.total.values())
+        print(f"  {'event loop and the rest (CPU - timed)':44s} {rest / n * 1e3:7.3f} ms")
+        print(f"  {'app own work (CPU - EKF)':44s} {own / n * 1e3:7.3f} ms")
+        figures["app_own_ms_per_step"] = own / n * 1e3
     if prof is not None:
         st = pstats.Stats(prof)
         print(f"\n=== app (this process, event loop thread): {st.total_tt:.2f} s profiled ===")
