@@ -2,8 +2,10 @@
 features from the sim's rendered camera, the EKF on the sim's sensor models, lockstep. Each flight is
 compared with the in-process closed loop of the same scenario at the same servo time, on exact features
 and with the same estimator: the EKF on the same sensor models (other noise draws). Against the true
-state the EKF alone moves the ideal scenario's height by about 3 cm at 30 s (in process as over MAVLink),
-so the comparison with the truth would measure the estimator, not the MAVLink path.
+state the EKF alone moves the ideal scenario's height by about 3 cm at 30 s, in process as over MAVLink:
+its velocity error (a few mm/s, e.g. a mean of -4 mm/s vertical over 5-15 s, from the 5 cm/s velocity
+sensor noise) is integrated by the slow image loop. Compared with the truth, the test would measure the
+estimator, not the MAVLink path.
 
 Tolerances (30 s of servo): torque mode is the paper-exact input, so the MAVLink flight must land within
 2 cm of the in-process position and 10 % of its |delta1|; rates mode adds the vehicle's inner rate loop
