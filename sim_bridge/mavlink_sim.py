@@ -61,7 +61,6 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.geometry import quat_to_euler, quat_to_rot
 from sim_bridge.camera_stream import CameraServer, Frame, FrameSource
 from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
 from sim_bridge.sensors import SensorConfig, SensorSuite
@@ -79,6 +78,7 @@ from sim_bridge.vehicle import (
     Vehicle,
     decode_custom_mode,
 )
+from sim_bridge.wire import Decoder, Packer
 
 log = logging.getLogger(__name__)
 
@@ -109,8 +109,58 @@ _CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
 )
-_MAG_NED = np.array([0.21, 0.015, 0.42])  # gauss, roughly PX4 SITL's home
+_MAG_NED = (0.21, 0.015, 0.42)  # gauss, roughly PX4 SITL's home
+_NAN21 = [math.nan] * 21
+_STATE_MESSAGES = ("HIGHRES_IMU", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY")
+# the messages the sim sends from its state, packed by sim_bridge.wire (pymavlink's bytes, far cheaper)
+_P = {
+    name: Packer(mavlink, name)
+    for name in (
+        "HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "EXTENDED_SYS_STATE", "HIGHRES_IMU", "ATTITUDE",
+        "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY", "GLOBAL_POSITION_INT", "BATTERY_STATUS",
+        "HOME_POSITION", "AUTOPILOT_VERSION", "HIL_STATE_QUATERNION", "ACTUATOR_OUTPUT_STATUS", "CAMERA_TRIGGER",
+    )
+}  # fmt: skip
 _STREAM_BY_ID = {v: k for k, v in STREAMS.items()}
+
+
+@dataclass(frozen=True)
+class _StateSample:
+    """The values of the state messages at one step (plain floats; times in us)."""
+
+    t_imu: int
+    accel: list[float]
+    gyro: list[float]
+    t_att: int
+    q: list[float]
+    rates: list[float]
+    rot: tuple[float, ...]  # R(q) row-major
+    t_vel: int
+    v_ned: list[float]
+    position: list[float]
+
+
+def _rot(q: list[float]) -> tuple[float, ...]:
+    """R(q / |q|), body -> NED, row-major (offboard.geometry.quat_to_rot in floats)."""
+    w, x, y, z = q
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    return (
+        1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y),
+        s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x),
+        s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y),
+    )  # fmt: skip
+
+
+def _rotate(r: tuple[float, ...], v: Any) -> list[float]:
+    """``R v``."""
+    return [r[0] * v[0] + r[1] * v[1] + r[2] * v[2], r[3] * v[0] + r[4] * v[1] + r[5] * v[2],
+            r[6] * v[0] + r[7] * v[1] + r[8] * v[2]]  # fmt: skip
+
+
+def _rotate_t(r: tuple[float, ...], v: Any) -> list[float]:
+    """``R^T v``."""
+    return [r[0] * v[0] + r[3] * v[1] + r[6] * v[2], r[1] * v[0] + r[4] * v[1] + r[7] * v[2],
+            r[2] * v[0] + r[5] * v[1] + r[8] * v[2]]  # fmt: skip
 
 
 def int_to_param_float(value: int) -> float:
@@ -157,6 +207,7 @@ class _Udp(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable: nobody listening
         self.link.send_errors += 1
+        self.link.unreachable_wall = time.monotonic()
 
 
 @dataclass
@@ -166,23 +217,43 @@ class Stream:
     next_due: float = 0.0
 
 
+DATAGRAM_MAX = 1400  # bytes: the packets of a step (a lockstep block) share datagrams up to this size
+# the setpoints that arrive every step, decoded without pymavlink's parser (sim_bridge.wire)
+_FAST_INPUT = {
+    cls.id: Decoder(mavlink, cls)
+    for cls in (mavlink.MAVLink_set_attitude_target_message, mavlink.MAVLink_set_actuator_control_target_message)
+}
+
+
 @dataclass
 class Link:
-    """One MAVLink UDP endpoint of the sim."""
+    """One MAVLink UDP endpoint of the sim.
+
+    Outgoing packets are collected while the sim computes a step (``SimServer.batching``) and go out
+    concatenated, as few datagrams of at most ``DATAGRAM_MAX`` bytes as they fill (PX4 batches its
+    MAVLink UDP output the same way), when the step's work is done; otherwise at once. ``connected``:
+    a send-only link on a connected socket (the ground truth), so the kernel's port-unreachable
+    errors show (``unreachable_wall``)."""
 
     name: str
     remote: tuple[str, int]
     server: SimServer
     rates: dict[str, float]
+    connected: bool = False
     mav: Any = None
     transport: asyncio.DatagramTransport | None = None
     streams: dict[str, Stream] = field(default_factory=dict)
     rx: int = 0
     tx: int = 0
     send_errors: int = 0
+    unreachable_wall: float = -math.inf
     remote_sysid: int = 255
     remote_compid: int = 0
     last_heartbeat_wall: float = 0.0
+    active: list[tuple[str, Stream]] | None = None  # the streams that are on (None: to be listed again)
+    next_due: float = -math.inf  # sim time when the first of them is due
+    _out: list[bytes] = field(default_factory=list)
+    _out_len: int = 0
 
     def __post_init__(self) -> None:
         self.mav = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
@@ -199,10 +270,15 @@ class Link:
 
     def received(self, data: bytes, addr: tuple[str, int]) -> None:
         self.remote = addr
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some garbage even with robust_parsing
-            return
+        fast = _FAST_INPUT.get(data[7] | data[8] << 8 | data[9] << 16) if len(data) >= 12 else None
+        msg = fast.decode(data) if fast is not None else None
+        if msg is not None:
+            msgs = [msg]
+        else:
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception:  # pymavlink raises on some garbage even with robust_parsing
+                return
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 continue
@@ -214,12 +290,31 @@ class Link:
                 log.exception("handling %s", msg.get_type())
 
     def send(self, msg: Any) -> None:
+        """Send a pymavlink message object (with this link's sequence number)."""
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.send_packet(buf)
+
+    def send_packet(self, buf: bytes) -> None:
+        """Send a packed MAVLink packet: now, or with the rest of the step (``SimServer.batching``)."""
         if self.transport is None:
             return
-        buf = msg.pack(self.mav)
+        self.tx += 1
+        if self._out_len + len(buf) > DATAGRAM_MAX:
+            self.flush()
+        self._out.append(buf)
+        self._out_len += len(buf)
+        if not self.server.batching:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._out or self.transport is None:
+            return
+        data = self._out[0] if len(self._out) == 1 else b"".join(self._out)
+        self._out.clear()
+        self._out_len = 0
         try:
-            self.transport.sendto(buf, self.remote)
-            self.tx += 1
+            self.transport.sendto(data, None if self.connected else self.remote)
         except OSError:
             self.send_errors += 1
 
@@ -259,8 +354,9 @@ class SimServer:
         )
         self.api = Link("api", (HOST, self.ports.api), self, lc.api_rates)
         self.gcs = Link("gcs", (HOST, self.ports.gcs), self, lc.gcs_rates)
-        self.truth = Link("truth", (HOST, self.ports.truth), self, {})
+        self.truth = Link("truth", (HOST, self.ports.truth), self, {}, connected=True)
         self.links = (self.api, self.gcs)
+        self.batching = False  # collect the links' packets until flush_links() (the work of a step)
         self.gate = LockstepGate()
         self._free_pacer = RealTimePacer(1.0)  # lockstep's run-on (real time) after a timeout
         self._release = asyncio.Event()
@@ -280,6 +376,8 @@ class SimServer:
         # sim_bridge.sensors models (None: telemetry is the true state, plus [sim_vehicle] IMU noise)
         self.sensors = None if sensors is None else SensorSuite(sensors, np.random.default_rng([seed, 0]))
         self._meas: dict[str, Any] = {}
+        self._state_step = -1  # _state()'s cache: the step it was computed at
+        self._state_cache: _StateSample | None = None
         self._stopping = False
         self.steps_taken = 0
         self.wall_started = 0.0
@@ -289,7 +387,10 @@ class SimServer:
     async def start(self) -> dict[str, int]:
         loop = asyncio.get_running_loop()
         for link, port in ((self.api, self.ports.api_local), (self.gcs, self.ports.gcs_local), (self.truth, 0)):
-            transport, _ = await loop.create_datagram_endpoint(lambda link=link: _Udp(link), local_addr=(HOST, port))
+            remote = link.remote if link.connected else None
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda link=link: _Udp(link), local_addr=(HOST, port), remote_addr=remote
+            )
             link.transport = transport
         if self.frame_source is not None:
             self.camera = CameraServer(self.ports.camera)
@@ -354,8 +455,16 @@ class SimServer:
         return self.clock.t_us // 1000
 
     # -- main loop ---------------------------------------------------------------------------------
+    def flush_links(self) -> None:
+        """Send what the links collected and stop collecting (before the loop waits or sleeps)."""
+        self.batching = False
+        self.api.flush()
+        self.gcs.flush()
+        self.truth.flush()
+
     async def run(self) -> None:
         self.wall_started = time.monotonic()
+        self.batching = True
         self._publish(first=True)
         n = self.config.steps_per_lockstep
         pacer = RealTimePacer(self.speed)
@@ -365,14 +474,18 @@ class SimServer:
                 break
             if self.lockstep:
                 self._end_of_step_marker()
+                self.flush_links()
                 await self._lockstep_wait()
                 if self._stopping:
                     break
+                self.batching = True
                 for _ in range(n):
                     self._step()
                 self._heartbeat_keepalive()
             else:
+                self.batching = True
                 self._step()
+                self.flush_links()
                 delay = pacer.delay(self.clock.t)
                 since_yield += 1
                 if delay > 0.0005:
@@ -383,15 +496,18 @@ class SimServer:
                     since_yield = 0
                     if delay < -0.5:  # far behind (CPU-bound at a high speed factor): do not try to catch up
                         pacer.rebase(self.clock.t)
+        self.flush_links()  # the last step's packets (a --duration run ends here)
 
     def _step(self) -> None:
         v = self.vehicle
         v.step(self.config.sim_vehicle.dt)
         self.clock.step += 1
         self.steps_taken += 1
-        if self.sensors is not None:
+        sensors, t = self.sensors, self.clock.t
+        if sensors is not None and not sensors.idle(t):  # (idle: nothing to sample or deliver at t)
             st = v.state
-            for sample in self.sensors.step(self.clock.t, st.quaternion, st.omega, st.velocity_ned, v.specific_force):
+            v_ned = st.velocity_ned if sensors.velocity_due(t) else None
+            for sample in sensors.step(t, st.quaternion, st.omega, v_ned, v.specific_force):
                 self._meas[sample.kind] = sample  # latest delivered sample of each kind
         self._publish()
 
@@ -403,7 +519,7 @@ class SimServer:
         return m["imu"], m["attitude"], m["velocity"]
 
     def _end_of_step_marker(self) -> None:
-        self.api.send(self.api.mav.system_time_encode(self._unix_us(), self.t_ms))
+        self.api.send_packet(_P["SYSTEM_TIME"].pack(self.api.mav, self._unix_us(), self.t_ms))
 
     async def _lockstep_wait(self) -> None:
         g = self.gate
@@ -445,15 +561,22 @@ class SimServer:
         if first or t >= self._next_publish - eps:  # else nothing is due: skip the schedule scan
             nxt = math.inf
             for link in self.links:
-                for name, s in link.streams.items():
-                    if s.interval <= 0.0 or (self.lockstep and link is self.api and name == "SYSTEM_TIME"):
-                        continue  # in lockstep SYSTEM_TIME on the API link is the end-of-step marker only
-                    if first or t >= s.next_due - eps:
-                        self._send_stream(link, name)
-                        s.next_due = (t if first else s.next_due) + s.interval
-                        if s.next_due < t - eps:
-                            s.next_due = t + s.interval
-                    nxt = min(nxt, s.next_due)
+                if first or t >= link.next_due - eps:  # else none of this link's streams is due
+                    if link.active is None:
+                        # in lockstep SYSTEM_TIME on the API link is the end-of-step marker only
+                        skip = "SYSTEM_TIME" if self.lockstep and link is self.api else None
+                        link.active = [(n, st) for n, st in link.streams.items() if st.interval > 0.0 and n != skip]
+                    link_next = math.inf
+                    for name, s in link.active:
+                        if first or t >= s.next_due - eps:
+                            self._send_stream(link, name)
+                            s.next_due = (t if first else s.next_due) + s.interval
+                            if s.next_due < t - eps:
+                                s.next_due = t + s.interval
+                        if s.next_due < link_next:
+                            link_next = s.next_due
+                    link.next_due = link_next
+                nxt = min(nxt, link.next_due)
             if first or t >= self._truth_due - eps:
                 self._send_truth()
                 self._truth_due = (t if first else self._truth_due) + self._truth_interval
@@ -503,7 +626,7 @@ class SimServer:
     def _frame_out(self, frame: Frame) -> None:
         """A frame has been handed to the camera readers: CAMERA_TRIGGER on the API link, as PX4 sends when
         its camera trigger fires, with the frame's header ``t_us`` (sim time of the pose) and ``seq``."""
-        self.api.send(self.api.mav.camera_trigger_encode(frame.t_us, frame.seq))
+        self.api.send_packet(_P["CAMERA_TRIGGER"].pack(self.api.mav, frame.t_us, frame.seq))
 
     def _statustext(self, severity: int, text: str) -> None:
         for link in self.links:
@@ -521,7 +644,7 @@ class SimServer:
         alt = alt0 - (d - ground)
         return round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(-(d - ground) * 1000)
 
-    def _heartbeat(self, link: Link) -> Any:
+    def _heartbeat(self, link: Link) -> bytes:
         v = self.vehicle
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
             mavlink.MAV_MODE_FLAG_AUTO_ENABLED
@@ -536,87 +659,111 @@ class SimServer:
             status = mavlink.MAV_STATE_ACTIVE
         else:
             status = mavlink.MAV_STATE_STANDBY
-        return link.mav.heartbeat_encode(
-            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, status
+        return _P["HEARTBEAT"].pack(
+            link.mav, mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, status
         )
 
-    def _message(self, link: Link, name: str) -> Any | None:
-        """Encode message ``name`` from the current state, or None if the sim cannot produce it."""
+    def _message(self, link: Link, name: str) -> bytes | None:
+        """The packet of message ``name`` from the current state, or None if the sim cannot produce it."""
         v, mav = self.vehicle, link.mav
-        s = v.state
         t_ms, t_us = self.t_ms, self.t_us
         if name == "HEARTBEAT":
             return self._heartbeat(link)
         if name == "SYS_STATUS":
             volt, pct = self._battery()
-            return mav.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 200, volt, -1, pct, 0, 0, 0, 0, 0, 0)
+            return _P[name].pack(mav, _SENSORS, _SENSORS, _SENSORS, 200, volt, -1, pct, 0, 0, 0, 0, 0, 0)
         if name == "SYSTEM_TIME":
-            return mav.system_time_encode(self._unix_us(), t_ms)
+            return _P[name].pack(mav, self._unix_us(), t_ms)
         if name == "EXTENDED_SYS_STATE":
-            return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(v.landed_state))
-        if name in ("HIGHRES_IMU", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY"):
+            return _P[name].pack(mav, mavlink.MAV_VTOL_STATE_UNDEFINED, int(v.landed_state))
+        if name in _STATE_MESSAGES:
             return self._state_message(mav, name)
         if name == "GLOBAL_POSITION_INT":
             lat, lon, alt, rel = self._geo()
-            vn = s.velocity_ned
-            _, _, yaw = quat_to_euler(s.quaternion)
+            q = v.state.quaternion.tolist()
+            vn = _rotate(_rot(q), v.state.velocity.tolist())
+            yaw = math.atan2(2.0 * (q[1] * q[2] + q[0] * q[3]), 1.0 - 2.0 * (q[2] * q[2] + q[3] * q[3]))
             hdg = round(math.degrees(yaw) % 360.0 * 100) % 36000
-            return mav.global_position_int_encode(
-                t_ms, lat, lon, alt, rel, *(int(np.clip(round(x * 100), -32768, 32767)) for x in vn), hdg
-            )
+            return _P[name].pack(mav, t_ms, lat, lon, alt, rel, *(_int16(x * 100) for x in vn), hdg)
         if name == "BATTERY_STATUS":
             volt, pct = self._battery()
             cells = [round(volt / 4)] * 4 + [65535] * 6
-            return mav.battery_status_encode(
-                0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, pct
+            return _P[name].pack(
+                mav, 0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, pct
             )
         if name == "HOME_POSITION":
             lat0, lon0, alt0 = self.home
-            return mav.home_position_encode(
-                round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000), 0.0, 0.0, self.config.sim_vehicle.ground_z,
+            ground = self.config.sim_vehicle.ground_z
+            return _P[name].pack(
+                mav, round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000), 0.0, 0.0, ground,
                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us,
             )  # fmt: skip
         if name == "AUTOPILOT_VERSION":
-            return mav.autopilot_version_encode(
-                _CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x5834
+            return _P[name].pack(
+                mav, _CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x5834
             )
         return None
 
-    def _state_message(self, mav: Any, name: str) -> Any | None:
-        """The state messages: the true state, or with ``sensors`` the latest modelled samples (each
-        message then carries its sample's own time: IMU and attitude/velocity latencies show)."""
+    def _state(self) -> _StateSample:
+        """This step's values of the state messages, computed once per step (plain floats: the state
+        messages are float32 on the wire, and numpy on 3-vectors is slower than scalar arithmetic).
+
+        The true state, or with ``sensors`` the latest modelled samples (each message then carries its
+        sample's own time: IMU and attitude/velocity latencies show); None until every sensor has
+        delivered a sample."""
+        if self._state_step == self.clock.step:
+            return self._state_cache
         v, s = self.vehicle, self.vehicle.state
+        pos = s.position.tolist()
         if self.sensors is None:
             imu = v.imu()
-            t_imu, accel, gyro = self.t_us, imu.accel, imu.gyro
-            t_att, q, rates = self.t_us, s.quaternion, s.omega
-            t_vel, v_ned = self.t_us, s.velocity_ned
+            q = s.quaternion.tolist()
+            r = _rot(q)
+            t = self.t_us
+            out = _StateSample(
+                t, imu.accel.tolist(), imu.gyro.tolist(), t, q, s.omega.tolist(), r, t, _rotate(r, s.velocity.tolist()),
+                pos,
+            )  # fmt: skip
         else:
             meas = self._measured()
             if meas is None:
-                return None
-            im, att, vel = meas
-            t_imu, accel, gyro = round(im.t * 1e6), im.accel, im.gyro
-            t_att, q, rates = round(att.t * 1e6), att.quaternion, im.gyro
-            t_vel, v_ned = round(vel.t * 1e6), vel.velocity_ned
+                out = None
+            else:
+                im, att, vel = meas
+                q = att.quaternion.tolist()
+                gyro = im.gyro.tolist()
+                out = _StateSample(
+                    round(im.t * 1e6), im.accel.tolist(), gyro, round(att.t * 1e6), q, gyro, _rot(q),
+                    round(vel.t * 1e6), vel.velocity_ned.tolist(), pos,
+                )  # fmt: skip
+        self._state_step, self._state_cache = self.clock.step, out
+        return out
+
+    def _state_message(self, mav: Any, name: str) -> bytes | None:
+        st = self._state()
+        if st is None:
+            return None
+        r, w = st.rot, st.rates
         if name == "HIGHRES_IMU":
-            mag = s.rotation.T @ _MAG_NED
-            alt = self.home[2] - (s.position[2] - self.config.sim_vehicle.ground_z)
+            mag = _rotate_t(r, _MAG_NED)
+            alt = self.home[2] - (st.position[2] - self.config.sim_vehicle.ground_z)
             pressure = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588  # hPa, ISA
-            return mav.highres_imu_encode(t_imu, *accel, *gyro, *mag, pressure, 0.0, alt, 25.0, 0x1FFF, 0)
+            return _P[name].pack(mav, st.t_imu, *st.accel, *st.gyro, *mag, pressure, 0.0, alt, 25.0, 0x1FFF, 0)
+        t_att_ms = st.t_att // 1000
         if name == "ATTITUDE":
-            roll, pitch, yaw = quat_to_euler(q)
-            return mav.attitude_encode(t_att // 1000, roll, pitch, yaw, *rates)
+            # rot_to_euler (ZYX) on R(q)
+            roll = math.atan2(r[7], r[8])
+            pitch = math.asin(min(max(-r[6], -1.0), 1.0))
+            yaw = math.atan2(r[3], r[0])
+            return _P[name].pack(mav, t_att_ms, roll, pitch, yaw, *w)
         if name == "ATTITUDE_QUATERNION":
-            return mav.attitude_quaternion_encode(t_att // 1000, *q, *rates)
+            return _P[name].pack(mav, t_att_ms, *st.q, *w)
         if name == "LOCAL_POSITION_NED":
-            return mav.local_position_ned_encode(t_vel // 1000, *s.position, *v_ned)
+            return _P[name].pack(mav, st.t_vel // 1000, *st.position, *st.v_ned)
         # ODOMETRY: velocity in body axes of the reported attitude
-        nan21 = [math.nan] * 21
-        v_body = quat_to_rot(q).T @ np.asarray(v_ned)
-        return mav.odometry_encode(
-            t_att, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *s.position, list(q), *v_body, *rates,
-            nan21, nan21, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100,
+        return _P[name].pack(
+            mav, st.t_att, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *st.position, st.q,
+            *_rotate_t(r, st.v_ned), *w, _NAN21, _NAN21, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100,
         )  # fmt: skip
 
     def _battery(self) -> tuple[int, int]:
@@ -625,9 +772,9 @@ class SimServer:
         return volt_mv, round(rem * 100)
 
     def _send_stream(self, link: Link, name: str) -> None:
-        msg = self._message(link, name)
-        if msg is not None:
-            link.send(msg)
+        buf = self._message(link, name)
+        if buf is not None:
+            link.send_packet(buf)
             if name == "HEARTBEAT":
                 link.last_heartbeat_wall = time.monotonic()
 
@@ -643,22 +790,24 @@ class SimServer:
                 self._send_stream(link, "HEARTBEAT")
 
     def _send_truth(self) -> None:
-        v, mav = self.vehicle, self.truth.mav
+        truth = self.truth
+        if time.monotonic() - truth.unreachable_wall < 1.0:
+            return  # nobody listens on the truth port (port unreachable): try again after a wall second
+        v, mav = self.vehicle, truth.mav
         s = v.state
         lat, lon, alt, _ = self._geo()
-        vn = s.velocity_ned
-        # plain floats and scalar arithmetic: this runs at the truth rate, numpy on 3-vectors is slower
-        vn = vn.tolist()
+        vn = s.velocity_ned.tolist()
         q, w, pos = s.quaternion.tolist(), s.omega.tolist(), s.position.tolist()
         acc_mg = [_int16(a / 9.80665 * 1000) for a in v.specific_force.tolist()]
         cm = [_int16(x * 100) for x in vn]
         speed = min(round(math.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + vn[2] * vn[2]) * 100), 65535)
         t_us, t_ms = self.t_us, self.t_ms
-        self.truth.send(mav.hil_state_quaternion_encode(t_us, q, *w, lat, lon, alt, *cm, speed, speed, *acc_mg))
-        self.truth.send(mav.local_position_ned_encode(t_ms, *pos, *vn))
-        self.truth.send(mav.attitude_quaternion_encode(t_ms, *q, *w))
+        send = truth.send_packet
+        send(_P["HIL_STATE_QUATERNION"].pack(mav, t_us, q, *w, lat, lon, alt, *cm, speed, speed, *acc_mg))
+        send(_P["LOCAL_POSITION_NED"].pack(mav, t_ms, *pos, *vn))
+        send(_P["ATTITUDE_QUATERNION"].pack(mav, t_ms, *q, *w))
         act = np.asarray(v.rotor_thrusts, dtype=float).tolist() + [0.0] * 28
-        self.truth.send(mav.actuator_output_status_encode(t_us, 0xF if v.armed else 0, act))
+        send(_P["ACTUATOR_OUTPUT_STATUS"].pack(mav, t_us, 0xF if v.armed else 0, act))
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, link: Link, msg: Any) -> None:
@@ -721,12 +870,12 @@ class SimServer:
         elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             mid = r[0]
             name = _STREAM_BY_ID.get(mid) or {148: "AUTOPILOT_VERSION"}.get(mid)
-            m = self._message(link, name) if name else None
-            result = Result.ACCEPTED if m is not None else Result.DENIED
-            if m is not None:
+            ok = name is not None and (name not in _STATE_MESSAGES or self._state() is not None)
+            result = Result.ACCEPTED if ok else Result.DENIED
+            if ok:
 
-                def after(link: Link = link, m: Any = m) -> None:
-                    link.send(m)
+                def after(link: Link = link, name: str = name) -> None:
+                    self._send_stream(link, name)  # after the ACK, so packed (and numbered) after it
 
         elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             result = Result.ACCEPTED
@@ -755,7 +904,8 @@ class SimServer:
         else:
             s.interval = interval_us * 1e-6
         s.next_due = self.clock.t
-        self._next_publish = -math.inf  # the schedule changed: scan it at the next step
+        link.active, link.next_due = None, -math.inf  # the schedule changed: scan it at the next step
+        self._next_publish = -math.inf
         return Result.ACCEPTED
 
     # setpoints
@@ -776,15 +926,14 @@ class SimServer:
         if tm & 64:  # THROTTLE_IGNORE: keep the last thrust
             last = v.setpoint
             thrust = last.thrust if isinstance(last, (RatesThrust, AttitudeThrust)) else v.params["MPC_THR_HOVER"]
-        rates = np.array(
-            [
-                0.0 if tm & 1 else msg.body_roll_rate,
-                0.0 if tm & 2 else msg.body_pitch_rate,
-                0.0 if tm & 4 else msg.body_yaw_rate,
-            ]
+        r = (
+            0.0 if tm & 1 else msg.body_roll_rate,
+            0.0 if tm & 2 else msg.body_pitch_rate,
+            0.0 if tm & 4 else msg.body_yaw_rate,
         )
-        if not np.all(np.isfinite(rates)) or not math.isfinite(thrust):
+        if not (math.isfinite(r[0]) and math.isfinite(r[1]) and math.isfinite(r[2]) and math.isfinite(thrust)):
             return
+        rates = np.array(r)
         if tm & 128:
             v.offer_setpoint(RatesThrust(rates, thrust))
         else:

@@ -131,6 +131,10 @@ class X4Plant:
         if np.any(np.abs(inertia - np.diag(np.diag(inertia))) > 0.0):
             raise ValueError("the plant takes a diagonal inertia (body axes = principal axes)")
         self._inertia = tuple(float(v) for v in np.diag(inertia))
+        p, pert = self.params, self.perturbations
+        drag = None if pert.drag is None else tuple(float(c) for c in pert.drag)
+        # what _derivative reads on every call, looked up once (the same floats, so the same results)
+        self._constants = (p.mass, p.mass * p.gravity, drag, pert.torque_surge_amplitude)
 
     def derivative(self, t: float, x: np.ndarray, thrust: float, torque: np.ndarray) -> np.ndarray:
         """Time derivative of the stacked state ``(xi, V, q, Omega)`` for the wrench ``(T, Gamma)``."""
@@ -139,26 +143,23 @@ class X4Plant:
     def _derivative(self, t: float, x: list[float], thrust: float, torque: list[float]) -> list[float]:
         # Written out in floats: on 3-vectors this is ~10x faster than numpy, and the plant is the
         # innermost loop of every simulation. The numpy form of each line is in the comment.
-        p = self.params
+        m, mg, drag, amp = self._constants
         _, _, _, v1, v2, v3, qw, qx, qy, qz, w1, w2, w3 = x
         n2 = qw * qw + qx * qx + qy * qy + qz * qz  # R(q / |q|) without the square root
         s = 2.0 / n2
         r11, r12, r13 = 1.0 - s * (qy * qy + qz * qz), s * (qx * qy - qw * qz), s * (qx * qz + qw * qy)
         r21, r22, r23 = s * (qx * qy + qw * qz), 1.0 - s * (qx * qx + qz * qz), s * (qy * qz - qw * qx)
         r31, r32, r33 = s * (qx * qz - qw * qy), s * (qy * qz + qw * qx), 1.0 - s * (qx * qx + qy * qy)
-        mg = p.mass * p.gravity
         f1, f2, f3 = mg * r31, mg * r32, mg * r33 - thrust  # (60): F = -T E3 + m g R^T E3
-        if self.perturbations.drag is not None:  # (69) with Delta = D of (72)
-            c1, c2, c3 = self.perturbations.drag
+        if drag is not None:  # (69) with Delta = D of (72)
+            c1, c2, c3 = drag
             f1, f2, f3 = f1 - c1 * abs(v1) * v1, f2 - c2 * abs(v2) * v2, f3 - c3 * abs(v3) * v3
-        m = p.mass
         ix, iy, iz = self._inertia
         g1, g2, g3 = torque
         a1 = (g1 - (w2 * iz * w3 - w3 * iy * w2)) / ix  # (4): I dOmega = -Omega x I Omega + Gamma
         a2 = (g2 - (w3 * ix * w1 - w1 * iz * w3)) / iy
         a3 = (g3 - (w1 * iy * w2 - w2 * ix * w1)) / iz
-        if self.perturbations.torque_surge_amplitude is not None:  # (70)-(71)
-            amp = self.perturbations.torque_surge_amplitude
+        if amp is not None:  # (70)-(71)
             a2 += amp * 0.1 * math.cos(t / 10.0) * math.sin(t / 5.0)
             a3 += amp * math.cos(t / 5.0) * math.sin(t / 10.0)
         return [
@@ -191,12 +192,15 @@ class X4Plant:
 
     def advance(self, state: PlantState, dt: float, steps: int, thrust: float, torque: np.ndarray) -> PlantState:
         """``steps`` RK4 steps of length ``dt`` with the wrench ``(T, Gamma)`` held (zero-order hold)."""
-        x = [float(v) for v in state.as_vector()]
-        thrust, torque_list = float(thrust), [float(v) for v in torque]
+        # (tolist: the same floats as float() of each element, without the concatenation and the copies)
+        x = state.position.tolist() + state.velocity.tolist() + state.quaternion.tolist() + state.omega.tolist()
+        thrust = float(thrust)
+        torque_list = torque.tolist() if isinstance(torque, np.ndarray) else [float(v) for v in torque]
         t0 = state.time
         for k in range(steps):
             x = self._rk4(t0 + k * dt, x, dt, thrust, torque_list)
-        return PlantState.from_vector(np.array(x), t0 + steps * dt)
+        array = np.array
+        return PlantState(array(x[0:3]), array(x[3:6]), array(x[6:10]), array(x[10:13]), t0 + steps * dt)
 
     def step_wrench(self, state: PlantState, dt: float, thrust: float, torque: np.ndarray) -> PlantState:
         """One RK4 step of length ``dt`` with the wrench held constant, then ``q <- q / |q|``."""

@@ -130,14 +130,16 @@ class _Schedule:
         self.period = 1.0 / rate if rate > 0.0 else math.inf
         self.next: float | None = None
 
+    def pending(self, t: float) -> bool:
+        """Whether :meth:`due` would fire at ``t`` (without firing)."""
+        return math.isfinite(self.period) and (self.next is None or t >= self.next - 1e-9)
+
     def due(self, t: float) -> bool:
-        if not math.isfinite(self.period):
+        if not self.pending(t):
             return False
-        if self.next is None or t >= self.next - 1e-9:
-            nxt = (self.next if self.next is not None else t) + self.period
-            self.next = nxt if nxt > t + 1e-9 else t + self.period
-            return True
-        return False
+        nxt = (self.next if self.next is not None else t) + self.period
+        self.next = nxt if nxt > t + 1e-9 else t + self.period
+        return True
 
 
 class SensorSuite:
@@ -153,15 +155,33 @@ class SensorSuite:
         self._queue: list[tuple[float, int, Sample]] = []
         self._seq = 0
 
+    def idle(self, t: float) -> bool:
+        """True if :meth:`step` at ``t`` would sample nothing and deliver nothing (so it can be skipped)."""
+        if self._queue and self._queue[0][0] <= t + 1e-9:
+            return False
+        return not (self._imu_s.pending(t) or self._att_s.pending(t) or self._vel_s.pending(t))
+
+    def velocity_due(self, t: float) -> bool:
+        """True if :meth:`step` at ``t`` samples the velocity (else its ``velocity_ned`` is not read)."""
+        return self._vel_s.pending(t)
+
     def _push(self, deliver: float, sample: Sample) -> None:
         heapq.heappush(self._queue, (deliver, self._seq, sample))
         self._seq += 1
 
     def step(
-        self, t: float, quaternion: np.ndarray, omega: np.ndarray, velocity_ned: np.ndarray, specific_force: np.ndarray
+        self,
+        t: float,
+        quaternion: np.ndarray,
+        omega: np.ndarray,
+        velocity_ned: np.ndarray | None,
+        specific_force: np.ndarray,
     ) -> list[Sample]:
-        """Sample what is due at ``t`` from the true state and return what has arrived by ``t``."""
+        """Sample what is due at ``t`` from the true state and return what has arrived by ``t``.
+
+        ``velocity_ned`` may be None when :meth:`velocity_due` is False (it is not read then)."""
         if self._vel_s.due(t):
+            assert velocity_ned is not None, "velocity_ned is needed: the velocity is due"
             v = velocity_ned + self.cfg.velocity_noise * self.rng.standard_normal(3)
             self._push(t + self.cfg.velocity_latency, VelocitySample(t, v))
         if self._att_s.due(t):

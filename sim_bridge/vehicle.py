@@ -427,8 +427,8 @@ class Vehicle:
 
     def _draw_imu_noise(self) -> None:
         c = self.config
-        self._accel_noise = self.rng.normal(0.0, c.accel_noise, 3) if c.accel_noise > 0.0 else np.zeros(3)
-        self._gyro_noise = self.rng.normal(0.0, c.gyro_noise, 3) if c.gyro_noise > 0.0 else np.zeros(3)
+        self._accel_noise = self.rng.normal(0.0, c.accel_noise, 3) if c.accel_noise > 0.0 else _ZERO3
+        self._gyro_noise = self.rng.normal(0.0, c.gyro_noise, 3) if c.gyro_noise > 0.0 else _ZERO3
 
     def _say(self, severity: int, text: str) -> None:
         self.statustext.append((severity, text))
@@ -585,16 +585,25 @@ class Vehicle:
 
     # -- controllers ------------------------------------------------------------------------------------
     def _rate_control(self, rates_sp: np.ndarray, dt: float) -> np.ndarray:
-        p = self.params
-        kp = np.array([p["SIM_RATE_RP_P"], p["SIM_RATE_RP_P"], p["SIM_RATE_Y_P"]])
-        ki = np.array([p["SIM_RATE_RP_I"], p["SIM_RATE_RP_I"], p["SIM_RATE_Y_I"]])
-        w = self.state.omega
-        err = rates_sp - w
+        """Rate PI with gyroscopic feed-forward: ``I (kp e + ki int e) + w x I w`` (scalar arithmetic on
+        purpose: this runs every physics step, numpy on 3-vectors is several times slower)."""
+        p = self.params.values
+        kp = (p["SIM_RATE_RP_P"], p["SIM_RATE_RP_P"], p["SIM_RATE_Y_P"])
+        ki = (p["SIM_RATE_RP_I"], p["SIM_RATE_RP_I"], p["SIM_RATE_Y_I"])
+        w1, w2, w3 = w = self.state.omega.tolist()
+        sp = rates_sp.tolist()
+        err = [sp[0] - w1, sp[1] - w2, sp[2] - w3]
+        integ = self._rate_integ.tolist()
         if not self.on_ground and not self.saturated:
-            # (np.minimum / np.maximum: the same values as np.clip, several times cheaper on 3-vectors)
-            self._rate_integ = np.minimum(np.maximum(self._rate_integ + err * dt, -0.5), 0.5)
-        inertia = self.vp.inertia
-        return inertia @ (kp * err + ki * self._rate_integ) + cross(w, inertia @ w)
+            integ = [min(max(integ[i] + err[i] * dt, -0.5), 0.5) for i in range(3)]
+            self._rate_integ = np.array(integ)
+        ix, iy, iz = self.plant._inertia  # diagonal (the plant refuses any other)
+        u = [kp[i] * err[i] + ki[i] * integ[i] for i in range(3)]
+        return np.array([
+            ix * u[0] + (w[1] * (iz * w3) - w[2] * (iy * w2)),
+            iy * u[1] + (w[2] * (ix * w1) - w[0] * (iz * w3)),
+            iz * u[2] + (w[0] * (iy * w2) - w[1] * (ix * w1)),
+        ])  # fmt: skip
 
     def _attitude_control(self, q_sp: np.ndarray, rates_ff: np.ndarray) -> np.ndarray:
         p = self.params
@@ -697,12 +706,12 @@ class Vehicle:
     def _measured_specific_force(self) -> np.ndarray:
         if self.on_ground:
             return self.state.rotation.T @ (-self.vp.gravity * E3)
-        f = -self.thrust * E3
-        pert = self.plant.perturbations
-        if pert.drag is not None:
-            v = self.state.velocity
-            f = f - pert.drag * np.abs(v) * v
-        return f / self.vp.mass
+        m = self.vp.mass
+        drag = self.plant.perturbations.drag
+        if drag is None:
+            return np.array([-0.0, -0.0, -self.thrust / m])  # (-T e3) / m, signed zeros included
+        v = self.state.velocity
+        return (-self.thrust * E3 - drag * np.abs(v) * v) / m
 
     def _touch_down(self) -> None:
         s = self.state
@@ -748,10 +757,10 @@ class Vehicle:
         self._draw_imu_noise()
 
 
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False  # shared: the noise of a noiseless IMU
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
-
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a x b`` for 3-vectors (np.cross is slow on single vectors)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
