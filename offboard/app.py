@@ -657,13 +657,18 @@ class Telemetry:
         self.vehicle_time: float | None = None  # newest vehicle timestamp seen
         self.rejected = 0
         self.statustext: list[str] = []
+        self._handlers: dict[str, Callable[[Any], None] | None] = {}  # message type -> _on_<type>
 
     def __call__(self, msg: Any) -> None:
         if msg.get_srcSystem() != self.target[0]:
             return
         if self.target[1] != 0 and msg.get_srcComponent() != self.target[1]:
             return
-        handler = getattr(self, "_on_" + msg.get_type().lower(), None)
+        kind = msg.get_type()
+        try:
+            handler = self._handlers[kind]
+        except KeyError:
+            handler = self._handlers[kind] = getattr(self, "_on_" + kind.lower(), None)
         if handler is not None:
             handler(msg)
 
@@ -671,9 +676,9 @@ class Telemetry:
         if self.vehicle_time is None or t > self.vehicle_time:
             self.vehicle_time = t
 
-    def _sample(self, sample: Sample, *, state: bool) -> bool:
-        arrays = [v for v in vars(sample).values() if isinstance(v, np.ndarray)]
-        if not all(np.all(np.isfinite(a)) for a in arrays) or not math.isfinite(sample.t):
+    def _sample(self, sample: Sample, values: tuple[float, ...], *, state: bool) -> bool:
+        """Hands ``sample`` on if its time and ``values`` (the message fields its arrays are made of) are finite."""
+        if not all(map(math.isfinite, values)) or not math.isfinite(sample.t):
             self.rejected += 1
             return False
         self._clock(sample.t)
@@ -714,10 +719,8 @@ class Telemetry:
 
     def _on_highres_imu(self, msg: Any) -> None:
         t = msg.time_usec * 1e-6
-        self._sample(
-            ImuSample(t, np.array([msg.xacc, msg.yacc, msg.zacc]), np.array([msg.xgyro, msg.ygyro, msg.zgyro])),
-            state=True,
-        )
+        acc, gyro = (msg.xacc, msg.yacc, msg.zacc), (msg.xgyro, msg.ygyro, msg.zgyro)
+        self._sample(ImuSample(t, np.array(acc), np.array(gyro)), acc + gyro, state=True)
 
     def _on_attitude_quaternion(self, msg: Any) -> None:
         t = msg.time_boot_ms * 1e-3
@@ -726,15 +729,17 @@ class Telemetry:
         if not 0.5 < n < 1.5:
             self.rejected += 1
             return
-        if self._sample(AttitudeSample(t, q / n, np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])), state=True):
+        w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        if self._sample(AttitudeSample(t, q / n, np.array(w)), w, state=True):  # q is finite: 0.5 < |q| < 1.5
             self.attitude_at = self.listener.time()
 
     def _on_local_position_ned(self, msg: Any) -> None:
         t = msg.time_boot_ms * 1e-3
-        pos, vel = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
-        if np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)):
+        values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+        pos, vel = np.array(values[:3]), np.array(values[3:])
+        if all(map(math.isfinite, values)):
             self.position, self.velocity_ned = pos, vel
-        self._sample(PositionSample(t, pos, vel), state=False)
+        self._sample(PositionSample(t, pos, vel), values, state=False)
 
     def _on_odometry(self, msg: Any) -> None:
         t = msg.time_usec * 1e-6
@@ -744,12 +749,13 @@ class Telemetry:
             self.rejected += 1
             return
         q = q / n
-        pos = np.array([msg.x, msg.y, msg.z])
-        vel = np.array([msg.vx, msg.vy, msg.vz])
+        values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        pos = np.array(values[:3])
+        vel = np.array(values[3:6])
         if msg.child_frame_id not in (MAV_FRAME_BODY_FRD, MAV_FRAME_BODY_NED):
-            vel = quat_to_rot(q).T @ vel  # given in the local frame
-        sample = OdometrySample(t, pos, q, vel, np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]))
-        if self._sample(sample, state=True):
+            vel = quat_to_rot(q).T @ vel  # given in the local frame (finite with q and the given velocity)
+        sample = OdometrySample(t, pos, q, vel, np.array(values[6:]))
+        if self._sample(sample, values, state=True):
             self.attitude_at = self.listener.time()
             if self.position is None:
                 self.position, self.velocity_ned = pos, quat_to_rot(q) @ vel

@@ -299,7 +299,7 @@ class MavLink:
                 self.connected.set()
         self.stats.rx_bytes += len(data)
         try:
-            msgs = self._parser.parse_buffer(data) or []
+            msgs = (self._datagram(data) if addr is not None else None) or self._parser.parse_buffer(data) or []
         except Exception as exc:  # robust parsing should not raise; never let a packet kill the link
             log.debug("parser raised %r; resetting the parser", exc)
             msgs = []
@@ -330,6 +330,26 @@ class MavLink:
                     fn(msg)
                 except Exception:
                     log.exception("link listener %r failed on %s", fn, msg.get_type())
+
+    def _datagram(self, data: bytes) -> list[Any] | None:
+        """The messages of a datagram of whole, unsigned MAVLink 2 packets (what a MAVLink 2 sender puts in
+        one), each decoded by pymavlink's ``decode`` without its byte-by-byte parser; None for anything else
+        (another framing, a signature, a bad CRC, a cut packet): the robust parser then reads the datagram."""
+        out = []
+        i, n = 0, len(data)
+        decode = self._parser.decode
+        try:
+            while i < n:
+                if data[i] != 0xFD or n - i < 12 or data[i + 2] != 0:  # magic, header + CRC, incompat flags
+                    return None
+                end = i + 12 + data[i + 1]
+                if end > n:
+                    return None
+                out.append(decode(bytearray(data[i:end])))
+                i = end
+        except Exception:  # pymavlink's MAVError (bad CRC, bad length ...)
+            return None
+        return out
 
     def _count_rx(self, msg: Any) -> None:
         st = self.stats
