@@ -1,12 +1,12 @@
 """Error-state (multiplicative) EKF for attitude, NED velocity, gyro bias and accelerometer bias.
 
-The covariance algebra runs on filterpy (12-dimensional error state, ``x`` kept at zero between steps): the
-nonlinear parts - nominal propagation, innovations, Jacobians - are ours (:mod:`estimator.models`), and what is
-left for the error state is a *linear* Kalman step, so the class that fits is
-:class:`filterpy.kalman.KalmanFilter`: ``predict(F=F, Q=Q)`` and ``update(y, R=R, H=H)`` (Joseph form), with
-``inv = numpy.linalg.inv``. (``ExtendedKalmanFilter.update`` computes the same but through callables and
-``scipy.linalg.inv``, about 10 us slower per predict+update; the algebra is identical.)
-After each update the error estimate is injected into the nominal state and ``P <- G P G^T``.
+The nonlinear parts - nominal propagation, innovations, Jacobians - are :mod:`estimator.models`; what is left
+for the 12-dimensional error state (kept at zero between steps) is a *linear* Kalman step: ``P <- F P F^T + Q``
+and the Joseph-form update (:func:`estimator.models.innovation`, :func:`estimator.models.joseph_update`: the
+algebra of ``filterpy.kalman.KalmanFilter.predict`` / ``update``, which the tests check them against, without
+its generic per-call bookkeeping, which cost more than the 12x12 algebra itself). After each update the
+error estimate is injected into the nominal state and ``P <- G P G^T``. The nominal state is kept as tuples
+of floats (the hot path is scalar Python; numpy only for the 12x12 products).
 
 Timing. Every sample is processed at its own timestamp, never at its arrival time:
 
@@ -15,7 +15,10 @@ Timing. Every sample is processed at its own timestamp, never at its arrival tim
 - a measurement stamped inside the newest step waits (``pending``) for the IMU sample that closes its step,
   then is fused after propagating exactly to its stamp;
 - a measurement stamped *before* the newest IMU sample (latency) is inserted into the stored history and the
-  filter is replayed from the snapshot before it (buffer + replay, ``max_delay`` deep);
+  filter is replayed from the snapshot before it (buffer + replay, ``max_delay`` deep) - but only up to the
+  step that contains it, which decides the measurement (gate) at once; the steps after it are re-run when the
+  newest state is next needed (the next IMU sample, or any read), so several delayed measurements arriving
+  between two IMU samples cost one replay of the steps after them;
 - when the IMU is silent for ``imu_timeout`` while measurements keep arriving, *virtual* steps holding the
   last IMU sample are created at the measurements' stamps, with extra process noise (``gap_*_walk``); the
   same noise is added to any step longer than ``imu_gap``.
@@ -35,28 +38,22 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from estimator.config import EstimatorConfig, chi2_ppf
 from estimator.models import (
-    E3,
-    H_ATTITUDE,
-    H_VELOCITY_NED,
     N_ERR,
     attitude_residual,
-    error_transition,
-    exp_so3,
-    inject,
+    innovation,
+    joseph_update,
     output_jacobian,
     predict_step,
-    quat_times_exp,
+    quat_times_exp_floats,
     quat_to_rot_fast,
     reset_jacobian_attitude,
     velocity_body_jacobian,
-    velocity_body_predict,
 )
 
-_ZERO3 = np.zeros(3)
+_ZERO3 = (0.0, 0.0, 0.0)
 _SOURCE_REORDER = 3  # consecutive older stamps from one source before its newest stamp is distrusted
 _FROZEN_SIGMA = 1e-6  # 1-sigma of b_a when estimate_accel_bias is off: b_a stays ~0, P stays positive definite
 
@@ -97,11 +94,12 @@ class _Meas:
 
 
 class _Step:
-    """IMU sample closing the interval ``(t_prev, t]``, the measurements inside it, and the state at ``t``."""
+    """IMU sample closing the interval ``(t_prev, t]`` (readings as float tuples), the measurements inside it,
+    and the state at ``t``."""
 
     __slots__ = ("P", "accel", "ba", "bg", "gyro", "meas", "q", "t", "v", "virtual")
 
-    def __init__(self, t: float, gyro: np.ndarray | None, accel: np.ndarray | None, virtual: bool) -> None:
+    def __init__(self, t: float, gyro: tuple | None, accel: tuple | None, virtual: bool) -> None:
         self.t = t
         self.gyro = gyro
         self.accel = accel
@@ -126,15 +124,12 @@ class ErrorStateEkf:
 
     def __init__(self, config: EstimatorConfig | None = None, *, record_nis: bool = False) -> None:
         self.cfg = cfg = config or EstimatorConfig()
-        self.kf = KalmanFilter(dim_x=N_ERR, dim_z=3)
-        self.kf.inv = np.linalg.inv  # 3x3 innovation covariances
-        self.kf.x = np.zeros(N_ERR)  # 1-D so that filterpy's x + K y stays a vector
         self.counters: Counter[str] = Counter()
         self.record_nis = record_nis
         self.nis: dict[str, list[float]] = {k: [] for k in _SOURCES}
         self._gate = chi2_ppf(cfg.gate_probability, 3)
-        self._r_att = cfg.attitude_noise**2 * np.eye(3)
-        self._r_vel = cfg.velocity_noise**2 * np.eye(3)
+        self._r_att = cfg.attitude_noise**2  # both measurement noises are isotropic: r I
+        self._r_vel = cfg.velocity_noise**2
         self._q_density = np.concatenate(
             (
                 np.full(3, cfg.gyro_noise_density**2),
@@ -146,8 +141,10 @@ class ErrorStateEkf:
         self._gap_density = np.concatenate(
             (np.full(3, cfg.gap_attitude_walk**2), np.full(3, cfg.gap_velocity_walk**2), np.zeros(6))
         )
-        self._x_zero = np.zeros(N_ERR)
         self._q_cache: dict[tuple[float, bool], np.ndarray] = {}
+        self._q = (1.0, 0.0, 0.0, 0.0)
+        self._v = self._bg = self._ba = _ZERO3
+        self._P = np.eye(N_ERR)
         self.initialized = False
         self._reset_bookkeeping()
 
@@ -155,6 +152,7 @@ class ErrorStateEkf:
     def _reset_bookkeeping(self) -> None:
         self._steps: list[_Step] = []
         self._times: list[float] = []
+        self._valid = -1  # the state is that of _steps[_valid]; the steps after it wait to be re-run (_sync)
         self._pending: list[_Meas] = []
         self._seq = 0
         self._last_src: dict[str, float] = {}
@@ -181,10 +179,10 @@ class ErrorStateEkf:
         cfg = self.cfg
         self._reset_bookkeeping()
         q = np.asarray(quaternion, dtype=float)
-        self.q = quat_times_exp(q / np.linalg.norm(q), _ZERO3)
-        self.v = np.array(velocity_ned, dtype=float)
-        self.bg = np.zeros(3) if gyro_bias is None else np.array(gyro_bias, dtype=float)
-        self.ba = np.zeros(3) if accel_bias is None else np.array(accel_bias, dtype=float)
+        self._q = quat_times_exp_floats(q / np.linalg.norm(q), 0.0, 0.0, 0.0)
+        self._v = _floats3(velocity_ned)
+        self._bg = _ZERO3 if gyro_bias is None else _floats3(gyro_bias)
+        self._ba = _ZERO3 if accel_bias is None else _floats3(accel_bias)
         if covariance is None:
             sig = np.concatenate(
                 (
@@ -195,13 +193,13 @@ class ErrorStateEkf:
                 )
             )
             covariance = np.diag(sig**2)
-        self.kf.P = np.array(covariance, dtype=float)
-        self.kf.x = np.zeros(N_ERR)
+        self._P = np.array(covariance, dtype=float)
         anchor = _Step(float(t), None, None, False)
         self._t_start = anchor.t
         self._store(anchor)
         self._steps.append(anchor)
         self._times.append(anchor.t)
+        self._valid = 0
         self.initialized = True
 
     # -- state snapshots ----------------------------------------------------------------------------
@@ -209,26 +207,60 @@ class ErrorStateEkf:
     def t(self) -> float:
         return self._steps[-1].t if self._steps else math.nan
 
+    # The nominal state and P at the newest step (re-running the steps a delayed measurement left behind).
+    @property
+    def q(self) -> np.ndarray:
+        self._sync()
+        return np.array(self._q)
+
+    @property
+    def v(self) -> np.ndarray:
+        self._sync()
+        return np.array(self._v)
+
+    @property
+    def bg(self) -> np.ndarray:
+        self._sync()
+        return np.array(self._bg)
+
+    @property
+    def ba(self) -> np.ndarray:
+        self._sync()
+        return np.array(self._ba)
+
     @property
     def P(self) -> np.ndarray:
-        return self.kf.P
+        self._sync()
+        return self._P
 
-    # Snapshots hold references, not copies: every operation rebinds q, v, b_g, b_a and P to new arrays
-    # (filterpy's predict/update do too), and the only in-place write (the reset in _fuse) is to the fresh P
-    # that filterpy's update has just returned. The exact-replay test guards this.
+    # Snapshots hold references, not copies: the nominal state is immutable tuples, every operation rebinds P
+    # to a new array, and the only in-place writes (the reset in _fuse) are to the fresh P that the update has
+    # just returned. The exact-replay test guards this.
     def _store(self, s: _Step) -> None:
-        s.q, s.v, s.bg, s.ba, s.P = self.q, self.v, self.bg, self.ba, self.kf.P
+        s.q, s.v, s.bg, s.ba, s.P = self._q, self._v, self._bg, self._ba, self._P
 
     def _load(self, s: _Step) -> None:
-        self.q, self.v, self.bg, self.ba = s.q, s.v, s.bg, s.ba
-        self.kf.P = s.P
+        self._q, self._v, self._bg, self._ba, self._P = s.q, s.v, s.bg, s.ba, s.P
+
+    def _sync(self) -> None:
+        """Bring the state to the newest step: re-run the steps after ``_valid`` (left by a delayed measurement)."""
+        steps = self._steps
+        for i in range(self._valid + 1, len(steps)):
+            self._run_step(steps[i - 1], steps[i])
+        self._valid = len(steps) - 1
 
     # -- propagation --------------------------------------------------------------------------------
-    def _predict(self, dt: float, gyro: np.ndarray, accel: np.ndarray, gap: bool) -> None:
+    def _predict(self, dt: float, g0: tuple, g1: tuple, a0: tuple, a1: tuple, mid: float, gap: bool) -> None:
+        """Propagate over ``dt`` with the readings interpolated at ``mid`` (fraction of the IMU step)."""
         if dt <= 0.0:
             return
-        kf = self.kf
-        self.q, self.v, f_mat = predict_step(self.q, self.v, self.bg, self.ba, gyro, accel, dt, self.cfg.gravity)
+        gyro = (g0[0] + mid * (g1[0] - g0[0]), g0[1] + mid * (g1[1] - g0[1]), g0[2] + mid * (g1[2] - g0[2]))
+        accel = (a0[0] + mid * (a1[0] - a0[0]), a0[1] + mid * (a1[1] - a0[1]), a0[2] + mid * (a1[2] - a0[2]))
+        self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt,
+                                               self.cfg.gravity)  # fmt: skip
+        self._P = f_mat @ self._P @ f_mat.T + self._process_noise(dt, gap)
+
+    def _process_noise(self, dt: float, gap: bool) -> np.ndarray:
         key = (dt, gap)
         q_mat = self._q_cache.get(key)
         if q_mat is None:
@@ -239,7 +271,7 @@ class ErrorStateEkf:
             if len(self._q_cache) > 64:
                 self._q_cache.clear()
             self._q_cache[key] = q_mat
-        kf.predict(F=f_mat, Q=q_mat)
+        return q_mat
 
     def _run_step(self, prev: _Step, step: _Step) -> None:
         """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order.
@@ -254,24 +286,21 @@ class ErrorStateEkf:
         tc = t0
         for m in step.meas:
             if m.t > tc:
-                if tc == t0 and m.t == t1:
-                    self._predict(span, 0.5 * (g0 + g1), 0.5 * (a0 + a1), gap)
-                else:
-                    mid = (0.5 * (tc + m.t) - t0) / span
-                    self._predict(m.t - tc, g0 + mid * (g1 - g0), a0 + mid * (a1 - a0), gap)
+                mid = 0.5 if tc == t0 and m.t == t1 else (0.5 * (tc + m.t) - t0) / span
+                self._predict(m.t - tc, g0, g1, a0, a1, mid, gap)
                 tc = m.t
             self._fuse(m)
         if tc == t0:  # no measurement inside: the whole step with the mean of its two samples
-            self._predict(span, 0.5 * (g0 + g1), 0.5 * (a0 + a1), gap)
+            self._predict(span, g0, g1, a0, a1, 0.5, gap)
         elif t1 > tc:
-            mid = (0.5 * (tc + t1) - t0) / span
-            self._predict(t1 - tc, g0 + mid * (g1 - g0), a0 + mid * (a1 - a0), gap)
-        p = self.kf.P
-        self.kf.P = 0.5 * (p + p.T)  # once per step: predictions and Joseph updates are symmetric to rounding
+            self._predict(t1 - tc, g0, g1, a0, a1, (0.5 * (tc + t1) - t0) / span, gap)
+        p = self._P
+        self._P = 0.5 * (p + p.T)  # once per step: predictions and Joseph updates are symmetric to rounding
         self._store(step)
 
     def _append_step(self, step: _Step) -> None:
         """Close the newest step with ``step``: take the pending measurements inside it and run it."""
+        self._sync()
         inside = [m for m in self._pending if m.t <= step.t]
         if inside:
             self._pending = [m for m in self._pending if m.t > step.t]
@@ -284,20 +313,29 @@ class ErrorStateEkf:
         if k > 0:
             del self._steps[:k]
             del self._times[:k]
+        self._valid = len(self._steps) - 1
 
-    def _replay_from(self, k: int) -> None:
-        """Re-run steps ``k..`` from the snapshot of step ``k - 1``."""
+    def _replay_to(self, k: int) -> None:
+        """Re-run step ``k`` (a measurement was added to it) from the snapshot of step ``k - 1`` - or, if steps
+        before ``k`` are still waiting to be re-run, from the oldest of them. The steps after ``k`` wait for
+        :meth:`_sync`."""
         self.counters["replays"] += 1
-        self._load(self._steps[k - 1])
-        for i in range(k, len(self._steps)):
-            self._run_step(self._steps[i - 1], self._steps[i])
+        if k <= self._valid:
+            self._load(self._steps[k - 1])
+            start = k
+        else:
+            start = self._valid + 1
+        steps = self._steps
+        for i in range(start, k + 1):
+            self._run_step(steps[i - 1], steps[i])
+        self._valid = k
 
     # -- inputs ---------------------------------------------------------------------------------------
     def push_imu(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> bool:
         """An IMU sample (rate rad/s and specific force m/s^2, body FRD) stamped ``t``. True if used."""
-        gyro = np.asarray(gyro, dtype=float)
-        accel = np.asarray(accel, dtype=float)
-        if not (math.isfinite(t) and math.isfinite(float(gyro @ gyro) + float(accel @ accel))):
+        g = _floats3(gyro)
+        a = _floats3(accel)
+        if not (math.isfinite(t) and math.isfinite(g[0] + g[1] + g[2] + a[0] + a[1] + a[2])):
             self.counters["imu_nonfinite"] += 1
             return False
         if not self.initialized:
@@ -305,8 +343,8 @@ class ErrorStateEkf:
             return False
         last = self._steps[-1].t
         if t == last and len(self._steps) == 1 and self._steps[0].gyro is None:
-            self._steps[0].gyro, self._steps[0].accel = gyro, accel  # first sample at the alignment time
-            self._last_imu_t, self._last_gyro = t, gyro
+            self._steps[0].gyro, self._steps[0].accel = g, a  # first sample at the alignment time
+            self._last_imu_t, self._last_gyro = t, g
             self.counters["imu"] += 1
             return True
         if t == self._last_imu_t:
@@ -319,46 +357,52 @@ class ErrorStateEkf:
             self.counters["imu_out_of_order"] += 1
             self._backwards += 1
             if self._backwards >= self.cfg.clock_reset_samples:
-                self._clock_reset(t, gyro, accel)
+                self._clock_reset(t, g, a)
                 return True
             return False
         self._backwards = 0
         if math.isfinite(self._last_imu_t) and t - last > self.cfg.max_imu_outage:
             # a forward jump of the IMU clock (or an outage longer than we are willing to dead-reckon)
             self.counters["imu_time_jump"] += 1
-            self._clock_reset(t, gyro, accel, lost=self.cfg.max_imu_outage)
+            self._clock_reset(t, g, a, lost=self.cfg.max_imu_outage)
             return True
         if math.isfinite(self._last_imu_t):
             self._imu_dt = t - self._last_imu_t
         self._since_imu = 0
-        self._append_step(_Step(t, gyro, accel, False))
+        self._append_step(_Step(t, g, a, False))
         self._last_imu_t = t
-        self._last_gyro = gyro
+        self._last_gyro = g
         self.counters["imu"] += 1
         return True
 
-    def _clock_reset(self, t: float, gyro: np.ndarray, accel: np.ndarray, lost: float | None = None) -> None:
+    def _clock_reset(self, t: float, gyro: tuple, accel: tuple, lost: float | None = None) -> None:
         """Accept a new IMU time base: keep the state, widen P over the time lost meanwhile."""
         if lost is None:
             lost = self._backwards * (self._imu_dt if math.isfinite(self._imu_dt) else self.cfg.imu_gap)
-        q, v, bg, ba, p = self.q, self.v, self.bg, self.ba, self.kf.P
+        self._sync()
+        q, v, bg, ba, p = self._q, self._v, self._bg, self._ba, self._P
         self.counters["clock_resets"] += 1
         self._reset_bookkeeping()
-        self.kf.P = p + np.diag(self._gap_density * lost)
-        self.q, self.v, self.bg, self.ba = q, v, bg, ba
+        self._P = p + np.diag(self._gap_density * lost)
+        self._q, self._v, self._bg, self._ba = q, v, bg, ba
         anchor = _Step(t, gyro, accel, False)
         self._store(anchor)
         self._steps.append(anchor)
         self._times.append(t)
+        self._valid = 0
         self._last_imu_t = t
         self._last_gyro = gyro
 
-    def _held_imu(self) -> tuple[np.ndarray, np.ndarray]:
+    def _held_imu(self) -> tuple[tuple, tuple]:
         """The newest IMU sample, or (before any) the readings of a vehicle at rest in this attitude."""
         last = self._steps[-1]
         if last.gyro is not None:
             return last.gyro, last.accel
-        return self.bg.copy(), self.ba - self.cfg.gravity * (quat_to_rot_fast(self.q).T @ E3)
+        self._sync()
+        g = self.cfg.gravity
+        r = quat_to_rot_fast(self._q)
+        ba = self._ba
+        return self._bg, (ba[0] - g * r[2, 0], ba[1] - g * r[2, 1], ba[2] - g * r[2, 2])
 
     def push_attitude(self, t: float, quaternion: np.ndarray) -> str:
         """An attitude quaternion (w, x, y, z; body -> NED) describing time ``t``. Returns what became of it:
@@ -368,11 +412,15 @@ class ErrorStateEkf:
         if q.shape != (4,):
             self.counters["attitude_invalid"] += 1
             return "invalid"
-        n2 = float(q @ q)
+        qf = q.tolist()
+        n2 = qf[0] * qf[0] + qf[1] * qf[1] + qf[2] * qf[2] + qf[3] * qf[3]
         if math.isfinite(n2) and not 0.25 < n2 < 2.25:
             self.counters["attitude_invalid"] += 1
             return "invalid"
-        return self._push_meas(t, "attitude", q / math.sqrt(n2) if math.isfinite(n2) else q, n2)
+        if math.isfinite(n2):
+            inv = 1.0 / math.sqrt(n2)
+            qf = [x * inv for x in qf]
+        return self._push_meas(t, "attitude", tuple(qf), n2)
 
     def push_velocity_ned(self, t: float, velocity_ned: np.ndarray) -> str:
         """A NED velocity (m/s, LOCAL_POSITION_NED vx vy vz) describing time ``t``; returns as push_attitude."""
@@ -387,10 +435,11 @@ class ErrorStateEkf:
         if z.shape != (3,):
             self.counters[f"{kind}_invalid"] += 1
             return "invalid"
-        return self._push_meas(t, kind, z)
+        zf = tuple(z.tolist())
+        return self._push_meas(t, kind, zf, zf[0] * zf[0] + zf[1] * zf[1] + zf[2] * zf[2])
 
-    def _push_meas(self, t: float, kind: str, z: np.ndarray, sq: float | None = None) -> str:
-        if not (math.isfinite(t) and math.isfinite(float(z @ z) if sq is None else sq)):
+    def _push_meas(self, t: float, kind: str, z: tuple, sq: float) -> str:
+        if not (math.isfinite(t) and math.isfinite(sq)):
             self.counters[f"{kind}_nonfinite"] += 1
             return "nonfinite"
         if not self.initialized:
@@ -443,32 +492,31 @@ class ErrorStateEkf:
             step.meas.append(m)
             step.meas.sort(key=_meas_order)
             self.counters[f"{kind}_delayed"] += 1
-            self._replay_from(k)
+            self._replay_to(k)
         return m.decision or "pending"
 
     # -- measurement update -------------------------------------------------------------------------
     def _fuse(self, m: _Meas) -> None:
-        """Gate (first time only; replays reuse the decision), update through filterpy, inject, reset."""
-        if m.kind == "attitude":
-            y = attitude_residual(self.q, m.z)
-            h, r_m, blk = H_ATTITUDE, self._r_att, slice(0, 3)
-        elif m.kind == "velocity":
-            y = m.z - self.v
-            h, r_m, blk = H_VELOCITY_NED, self._r_vel, slice(3, 6)
-        else:  # velocity_body
-            r = quat_to_rot_fast(self.q)
-            y = m.z - velocity_body_predict(r, self.v)
-            h, r_m, blk = velocity_body_jacobian(r, self.v), self._r_vel, slice(3, 6)
-        kf = self.kf
-        p_prior = kf.P  # filterpy rebinds P on update, so this reference stays the prior
-        if m.decision == "reset":
-            kf.P = self._inflated(p_prior, blk, y)
+        """Gate (first time only; replays reuse the decision), update (Joseph form), inject, reset."""
         if m.decision == "reject":
             return
-        kf.x = self._x_zero
-        kf.update(y, R=r_m, H=h)
-        if m.decision is None:  # first time: NIS from filterpy's S^-1, then decide
-            nis = float(y @ kf.SI @ y)
+        h = None
+        if m.kind == "attitude":
+            y = attitude_residual(self._q, m.z).tolist()
+            r_m, j = self._r_att, 0
+        elif m.kind == "velocity":
+            v, z = self._v, m.z
+            y = [z[0] - v[0], z[1] - v[1], z[2] - v[2]]
+            r_m, j = self._r_vel, 3
+        else:  # velocity_body
+            r = quat_to_rot_fast(self._q)
+            y = (np.asarray(m.z) - r.T @ np.array(self._v)).tolist()
+            h, r_m, j = velocity_body_jacobian(r, np.array(self._v)), self._r_vel, 3
+        p = self._P
+        if m.decision == "reset":
+            p = _inflated(p, j, y)
+        pht, s_inv, nis = innovation(p, y, r_m, h, j)
+        if m.decision is None:  # first time: NIS of the prior, then decide
             m.nis = nis
             if self.record_nis:
                 self.nis[m.kind].append(nis)
@@ -479,32 +527,27 @@ class ErrorStateEkf:
                 m.decision = "reset"
                 self._rejects[m.kind] = 0
                 self.counters[f"{m.kind}_gate_resets"] += 1
-                kf.P = self._inflated(p_prior, blk, y)
-                kf.x = np.zeros(N_ERR)
-                kf.update(y, R=r_m, H=h)
+                p = _inflated(p, j, y)
+                pht, s_inv, _ = innovation(p, y, r_m, h, j)
             else:
                 m.decision = "reject"
                 self._rejects[m.kind] += 1
                 self.counters[f"{m.kind}_rejected"] += 1
-                kf.P = p_prior
-                kf.x = np.zeros(N_ERR)
                 return
             self.counters[m.kind] += 1
-        dx = kf.x  # filterpy rebinds x (x + K y), so _x_zero itself is never modified
-        kf.x = self._x_zero
-        self.q, self.v, self.bg, self.ba = inject(self.q, self.v, self.bg, self.ba, dx)
+        p, dx = joseph_update(p, pht, s_inv, y, r_m, h, j)
+        d = dx.tolist()
+        q0 = self._q
+        self._q = quat_times_exp_floats(q0, d[0], d[1], d[2])
+        v, bg, ba = self._v, self._bg, self._ba
+        self._v = (v[0] + d[3], v[1] + d[4], v[2] + d[5])
+        self._bg = (bg[0] + d[6], bg[1] + d[7], bg[2] + d[8])
+        self._ba = (ba[0] + d[9], ba[1] + d[10], ba[2] + d[11])
         # reset P <- G P G^T with G = blockdiag(I - dtheta^/2, I): only the attitude rows and columns change
-        g3 = reset_jacobian_attitude(dx[0:3])
-        p = kf.P  # Joseph form and G P G^T keep P symmetric to rounding; _predict re-symmetrises each step
-        p[0:3, :] = g3 @ p[0:3, :]
+        g3 = reset_jacobian_attitude(d[0:3])
+        p[0:3, :] = g3 @ p[0:3, :]  # p is the update's fresh array
         p[:, 0:3] = p[:, 0:3] @ g3.T
-
-    @staticmethod
-    def _inflated(p: np.ndarray, blk: slice, y: np.ndarray) -> np.ndarray:
-        """Re-acquisition after persistent gating: widen the state block by the innovation itself."""
-        p = p.copy()
-        p[blk, blk] += np.diag(y * y)
-        return p
+        self._P = p  # Joseph form and G P G^T keep P symmetric to rounding; _run_step re-symmetrises each step
 
     # -- outputs --------------------------------------------------------------------------------------
     def missing(self, t_now: float) -> tuple[str, ...]:
@@ -527,10 +570,11 @@ class ErrorStateEkf:
 
     def degraded(self, t_now: float, p: np.ndarray | None = None) -> tuple[str, ...]:
         miss = self.missing(t_now)
-        p = self.kf.P if p is None else p
+        p = self.P if p is None else p
         out = []
-        att_sigma = math.sqrt(max(float(np.max(np.diag(p)[0:3])), 0.0))
-        vel_sigma = math.sqrt(max(float(np.max(np.diag(p)[3:6])), 0.0))
+        diag = p.diagonal().tolist()
+        att_sigma = math.sqrt(max(max(diag[0:3]), 0.0))
+        vel_sigma = math.sqrt(max(max(diag[3:6]), 0.0))
         if "imu" in miss or "attitude" in miss or att_sigma > self.cfg.max_attitude_sigma:
             out.append("attitude")
         if "imu" in miss or "velocity" in miss or vel_sigma > self.cfg.max_velocity_sigma:
@@ -542,42 +586,58 @@ class ErrorStateEkf:
     def extrapolate(self, t_now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q, v_ned, P)`` (P: full 12x12) at ``t_now``, extrapolated from the newest step with the held IMU
         sample when ``t_now`` is later (at most 1 s); the newest step itself otherwise."""
-        q, v, p = self.q, self.v, self.kf.P
+        q, v, p = self._extrapolate(t_now)
+        return np.array(q), np.array(v), p
+
+    def _extrapolate(self, t_now: float) -> tuple[tuple, tuple, np.ndarray]:
+        self._sync()
+        q, v, p = self._q, self._v, self._P
         dt = min(t_now - self._steps[-1].t, 1.0)
         if dt > 0.0:
             gyro, accel = self._held_imu()
-            w, f = gyro - self.bg, accel - self.ba
-            r = quat_to_rot_fast(q)
-            fm = error_transition(r, w, f, dt)
+            q, v, fm = predict_step(q, v, self._bg, self._ba, gyro, accel, dt, self.cfg.gravity)
             q_diag = (self._q_density + (self._gap_density if dt > self.cfg.imu_gap else 0.0)) * dt
             p = fm @ p @ fm.T + np.diag(q_diag)
-            v = v + dt * (r @ (exp_so3(0.5 * dt * w) @ f)) + (dt * self.cfg.gravity) * E3
-            q = quat_times_exp(q, dt * w)
         return q, v, p
 
     def estimate(self, t_now: float | None = None) -> StateEstimate:
-        """The estimate at ``t_now`` (default: the newest step's time), see :meth:`extrapolate`. Pure read."""
+        """The estimate at ``t_now`` (default: the newest step's time), see :meth:`extrapolate`. Pure read
+        (apart from re-running steps a delayed measurement left behind, which any read does)."""
         if not self.initialized:
             raise RuntimeError("ErrorStateEkf.estimate() before initialize()")
         last = self._steps[-1]
         t_now = last.t if t_now is None else float(t_now)
-        q, v, p = self.extrapolate(t_now)
+        q, v, p = self._extrapolate(t_now)
         r = quat_to_rot_fast(q)
-        j = output_jacobian(r, v)
+        v_ned = np.array(v)
+        j = output_jacobian(r, v_ned)
         cov = j @ p @ j.T
         gyro_var = self.cfg.gyro_noise_density**2 / (self._imu_dt if self._imu_dt > 0 else self.cfg.imu_gap)
         cov[6:9, 6:9] += gyro_var * np.eye(3)
-        omega = self._last_gyro - self.bg if last.gyro is not None else -self.bg
+        bg = np.array(self._bg)
+        omega = np.array(self._last_gyro) - bg if last.gyro is not None else -bg
         return StateEstimate(
             t=t_now,
             rotation=r,
-            velocity=r.T @ v,
+            velocity=r.T @ v_ned,
             omega=omega,
             covariance=0.5 * (cov + cov.T),
             degraded=self.degraded(t_now, p),
             missing=self.missing(t_now),
-            quaternion=q.copy(),
-            velocity_ned=v.copy(),
-            gyro_bias=self.bg.copy(),
-            accel_bias=self.ba.copy(),
+            quaternion=np.array(q),
+            velocity_ned=v_ned,
+            gyro_bias=bg.copy(),
+            accel_bias=np.array(self._ba),
         )
+
+
+def _floats3(x) -> tuple[float, float, float]:
+    a, b, c = np.asarray(x, dtype=float).tolist()
+    return (a, b, c)
+
+
+def _inflated(p: np.ndarray, j: int, y) -> np.ndarray:
+    """Re-acquisition after persistent gating: widen the state block ``j..j+2`` by the innovation itself."""
+    p = p.copy()
+    p[j : j + 3, j : j + 3] += np.diag(np.square(y))
+    return p

@@ -83,7 +83,12 @@ def quat_to_rot_fast(q: np.ndarray) -> np.ndarray:
 
 def quat_times_exp(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """``q * Exp(phi)`` renormalised, sign fixed to ``w >= 0`` (right perturbation of a scalar-first quaternion)."""
-    hx, hy, hz = 0.5 * float(phi[0]), 0.5 * float(phi[1]), 0.5 * float(phi[2])
+    return np.array(quat_times_exp_floats(q, float(phi[0]), float(phi[1]), float(phi[2])))
+
+
+def quat_times_exp_floats(q, px: float, py: float, pz: float) -> tuple[float, float, float, float]:
+    """:func:`quat_times_exp` on floats (``q`` any sequence of 4 floats), for the filter's hot path."""
+    hx, hy, hz = 0.5 * px, 0.5 * py, 0.5 * pz
     h2 = hx * hx + hy * hy + hz * hz
     if h2 < 1e-12:
         dw, a = 1.0 - 0.5 * h2, 1.0 - h2 / 6.0
@@ -93,7 +98,7 @@ def quat_times_exp(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
     return _times_unit(q, dw, a * hx, a * hy, a * hz)
 
 
-def _times_unit(q: np.ndarray, dw: float, dx: float, dy: float, dz: float) -> np.ndarray:
+def _times_unit(q, dw: float, dx: float, dy: float, dz: float) -> tuple[float, float, float, float]:
     """``q * (dw, dx, dy, dz)`` renormalised with ``w >= 0``, in floats (the filter's hot path)."""
     qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
     ow = qw * dw - qx * dx - qy * dy - qz * dz
@@ -103,7 +108,7 @@ def _times_unit(q: np.ndarray, dw: float, dx: float, dy: float, dz: float) -> np
     inv = 1.0 / math.sqrt(ow * ow + ox * ox + oy * oy + oz * oz)
     if ow < 0.0:
         inv = -inv
-    return np.array([ow * inv, ox * inv, oy * inv, oz * inv])
+    return (ow * inv, ox * inv, oy * inv, oz * inv)
 
 
 # -- process model --------------------------------------------------------------------------------
@@ -165,46 +170,90 @@ def _rodrigues_like(alpha: float, beta: float, gamma: float, x: float, y: float,
     )
 
 
-def predict_step(
-    q: np.ndarray,
-    v: np.ndarray,
-    b_g: np.ndarray,
-    b_a: np.ndarray,
-    gyro: np.ndarray,
-    accel: np.ndarray,
-    dt: float,
-    gravity: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(q+, v+, F)``: :func:`propagate_nominal` and :func:`error_transition` in one pass (the filter's hot
-    path: scalar closed forms, few numpy calls; equal to the two reference functions, see the tests)."""
-    f = accel - b_a
-    r = quat_to_rot_fast(q)
+def predict_step(q, v, b_g, b_a, gyro, accel, dt: float, gravity: float) -> tuple[tuple, tuple, np.ndarray]:
+    """``(q+, v+, F)``: :func:`propagate_nominal` and :func:`error_transition` in one pass, the filter's hot path.
+
+    Inputs are sequences of floats (tuples or arrays); ``q+`` and ``v+`` come back as tuples of floats. The
+    nominal maps and the non-identity rows of ``F`` are scalar closed forms (numpy's per-call overhead exceeds
+    the arithmetic of 3x3 blocks), written into ``F`` with one assignment. Equal to the two reference
+    functions to rounding (tests)."""
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    bgx, bgy, bgz = b_g[0], b_g[1], b_g[2]
+    fx, fy, fz = accel[0] - b_a[0], accel[1] - b_a[1], accel[2] - b_a[2]
     hdt = 0.5 * dt
-    hx, hy, hz = hdt * float(gyro[0] - b_g[0]), hdt * float(gyro[1] - b_g[1]), hdt * float(gyro[2] - b_g[2])
+    hx, hy, hz = hdt * (gyro[0] - bgx), hdt * (gyro[1] - bgy), hdt * (gyro[2] - bgz)
     h2 = hx * hx + hy * hy + hz * hz  # h = phi / 2
     if h2 < 1e-12:
         a, b, c = 1.0 - h2 / 6.0, 0.5 - h2 / 24.0, 1.0 / 6.0 - h2 / 120.0
         ch = 1.0 - 0.5 * h2
-        b2, c2 = 0.5 - 4.0 * h2 / 24.0, 1.0 / 6.0 - 4.0 * h2 / 120.0  # same, at phi = 2 h
+        a2, b2, c2 = 1.0 - 4.0 * h2 / 6.0, 0.5 - 4.0 * h2 / 24.0, 1.0 / 6.0 - 4.0 * h2 / 120.0  # at phi = 2 h
     else:
         th = math.sqrt(h2)
         sn, ch = math.sin(th), math.cos(th)
         a, b, c = sn / th, (1.0 - ch) / h2, (th - sn) / (h2 * th)
         tp, p2 = 2.0 * th, 4.0 * h2
-        b2, c2 = (1.0 - math.cos(tp)) / p2, (tp - math.sin(tp)) / (p2 * tp)
-    m = _rodrigues_like(1.0, a, b, hx, hy, hz)  # Exp(phi / 2)
-    jr_half = _rodrigues_like(1.0, -b, c, hx, hy, hz)  # J_r(phi / 2)
-    jr = _rodrigues_like(1.0, -2.0 * b2, 4.0 * c2, hx, hy, hz)  # J_r(phi), K(phi) = 2 K(h)
-    rm = r @ m
-    mf = m @ f
+        sp = math.sin(tp)
+        a2, b2, c2 = sp / tp, (1.0 - math.cos(tp)) / p2, (tp - sp) / (p2 * tp)
+    xx, yy, zz, xy, xz, yz = hx * hx, hy * hy, hz * hz, hx * hy, hx * hz, hy * hz
+    # M = Exp(h) = I + a K + b K^2 with K = h^, K^2 = h h^T - |h|^2 I
+    d = 1.0 - b * h2
+    m00, m01, m02 = d + b * xx, b * xy - a * hz, b * xz + a * hy
+    m10, m11, m12 = b * xy + a * hz, d + b * yy, b * yz - a * hx
+    m20, m21, m22 = b * xz - a * hy, b * yz + a * hx, d + b * zz
+    # R (body -> NED) of the unit quaternion q
+    r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
+    r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
+    r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+    ux, uy, uz = m00 * fx + m01 * fy + m02 * fz, m10 * fx + m11 * fy + m12 * fz, m20 * fx + m21 * fy + m22 * fz
+    v_next = (
+        v[0] + dt * (r00 * ux + r01 * uy + r02 * uz),
+        v[1] + dt * (r10 * ux + r11 * uy + r12 * uz),
+        v[2] + dt * (r20 * ux + r21 * uy + r22 * uz) + dt * gravity,
+    )
+    # Exp(phi)^T = Exp(-2 h) and J_r(phi) = I - 2 b2 K + 4 c2 K^2, J_r(phi / 2) = I - b K + c K^2
+    ea, eb = -2.0 * a2, 4.0 * b2
+    de = 1.0 - eb * h2
+    ja, jb = -2.0 * b2, 4.0 * c2
+    dj = 1.0 - jb * h2
+    mdt = -dt
+    # rows of M f^ are the rows of M crossed with f; then (M f^) J_r(phi / 2)
+    s00, s01, s02 = m01 * fz - m02 * fy, m02 * fx - m00 * fz, m00 * fy - m01 * fx
+    s10, s11, s12 = m11 * fz - m12 * fy, m12 * fx - m10 * fz, m10 * fy - m11 * fx
+    s20, s21, s22 = m21 * fz - m22 * fy, m22 * fx - m20 * fz, m20 * fy - m21 * fx
+    dh = 1.0 - c * h2
+    j00, j01, j02 = dh + c * xx, c * xy + b * hz, c * xz - b * hy
+    j10, j11, j12 = c * xy - b * hz, dh + c * yy, c * yz + b * hx
+    j20, j21, j22 = c * xz + b * hy, c * yz - b * hx, dh + c * zz
+    d00 = s00 * j00 + s01 * j10 + s02 * j20
+    d01 = s00 * j01 + s01 * j11 + s02 * j21
+    d02 = s00 * j02 + s01 * j12 + s02 * j22
+    d10 = s10 * j00 + s11 * j10 + s12 * j20
+    d11 = s10 * j01 + s11 * j11 + s12 * j21
+    d12 = s10 * j02 + s11 * j12 + s12 * j22
+    d20 = s20 * j00 + s21 * j10 + s22 * j20
+    d21 = s20 * j01 + s21 * j11 + s22 * j21
+    d22 = s20 * j02 + s21 * j12 + s22 * j22
+    k = 0.5 * dt * dt
+    rows = []
+    for ra, rb, rc in ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)):
+        # one row of R [-dt (M f)^ | (dt^2 / 2) (M f^) J_r(phi / 2) | -dt M]
+        rows.append([
+            dt * (rc * uy - rb * uz), dt * (ra * uz - rc * ux), dt * (rb * ux - ra * uy), 0.0, 0.0, 0.0,
+            k * (ra * d00 + rb * d10 + rc * d20), k * (ra * d01 + rb * d11 + rc * d21),
+            k * (ra * d02 + rb * d12 + rc * d22), mdt * (ra * m00 + rb * m10 + rc * m20),
+            mdt * (ra * m01 + rb * m11 + rc * m21), mdt * (ra * m02 + rb * m12 + rc * m22),
+        ])  # fmt: skip
+    rows[0][3] = rows[1][4] = rows[2][5] = 1.0
     fb = _EYE12.copy()
-    fb[0:3, 0:3] = (m @ m).T
-    fb[0:3, 6:9] = -dt * jr
-    fb[3:6, 0:3] = -dt * (r @ skew(mf))
-    fb[3:6, 6:9] = (0.5 * dt * dt) * (rm @ skew(f) @ jr_half)
-    fb[3:6, 9:12] = -dt * rm
-    v_next = v + dt * (r @ mf)
-    v_next[2] += dt * gravity
+    fb[0:6] = [
+        [de + eb * xx, eb * xy - ea * hz, eb * xz + ea * hy, 0.0, 0.0, 0.0,
+         mdt * (dj + jb * xx), mdt * (jb * xy - ja * hz), mdt * (jb * xz + ja * hy), 0.0, 0.0, 0.0],
+        [eb * xy + ea * hz, de + eb * yy, eb * yz - ea * hx, 0.0, 0.0, 0.0,
+         mdt * (jb * xy + ja * hz), mdt * (dj + jb * yy), mdt * (jb * yz - ja * hx), 0.0, 0.0, 0.0],
+        [eb * xz - ea * hy, eb * yz + ea * hx, de + eb * zz, 0.0, 0.0, 0.0,
+         mdt * (jb * xz - ja * hy), mdt * (jb * yz + ja * hx), mdt * (dj + jb * zz), 0.0, 0.0, 0.0],
+        *rows,
+    ]  # fmt: skip
     # q * Exp(phi); the quaternion of Exp(phi) is (cos|h|, sin|h| h / |h|)
     return _times_unit(q, ch, a * hx, a * hy, a * hz), v_next, fb
 
@@ -281,6 +330,42 @@ def reset_jacobian_attitude(dtheta: np.ndarray) -> np.ndarray:
     return _rodrigues_like(1.0, -0.5, 0.0, float(dtheta[0]), float(dtheta[1]), float(dtheta[2]))
 
 
+def innovation(p: np.ndarray, y, r_var: float, h: np.ndarray | None = None, j: int = 0):
+    """``(P H^T, S^-1, NIS)`` of a 3-dimensional measurement with noise ``r_var I``: ``H`` is ``h`` (3 x 12), or
+    with ``h`` None the selection of error states ``j..j+2`` (attitude: 0, NED velocity: 3), where ``P H^T`` and
+    ``H P H^T`` are just blocks of ``P``. ``S^-1`` in closed form (``S`` symmetric positive definite)."""
+    if h is None:
+        pht = p[:, j : j + 3]
+        s = p[j : j + 3, j : j + 3]
+    else:
+        pht = p @ h.T
+        s = h @ pht
+    (a, b, c), (_, d, e), (_, _, f) = s.tolist()
+    a += r_var
+    d += r_var
+    f += r_var
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    inv = 1.0 / (a * c00 + b * c01 + c * c02)
+    i00, i01, i02, i11, i12, i22 = c00 * inv, c01 * inv, c02 * inv, c11 * inv, c12 * inv, c22 * inv
+    y0, y1, y2 = y[0], y[1], y[2]
+    nis = i00 * y0 * y0 + i11 * y1 * y1 + i22 * y2 * y2 + 2.0 * (i01 * y0 * y1 + i02 * y0 * y2 + i12 * y1 * y2)
+    return pht, np.array([[i00, i01, i02], [i01, i11, i12], [i02, i12, i22]]), nis
+
+
+def joseph_update(p: np.ndarray, pht: np.ndarray, s_inv: np.ndarray, y, r_var: float, h: np.ndarray | None = None,
+                  j: int = 0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """``(P+, dx)`` of the linear Kalman update with the terms of :func:`innovation` (same ``h`` / ``j``):
+    ``K = P H^T S^-1``, ``dx = K y``, Joseph form ``P+ = (I - K H) P (I - K H)^T + r_var K K^T``."""
+    k = pht @ s_inv
+    a = _EYE12.copy()
+    if h is None:
+        a[:, j : j + 3] -= k
+    else:
+        a -= k @ h
+    return a @ p @ a.T + r_var * (k @ k.T), k @ np.asarray(y)
+
+
 def state_error(
     q_true: np.ndarray,
     v_true: np.ndarray,
@@ -318,11 +403,14 @@ __all__ = [
     "error_transition",
     "exp_so3",
     "inject",
+    "innovation",
+    "joseph_update",
     "output_jacobian",
     "predict_step",
     "process_noise",
     "propagate_nominal",
     "quat_times_exp",
+    "quat_times_exp_floats",
     "reset_jacobian",
     "reset_jacobian_attitude",
     "right_jacobian",

@@ -17,6 +17,8 @@ from estimator.models import (
     attitude_residual,
     error_transition,
     inject,
+    innovation,
+    joseph_update,
     output_jacobian,
     predict_step,
     propagate_nominal,
@@ -110,6 +112,29 @@ def test_measurement_jacobians_match_central_differences():
         return np.concatenate((attitude_residual(q, xx[0]), rr.T @ xx[1], gyro - xx[2]))
 
     np.testing.assert_allclose(num(out), output_jacobian(r, v), atol=1e-8)
+
+
+def test_linear_update_is_filterpys_joseph_update():
+    """innovation + joseph_update compute what filterpy's KalmanFilter.update computes (Joseph form), for the
+    selection H of the attitude and NED velocity updates and for the dense H of the body velocity."""
+    from filterpy.kalman import KalmanFilter
+
+    rng = np.random.default_rng(8)
+    a = rng.normal(size=(12, 12))
+    p = a @ a.T * 1e-3 + 1e-4 * np.eye(12)
+    y = 0.01 * rng.normal(size=3)
+    q, v = _random_state(rng)[0:2]
+    dense = velocity_body_jacobian(quat_to_rot_fast(q), v)
+    for h, j, r_var in ((None, 0, 1e-4), (None, 3, 2.5e-3), (dense, 3, 2.5e-3)):
+        h_full = dense if h is not None else (H_ATTITUDE if j == 0 else H_VELOCITY_NED)
+        kf = KalmanFilter(dim_x=12, dim_z=3)
+        kf.x, kf.P = np.zeros(12), p.copy()
+        kf.update(y, R=r_var * np.eye(3), H=h_full)
+        pht, s_inv, nis = innovation(p, y, r_var, h, j)
+        p_new, dx = joseph_update(p, pht, s_inv, y, r_var, h, j)
+        np.testing.assert_allclose(dx, kf.x, rtol=1e-10, atol=1e-15)
+        np.testing.assert_allclose(p_new, kf.P, rtol=1e-10, atol=1e-15)
+        assert nis == pytest.approx(float(y @ kf.SI @ y), rel=1e-10)
 
 
 def test_reset_jacobian_matches_finite_differences():
@@ -281,6 +306,15 @@ def test_delayed_measurements_give_the_same_estimate_as_undelayed_ones(flight):
     np.testing.assert_allclose(b.q, a.q, atol=1e-10)
     np.testing.assert_allclose(b.v, a.v, atol=1e-10)
     np.testing.assert_allclose(b.P, a.P, atol=1e-12)
+    # reading the estimate after every sample (which re-runs the steps a delayed measurement left behind
+    # earlier than the next IMU sample would) changes nothing
+    d = _ekf(flight)
+    for s in late:
+        _feed(d, s)
+        d.estimate()
+    np.testing.assert_array_equal(d.q, b.q)
+    np.testing.assert_array_equal(d.v, b.v)
+    np.testing.assert_array_equal(d.P, b.P)
     # fusing them at arrival time instead would be measurably worse: check the replay is doing something
     c = _ekf(flight)
     for s in late:
