@@ -12,6 +12,9 @@ Speed (single thread, BLAS threads off): median wall time of
 - ``per IMU sample, default sensors``: everything the filter does per IMU sample with the default sensor suite
   (50 Hz attitude with 10 ms latency and 50 Hz velocity with 30 ms latency, i.e. including the replays that fuse
   delayed measurements at their own time), amortised; the sensor simulation is not timed.
+- ``fly stream``: CPU time (``time.process_time``, this thread only) of ``EkfTelemetryEstimator.handle`` and
+  ``estimate`` on the stream the app gets in ``offboard fly`` (built-in sim, lockstep, "model" sensors), per
+  second of sim time: see :func:`fly_stream`.
 
 Accuracy: RMS errors of the estimate vs truth over a representative perturbed flight
 (``estimator.evaluation.representative_flight``) against the raw measurements, and the filter's consistency
@@ -36,7 +39,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from estimator.config import EstimatorConfig, chi2_ppf  # noqa: E402
 from estimator.ekf import ErrorStateEkf  # noqa: E402
 from estimator.evaluation import PAPER_VEHICLE, NeesRecorder, representative_flight, run_filter  # noqa: E402
+from estimator.telemetry import EkfTelemetryEstimator  # noqa: E402
+from offboard.app import AttitudeSample, ImuSample, OdometrySample, PositionSample  # noqa: E402
+from offboard.config import load_toml  # noqa: E402
+from offboard.geometry import quat_to_rot  # noqa: E402
 from sim_bridge.sensors import SensorConfig, SensorSuite  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _median_us(samples: list[int]) -> float:
@@ -96,6 +105,90 @@ def bench_speed(n: int = 5000) -> dict[str, float]:
         "predict+update split": _median_us(split),
         "per_sample_default": per_sample,
         "replays_per_s": res_replays / float(flight.t[-1] - flight.t[0]),
+    }
+
+
+def fly_stream(duration: float = 8.0) -> tuple[list, dict[str, float]]:
+    """The calls ``offboard fly`` makes on its estimator, for ``duration`` s of the representative flight.
+
+    As the built-in sim does it (``sim_bridge/mavlink_sim.py``: ``_step``, ``_publish``, ``_state_message``): a
+    physics step every ``[sim_vehicle] dt`` (configs/sim.toml), the sensor models (configs/sensors.toml's
+    defaults: 250 Hz IMU, 50 Hz attitude 10 ms late, 50 Hz velocity 30 ms late) stepped at each, and each
+    stream of ``[app.streams]`` (configs/link.toml: HIGHRES_IMU and ATTITUDE_QUATERNION at 250 Hz,
+    LOCAL_POSITION_NED and ODOMETRY at 50 Hz) sending the newest delivered sample of its kind when due, with
+    the message's stamp resolution (ms or us). ODOMETRY carries the attitude sample's stamp and quaternion and
+    the newest velocity rotated into that attitude's body axes. In lockstep the app runs one control step
+    (``estimate()``) per ``lockstep_period``, after that block's messages. Returns the calls (a sample or
+    None for ``estimate()``) and the measurements' mean lateness behind the newest IMU sample at arrival."""
+    sim = load_toml(REPO / "configs" / "sim.toml")
+    dt, period = float(sim["sim_vehicle"]["dt"]), float(sim["link"]["lockstep_period"])
+    rates = load_toml(REPO / "configs" / "link.toml")["app"]["streams"]
+    names = ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY")
+    interval = {n: 1.0 / float(rates[n]) for n in names}
+    flight = representative_flight(duration, rate=1.0 / dt)
+    suite = SensorSuite(SensorConfig(), np.random.default_rng(0))
+    newest: dict[str, object] = {}
+    due = dict.fromkeys(names, 0.0)  # requested at t = 0: each stream fires at the multiples of its interval
+    per_block = round(period / dt)
+    calls: list = []
+    late: dict[str, dict[float, float]] = {"attitude": {}, "velocity": {}, "odometry": {}}
+    t_imu = -np.inf
+    for i in range(1, len(flight.t)):
+        t = float(flight.t[i])
+        for x in suite.step(t, flight.quaternion[i], flight.omega[i], flight.velocity_ned[i], flight.specific_force[i]):
+            newest[x.kind] = x
+        if len(newest) == 3:
+            imu, att, vel = newest["imu"], newest["attitude"], newest["velocity"]
+            t_att_us = round(att.t * 1e6)
+            for n in names:
+                if t < due[n] - 1e-9:
+                    continue
+                due[n] += interval[n]
+                if n == "HIGHRES_IMU":
+                    calls.append(ImuSample(round(imu.t * 1e6) * 1e-6, imu.accel, imu.gyro))
+                    t_imu = imu.t
+                elif n == "ATTITUDE_QUATERNION":
+                    calls.append(AttitudeSample(t_att_us // 1000 * 1e-3, att.quaternion, imu.gyro))
+                    _first(late, "attitude", att.t, t_imu)
+                elif n == "LOCAL_POSITION_NED":
+                    calls.append(PositionSample(round(vel.t * 1e6) // 1000 * 1e-3, np.zeros(3), vel.velocity_ned))
+                    _first(late, "velocity", vel.t, t_imu)
+                else:
+                    v_body = quat_to_rot(att.quaternion).T @ vel.velocity_ned
+                    calls.append(OdometrySample(t_att_us * 1e-6, np.zeros(3), att.quaternion, v_body, imu.gyro))
+                    _first(late, "odometry", att.t, t_imu)
+        if i % per_block == 0:
+            calls.append(None)
+    return calls, {k: float(np.median(list(v.values()))) for k, v in late.items()}
+
+
+def _first(late: dict[str, dict[float, float]], kind: str, t: float, t_imu: float) -> None:
+    """Lateness of a sample behind the newest IMU sample when its stamp is first sent."""
+    late[kind].setdefault(t, t_imu - t)
+
+
+def bench_fly_stream(rounds: int = 5, duration: float = 8.0) -> dict[str, float]:
+    """CPU per sim second of the estimator on :func:`fly_stream` (best of ``rounds``) and per IMU sample."""
+    calls, late = fly_stream(duration)
+    best = np.inf
+    for _ in range(rounds):
+        est = EkfTelemetryEstimator(EstimatorConfig(gravity=PAPER_VEHICLE.gravity))
+        t0 = time.process_time()
+        for c in calls:
+            if c is None:
+                est.estimate()
+            else:
+                est.handle(c)
+        best = min(best, time.process_time() - t0)
+    n_imu = sum(isinstance(c, ImuSample) for c in calls)
+    c = est.ekf.counters
+    return {
+        "ms_per_s": best / duration * 1e3,
+        "us_per_imu": best / n_imu * 1e6,
+        "replays_per_s": c["replays"] / duration,
+        "rejected": sum(v for k, v in c.items() if k.endswith("_rejected")),
+        "fused": c["attitude"] + c["velocity"] + c["velocity_body"],
+        **{f"late_{k}": v for k, v in late.items()},
     }
 
 
@@ -205,6 +298,12 @@ def main() -> None:
           f"[{spread['predict+update split']:.1f}]   (step split: two predicts)")  # fmt: skip
     print(f"  per IMU sample, default sensors      {s['per_sample_default']:7.1f} us  "
           f"(filter only, amortised, incl. {s['replays_per_s']:.0f} delayed-measurement replays/s)")  # fmt: skip
+    fly = bench_fly_stream()
+    print(f"  fly stream: {fly['ms_per_s']:.1f} ms CPU per sim second, {fly['us_per_imu']:.1f} us per IMU sample"
+          f"   goal <= 30 ms  (250 Hz IMU + attitude, 50 Hz LOCAL_POSITION_NED + ODOMETRY, 250 Hz estimate();"
+          f" measurements {1e3 * fly['late_attitude']:.0f} / {1e3 * fly['late_velocity']:.0f} /"
+          f" {1e3 * fly['late_odometry']:.0f} ms behind the newest IMU sample on arrival,"
+          f" {fly['replays_per_s']:.0f} delayed/s; {fly['rejected']} of {fly['fused']} gated)")  # fmt: skip
     bench_accuracy(10 if args.quick else 50)
     bench_accel_bias_ablation(5 if args.quick else 10)
     if args.paper:
