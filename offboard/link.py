@@ -28,6 +28,7 @@ import ipaddress
 import logging
 import os
 import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -332,23 +333,23 @@ class MavLink:
                     log.exception("link listener %r failed on %s", fn, msg.get_type())
 
     def _datagram(self, data: bytes) -> list[Any] | None:
-        """The messages of a datagram of whole, unsigned MAVLink 2 packets (what a MAVLink 2 sender puts in
-        one), each decoded by pymavlink's ``decode`` without its byte-by-byte parser; None for anything else
-        (another framing, a signature, a bad CRC, a cut packet): the robust parser then reads the datagram."""
+        """The messages of a datagram of whole, unsigned MAVLink 2 packets of known types (what a MAVLink 2
+        sender puts in one), decoded without pymavlink's byte-by-byte parser (:func:`_decode`: the same
+        message objects); None for anything else (another framing, a signature, an unknown message, a bad
+        CRC, a cut packet): the robust parser then reads the datagram."""
         out = []
         i, n = 0, len(data)
-        decode = self._parser.decode
-        try:
-            while i < n:
-                if data[i] != 0xFD or n - i < 12 or data[i + 2] != 0:  # magic, header + CRC, incompat flags
-                    return None
-                end = i + 12 + data[i + 1]
-                if end > n:
-                    return None
-                out.append(decode(bytearray(data[i:end])))
-                i = end
-        except Exception:  # pymavlink's MAVError (bad CRC, bad length ...)
-            return None
+        while i < n:
+            if data[i] != 0xFD or n - i < 12 or data[i + 2] != 0:  # magic, header + CRC, incompat flags
+                return None
+            end = i + 12 + data[i + 1]
+            if end > n:
+                return None
+            msg = _decode(data, i, end)
+            if msg is None:
+                return None
+            out.append(msg)
+            i = end
         return out
 
     def _count_rx(self, msg: Any) -> None:
@@ -501,6 +502,62 @@ class _StreamProtocol(asyncio.Protocol):
     def connection_lost(self, exc: Exception | None) -> None:
         if not self.lost.done():
             self.lost.set_result(None)
+
+
+class _Layout:
+    """How pymavlink's ``decode`` turns a message type's wire payload into its constructor's arguments."""
+
+    def __init__(self, cls: Any) -> None:
+        self.cls = cls
+        self.crc_extra = bytes((cls.crc_extra,))
+        self.unpack = cls.unpacker.unpack
+        self.size = cls.unpacker.size
+        lengths = cls.lengths
+        self.plain = sum(lengths) == len(lengths)  # no arrays: arguments are the wire fields reordered
+        # per argument: (first wire item, count); count 1 for scalars and strings
+        self.items = [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
+        self.strings = "s" in cls.unpacker.format
+
+
+_LAYOUTS: dict[int, _Layout | None] = {}
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+
+
+def _decode(data: bytes, start: int, end: int) -> Any | None:
+    """pymavlink's ``MAVLink.decode`` for one unsigned MAVLink 2 packet ``data[start:end]`` of a known type,
+    with the layout of each type worked out once: the same message object (fields, header, buffer); None if
+    the type is unknown or the CRC does not match."""
+    buf = bytearray(data[start:end])
+    _magic, mlen, incompat, compat, seq, sysid, compid, id_low, id_high = _HEADER_V2.unpack_from(buf)
+    msg_id = id_low | id_high << 16
+    layout = _LAYOUTS.get(msg_id, False)
+    if layout is False:
+        cls = mavlink.mavlink_map.get(msg_id)
+        layout = _LAYOUTS[msg_id] = _Layout(cls) if cls is not None else None
+    if layout is None:
+        return None
+    crc = buf[-2] | buf[-1] << 8
+    check = mavlink.x25crc(buf[1:-2])
+    check.accumulate(layout.crc_extra)
+    if check.crc != crc:
+        return None
+    payload = buf[10:-2]
+    if len(payload) < layout.size:  # MAVLink 2 drops trailing zeros
+        payload.extend(bytes(layout.size - len(payload)))
+    t = layout.unpack(payload[: layout.size])
+    if layout.plain:
+        args = [t[i] for i, _ in layout.items]
+    else:
+        args = [t[i] if n == 1 or isinstance(t[i], bytes) else list(t[i : i + n]) for i, n in layout.items]
+    if layout.strings:
+        args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
+    m = layout.cls(*args)
+    m._signed = False
+    m._msgbuf = buf
+    m._payload = buf[6:-2]
+    m._crc = crc
+    m._header = mavlink.MAVLink_header(msg_id, incompat, compat, mlen, seq, sysid, compid)
+    return m
 
 
 def _family(host: str) -> int:

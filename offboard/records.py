@@ -185,22 +185,23 @@ class RunRecorder:
         (rates + throttle, or torque + thrust), the vehicle's NED position and |delta1| when known."""
         if self.closed:
             return
-        tau = np.asarray(getattr(output, "tau", (np.nan,) * 3), dtype=float)
-        torque = np.asarray(getattr(output, "torque", (np.nan,) * 3), dtype=float)
+        nan3 = (math.nan,) * 3
+        tau = np.asarray(getattr(output, "tau", nan3), dtype=float).tolist()  # floats: formatted faster
+        torque = np.asarray(getattr(output, "torque", nan3), dtype=float).tolist()
         sp = list(setpoint) if setpoint is not None else []
-        sp = (sp + [float("nan")] * 4)[:4]
-        pos = np.full(3, np.nan) if position is None else np.asarray(position, dtype=float)
+        sp = (sp + [math.nan] * 4)[:4]
+        pos = nan3 if position is None else np.asarray(position, dtype=float).tolist()
         d1 = getattr(getattr(getattr(output, "law", None), "primary", None), "delta1", None)
         self._control.writerow(
             (
                 f"{t:.6f}",
                 phase,
                 f"{float(getattr(output, 'thrust', math.nan)):.6g}",
-                *(f"{v:.6g}" for v in tau),
-                *(f"{v:.6g}" for v in torque),
-                *(f"{float(v):.6g}" for v in sp),
+                *[f"{v:.6g}" for v in tau],
+                *[f"{v:.6g}" for v in torque],
+                *[f"{float(v):.6g}" for v in sp],
                 getattr(output, "status", ""),
-                *(f"{v:.4f}" for v in pos),
+                *[f"{v:.4f}" for v in pos],
                 "" if d1 is None else f"{float(np.linalg.norm(d1)):.6g}",
             )
         )

@@ -118,6 +118,17 @@ def _finite_vec(name: str, v: Any) -> np.ndarray:
     return a
 
 
+def _finite_floats(name: str, v: Any) -> list[float]:
+    """The three entries of a finite 3-vector as Python floats (the setpoint maths is per axis)."""
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,):
+        raise SetpointError(f"{name} must have shape (3,), got {a.shape}")
+    out = a.tolist()
+    if not all(map(math.isfinite, out)):
+        raise SetpointError(f"{name} is not finite: {out}")
+    return out
+
+
 def _finite(name: str, x: Any) -> float:
     try:
         v = float(x)
@@ -144,12 +155,13 @@ def rates_setpoint(
         raise SetpointError(f"hover thrust {hover} is not in (0, 1)")
     t = _finite("t", output.t)
     thrust = _finite("thrust", output.thrust)
-    tau = _finite_vec("tau", output.tau)
-    w = _finite_vec("omega", omega)
-    raw = w + tau * cfg.rate_lead_time
-    rates = np.clip(raw, -cfg.max_body_rate, cfg.max_body_rate)
+    tau = _finite_floats("tau", output.tau)
+    w = _finite_floats("omega", omega)
+    lim = cfg.max_body_rate
+    raw = [wi + ti * li for wi, ti, li in zip(w, tau, cfg.rate_lead_time.tolist())]
+    rates = [min(max(r, -lim), lim) for r in raw]
     thr, thr_sat = normalized_thrust(thrust, hover, cfg.mass, cfg.gravity)
-    return RatesSetpoint(t, rates, thr, bool(thr_sat or np.any(rates != raw)))
+    return RatesSetpoint(t, np.array(rates), thr, thr_sat or rates != raw)
 
 
 def torque_setpoint(output: ControllerOutput, cfg: SetpointConfig) -> TorqueSetpoint:

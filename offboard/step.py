@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import rot_to_euler
+from .geometry import cross, rot_to_euler
 from .setpoints import SetpointError, hold_setpoint, setpoint, setpoint_message
 from .takeoff import PoseHold
 
@@ -149,7 +149,7 @@ class ControlStep:
         # PoseHold ran with k_rate = 1: scale to 1 / T_lead per axis so that the rates setpoint is w_d
         tau = out.tau * self.k_rate
         inertia = self.settings.inertia
-        torque = inertia @ tau + np.cross(est.omega, inertia @ est.omega)
+        torque = inertia @ tau + cross(est.omega, inertia @ est.omega)
         return replace(out, tau=tau, torque=torque)
 
 

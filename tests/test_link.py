@@ -362,3 +362,48 @@ def test_serial_over_a_pty():
     hb, out = run(main())
     assert hb is not None and hb.type == mavlink.MAV_TYPE_QUADROTOR
     assert out is not None and out.get_type() == "HEARTBEAT" and out.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+
+
+def _datagram_messages():
+    """One of each kind the fast path must decode like pymavlink: scalars, arrays, strings, zero tails."""
+    return [
+        vehicle_heartbeat(),
+        mavlink.MAVLink_highres_imu_message(123456, 0.1, -0.2, -9.8, 0.01, 0.02, -0.03, 0.2, 0.0, 0.4, 1013.25,
+                                            0.0, 0.0, 20.0, 0x1FFF, 0),
+        mavlink.MAVLink_attitude_quaternion_message(4, 0.99, 0.01, -0.02, 0.03, 0.1, 0.2, 0.3, [0.0, 0.0, 0.0, 0.0]),
+        mavlink.MAVLink_odometry_message(4000, 20, 12, 5.0, 2.5, -4.0, [0.99, 0.01, 0.02, 0.03], 0.1, 0.0, 0.0,
+                                         0.1, 0.2, 0.3, [float("nan")] * 21, [0.5] * 21, 3, 1, 90),
+        mavlink.MAVLink_statustext_message(4, b"Lockstep: running on", 0, 0),
+        mavlink.MAVLink_param_value_message(b"MPC_THR_HOVER", 0.5, 9, 40, 3),
+        mavlink.MAVLink_system_time_message(0, 0),  # all zeros: the payload is cut to one byte
+        mavlink.MAVLink_camera_trigger_message(34000, 1),
+        mavlink.MAVLink_command_ack_message(176, 0, 0, 0, 0, 0),
+    ]
+
+
+def test_a_datagram_of_packets_decodes_like_the_pymavlink_parser():
+    link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
+    peer = Peer()
+    packets = [peer.packet(m) for m in _datagram_messages()]
+    datagram = b"".join(packets)
+    fast = link._datagram(datagram)
+    ref = mavlink.MAVLink(None)
+    slow = ref.parse_buffer(datagram)
+    peer.close()
+    assert fast is not None and len(fast) == len(slow) == len(packets)
+
+    def same(a, b):  # NaN-aware field comparison
+        return a == b or (a != a and b != b) or (isinstance(a, list) and len(a) == len(b) and all(map(same, a, b)))
+
+    for f, s in zip(fast, slow):
+        assert type(f) is type(s) and f.get_type() == s.get_type()
+        assert all(same(f.to_dict()[k], v) for k, v in s.to_dict().items())
+        assert bytes(f.get_msgbuf()) == bytes(s.get_msgbuf()) and f.get_payload() == s.get_payload()
+        assert vars(f._header) == vars(s._header) and f.get_crc() == s.get_crc()
+    # anything else goes to the robust parser
+    bad_crc = bytearray(datagram)
+    bad_crc[len(packets[0]) - 1] ^= 0xFF
+    unknown = bytearray(packets[0])
+    unknown[7] = 0xFE  # a message id pymavlink does not know
+    assert link._datagram(bytes(bad_crc)) is None and link._datagram(bytes(unknown)) is None
+    assert link._datagram(datagram[:-1]) is None and link._datagram(b"\x00" + datagram) is None
