@@ -9,9 +9,10 @@ A stripe is the set of ground points within ``width_m / 2`` of a target line (``
 WorldLine``, which must lie in the ground plane and be horizontal). Stripe edges are anti-aliased with a
 signed-distance box filter (the lateral ground distance divided by its pixel gradient), so edges sit at
 the right sub-pixel place. The ground carries a world-fixed, periodic band-limited noise texture (it
-moves with the ground, not with the image). After shading: optional optical blur (Gaussian PSF), linear
-motion blur, brightness gain (with optional per-frame jitter), Gaussian sensor noise, then
-quantisation to uint8.
+moves with the ground, not with the image; brightness clipped at 0 DN). After shading: optional optical
+blur (Gaussian PSF, kernel truncated at 3 sigma), linear motion blur, brightness gain (with optional
+per-frame jitter), Gaussian sensor noise (a window at a per-frame random offset of a fixed, seeded bank
+of samples), then quantisation to uint8.
 
 Two implementations of that model, selected by ``StripeConfig.method``:
 
@@ -40,6 +41,7 @@ Pure computation, no I/O, no clock.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -149,15 +151,24 @@ class Renderer:
         u, v = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
         x, y = camera.pixel_to_normalized(u, v)
         self._noise: np.ndarray | None = None
+        self._noise_min = 0.0
         self._motion_kernel = self._make_motion_kernel()
         tile = _texture(self.seed)
+        # the darkest level a shaded frame can have (blur, remap and the stripe/sky mixing only average
+        # levels), less a margin for float32 rounding: no clip at 0 is needed unless noise can go below it
+        ground_min = max(0.0, stripes.ground_level + stripes.texture_contrast * float(tile.min()))
+        self._darkest = min(ground_min, stripes.stripe_level, stripes.sky_level) - 1e-3
         self.method = self._setup_canvas(x, y, stripes.method)
         if self.method == "homography":
             # the tile repeated 2 x 2: every homography is shifted by whole periods so that the ground under
             # the canvas centre falls in its middle, and remap's slow BORDER_WRAP path is only taken by
             # footprints wider than a period (~20 m at the default texel size)
             tex = np.float32(stripes.ground_level) + np.float32(stripes.texture_contrast) * tile
+            np.maximum(tex, np.float32(0.0), out=tex)  # no negative brightness (the quantisation would clip it)
             self._tex_dn = np.ascontiguousarray(np.tile(tex.astype(np.float32), (2, 2)))
+            # and transposed: warpPerspective reads the source along the image rows, fastest when they run
+            # along the texture's rows in memory; _shade_homography picks the orientation per frame
+            self._tex_dn_t = np.ascontiguousarray(self._tex_dn.T)
             return
         self._x = x.astype(np.float32)  # ideal normalised coordinates of every pixel (ray = (x, y, 1))
         self._y = y.astype(np.float32)
@@ -256,7 +267,7 @@ class Renderer:
                 img = self._shade_homography(c, r, height, lines)
                 if self._map is not None:
                     img = cv2.remap(img, self._map[0], self._map[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            return self._sensor_fast(img, frame)
+            return self._sensor(img, frame)
         if height <= 0.0:
             img = np.full(self._x.shape, np.float32(st.sky_level))
         else:
@@ -290,7 +301,12 @@ class Renderer:
             m[0] += n * np.round((n - centre[0] / centre[2]) / n) * q[2]
             m[1] += n * np.round((n - centre[1] / centre[2]) / n) * q[2]
         m /= np.abs(m).max()
-        img = cv2.warpPerspective(self._tex_dn, m, (cw, ch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        # d(texel x, y)/du at the canvas centre (times its w): if a canvas row runs mostly along the texel
+        # y axis, warp the transposed tile with x and y swapped (the same samples, read along memory rows)
+        xc, yc, wc = m @ np.array([(cw - 1) / 2.0, (ch - 1) / 2.0, 1.0])
+        along_y = abs(wc * m[1, 0] - yc * m[2, 0]) > abs(wc * m[0, 0] - xc * m[2, 0])
+        tex, mt = (self._tex_dn_t, m[[1, 0, 2]]) if along_y else (self._tex_dn, m)
+        img = cv2.warpPerspective(tex, mt, (cw, ch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                   borderMode=cv2.BORDER_WRAP)  # fmt: skip
 
         half = st.width_m / 2.0
@@ -395,6 +411,7 @@ class Renderer:
         mapy -= f32(n) * np.floor(mapy * f32(1.0 / n))
         tex = cv2.remap(self._tex, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         img = aw(tex, st.texture_contrast, tex, 0.0, st.ground_level)
+        np.maximum(img, f32(0.0), out=img)  # no negative brightness (as the homography path's texture)
 
         cover = None
         half = f32(st.width_m / 2.0)
@@ -434,8 +451,10 @@ class Renderer:
 
     def _optics(self, img: np.ndarray) -> np.ndarray:
         """Optical blur (Gaussian PSF) and linear motion blur of a shaded float32 image."""
-        if self.stripes.psf_sigma_px > 0.0:
-            img = cv2.GaussianBlur(img, (0, 0), self.stripes.psf_sigma_px)
+        sigma = self.stripes.psf_sigma_px
+        if sigma > 0.0:
+            k = 2 * math.ceil(3.0 * sigma) + 1  # taps to 3 sigma (OpenCV's default for float images is 4)
+            img = cv2.GaussianBlur(img, (k, k), sigma)
         if self._motion_kernel is not None:
             img = cv2.filter2D(img, -1, self._motion_kernel, borderType=cv2.BORDER_REPLICATE)
         return img
@@ -459,28 +478,23 @@ class Renderer:
         return gain, window
 
     def _sensor(self, img: np.ndarray, frame: int) -> np.ndarray:
-        """Optics, exposure, noise and quantisation of a shaded float32 image."""
-        img = self._optics(img)
-        gain, window = self._exposure(frame, img.shape)
-        if gain != 1.0:
-            img = img * np.float32(gain)
-        if window is not None:
-            img = img + window * np.float32(self.stripes.noise_sigma)
-        np.clip(img, 0.0, 255.0, out=img)
-        return np.rint(img).astype(np.uint8)
-
-    def _sensor_fast(self, img: np.ndarray, frame: int) -> np.ndarray:
-        """:meth:`_sensor` with fewer passes: noise by ``cv2.scaleAdd``, gain and rounding to uint8 (half to
-        even, saturated) by one ``cv2.convertScaleAbs`` on the non-negative image."""
+        """Optics, exposure, noise and quantisation of a shaded (non-negative) float32 image: the noise by
+        ``cv2.scaleAdd`` in place, gain and rounding to uint8 (half to even, saturated) by one
+        ``cv2.convertScaleAbs``. The clip at 0 before it (convertScaleAbs takes the absolute value) is
+        skipped when the noise bank's most negative sample cannot take the darkest level below 0 (blur,
+        remap and shading only mix levels, so nothing is darker than the darkest of them)."""
         img = self._optics(img)
         gain, window = self._exposure(frame, img.shape)
         sigma = self.stripes.noise_sigma
         if window is not None:
             if gain > 0.0:  # gain * (img + noise sigma / gain) = gain img + sigma noise
-                img = cv2.scaleAdd(window, sigma / gain, img)
+                k = sigma / gain
+                cv2.scaleAdd(window, k, img, dst=img)
+                if self._darkest + k * self._noise_min < 0.0:
+                    np.maximum(img, np.float32(0.0), out=img)
             else:
                 img, gain = window * np.float32(sigma), 1.0
-        np.maximum(img, np.float32(0.0), out=img)
+                np.maximum(img, np.float32(0.0), out=img)
         return cv2.convertScaleAbs(img, alpha=gain)
 
     def _noise_bank(self) -> np.ndarray:
@@ -488,6 +502,7 @@ class Renderer:
             h, w = self.camera.shape
             rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, 0x401CE]))
             self._noise = rng.standard_normal((2 * h, 2 * w), dtype=np.float32)
+            self._noise_min = float(self._noise.min())
         return self._noise
 
 
