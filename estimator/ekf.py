@@ -50,7 +50,7 @@ from estimator.models import (
     quat_times_exp_floats,
     quat_to_rot_fast,
     reset_jacobian_attitude,
-    velocity_body_jacobian,
+    velocity_body_terms,
 )
 
 _ZERO3 = (0.0, 0.0, 0.0)
@@ -82,7 +82,7 @@ class StateEstimate:
 
 
 class _Meas:
-    __slots__ = ("decision", "kind", "nis", "seq", "t", "z")
+    __slots__ = ("decision", "kind", "nis", "post", "seq", "t", "z")
 
     def __init__(self, t: float, seq: int, kind: str, z: np.ndarray) -> None:
         self.t = t
@@ -91,6 +91,7 @@ class _Meas:
         self.z = z
         self.decision: str | None = None  # None until first processed; then accept / reject / reset
         self.nis = math.nan
+        self.post: tuple | None = None  # (q, v, b_g, b_a, P) right after it was last fused
 
 
 class _Step:
@@ -258,7 +259,9 @@ class ErrorStateEkf:
         accel = (a0[0] + mid * (a1[0] - a0[0]), a0[1] + mid * (a1[1] - a0[1]), a0[2] + mid * (a1[2] - a0[2]))
         self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt,
                                                self.cfg.gravity)  # fmt: skip
-        self._P = f_mat @ self._P @ f_mat.T + self._process_noise(dt, gap)
+        p = f_mat @ self._P @ f_mat.T
+        p += self._process_noise(dt, gap)
+        self._P = p
 
     def _process_noise(self, dt: float, gap: bool) -> np.ndarray:
         key = (dt, gap)
@@ -273,8 +276,9 @@ class ErrorStateEkf:
             self._q_cache[key] = q_mat
         return q_mat
 
-    def _run_step(self, prev: _Step, step: _Step) -> None:
-        """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order.
+    def _run_step(self, prev: _Step, step: _Step, first: int = 0) -> None:
+        """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order - from
+        measurement ``first`` on, with the state loaded being the one right after measurement ``first - 1``.
         Inside the step the IMU readings are the linear interpolation of its two samples, so a sub-interval
         uses their value at its midpoint."""
         t0, t1 = prev.t, step.t
@@ -283,13 +287,16 @@ class ErrorStateEkf:
         a0 = prev.accel if prev.accel is not None else a1
         span = t1 - t0
         gap = step.virtual or prev.virtual or span > self.cfg.imu_gap
-        tc = t0
-        for m in step.meas:
+        meas = step.meas
+        tc = meas[first - 1].t if first else t0
+        for i in range(first, len(meas)):
+            m = meas[i]
             if m.t > tc:
                 mid = 0.5 if tc == t0 and m.t == t1 else (0.5 * (tc + m.t) - t0) / span
                 self._predict(m.t - tc, g0, g1, a0, a1, mid, gap)
                 tc = m.t
             self._fuse(m)
+            m.post = (self._q, self._v, self._bg, self._ba, self._P)
         if tc == t0:  # no measurement inside: the whole step with the mean of its two samples
             self._predict(span, g0, g1, a0, a1, 0.5, gap)
         elif t1 > tc:
@@ -315,19 +322,23 @@ class ErrorStateEkf:
             del self._times[:k]
         self._valid = len(self._steps) - 1
 
-    def _replay_to(self, k: int) -> None:
-        """Re-run step ``k`` (a measurement was added to it) from the snapshot of step ``k - 1`` - or, if steps
-        before ``k`` are still waiting to be re-run, from the oldest of them. The steps after ``k`` wait for
-        :meth:`_sync`."""
+    def _replay_to(self, k: int, m: _Meas) -> None:
+        """Re-run step ``k``, to which ``m`` was just added, from the snapshot of step ``k - 1`` - or, if steps
+        before ``k`` are still waiting to be re-run, from the oldest of them. If step ``k`` is current, the
+        measurements before ``m`` saw the same state as in its last run: resume right after the one before
+        ``m``. The steps after ``k`` wait for :meth:`_sync`."""
         self.counters["replays"] += 1
-        if k <= self._valid:
-            self._load(self._steps[k - 1])
-            start = k
-        else:
-            start = self._valid + 1
         steps = self._steps
-        for i in range(start, k + 1):
-            self._run_step(steps[i - 1], steps[i])
+        if k <= self._valid:
+            i = steps[k].meas.index(m)
+            if i:
+                self._q, self._v, self._bg, self._ba, self._P = steps[k].meas[i - 1].post
+            else:
+                self._load(steps[k - 1])
+            self._run_step(steps[k - 1], steps[k], i)
+        else:
+            for j in range(self._valid + 1, k + 1):
+                self._run_step(steps[j - 1], steps[j])
         self._valid = k
 
     # -- inputs ---------------------------------------------------------------------------------------
@@ -408,6 +419,9 @@ class ErrorStateEkf:
         """An attitude quaternion (w, x, y, z; body -> NED) describing time ``t``. Returns what became of it:
         accept / reject / reset (gated), pending (waits for the IMU sample closing its step), or why it was
         dropped (nonfinite, invalid, duplicate, out_of_order, too_old, future, not_initialized)."""
+        if t == self._last_src.get("attitude"):  # a repeat (e.g. a 250 Hz stream of a 50 Hz source): no more
+            self.counters["attitude_duplicate"] += 1
+            return "duplicate"
         q = np.asarray(quaternion, dtype=float)
         if q.shape != (4,):
             self.counters["attitude_invalid"] += 1
@@ -492,7 +506,7 @@ class ErrorStateEkf:
             step.meas.append(m)
             step.meas.sort(key=_meas_order)
             self.counters[f"{kind}_delayed"] += 1
-            self._replay_to(k)
+            self._replay_to(k, m)
         return m.decision or "pending"
 
     # -- measurement update -------------------------------------------------------------------------
@@ -509,9 +523,10 @@ class ErrorStateEkf:
             y = [z[0] - v[0], z[1] - v[1], z[2] - v[2]]
             r_m, j = self._r_vel, 3
         else:  # velocity_body
-            r = quat_to_rot_fast(self._q)
-            y = (np.asarray(m.z) - r.T @ np.array(self._v)).tolist()
-            h, r_m, j = velocity_body_jacobian(r, np.array(self._v)), self._r_vel, 3
+            (bx, by, bz), h = velocity_body_terms(self._q, self._v)
+            z = m.z
+            y = [z[0] - bx, z[1] - by, z[2] - bz]
+            r_m, j = self._r_vel, 3
         p = self._P
         if m.decision == "reset":
             p = _inflated(p, j, y)
@@ -569,8 +584,9 @@ class ErrorStateEkf:
         return tuple(out)
 
     def degraded(self, t_now: float, p: np.ndarray | None = None) -> tuple[str, ...]:
-        miss = self.missing(t_now)
-        p = self.P if p is None else p
+        return self._degraded(self.missing(t_now), self.P if p is None else p)
+
+    def _degraded(self, miss: tuple[str, ...], p: np.ndarray) -> tuple[str, ...]:
         out = []
         diag = p.diagonal().tolist()
         att_sigma = math.sqrt(max(max(diag[0:3]), 0.0))
@@ -600,35 +616,45 @@ class ErrorStateEkf:
             p = fm @ p @ fm.T + np.diag(q_diag)
         return q, v, p
 
-    def estimate(self, t_now: float | None = None) -> StateEstimate:
-        """The estimate at ``t_now`` (default: the newest step's time), see :meth:`extrapolate`. Pure read
-        (apart from re-running steps a delayed measurement left behind, which any read does)."""
+    def estimate(self, t_now: float | None = None, position: np.ndarray | None = None) -> StateEstimate:
+        """The estimate at ``t_now`` (default: the newest step's time), see :meth:`extrapolate`; ``position`` is
+        passed through. Pure read (apart from re-running steps a delayed measurement left behind, as any read)."""
         if not self.initialized:
             raise RuntimeError("ErrorStateEkf.estimate() before initialize()")
         last = self._steps[-1]
         t_now = last.t if t_now is None else float(t_now)
         q, v, p = self._extrapolate(t_now)
         r = quat_to_rot_fast(q)
-        v_ned = np.array(v)
-        j = output_jacobian(r, v_ned)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
+        vx, vy, vz = v
+        bx, by, bz = r00 * vx + r10 * vy + r20 * vz, r01 * vx + r11 * vy + r21 * vz, r02 * vx + r12 * vy + r22 * vz
+        # output_jacobian(r, v): rows dV_body = (R^T v)^ dtheta + R^T dv; the others are constant
+        j = _OUTPUT_J.copy()
+        j[3:6, 0:6] = [[0.0, -bz, by, r00, r10, r20], [bz, 0.0, -bx, r01, r11, r21], [-by, bx, 0.0, r02, r12, r22]]
         cov = j @ p @ j.T
-        gyro_var = self.cfg.gyro_noise_density**2 / (self._imu_dt if self._imu_dt > 0 else self.cfg.imu_gap)
-        cov[6:9, 6:9] += gyro_var * np.eye(3)
-        bg = np.array(self._bg)
-        omega = np.array(self._last_gyro) - bg if last.gyro is not None else -bg
+        imu_dt = self._imu_dt if self._imu_dt > 0 else self.cfg.imu_gap
+        cov[_OMEGA_DIAG] += self.cfg.gyro_noise_density**2 / imu_dt
+        bg = self._bg
+        g = self._last_gyro if last.gyro is not None else _ZERO3
+        miss = self.missing(t_now)
         return StateEstimate(
             t=t_now,
             rotation=r,
-            velocity=r.T @ v_ned,
-            omega=omega,
+            velocity=np.array((bx, by, bz)),
+            omega=np.array((g[0] - bg[0], g[1] - bg[1], g[2] - bg[2])),
             covariance=0.5 * (cov + cov.T),
-            degraded=self.degraded(t_now, p),
-            missing=self.missing(t_now),
+            degraded=self._degraded(miss, p),
+            missing=miss,
             quaternion=np.array(q),
-            velocity_ned=v_ned,
-            gyro_bias=bg.copy(),
+            velocity_ned=np.array(v),
+            gyro_bias=np.array(bg),
             accel_bias=np.array(self._ba),
+            position=position,
         )
+
+
+_OUTPUT_J = output_jacobian(np.eye(3), np.zeros(3))  # the constant rows of the output Jacobian
+_OMEGA_DIAG = (np.arange(6, 9), np.arange(6, 9))
 
 
 def _floats3(x) -> tuple[float, float, float]:

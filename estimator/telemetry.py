@@ -15,7 +15,6 @@ wide 1-sigma). ``estimate()`` is the state at the newest sample time the filter 
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
@@ -86,5 +85,4 @@ class EkfTelemetryEstimator:
         ``position`` (passed through from the telemetry), ``covariance``, ``degraded`` and ``missing``."""
         if not self.ekf.initialized:
             return None
-        est = self.ekf.estimate(max(self._t, self.ekf.t))
-        return dataclasses.replace(est, position=self._position)
+        return self.ekf.estimate(max(self._t, self.ekf.t), position=self._position)

@@ -28,6 +28,7 @@ from estimator.models import (
     state_error,
     velocity_body_jacobian,
     velocity_body_predict,
+    velocity_body_terms,
 )
 from offboard.config import ConfigError, Fields
 from offboard.geometry import quat_to_rot, so3_exp
@@ -104,6 +105,9 @@ def test_measurement_jacobians_match_central_differences():
     np.testing.assert_allclose(
         num(lambda xx: velocity_body_predict(quat_to_rot_fast(xx[0]), xx[1])), velocity_body_jacobian(r, v), atol=1e-8
     )
+    vb, h_vb = velocity_body_terms(q, v)  # the filter's fused hot path: the same prediction and Jacobian
+    np.testing.assert_allclose(vb, velocity_body_predict(r, v), atol=1e-15)
+    np.testing.assert_allclose(h_vb, velocity_body_jacobian(r, v), atol=1e-15)
     # outputs (dtheta, V_body, Omega = gyro - b_g)
     gyro = rng.normal(size=3)
 
