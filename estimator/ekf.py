@@ -49,7 +49,6 @@ from estimator.models import (
     predict_step,
     quat_times_exp_floats,
     quat_to_rot_fast,
-    reset_jacobian_attitude,
     velocity_body_terms,
 )
 
@@ -98,7 +97,7 @@ class _Step:
     """IMU sample closing the interval ``(t_prev, t]`` (readings as float tuples), the measurements inside it,
     and the state at ``t``."""
 
-    __slots__ = ("P", "accel", "ba", "bg", "gyro", "meas", "q", "t", "v", "virtual")
+    __slots__ = ("P", "accel", "ba", "bg", "gyro", "mean", "meas", "q", "t", "v", "virtual")
 
     def __init__(self, t: float, gyro: tuple | None, accel: tuple | None, virtual: bool) -> None:
         self.t = t
@@ -106,6 +105,7 @@ class _Step:
         self.accel = accel
         self.virtual = virtual
         self.meas: list[_Meas] = []
+        self.mean: tuple | None = None  # (gyro, accel) averaged over the step, once known
         self.q = self.v = self.bg = self.ba = self.P = None
 
 
@@ -143,6 +143,7 @@ class ErrorStateEkf:
             (np.full(3, cfg.gap_attitude_walk**2), np.full(3, cfg.gap_velocity_walk**2), np.zeros(6))
         )
         self._q_cache: dict[tuple[float, bool], np.ndarray] = {}
+        self._omega_cache: tuple[float, np.ndarray] = (math.nan, np.zeros((9, 9)))
         self._q = (1.0, 0.0, 0.0, 0.0)
         self._v = self._bg = self._ba = _ZERO3
         self._P = np.eye(N_ERR)
@@ -251,12 +252,9 @@ class ErrorStateEkf:
         self._valid = len(steps) - 1
 
     # -- propagation --------------------------------------------------------------------------------
-    def _predict(self, dt: float, g0: tuple, g1: tuple, a0: tuple, a1: tuple, mid: float, gap: bool) -> None:
-        """Propagate over ``dt`` with the readings interpolated at ``mid`` (fraction of the IMU step)."""
+    def _predict(self, dt: float, gyro: tuple, accel: tuple, gap: bool) -> None:
         if dt <= 0.0:
             return
-        gyro = (g0[0] + mid * (g1[0] - g0[0]), g0[1] + mid * (g1[1] - g0[1]), g0[2] + mid * (g1[2] - g0[2]))
-        accel = (a0[0] + mid * (a1[0] - a0[0]), a0[1] + mid * (a1[1] - a0[1]), a0[2] + mid * (a1[2] - a0[2]))
         self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt,
                                                self.cfg.gravity)  # fmt: skip
         p = f_mat @ self._P @ f_mat.T
@@ -292,18 +290,28 @@ class ErrorStateEkf:
         for i in range(first, len(meas)):
             m = meas[i]
             if m.t > tc:
-                mid = 0.5 if tc == t0 and m.t == t1 else (0.5 * (tc + m.t) - t0) / span
-                self._predict(m.t - tc, g0, g1, a0, a1, mid, gap)
+                if tc == t0 and m.t == t1:
+                    self._predict(span, *self._mean(step, g0, g1, a0, a1), gap)
+                else:
+                    mid = (0.5 * (tc + m.t) - t0) / span
+                    self._predict(m.t - tc, _lerp(g0, g1, mid), _lerp(a0, a1, mid), gap)
                 tc = m.t
             self._fuse(m)
             m.post = (self._q, self._v, self._bg, self._ba, self._P)
         if tc == t0:  # no measurement inside: the whole step with the mean of its two samples
-            self._predict(span, g0, g1, a0, a1, 0.5, gap)
+            self._predict(span, *self._mean(step, g0, g1, a0, a1), gap)
         elif t1 > tc:
-            self._predict(t1 - tc, g0, g1, a0, a1, (0.5 * (tc + t1) - t0) / span, gap)
+            mid = (0.5 * (tc + t1) - t0) / span
+            self._predict(t1 - tc, _lerp(g0, g1, mid), _lerp(a0, a1, mid), gap)
         p = self._P
         self._P = 0.5 * (p + p.T)  # once per step: predictions and Joseph updates are symmetric to rounding
         self._store(step)
+
+    @staticmethod
+    def _mean(step: _Step, g0: tuple, g1: tuple, a0: tuple, a1: tuple) -> tuple:
+        if step.mean is None:
+            step.mean = (_lerp(g0, g1, 0.5), _lerp(a0, a1, 0.5))
+        return step.mean
 
     def _append_step(self, step: _Step) -> None:
         """Close the newest step with ``step``: take the pending measurements inside it and run it."""
@@ -550,19 +558,15 @@ class ErrorStateEkf:
                 self.counters[f"{m.kind}_rejected"] += 1
                 return
             self.counters[m.kind] += 1
-        p, dx = joseph_update(p, pht, s_inv, y, r_m, h, j)
+        # Joseph update, then the reset P <- G P G^T with G = blockdiag(I - dtheta^/2, I), in one product; both
+        # keep P symmetric to rounding, _run_step re-symmetrises each step
+        self._P, dx = joseph_update(p, pht, s_inv, y, r_m, h, j, reset=True)
         d = dx.tolist()
-        q0 = self._q
-        self._q = quat_times_exp_floats(q0, d[0], d[1], d[2])
+        self._q = quat_times_exp_floats(self._q, d[0], d[1], d[2])
         v, bg, ba = self._v, self._bg, self._ba
         self._v = (v[0] + d[3], v[1] + d[4], v[2] + d[5])
         self._bg = (bg[0] + d[6], bg[1] + d[7], bg[2] + d[8])
         self._ba = (ba[0] + d[9], ba[1] + d[10], ba[2] + d[11])
-        # reset P <- G P G^T with G = blockdiag(I - dtheta^/2, I): only the attitude rows and columns change
-        g3 = reset_jacobian_attitude(d[0:3])
-        p[0:3, :] = g3 @ p[0:3, :]  # p is the update's fresh array
-        p[:, 0:3] = p[:, 0:3] @ g3.T
-        self._P = p  # Joseph form and G P G^T keep P symmetric to rounding; _run_step re-symmetrises each step
 
     # -- outputs --------------------------------------------------------------------------------------
     def missing(self, t_now: float) -> tuple[str, ...]:
@@ -616,6 +620,15 @@ class ErrorStateEkf:
             p = fm @ p @ fm.T + np.diag(q_diag)
         return q, v, p
 
+    def _omega_noise(self) -> np.ndarray:
+        """The gyro's white noise on ``Omega`` (9x9, in the ``dOmega`` block) at the IMU's sample interval."""
+        imu_dt = self._imu_dt if self._imu_dt > 0 else self.cfg.imu_gap
+        if self._omega_cache[0] != imu_dt:
+            noise = np.zeros((9, 9))
+            noise[6:9, 6:9] = (self.cfg.gyro_noise_density**2 / imu_dt) * np.eye(3)
+            self._omega_cache = (imu_dt, noise)
+        return self._omega_cache[1]
+
     def estimate(self, t_now: float | None = None, position: np.ndarray | None = None) -> StateEstimate:
         """The estimate at ``t_now`` (default: the newest step's time), see :meth:`extrapolate`; ``position`` is
         passed through. Pure read (apart from re-running steps a delayed measurement left behind, as any read)."""
@@ -632,8 +645,7 @@ class ErrorStateEkf:
         j = _OUTPUT_J.copy()
         j[3:6, 0:6] = [[0.0, -bz, by, r00, r10, r20], [bz, 0.0, -bx, r01, r11, r21], [-by, bx, 0.0, r02, r12, r22]]
         cov = j @ p @ j.T
-        imu_dt = self._imu_dt if self._imu_dt > 0 else self.cfg.imu_gap
-        cov[_OMEGA_DIAG] += self.cfg.gyro_noise_density**2 / imu_dt
+        cov += self._omega_noise()
         bg = self._bg
         g = self._last_gyro if last.gyro is not None else _ZERO3
         miss = self.missing(t_now)
@@ -654,7 +666,10 @@ class ErrorStateEkf:
 
 
 _OUTPUT_J = output_jacobian(np.eye(3), np.zeros(3))  # the constant rows of the output Jacobian
-_OMEGA_DIAG = (np.arange(6, 9), np.arange(6, 9))
+
+
+def _lerp(a: tuple, b: tuple, u: float) -> tuple[float, float, float]:
+    return (a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]), a[2] + u * (b[2] - a[2]))
 
 
 def _floats3(x) -> tuple[float, float, float]:

@@ -139,6 +139,12 @@ def test_linear_update_is_filterpys_joseph_update():
         np.testing.assert_allclose(dx, kf.x, rtol=1e-10, atol=1e-15)
         np.testing.assert_allclose(p_new, kf.P, rtol=1e-10, atol=1e-15)
         assert nis == pytest.approx(float(y @ kf.SI @ y), rel=1e-10)
+        # with the error reset after the injection folded in: G P+ G^T
+        p_reset, dx_reset = joseph_update(p, pht, s_inv, y, r_var, h, j, reset=True)
+        g = reset_jacobian(kf.x[0:3])
+        np.testing.assert_allclose(dx_reset, kf.x, rtol=1e-10, atol=1e-15)
+        np.testing.assert_allclose(p_reset, g @ kf.P @ g.T, rtol=1e-10, atol=1e-15)
+        assert np.max(np.abs(p_reset - kf.P)) > 1e-3 * np.max(np.abs(kf.P[0:3, 0:3]))  # the reset does something
 
 
 def test_reset_jacobian_matches_finite_differences():
