@@ -313,24 +313,27 @@ class MavLink:
             self.stats.bad_bytes += self._parser.buf_len()
             self._reset_parser()
         now = time.time()
+        recorder = self.recorder
+        listeners = tuple(self._listeners)  # as when the datagram arrived
         for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
+            name = msg.get_type()
+            if name == "BAD_DATA":
                 self.stats.bad_packets += 1
                 self.stats.bad_bytes += len(msg.data)
                 continue
-            if msg.get_type().startswith("UNKNOWN_"):
-                self.stats.by_type[msg.get_type()] = self.stats.by_type.get(msg.get_type(), 0) + 1
-            self._count_rx(msg)
-            if self.recorder is not None:
+            if name.startswith("UNKNOWN_"):
+                self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
+            self._count_rx(msg, name)
+            if recorder is not None:
                 try:
-                    self.recorder("in", bytes(msg.get_msgbuf()), now)
+                    recorder("in", bytes(msg.get_msgbuf()), now)
                 except Exception:  # a full disk must not stop the flight
                     log.exception("recorder failed")
-            for fn in tuple(self._listeners):
+            for fn in listeners:
                 try:
                     fn(msg)
                 except Exception:
-                    log.exception("link listener %r failed on %s", fn, msg.get_type())
+                    log.exception("link listener %r failed on %s", fn, name)
 
     def _datagram(self, data: bytes) -> list[Any] | None:
         """The messages of a datagram of whole, unsigned MAVLink 2 packets of known types (what a MAVLink 2
@@ -352,10 +355,9 @@ class MavLink:
             i = end
         return out
 
-    def _count_rx(self, msg: Any) -> None:
+    def _count_rx(self, msg: Any, name: str) -> None:
         st = self.stats
         st.rx_packets += 1
-        name = msg.get_type()
         st.by_type[name] = st.by_type.get(name, 0) + 1
         key = (msg.get_srcSystem(), msg.get_srcComponent())
         seq = msg.get_seq()

@@ -78,10 +78,13 @@ def new_run_dir(base: str | Path, name: str | None = None) -> Path:
     raise FileExistsError(f"cannot create a run folder under {base}")
 
 
+_TLOG_STAMP = struct.Struct(">Q")
+
+
 def tlog_record(packet: bytes, t_wall: float, link: int = LINK_IN) -> bytes:
     """One tlog entry: ``>Q`` microseconds (low two bits = link) followed by the packet."""
     usec = (int(t_wall * 1e6) & ~3) | (link & 3)
-    return struct.pack(">Q", usec) + packet
+    return _TLOG_STAMP.pack(usec) + packet
 
 
 def _jsonable(x: Any) -> Any:
