@@ -1116,6 +1116,8 @@ class OffboardApp:
                 self.recorder.frame(feats, seq=seq, extract_ms=extract_ms)
             if self.settings.clock == "lockstep":
                 self._frames_in(seq, feats.t)
+            elif self.settings.clock == "wall" and self.mission.streaming:
+                self._control_step(self.estimator.estimate())  # at once: one wake-up less per frame
             else:
                 self._wake_control.set()
 
