@@ -305,36 +305,77 @@ class CameraFrame:
     fmt: int
 
 
+class _CameraProtocol(asyncio.BufferedProtocol):
+    """The camera stream read straight into each frame's array (one copy, from the socket), a credit sent
+    as soon as a frame is complete (before it is handed on)."""
+
+    def __init__(self) -> None:
+        self.frames: asyncio.Queue[CameraFrame | BaseException | None] = asyncio.Queue()  # None: stream ended
+        self._head = bytearray(CAMERA_HEADER.size)
+        self._buf = memoryview(self._head)
+        self._pos = 0
+        self._frame: tuple[int, int, int, tuple[int, ...], np.ndarray] | None = None  # (seq, t_us, fmt, shape, data)
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+        transport.write(b"\x01")  # type: ignore[attr-defined]
+
+    def get_buffer(self, sizehint: int) -> memoryview:
+        return self._buf[self._pos :]
+
+    def buffer_updated(self, nbytes: int) -> None:
+        self._pos += nbytes
+        if self._pos < len(self._buf):
+            return
+        self._pos = 0
+        if self._frame is None:  # a header
+            magic, _version, fmt, seq, t_us, width, height, length = CAMERA_HEADER.unpack(self._head)
+            if magic != CAMERA_MAGIC or fmt not in _CHANNELS or length != width * height * _CHANNELS[fmt]:
+                self.frames.put_nowait(ValueError(f"camera stream: bad frame header {bytes(self._head)!r}"))
+                assert self.transport is not None
+                self.transport.close()
+                return
+            shape = (height, width) if _CHANNELS[fmt] == 1 else (height, width, 3)
+            data = np.empty(length, np.uint8)
+            self._frame = (seq, t_us, fmt, shape, data)
+            self._buf = memoryview(data)
+            if length:
+                return
+        seq, t_us, fmt, shape, data = self._frame
+        self._frame = None
+        self._buf = memoryview(self._head)
+        assert self.transport is not None
+        self.transport.write(b"\x01")  # ask for the next one before handing this one on
+        self.frames.put_nowait(CameraFrame(t_us * 1e-6, seq, data.reshape(shape), fmt))
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.frames.put_nowait(None)
+
+
 async def camera_stream_frames(host: str, port: int, *, loopback_only: bool = True) -> AsyncIterator[CameraFrame]:
     """Frames from the built-in sim's camera stream (TCP, credit-based: one byte asks for one frame).
 
     One credit is kept outstanding: the next frame is requested as soon as one has arrived, so a slow
-    consumer gets the newest frame, never a backlog. Ends when the stream closes.
+    consumer gets the newest frame, never a backlog (and in lockstep the sim writes every frame at once).
+    Each frame's pixels are read from the socket straight into its array. Ends when the stream closes.
     """
     from .link import LinkError, is_loopback
 
     if loopback_only and not is_loopback(host):
         raise LinkError(f"camera host {host!r} is not a loopback address (loopback_only)")
-    reader, writer = await asyncio.open_connection(host, port)
+    loop = asyncio.get_running_loop()
+    transport, protocol = await loop.create_connection(_CameraProtocol, host, port)
     try:
-        writer.write(b"\x01")
-        await writer.drain()
         while True:
-            try:
-                head = await reader.readexactly(CAMERA_HEADER.size)
-            except asyncio.IncompleteReadError:
+            item = await protocol.frames.get()
+            if item is None:
                 return
-            magic, _version, fmt, seq, t_us, width, height, length = CAMERA_HEADER.unpack(head)
-            if magic != CAMERA_MAGIC or fmt not in _CHANNELS or length != width * height * _CHANNELS[fmt]:
-                raise ValueError(f"camera stream: bad frame header {head!r}")
-            data = await reader.readexactly(length)
-            writer.write(b"\x01")  # ask for the next one before handing this one on
-            shape = (height, width) if _CHANNELS[fmt] == 1 else (height, width, 3)
-            yield CameraFrame(t_us * 1e-6, seq, np.frombuffer(data, np.uint8).reshape(shape), fmt)
+            if isinstance(item, BaseException):
+                raise item
+            yield item
     finally:
-        writer.close()
-        with contextlib.suppress(Exception):
-            await writer.wait_closed()
+        transport.close()
 
 
 def extractor_function(extractor: Any) -> Callable[[Any], LineFeatures | FeaturesLost]:
