@@ -25,7 +25,7 @@ from .config import ConfigError, Fields, load_toml, resolve_config
 from .scenario import Scenario, load_scenario
 
 HOST = "127.0.0.1"
-LOCKSTEP_WATCHDOG_S = 3.0  # s of wall time without telemetry/features before a failsafe, in lockstep
+LOCKSTEP_WATCHDOG_S = 3.0  # s of wall time without telemetry before a failsafe, in lockstep
 
 
 def free_udp_port() -> int:
@@ -164,9 +164,9 @@ def app_settings(sc: Scenario, connect: str, mode: str, clock: str, duration: fl
         mission = dataclasses.replace(mission, servo_duration=duration)
     if clock == "lockstep":
         # The lockstep vehicle waits for our setpoints, so a wall-clock gap in its telemetry is this
-        # process being slow (a loaded machine), not a lost link: give the wall-clock watchdogs slack.
-        mission = dataclasses.replace(mission, telemetry_timeout=max(mission.telemetry_timeout, LOCKSTEP_WATCHDOG_S),
-                                      features_lost_timeout=max(mission.features_lost_timeout, LOCKSTEP_WATCHDOG_S))
+        # process being slow (a loaded machine), not a lost link: give the wall-clock watchdog slack. (The
+        # features watchdog runs on vehicle time in lockstep: it needs none.)
+        mission = dataclasses.replace(mission, telemetry_timeout=max(mission.telemetry_timeout, LOCKSTEP_WATCHDOG_S))
     link = dataclasses.replace(settings.link, connect=connect)
     return dataclasses.replace(settings, setpoints=setpoints, mission=mission, link=link)
 
