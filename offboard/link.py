@@ -522,6 +522,7 @@ class _Layout:
 
 
 _LAYOUTS: dict[int, _Layout | None] = {}
+_CRC = getattr(mavlink, "mcrf4xx", None)
 _HEADER_V2 = struct.Struct("<BBBBBBBHB")
 
 
@@ -539,9 +540,13 @@ def _decode(data: bytes, start: int, end: int) -> Any | None:
     if layout is None:
         return None
     crc = buf[-2] | buf[-1] << 8
-    check = mavlink.x25crc(buf[1:-2])
-    check.accumulate(layout.crc_extra)
-    if check.crc != crc:
+    if _CRC is not None:  # pymavlink's own choice: fastcrc's CRC-16/MCRF4XX when installed
+        check = _CRC(layout.crc_extra, _CRC(buf[1:-2], 0xFFFF))
+    else:
+        x25 = mavlink.x25crc(buf[1:-2])
+        x25.accumulate(layout.crc_extra)
+        check = x25.crc
+    if check != crc:
         return None
     payload = buf[10:-2]
     if len(payload) < layout.size:  # MAVLink 2 drops trailing zeros
