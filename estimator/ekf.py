@@ -236,8 +236,8 @@ class ErrorStateEkf:
         return self._P
 
     # Snapshots hold references, not copies: the nominal state is immutable tuples, every operation rebinds P
-    # to a new array, and the only in-place writes (the reset in _fuse) are to the fresh P that the update has
-    # just returned. The exact-replay test guards this.
+    # to a new array, and the only in-place write (Q added in _predict) is to the product just computed. The
+    # exact-replay test guards this.
     def _store(self, s: _Step) -> None:
         s.q, s.v, s.bg, s.ba, s.P = self._q, self._v, self._bg, self._ba, self._P
 
