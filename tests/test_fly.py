@@ -60,8 +60,9 @@ def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_to
         assert (run_dir / name).stat().st_size > 0, name
     rows = servo_rows(run_dir)
     servo_time = float(rows[-1]["t"]) - float(rows[0]["t"])
-    # the mission leaves servo at its next (wall-clock) tick after SERVO s of vehicle time
-    assert SERVO <= servo_time < SERVO + 1.0
+    # the mission leaves servo SERVO s of vehicle time after it began (in lockstep at that very marker: the
+    # last servo setpoint answers the marker one 4 ms step before)
+    assert SERVO - 0.005 <= servo_time < SERVO + 1.0
     assert len(rows) == pytest.approx(servo_time * 250, rel=0.01)  # one setpoint per 4 ms lockstep step
 
     reference = run_scenario(load_scenario(scenario).with_sensing(features="exact", estimator="ekf"),
