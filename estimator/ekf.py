@@ -27,7 +27,8 @@ Robustness: NaN/inf samples, duplicates and out-of-order samples (per source) ar
 innovations with NIS above the chi-square ``gate_probability`` quantile are rejected and counted, and a source
 rejected ``gate_reset_count`` times in a row is re-acquired with an inflated covariance; a persistent
 backwards jump of the IMU clock (``clock_reset_samples`` samples) is accepted as a new time base. ``P`` is
-symmetrised after every step and update. Pure computation: no I/O, no clock.
+symmetrised at the end of every step that fused a measurement (``F P F^T`` alone stays symmetric to rounding,
+relative 1e-15). Pure computation: no I/O, no clock.
 """
 
 from __future__ import annotations
@@ -258,20 +259,18 @@ class ErrorStateEkf:
         self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt,
                                                self.cfg.gravity)  # fmt: skip
         p = f_mat @ self._P @ f_mat.T
-        p += self._process_noise(dt, gap)
+        q_mat = self._q_cache.get((dt, gap))
+        p += q_mat if q_mat is not None else self._process_noise(dt, gap)
         self._P = p
 
     def _process_noise(self, dt: float, gap: bool) -> np.ndarray:
-        key = (dt, gap)
-        q_mat = self._q_cache.get(key)
-        if q_mat is None:
-            q_diag = self._q_density * dt
-            if gap:
-                q_diag = q_diag + self._gap_density * dt
-            q_mat = np.diag(q_diag)
-            if len(self._q_cache) > 64:
-                self._q_cache.clear()
-            self._q_cache[key] = q_mat
+        """``Q`` of a ``dt`` interval (diagonal; cached, the IMU's intervals repeat)."""
+        q_diag = self._q_density * dt
+        if gap:
+            q_diag = q_diag + self._gap_density * dt
+        if len(self._q_cache) > 64:
+            self._q_cache.clear()
+        q_mat = self._q_cache[(dt, gap)] = np.diag(q_diag)
         return q_mat
 
     def _run_step(self, prev: _Step, step: _Step, first: int = 0) -> None:
@@ -291,7 +290,8 @@ class ErrorStateEkf:
             m = meas[i]
             if m.t > tc:
                 if tc == t0 and m.t == t1:
-                    self._predict(span, *self._mean(step, g0, g1, a0, a1), gap)
+                    mean = step.mean or self._mean(step, g0, g1, a0, a1)
+                    self._predict(span, mean[0], mean[1], gap)
                 else:
                     mid = (0.5 * (tc + m.t) - t0) / span
                     self._predict(m.t - tc, _lerp(g0, g1, mid), _lerp(a0, a1, mid), gap)
@@ -299,18 +299,19 @@ class ErrorStateEkf:
             self._fuse(m)
             m.post = (self._q, self._v, self._bg, self._ba, self._P)
         if tc == t0:  # no measurement inside: the whole step with the mean of its two samples
-            self._predict(span, *self._mean(step, g0, g1, a0, a1), gap)
+            mean = step.mean or self._mean(step, g0, g1, a0, a1)
+            self._predict(span, mean[0], mean[1], gap)
         elif t1 > tc:
             mid = (0.5 * (tc + t1) - t0) / span
             self._predict(t1 - tc, _lerp(g0, g1, mid), _lerp(a0, a1, mid), gap)
-        p = self._P
-        self._P = 0.5 * (p + p.T)  # once per step: predictions and Joseph updates are symmetric to rounding
+        if meas:  # F P F^T and the Joseph update keep P symmetric to rounding; symmetrised once per update step
+            p = self._P
+            self._P = 0.5 * (p + p.T)
         self._store(step)
 
     @staticmethod
     def _mean(step: _Step, g0: tuple, g1: tuple, a0: tuple, a1: tuple) -> tuple:
-        if step.mean is None:
-            step.mean = (_lerp(g0, g1, 0.5), _lerp(a0, a1, 0.5))
+        step.mean = (_lerp(g0, g1, 0.5), _lerp(a0, a1, 0.5))
         return step.mean
 
     def _append_step(self, step: _Step) -> None:
@@ -559,7 +560,7 @@ class ErrorStateEkf:
                 return
             self.counters[m.kind] += 1
         # Joseph update, then the reset P <- G P G^T with G = blockdiag(I - dtheta^/2, I), in one product; both
-        # keep P symmetric to rounding, _run_step re-symmetrises each step
+        # keep P symmetric to rounding, _run_step symmetrises it at the end of the step
         self._P, dx = joseph_update(p, pht, s_inv, y, r_m, h, j, reset=True)
         d = dx.tolist()
         self._q = quat_times_exp_floats(self._q, d[0], d[1], d[2])

@@ -234,16 +234,12 @@ def predict_step(q, v, b_g, b_a, gyro, accel, dt: float, gravity: float) -> tupl
     d21 = s20 * j01 + s21 * j11 + s22 * j21
     d22 = s20 * j02 + s21 * j12 + s22 * j22
     k = 0.5 * dt * dt
-    rows = []
-    for ra, rb, rc in ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)):
-        # one row of R [-dt (M f)^ | (dt^2 / 2) (M f^) J_r(phi / 2) | -dt M]
-        rows.append([
-            dt * (rc * uy - rb * uz), dt * (ra * uz - rc * ux), dt * (rb * ux - ra * uy), 0.0, 0.0, 0.0,
-            k * (ra * d00 + rb * d10 + rc * d20), k * (ra * d01 + rb * d11 + rc * d21),
-            k * (ra * d02 + rb * d12 + rc * d22), mdt * (ra * m00 + rb * m10 + rc * m20),
-            mdt * (ra * m01 + rb * m11 + rc * m21), mdt * (ra * m02 + rb * m12 + rc * m22),
-        ])  # fmt: skip
-    rows[0][3] = rows[1][4] = rows[2][5] = 1.0
+    # rows of R [-dt (M f)^ | I | (dt^2 / 2) (M f^) J_r(phi / 2) | -dt M]
+    d00, d01, d02, d10, d11, d12 = k * d00, k * d01, k * d02, k * d10, k * d11, k * d12
+    d20, d21, d22 = k * d20, k * d21, k * d22
+    m00, m01, m02, m10, m11, m12 = mdt * m00, mdt * m01, mdt * m02, mdt * m10, mdt * m11, mdt * m12
+    m20, m21, m22 = mdt * m20, mdt * m21, mdt * m22
+    ux, uy, uz = dt * ux, dt * uy, dt * uz
     fb = _EYE12.copy()
     fb[0:6] = [
         [de + eb * xx, eb * xy - ea * hz, eb * xz + ea * hy, 0.0, 0.0, 0.0,
@@ -252,7 +248,15 @@ def predict_step(q, v, b_g, b_a, gyro, accel, dt: float, gravity: float) -> tupl
          mdt * (jb * xy + ja * hz), mdt * (dj + jb * yy), mdt * (jb * yz - ja * hx), 0.0, 0.0, 0.0],
         [eb * xz - ea * hy, eb * yz + ea * hx, de + eb * zz, 0.0, 0.0, 0.0,
          mdt * (jb * xz - ja * hy), mdt * (jb * yz + ja * hx), mdt * (dj + jb * zz), 0.0, 0.0, 0.0],
-        *rows,
+        [r02 * uy - r01 * uz, r00 * uz - r02 * ux, r01 * ux - r00 * uy, 1.0, 0.0, 0.0,
+         r00 * d00 + r01 * d10 + r02 * d20, r00 * d01 + r01 * d11 + r02 * d21, r00 * d02 + r01 * d12 + r02 * d22,
+         r00 * m00 + r01 * m10 + r02 * m20, r00 * m01 + r01 * m11 + r02 * m21, r00 * m02 + r01 * m12 + r02 * m22],
+        [r12 * uy - r11 * uz, r10 * uz - r12 * ux, r11 * ux - r10 * uy, 0.0, 1.0, 0.0,
+         r10 * d00 + r11 * d10 + r12 * d20, r10 * d01 + r11 * d11 + r12 * d21, r10 * d02 + r11 * d12 + r12 * d22,
+         r10 * m00 + r11 * m10 + r12 * m20, r10 * m01 + r11 * m11 + r12 * m21, r10 * m02 + r11 * m12 + r12 * m22],
+        [r22 * uy - r21 * uz, r20 * uz - r22 * ux, r21 * ux - r20 * uy, 0.0, 0.0, 1.0,
+         r20 * d00 + r21 * d10 + r22 * d20, r20 * d01 + r21 * d11 + r22 * d21, r20 * d02 + r21 * d12 + r22 * d22,
+         r20 * m00 + r21 * m10 + r22 * m20, r20 * m01 + r21 * m11 + r22 * m21, r20 * m02 + r21 * m12 + r22 * m22],
     ]  # fmt: skip
     # q * Exp(phi); the quaternion of Exp(phi) is (cos|h|, sin|h| h / |h|)
     return _times_unit(q, ch, a * hx, a * hy, a * hz), v_next, fb
