@@ -316,11 +316,13 @@ class ErrorStateEkf:
 
     def _append_step(self, step: _Step) -> None:
         """Close the newest step with ``step``: take the pending measurements inside it and run it."""
-        self._sync()
-        inside = [m for m in self._pending if m.t <= step.t]
-        if inside:
-            self._pending = [m for m in self._pending if m.t > step.t]
-            step.meas = sorted(inside, key=_meas_order)
+        if self._valid < len(self._steps) - 1:
+            self._sync()
+        if self._pending:
+            inside = [m for m in self._pending if m.t <= step.t]
+            if inside:
+                self._pending = [m for m in self._pending if m.t > step.t]
+                step.meas = sorted(inside, key=_meas_order)
         self._run_step(self._steps[-1], step)
         self._steps.append(step)
         self._times.append(step.t)
@@ -638,8 +640,11 @@ class ErrorStateEkf:
         last = self._steps[-1]
         t_now = last.t if t_now is None else float(t_now)
         q, v, p = self._extrapolate(t_now)
-        r = quat_to_rot_fast(q)
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
+        qw, qx, qy, qz = q
+        r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
+        r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
+        r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+        r = np.array(((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)))  # quat_to_rot_fast(q)
         vx, vy, vz = v
         bx, by, bz = r00 * vx + r10 * vy + r20 * vz, r01 * vx + r11 * vy + r21 * vz, r02 * vx + r12 * vy + r22 * vz
         # output_jacobian(r, v): rows dV_body = (R^T v)^ dtheta + R^T dv; the others are constant
