@@ -1,18 +1,19 @@
-"""Sim-side cost of one lockstep block, in-process: the built-in sim (``SimServer``, lockstep, model sensors)
-answered by a minimal client in the same event loop: after the first marker the vehicle is put in OFFBOARD
-and every end-of-step marker is answered with a SET_ATTITUDE_TARGET (zero body rates, hover thrust), the
-path ``offboard fly`` takes in servo. The API link streams at the app's rates, ``[app.streams]`` of
+"""Sim-side cost of one lockstep block: the built-in sim (``SimServer``, lockstep, model sensors) in this
+process, answered by a minimal client in a child process: the vehicle is put in OFFBOARD and every
+end-of-step marker is answered with a SET_ATTITUDE_TARGET (zero body rates, hover thrust), the path
+``offboard fly`` takes in servo. The API link streams at the app's rates, ``[app.streams]`` of
 configs/link.toml (SET_MESSAGE_INTERVAL as the app asks for them: HIGHRES_IMU and ATTITUDE_QUATERNION 250 Hz,
 LOCAL_POSITION_NED and ODOMETRY 50 Hz ...), the other streams at configs/sim.toml's rates.
 
     python benchmarks/bench_sim_step.py [--seconds 3] [--scenario paper_ideal_pixels] [--profile] [--camera]
 
-Prints sim seconds per wall second and wall/CPU ms per lockstep block (4 ms of sim time by default) of
-the sim alone (the client's share is a recv + one encode), then a second, timed run with the share of each
-part per block (physics, sensor models, telemetry encode + send, truth, render, input; the rest is the
-event loop and the lockstep wait's bookkeeping), optionally with cProfile's top functions.
-``--camera`` connects a frame reader that always holds a credit, so frames are rendered at the
-camera rate (the renderer's share shows). The sim's outputs go to closed loopback ports (sent, unread).
+Prints sim seconds per wall second and, per lockstep block (4 ms of sim time by default), the wall time
+(sim + client + loopback) and the CPU time of this process (the sim alone: the client runs elsewhere),
+then a second, timed run with the share of each part per block (physics, sensor models, telemetry
+encode, truth, render, input, marker, datagram send; the rest is the event loop, the lockstep wait and
+the schedule), or with ``--profile`` cProfile's top functions. ``--camera``: the child also reads frames,
+always holding a credit, so frames are rendered at the camera rate (the renderer's share shows). The
+ground truth goes to a port nobody listens on, as in ``offboard fly``; GCS telemetry to a closed port.
 """
 
 from __future__ import annotations
@@ -20,11 +21,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import cProfile
+import multiprocessing as mp
 import os
 import pstats
 import socket
 import struct
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -32,16 +35,19 @@ os.environ.setdefault("MAVLINK20", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.app import load_app_settings
+from sim_bridge.camera_stream import HEADER, parse_header
 from sim_bridge.mavlink_sim import Ports, SimServer
 from sim_bridge.simconfig import load_sim_config, renderer_frame_source, sensor_config
 from sim_bridge.vehicle import MainMode, RatesThrust
 
+WARM_UP = 0.2  # s of sim time before the measurement starts
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+
+def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
@@ -49,7 +55,7 @@ def _free_port() -> int:
 def end_of_step_marker(data: bytes) -> int | None:
     """``time_boot_ms`` of a SYSTEM_TIME (the lockstep marker) among the MAVLink 2 packets of a datagram.
 
-    Walks the packet headers only (no CRC check, no pymavlink parse), so the client's share stays small."""
+    Walks the packet headers only (no CRC check, no pymavlink parse), so the client keeps up easily."""
     i, n, found = 0, len(data), None
     while i + 12 <= n and data[i] == 0xFD:
         plen = data[i + 1]
@@ -60,62 +66,48 @@ def end_of_step_marker(data: bytes) -> int | None:
     return found
 
 
-async def drive(server: SimServer, seconds: float, camera: bool) -> tuple[float, float, float, int, float]:
-    loop = asyncio.get_running_loop()
+def _read_exact(sock: socket.socket, n: int) -> bytes:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = sock.recv(n - len(buf))
+        if not chunk:
+            raise ConnectionError("camera stream closed")
+        buf += chunk
+    return bytes(buf)
+
+
+def _frames(port: int, stop: threading.Event) -> None:
+    """Read frames for ever, two credits outstanding."""
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        s.sendall(b"\x01\x01")
+        try:
+            while not stop.is_set():
+                length = parse_header(_read_exact(s, HEADER.size))[-1]
+                _read_exact(s, length)
+                s.sendall(b"\x01")
+        except OSError:
+            pass
+
+
+def client(api_port: int, camera_port: int, hover: float, stop) -> None:
+    """The child process: answer every marker with a rates setpoint (and read frames if ``camera_port``)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", server.ports.api))
-    sock.setblocking(False)
+    sock.bind(("127.0.0.1", api_port))
+    sock.settimeout(0.2)
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    hover = server.vehicle.params["MPC_THR_HOVER"]
-
-    def rates(t_ms: int):  # body rates + thrust (type_mask 128: ignore the attitude)
-        return mav.set_attitude_target_encode(t_ms, 1, 1, 128, [1, 0, 0, 0], 0.0, 0.0, 0.0, hover)
-    run = asyncio.ensure_future(server.run())
-    reader_task = None
-    if camera:
-        await asyncio.sleep(0)
-        r, w = await asyncio.open_connection("127.0.0.1", server.camera.port)
-
-        async def frames() -> None:
-            from sim_bridge.camera_stream import read_frame
-
-            w.write(b"\x01\x01")
-            while True:
-                await read_frame(r, w)
-
-        reader_task = asyncio.ensure_future(frames())
-    sim_addr = None
-    t0 = c0 = None
-    start_ms = 0
-    last_ms = 0
-    blocks = 0
-    client = 0.0  # the client's own time (finding the marker, encoding and sending the setpoint)
-    while True:
-        data, addr = await loop.sock_recvfrom(sock, 65536)
-        tc = time.perf_counter()
-        marker = end_of_step_marker(data)
-        if marker is not None:
-            sim_addr = addr
-            if t0 is None:
-                t0, c0, start_ms = time.perf_counter(), time.process_time(), marker
-                server.vehicle.offer_setpoint(RatesThrust(np.zeros(3), hover))
-                server.vehicle.set_mode(MainMode.OFFBOARD, 0)
-            last_ms = marker
-            blocks += 1
-            sock.sendto(rates(marker).pack(mav), sim_addr)
-        client += time.perf_counter() - tc
-        if t0 is not None and time.perf_counter() - t0 >= seconds:
-            break
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    print(f"vehicle mode at the end: {server.vehicle.mode.name}, z {server.vehicle.state.position[2]:.2f} m")
-    if reader_task is not None:
-        reader_task.cancel()
-        w.close()
-    server.stop()
-    await asyncio.wait_for(run, 5.0)
-    await server.close()
+    done = threading.Event()
+    if camera_port:
+        threading.Thread(target=_frames, args=(camera_port, done), daemon=True).start()
+    while not stop.is_set():
+        try:
+            data, addr = sock.recvfrom(65536)
+        except TimeoutError:
+            continue
+        t_ms = end_of_step_marker(data)
+        if t_ms is not None:  # body rates + thrust (type_mask 128: ignore the attitude)
+            sock.sendto(mav.set_attitude_target_encode(t_ms, 1, 1, 128, [1, 0, 0, 0], 0, 0, 0, hover).pack(mav), addr)
+    done.set()
     sock.close()
-    return (last_ms - start_ms) / 1000.0, wall, cpu, blocks, client
 
 
 def parts(server: SimServer) -> list[tuple[str, object, str]]:
@@ -152,41 +144,61 @@ def timed(obj: object, name: str, acc: list[float]) -> None:
 
 def measure(a: argparse.Namespace, with_parts: bool, prof: cProfile.Profile | None = None) -> None:
     cfg = load_sim_config(a.scenario)
-    ports = Ports(_free_port(), 0, _free_port(), 0, _free_port(), 0)
+    ports = Ports(_free_port(), 0, _free_port(), 0, _free_port(), _free_port(socket.SOCK_STREAM) if a.camera else 0)
     source, hz = renderer_frame_source(cfg, cfg.seed) if a.camera else (None, None)
     server = SimServer(cfg, seed=cfg.seed, lockstep=True, ports=ports, frame_source=source, camera_rate_hz=hz,
                        sensors=sensor_config(cfg))  # fmt: skip
     acc: dict[str, list[float]] = {}
+    hover = server.vehicle.params["MPC_THR_HOVER"]
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
 
-    async def go() -> tuple[float, float, float, int, float]:
+    async def go() -> tuple[float, float, float, int]:
         await server.start()
         for msg_id, rate in load_app_settings("link").mission.streams:  # as the app's SET_MESSAGE_INTERVAL
             server._set_interval(server.api, msg_id, 1e6 / rate if rate > 0 else -1)
+        server.vehicle.offer_setpoint(RatesThrust(np.zeros(3), hover))
+        server.vehicle.set_mode(MainMode.OFFBOARD, 0)
         if with_parts:
             for label, obj, name in parts(server):
                 acc[label] = [0.0, 0]
                 timed(obj, name, acc[label])
-        return await drive(server, a.seconds, a.camera)
+        child = ctx.Process(target=client, args=(ports.api, ports.camera, hover, stop))
+        child.start()
+        run = asyncio.ensure_future(server.run())
+        while server.clock.t < WARM_UP:
+            await asyncio.sleep(0.02)
+        for v in acc.values():
+            v[:] = [0.0, 0]
+        w0, c0, s0 = time.perf_counter(), time.process_time(), server.steps_taken
+        if prof:
+            prof.enable()
+        await asyncio.sleep(a.seconds)
+        if prof:
+            prof.disable()
+        wall, cpu, steps = time.perf_counter() - w0, time.process_time() - c0, server.steps_taken - s0
+        print(f"vehicle mode at the end: {server.vehicle.mode.name}, z {server.vehicle.state.position[2]:.2f} m")
+        stop.set()
+        server.stop()
+        await asyncio.wait_for(run, 5.0)
+        await server.close()
+        child.join(5.0)
+        return steps * cfg.sim_vehicle.dt, wall, cpu, steps // cfg.steps_per_lockstep
 
-    if prof:
-        prof.enable()
-    sim_s, wall, cpu, blocks, client = asyncio.run(go())
-    if prof:
-        prof.disable()
+    sim_s, wall, cpu, blocks = asyncio.run(go())
     if not with_parts:
-        print(f"{a.scenario}: {sim_s:.2f} sim s in {wall:.2f} wall s -> {sim_s / wall:.1f}x real time; "
-              f"{blocks} lockstep blocks, {wall / blocks * 1e3:.3f} ms wall and {cpu / blocks * 1e3:.3f} ms CPU "
-              f"per block (sim + a minimal client, one process){' (profiled)' if prof else ''}; "
-              f"without the client's {client / blocks * 1e3:.3f} ms: sim {(wall - client) / blocks * 1e3:.3f} ms "
-              f"wall per block")  # fmt: skip
+        print(f"{a.scenario}{' (camera)' if a.camera else ''}: {sim_s:.2f} sim s in {wall:.2f} wall s -> "
+              f"{sim_s / wall:.1f}x real time; {blocks} lockstep blocks, {wall / blocks * 1e3:.3f} ms wall "
+              f"(sim + client + loopback) and {cpu / blocks * 1e3:.3f} ms CPU of the sim per block"
+              f"{' (profiled)' if prof else ''}")  # fmt: skip
         return
-    print(f"per block, timed run ({blocks} blocks, {wall / blocks * 1e3:.3f} ms wall per block with the timers):")
+    print(f"per block, timed run ({blocks} blocks, {wall / blocks * 1e3:.3f} ms wall and {cpu / blocks * 1e3:.3f} "
+          f"ms CPU per block with the timers):")  # fmt: skip
     total = 0.0
     for label, (secs, calls) in acc.items():
         total += secs
         print(f"  {label:46s} {secs / blocks * 1e3:7.4f} ms  ({calls / blocks:5.2f} calls)")
-    print(f"  {'client (find marker, encode + send setpoint)':46s} {client / blocks * 1e3:7.4f} ms")
-    print(f"  {'rest (event loop, lockstep wait, schedule)':46s} {(wall - total - client) / blocks * 1e3:7.4f} ms")
+    print(f"  {'rest (event loop, lockstep wait, schedule)':46s} {(cpu - total) / blocks * 1e3:7.4f} ms of CPU")
 
 
 def main() -> None:

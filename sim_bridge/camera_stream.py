@@ -56,13 +56,10 @@ class Frame:
     fmt: int
     data: bytes
 
-    def pack(self) -> bytes:
-        return HEADER.pack(MAGIC, VERSION, self.fmt, self.seq, self.t_us, self.width, self.height, len(self.data)) + (
-            self.data
-        )
 
-
-def frame_from_array(seq: int, t_us: int, image: np.ndarray) -> Frame:
+def encode_frame(seq: int, t_us: int, image: np.ndarray) -> tuple[bytes, memoryview]:
+    """The header and the payload of a frame; the payload is a view of ``image``'s bytes (no copy), so the
+    image must not be changed afterwards (frame sources return a new array per frame)."""
     img = np.ascontiguousarray(image, dtype=np.uint8)
     if img.ndim == 2:
         fmt = GRAY8
@@ -70,7 +67,8 @@ def frame_from_array(seq: int, t_us: int, image: np.ndarray) -> Frame:
         fmt = RGB8
     else:
         raise ValueError(f"frame must be (H, W) or (H, W, 3) uint8, got shape {img.shape}")
-    return Frame(seq, t_us, img.shape[1], img.shape[0], fmt, img.tobytes())
+    header = HEADER.pack(MAGIC, VERSION, fmt, seq, t_us, img.shape[1], img.shape[0], img.nbytes)
+    return header, memoryview(img).cast("B")
 
 
 def parse_header(buf: bytes) -> tuple[int, int, int, int, int, int, int]:
@@ -121,13 +119,14 @@ class _Reader:
 
     def __init__(self, writer: asyncio.StreamWriter) -> None:
         self.writer = writer
-        self.latest: bytes | None = None
+        self.latest: tuple[bytes, memoryview] | None = None  # (header, payload)
         self.credits = 0
         self.event = asyncio.Event()
         self.sent = 0
-        self.task: asyncio.Task[None] | None = None
+        self.task: asyncio.Task[None] | None = None  # pump
+        self.handler: asyncio.Task[None] | None = None  # the connection's CameraServer._accept
 
-    def offer(self, packet: bytes) -> None:
+    def offer(self, packet: tuple[bytes, memoryview]) -> None:
         self.latest = packet  # newest wins
         self._send()
 
@@ -141,9 +140,10 @@ class _Reader:
         if self.writer.transport.get_write_buffer_size() > _HIGH_WATER:
             self.event.set()  # pump: drain first
             return
-        packet, self.latest = self.latest, None
+        (header, payload), self.latest = self.latest, None
         self.credits -= 1
-        self.writer.write(packet)
+        self.writer.write(header)
+        self.writer.write(payload)  # sent from the image's memory, copied only if the socket is full
         self.sent += 1
 
     async def pump(self) -> None:
@@ -176,6 +176,7 @@ class CameraServer:
 
     async def _accept(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         r = _Reader(writer)
+        r.handler = asyncio.current_task()
         self.readers.append(r)
         r.task = asyncio.ensure_future(r.pump())
         try:
@@ -192,18 +193,25 @@ class CameraServer:
     def has_readers(self) -> bool:
         return bool(self.readers)
 
-    def publish(self, t_us: int, image: np.ndarray, seq: int | None = None) -> Frame:
-        frame = frame_from_array(self.seq if seq is None else seq, t_us, image)
-        self.seq = frame.seq + 1
-        packet = frame.pack()
+    def publish(self, t_us: int, image: np.ndarray, seq: int | None = None) -> int:
+        """Hand a frame to every reader (written at once to those holding a credit); returns its seq."""
+        seq = self.seq if seq is None else seq
+        self.seq = seq + 1
+        packet = encode_frame(seq, t_us, image)
         for r in list(self.readers):
             r.offer(packet)
-        return frame
+        return seq
 
     async def close(self) -> None:
+        handlers = []
         for r in list(self.readers):
             if r.task is not None:
                 r.task.cancel()
+            r.writer.close()  # the handler's read then sees the end of the stream and returns
+            if r.handler is not None:
+                handlers.append(r.handler)
+        if handlers:
+            await asyncio.wait(handlers, timeout=1.0)
         if self.server is not None:
             self.server.close()
             with contextlib.suppress(Exception):

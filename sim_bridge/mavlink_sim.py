@@ -61,7 +61,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim_bridge.camera_stream import CameraServer, Frame, FrameSource
+from sim_bridge.camera_stream import CameraServer, FrameSource
 from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
 from sim_bridge.sensors import SensorConfig, SensorSuite
 from sim_bridge.simconfig import STREAMS, SimConfig
@@ -603,7 +603,7 @@ class SimServer:
         assert self.camera is not None and self.frame_source is not None
         t_us = self.t_us
         if self.lockstep or not getattr(self.frame_source, "slow", False):
-            self._frame_out(self.camera.publish(t_us, self.frame_source(self.vehicle.state, t), seq=tick))
+            self._frame_out(self.camera.publish(t_us, self.frame_source(self.vehicle.state, t), seq=tick), t_us)
             return
         if self._render_busy:
             self.frames_skipped += 1
@@ -617,16 +617,16 @@ class SimServer:
         def done(f: asyncio.Future[Any], tick: int = tick, t_us: int = t_us) -> None:
             self._render_busy = False
             if not f.cancelled() and f.exception() is None and self.camera is not None:
-                self._frame_out(self.camera.publish(t_us, f.result(), seq=tick))
+                self._frame_out(self.camera.publish(t_us, f.result(), seq=tick), t_us)
             elif not f.cancelled():
                 log.error("frame source failed: %r", f.exception())
 
         fut.add_done_callback(done)
 
-    def _frame_out(self, frame: Frame) -> None:
+    def _frame_out(self, seq: int, t_us: int) -> None:
         """A frame has been handed to the camera readers: CAMERA_TRIGGER on the API link, as PX4 sends when
         its camera trigger fires, with the frame's header ``t_us`` (sim time of the pose) and ``seq``."""
-        self.api.send_packet(_P["CAMERA_TRIGGER"].pack(self.api.mav, frame.t_us, frame.seq))
+        self.api.send_packet(_P["CAMERA_TRIGGER"].pack(self.api.mav, t_us, seq))
 
     def _statustext(self, severity: int, text: str) -> None:
         for link in self.links:

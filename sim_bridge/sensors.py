@@ -106,13 +106,17 @@ class ImuModel:
         self._t: float | None = None
 
     def sample(self, t: float, omega: np.ndarray, specific_force: np.ndarray) -> ImuSample:
-        if self._t is not None and t > self._t:
+        # one draw for the bias walks and the white noise: the same numbers as a draw of 3 for each
+        walk = self._t is not None and t > self._t
+        n = self.rng.standard_normal(12 if walk else 6)
+        if walk:
             sq = math.sqrt(t - self._t)
-            self.gyro_bias = self.gyro_bias + self.cfg.gyro_bias_random_walk * sq * self.rng.standard_normal(3)
-            self.accel_bias = self.accel_bias + self.cfg.accel_bias_random_walk * sq * self.rng.standard_normal(3)
+            self.gyro_bias = self.gyro_bias + self.cfg.gyro_bias_random_walk * sq * n[0:3]
+            self.accel_bias = self.accel_bias + self.cfg.accel_bias_random_walk * sq * n[3:6]
+            n = n[6:]
         self._t = t
-        gyro = omega + self.gyro_bias + self._sg * self.rng.standard_normal(3)
-        accel = specific_force + self.accel_bias + self._sa * self.rng.standard_normal(3)
+        gyro = omega + self.gyro_bias + self._sg * n[0:3]
+        accel = specific_force + self.accel_bias + self._sa * n[3:6]
         return ImuSample(t, gyro, accel)
 
 

@@ -109,9 +109,9 @@ def test_lockstep_frame_written_to_a_reader_with_credit_before_the_marker():
         publish = server.camera.publish
 
         def counting_publish(*a, **kw):
-            frame = publish(*a, **kw)
-            published.append(frame.seq)
-            return frame
+            seq = publish(*a, **kw)
+            published.append(seq)
+            return seq
 
         def recording_marker() -> None:
             readers = server.camera.readers
@@ -131,7 +131,7 @@ def test_lockstep_frame_written_to_a_reader_with_credit_before_the_marker():
         mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         done = 0
         while done < 100:
-            data, addr = await loop.sock_recvfrom(api, 65536)
+            data, addr = await asyncio.wait_for(loop.sock_recvfrom(api, 65536), 5.0)  # fails, not hangs
             for m in mav.parse_buffer(data) or []:
                 if m.get_type() == "SYSTEM_TIME":
                     api.sendto(rates_setpoint(mav, m.time_boot_ms).pack(mav), addr)
