@@ -12,7 +12,7 @@ Speed (single thread, BLAS threads off): median wall time of
 - ``per IMU sample, default sensors``: everything the filter does per IMU sample with the default sensor suite
   (50 Hz attitude with 10 ms latency and 50 Hz velocity with 30 ms latency, i.e. including the replays that fuse
   delayed measurements at their own time), amortised; the sensor simulation is not timed.
-- ``fly stream``: CPU time (``time.process_time``, this thread only) of ``EkfTelemetryEstimator.handle`` and
+- ``fly stream``: CPU time (``time.thread_time``, this thread only) of ``EkfTelemetryEstimator.handle`` and
   ``estimate`` on the stream the app gets in ``offboard fly`` (built-in sim, lockstep, "model" sensors), per
   second of sim time: see :func:`fly_stream`.
 
@@ -119,7 +119,8 @@ def fly_stream(duration: float = 8.0) -> tuple[list, dict[str, float]]:
     the message's stamp resolution (ms or us). ODOMETRY carries the attitude sample's stamp and quaternion and
     the newest velocity rotated into that attitude's body axes. In lockstep the app runs one control step
     (``estimate()``) per ``lockstep_period``, after that block's messages. Returns the calls (a sample or
-    None for ``estimate()``) and the measurements' mean lateness behind the newest IMU sample at arrival."""
+    None for ``estimate()``) and, per measurement kind, the median lateness behind the newest IMU sample when a
+    stamp is first sent."""
     sim = load_toml(REPO / "configs" / "sim.toml")
     dt, period = float(sim["sim_vehicle"]["dt"]), float(sim["link"]["lockstep_period"])
     rates = load_toml(REPO / "configs" / "link.toml")["app"]["streams"]
@@ -173,16 +174,20 @@ def bench_fly_stream(rounds: int = 5, duration: float = 8.0) -> dict[str, float]
     best = np.inf
     for _ in range(rounds):
         est = EkfTelemetryEstimator(EstimatorConfig(gravity=PAPER_VEHICLE.gravity))
-        t0 = time.process_time()
+        t0 = time.thread_time()
         for c in calls:
             if c is None:
                 est.estimate()
             else:
                 est.handle(c)
-        best = min(best, time.process_time() - t0)
+        best = min(best, time.thread_time() - t0)
     n_imu = sum(isinstance(c, ImuSample) for c in calls)
     c = est.ekf.counters
+    rates = {k.__name__: sum(isinstance(x, k) for x in calls) / duration
+             for k in (ImuSample, AttitudeSample, PositionSample, OdometrySample)}  # fmt: skip
     return {
+        "rates": rates,
+        "estimates_per_s": sum(x is None for x in calls) / duration,
         "ms_per_s": best / duration * 1e3,
         "us_per_imu": best / n_imu * 1e6,
         "replays_per_s": c["replays"] / duration,
@@ -299,9 +304,12 @@ def main() -> None:
     print(f"  per IMU sample, default sensors      {s['per_sample_default']:7.1f} us  "
           f"(filter only, amortised, incl. {s['replays_per_s']:.0f} delayed-measurement replays/s)")  # fmt: skip
     fly = bench_fly_stream()
+    r = fly["rates"]
     print(f"  fly stream: {fly['ms_per_s']:.1f} ms CPU per sim second, {fly['us_per_imu']:.1f} us per IMU sample"
-          f"   goal <= 30 ms  (250 Hz IMU + attitude, 50 Hz LOCAL_POSITION_NED + ODOMETRY, 250 Hz estimate();"
-          f" measurements {1e3 * fly['late_attitude']:.0f} / {1e3 * fly['late_velocity']:.0f} /"
+          f"   goal <= 30 ms  (per second: {r['ImuSample']:.0f} HIGHRES_IMU, {r['AttitudeSample']:.0f}"
+          f" ATTITUDE_QUATERNION, {r['PositionSample']:.0f} LOCAL_POSITION_NED, {r['OdometrySample']:.0f} ODOMETRY,"
+          f" {fly['estimates_per_s']:.0f} estimate(); attitude / velocity / body velocity"
+          f" {1e3 * fly['late_attitude']:.0f} / {1e3 * fly['late_velocity']:.0f} /"
           f" {1e3 * fly['late_odometry']:.0f} ms behind the newest IMU sample on arrival,"
           f" {fly['replays_per_s']:.0f} delayed/s; {fly['rejected']} of {fly['fused']} gated)")  # fmt: skip
     bench_accuracy(10 if args.quick else 50)
