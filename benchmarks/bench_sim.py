@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runs without `pip install -e .` too
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the subprocess harness
 
 from sim_harness import SimProcess
