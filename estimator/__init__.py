@@ -1,1 +1,1 @@
-"""State estimation for the IBVS controller (error-state EKF; its linear algebra checked against filterpy)."""
+"""State estimation for the IBVS controller (error-state EKF; its linear Kalman step on filterpy)."""

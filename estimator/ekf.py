@@ -1,12 +1,11 @@
 """Error-state (multiplicative) EKF for attitude, NED velocity, gyro bias and accelerometer bias.
 
 The nonlinear parts - nominal propagation, innovations, Jacobians - are :mod:`estimator.models`; what is left
-for the 12-dimensional error state (kept at zero between steps) is a *linear* Kalman step: ``P <- F P F^T + Q``
-and the Joseph-form update (:func:`estimator.models.innovation`, :func:`estimator.models.joseph_update`: the
-algebra of ``filterpy.kalman.KalmanFilter.predict`` / ``update``, which the tests check them against, without
-its generic per-call bookkeeping, which cost more than the 12x12 algebra itself). After each update the
-error estimate is injected into the nominal state and ``P <- G P G^T``. The nominal state is kept as tuples
-of floats (the hot path is scalar Python; numpy only for the 12x12 products).
+for the 12-dimensional error state (kept at zero between steps) is a *linear* Kalman step, which filterpy's
+``KalmanFilter`` does: ``predict(F, Q)`` (``P <- F P F^T + Q``) and the Joseph-form ``update(y, R, H)``. The
+gate's NIS comes first, from :func:`estimator.models.innovation` (closed-form ``S^-1``). After each update
+the error estimate is injected into the nominal state and ``P <- G P G^T``. The nominal state is kept as
+tuples of floats (the hot path is scalar Python; numpy only for the 12x12 products).
 
 Timing. Every sample is processed at its own timestamp, never at its arrival time:
 
@@ -39,21 +38,23 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from estimator.config import EstimatorConfig, chi2_ppf
 from estimator.models import (
     N_ERR,
     attitude_residual,
     innovation,
-    joseph_update,
     output_jacobian,
     predict_step,
     quat_times_exp_floats,
     quat_to_rot_fast,
+    reset_covariance,
     velocity_body_terms,
 )
 
 _ZERO3 = (0.0, 0.0, 0.0)
+_EYE3 = np.eye(3)
 _SOURCE_REORDER = 3  # consecutive older stamps from one source before its newest stamp is distrusted
 _FROZEN_SIGMA = 1e-6  # 1-sigma of b_a when estimate_accel_bias is off: b_a stays ~0, P stays positive definite
 
@@ -148,6 +149,9 @@ class ErrorStateEkf:
         self._q = (1.0, 0.0, 0.0, 0.0)
         self._v = self._bg = self._ba = _ZERO3
         self._P = np.eye(N_ERR)
+        self.kf = KalmanFilter(dim_x=N_ERR, dim_z=3)  # the linear error-state step; P lives in self._P
+        self.kf.x = np.zeros(N_ERR)  # the error state, zero between updates (1-D: z and dx are 1-D too)
+        self._h_select = {j: np.eye(3, N_ERR, j) for j in (0, 3)}  # attitude, NED velocity: selections
         self.initialized = False
         self._reset_bookkeeping()
 
@@ -258,10 +262,11 @@ class ErrorStateEkf:
             return
         self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt,
                                                self.cfg.gravity)  # fmt: skip
-        p = f_mat @ self._P @ f_mat.T
         q_mat = self._q_cache.get((dt, gap))
-        p += q_mat if q_mat is not None else self._process_noise(dt, gap)
-        self._P = p
+        kf = self.kf
+        kf.P = self._P
+        kf.predict(F=f_mat, Q=q_mat if q_mat is not None else self._process_noise(dt, gap))  # x stays 0
+        self._P = kf.P
 
     def _process_noise(self, dt: float, gap: bool) -> np.ndarray:
         """``Q`` of a ``dt`` interval (diagonal; cached, the IMU's intervals repeat)."""
@@ -541,7 +546,7 @@ class ErrorStateEkf:
         p = self._P
         if m.decision == "reset":
             p = _inflated(p, j, y)
-        pht, s_inv, nis = innovation(p, y, r_m, h, j)
+        nis = innovation(p, y, r_m, h, j)[2]
         if m.decision is None:  # first time: NIS of the prior, then decide
             m.nis = nis
             if self.record_nis:
@@ -554,16 +559,20 @@ class ErrorStateEkf:
                 self._rejects[m.kind] = 0
                 self.counters[f"{m.kind}_gate_resets"] += 1
                 p = _inflated(p, j, y)
-                pht, s_inv, _ = innovation(p, y, r_m, h, j)
             else:
                 m.decision = "reject"
                 self._rejects[m.kind] += 1
                 self.counters[f"{m.kind}_rejected"] += 1
                 return
             self.counters[m.kind] += 1
-        # Joseph update, then the reset P <- G P G^T with G = blockdiag(I - dtheta^/2, I), in one product; both
-        # keep P symmetric to rounding, _run_step symmetrises it at the end of the step
-        self._P, dx = joseph_update(p, pht, s_inv, y, r_m, h, j, reset=True)
+        # filterpy's Joseph update of the zero error state, then the reset P <- G P G^T with G = blockdiag(I -
+        # dtheta^/2, I); both keep P symmetric to rounding, _run_step symmetrises it at the end of the step
+        kf = self.kf
+        kf.P = p
+        kf.update(np.asarray(y), R=r_m * _EYE3, H=self._h_select[j] if h is None else h)
+        dx = kf.x
+        kf.x = np.zeros(N_ERR)  # injected below: the error state is zero again
+        self._P = reset_covariance(kf.P, dx[0:3])  # kf.P is update's new array, no snapshot's
         d = dx.tolist()
         self._q = quat_times_exp_floats(self._q, d[0], d[1], d[2])
         v, bg, ba = self._v, self._bg, self._ba

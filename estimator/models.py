@@ -376,24 +376,13 @@ def innovation(p: np.ndarray, y, r_var: float, h: np.ndarray | None = None, j: i
     return pht, np.array([[i00, i01, i02], [i01, i11, i12], [i02, i12, i22]]), nis
 
 
-def joseph_update(p: np.ndarray, pht: np.ndarray, s_inv: np.ndarray, y, r_var: float, h: np.ndarray | None = None,
-                  j: int = 0, reset: bool = False) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """``(P+, dx)`` of the linear Kalman update with the terms of :func:`innovation` (same ``h`` / ``j``):
-    ``K = P H^T S^-1``, ``dx = K y``, Joseph form ``P+ = (I - K H) P (I - K H)^T + r_var K K^T``. With
-    ``reset``, ``P+`` is followed by the error reset after injecting ``dx``, ``G P+ G^T`` (:func:`reset_jacobian`),
-    folded into the same product: ``(G - G K H) P (...)^T + r_var (G K)(G K)^T``."""
-    k = pht @ s_inv
-    dx = k @ np.asarray(y)
-    a = _EYE12.copy()
-    if reset:
-        g3 = reset_jacobian_attitude(dx[0:3])
-        a[0:3, 0:3] = g3
-        k[0:3] = g3 @ k[0:3]  # k is a fresh array
-    if h is None:
-        a[:, j : j + 3] -= k
-    else:
-        a -= k @ h
-    return a @ p @ a.T + r_var * (k @ k.T), dx
+def reset_covariance(p: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
+    """``G P G^T`` for the error reset after injecting ``dtheta`` (:func:`reset_jacobian`), on the attitude rows
+    and columns only (the other blocks of ``G`` are the identity). Writes into ``p`` and returns it."""
+    g3 = reset_jacobian_attitude(dtheta)
+    p[0:3, :] = g3 @ p[0:3, :]
+    p[:, 0:3] = p[:, 0:3] @ g3.T
+    return p
 
 
 def state_error(
@@ -434,13 +423,13 @@ __all__ = [
     "exp_so3",
     "inject",
     "innovation",
-    "joseph_update",
     "output_jacobian",
     "predict_step",
     "process_noise",
     "propagate_nominal",
     "quat_times_exp",
     "quat_times_exp_floats",
+    "reset_covariance",
     "reset_jacobian",
     "reset_jacobian_attitude",
     "right_jacobian",

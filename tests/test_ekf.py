@@ -18,12 +18,12 @@ from estimator.models import (
     error_transition,
     inject,
     innovation,
-    joseph_update,
     output_jacobian,
     predict_step,
     propagate_nominal,
     quat_times_exp,
     quat_to_rot_fast,
+    reset_covariance,
     reset_jacobian,
     state_error,
     velocity_body_jacobian,
@@ -118,9 +118,9 @@ def test_measurement_jacobians_match_central_differences():
     np.testing.assert_allclose(num(out), output_jacobian(r, v), atol=1e-8)
 
 
-def test_linear_update_is_filterpys_joseph_update():
-    """innovation + joseph_update compute what filterpy's KalmanFilter.update computes (Joseph form), for the
-    selection H of the attitude and NED velocity updates and for the dense H of the body velocity."""
+def test_gate_nis_is_filterpys_and_the_reset_is_g_p_gt():
+    """The gate's NIS (innovation: closed-form S^-1, blocks of P for a selection H) is filterpy's y^T S^-1 y for
+    the attitude, NED velocity and body velocity updates; reset_covariance is G P+ G^T."""
     from filterpy.kalman import KalmanFilter
 
     rng = np.random.default_rng(8)
@@ -134,15 +134,10 @@ def test_linear_update_is_filterpys_joseph_update():
         kf = KalmanFilter(dim_x=12, dim_z=3)
         kf.x, kf.P = np.zeros(12), p.copy()
         kf.update(y, R=r_var * np.eye(3), H=h_full)
-        pht, s_inv, nis = innovation(p, y, r_var, h, j)
-        p_new, dx = joseph_update(p, pht, s_inv, y, r_var, h, j)
-        np.testing.assert_allclose(dx, kf.x, rtol=1e-10, atol=1e-15)
-        np.testing.assert_allclose(p_new, kf.P, rtol=1e-10, atol=1e-15)
+        nis = innovation(p, y, r_var, h, j)[2]
         assert nis == pytest.approx(float(y @ kf.SI @ y), rel=1e-10)
-        # with the error reset after the injection folded in: G P+ G^T
-        p_reset, dx_reset = joseph_update(p, pht, s_inv, y, r_var, h, j, reset=True)
         g = reset_jacobian(kf.x[0:3])
-        np.testing.assert_allclose(dx_reset, kf.x, rtol=1e-10, atol=1e-15)
+        p_reset = reset_covariance(kf.P.copy(), kf.x[0:3])
         np.testing.assert_allclose(p_reset, g @ kf.P @ g.T, rtol=1e-10, atol=1e-15)
         assert np.max(np.abs(p_reset - kf.P)) > 1e-3 * np.max(np.abs(kf.P[0:3, 0:3]))  # the reset does something
 
