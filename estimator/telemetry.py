@@ -5,7 +5,9 @@
 module does not depend on the app's classes):
 
 - ``gyro`` + ``accel`` (HIGHRES_IMU / SCALED_IMU): an IMU sample -> prediction;
-- ``q`` + ``velocity_body`` (ODOMETRY): attitude + body-velocity measurements;
+- ``q`` + ``velocity_body`` (ODOMETRY): attitude + body-velocity measurements - the body velocity only while
+  no NED velocity has arrived: PX4's ODOMETRY and LOCAL_POSITION_NED carry the same EKF2 velocity (the
+  built-in sim's the same sensor sample), so fusing both would count one measurement twice;
 - ``q`` + ``omega`` (ATTITUDE_QUATERNION): an attitude measurement;
 - ``position`` + ``velocity`` (LOCAL_POSITION_NED): a NED velocity measurement (position is passed through).
 
@@ -33,6 +35,7 @@ class EkfTelemetryEstimator:
         self._vel_ned: np.ndarray | None = None
         self._position: np.ndarray | None = None
         self.ignored = 0  # samples of no known shape
+        self.duplicate_velocity = 0  # ODOMETRY body velocities not fused: LOCAL_POSITION_NED's velocity is
 
     def _stamp(self, t: float, used: bool | str) -> None:
         if used is True or used in ("accept", "pending", "reject", "reset"):
@@ -68,8 +71,10 @@ class EkfTelemetryEstimator:
                     return
                 self._start(t, q)
             self._stamp(t, self.ekf.push_attitude(t, q))
-            if hasattr(sample, "velocity_body"):
+            if hasattr(sample, "velocity_body") and self._vel_ned is None:
                 self._stamp(t, self.ekf.push_velocity_body(t, sample.velocity_body))
+            elif hasattr(sample, "velocity_body"):
+                self.duplicate_velocity += 1
             return
         if hasattr(sample, "position") and hasattr(sample, "velocity"):
             self._position = np.asarray(sample.position, dtype=float)

@@ -740,6 +740,58 @@ def test_telemetry_estimator_with_odometry_body_velocity(flight):
     assert e.degraded == ()
 
 
+def test_telemetry_estimator_fuses_one_velocity_when_odometry_repeats_local_position(flight):
+    """PX4 (and the built-in sim) send the same velocity in LOCAL_POSITION_NED and ODOMETRY: only the NED one
+    is fused once it has arrived, so no measurement counts twice."""
+    from dataclasses import dataclass
+
+    from estimator.telemetry import EkfTelemetryEstimator
+
+    @dataclass(frozen=True)
+    class Imu:
+        t: float
+        accel: np.ndarray
+        gyro: np.ndarray
+
+    @dataclass(frozen=True)
+    class Position:
+        t: float
+        position: np.ndarray
+        velocity: np.ndarray
+
+    @dataclass(frozen=True)
+    class Odom:
+        t: float
+        position: np.ndarray
+        q: np.ndarray
+        velocity_body: np.ndarray
+        omega: np.ndarray
+
+    @dataclass(frozen=True)
+    class Att:
+        t: float
+        q: np.ndarray
+        omega: np.ndarray
+
+    est = EkfTelemetryEstimator(EstimatorConfig(gravity=G))
+    dt = flight.t[1] - flight.t[0]
+    n_velocity = 0
+    for _, s in _samples(flight, SensorConfig()):
+        if s.kind == "imu":
+            est.handle(Imu(s.t, s.accel, s.gyro))
+        elif s.kind == "attitude":
+            est.handle(Att(s.t, s.quaternion, np.zeros(3)))
+        else:
+            n_velocity += 1
+            est.handle(Position(s.t, np.zeros(3), s.velocity_ned))
+            q = flight.quaternion[int(round(s.t / dt))]  # ODOMETRY: the same velocity, in the body frame
+            est.handle(Odom(s.t, np.zeros(3), q, quat_to_rot_fast(q).T @ s.velocity_ned, np.zeros(3)))
+    c = est.ekf.counters
+    assert n_velocity > 150 and c["velocity"] > 150 and c.get("velocity_body", 0) == 0
+    assert est.duplicate_velocity == n_velocity
+    assert est.estimate().degraded == ()
+
+
 def test_mc_consistency_on_the_paper_perturbed_scenario_with_the_ekf_in_the_loop():
     """50 runs of the project's paper_perturbed scenario (IBVS control at 250 Hz, 1 kHz plant, drag, torque
     surge) with sensors + EKF in the loop, each with its own sensor seed: average NEES and NIS inside their
