@@ -911,7 +911,8 @@ class OffboardApp:
         self._state_trigger = time.perf_counter()
         if self._triggers and self._triggers[0][1] <= t + 1e-9:
             self._marker_waiting = True
-            self._frame_wait = self.loop.call_later(self.settings.frame_wait_timeout, self._frame_wait_expired)
+            if self._frame_wait is None:  # (a sim running on in real time sends markers while we wait)
+                self._frame_wait = self.loop.call_later(self.settings.frame_wait_timeout, self._frame_wait_expired)
             return
         self._answer_marker()
 
