@@ -110,3 +110,19 @@ def test_bad_vehicle_config_names_the_field(field, value, message):
 def test_unknown_vehicle_field_refused():
     with pytest.raises(ConfigError, match=r"unknown field.*mas"):
         VehicleParams.from_fields(Fields({**PAPER, "mas": 1.0}, "vehicle"))
+
+
+def test_plant_numbers_are_pinned():
+    """The plant is the reference shared by the MAVLink sim and the in-process runner: its results must stay
+    bit-identical through refactoring. The digest of 500 RK4 steps (drag on; no surge, whose sin/cos would
+    pin the platform's libm too) was computed with the plant before its float-list fast path."""
+    import hashlib
+
+    plant = X4Plant(params(), Perturbations(np.array([0.3, 0.3, 0.5]), None))
+    s = PlantState(np.array([5.0, 2.5, -4.0]), np.array([0.4, -0.1, 0.2]), np.array([0.9, 0.1, -0.2, 0.3]),
+                   np.array([0.1, -0.2, 0.05]))  # fmt: skip
+    h = hashlib.sha256()
+    for k in range(500):
+        s = plant.step_wrench(s, 0.002, 6.0 + 0.001 * (k % 7), np.array([0.01, -0.02, 0.0001 * (k % 5)]))
+        h.update(s.as_vector().tobytes())
+    assert h.hexdigest()[:32] == "c34303f7563e742afb57822d537f2d91"
