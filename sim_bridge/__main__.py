@@ -35,7 +35,7 @@ def build_parser(prog: str = "python -m sim_bridge") -> argparse.ArgumentParser:
         "--lockstep-timeout",
         type=float,
         default=None,
-        help="wall seconds to wait for the app's setpoint before running on (default: [link] lockstep_timeout)",
+        help="wall seconds to wait for the app's setpoint before running on (default: [sim_link] lockstep_timeout)",
     )
     p.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's [sim] seed, else 0)")
     p.add_argument(

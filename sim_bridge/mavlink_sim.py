@@ -1,6 +1,6 @@
 """The MAVLink 2 face of the built-in X4: to any client it is a PX4 quadrotor on SITL's UDP ports.
 
-Sockets (all on 127.0.0.1; ports from ``[link]`` of configs/sim.toml or ``--ports``):
+Sockets (all on 127.0.0.1; ports from ``[sim_link]`` of configs/sim.toml or ``--ports``):
 
 ==============  =========================  ==========================================================
 link            sim binds -> sends to      traffic

@@ -1,7 +1,8 @@
 """Reading the sim's configuration: ``configs/sim.toml`` with a scenario deep-merged over it.
 
 Sections read here: ``[vehicle]`` (:class:`VehicleParams`), ``[perturbations]``, ``[initial]`` (the
-start pose, if the scenario has one), ``[sim_vehicle]``, ``[link]``, ``[failsafe]``, ``[params]``.
+start pose, if the scenario has one), ``[sim_vehicle]``, ``[sim_link]``, ``[sim_failsafe]``, ``[sim_params]``
+(``sim_`` tables: a scenario file is read by the app too, whose ``[link]`` and ``[failsafe]`` are its own).
 Every other section of a scenario belongs to someone else and is left alone.
 """
 
@@ -141,10 +142,10 @@ def config_from_data(data: Mapping[str, Any], source: str = "<data>") -> SimConf
     vehicle = VehicleParams.from_fields(Fields(data.get("vehicle", {}), "vehicle", where))
     perturbations = Perturbations.from_fields(Fields(data.get("perturbations", {}), "perturbations", where))
     sim_vehicle = SimVehicleConfig.from_fields(Fields(data.get("sim_vehicle", {}), "sim_vehicle", where))
-    link = LinkConfig.from_fields(Fields(data.get("link", {}), "link", where))
-    overrides = read_param_overrides(Fields(data.get("failsafe", {}), "failsafe", where), FAILSAFE_PARAMS)
+    link = LinkConfig.from_fields(Fields(data.get("sim_link", {}), "sim_link", where))
+    overrides = read_param_overrides(Fields(data.get("sim_failsafe", {}), "sim_failsafe", where), FAILSAFE_PARAMS)
     others = tuple(p.name for p in PARAM_SPECS if p.name not in FAILSAFE_PARAMS)
-    overrides.update(read_param_overrides(Fields(data.get("params", {}), "params", where), others))
+    overrides.update(read_param_overrides(Fields(data.get("sim_params", {}), "sim_params", where), others))
     initial = None
     if "initial" in data:
         # [initial] is the scenario's (read, not owned: no done()).

@@ -221,7 +221,7 @@ class ParamTable:
 
 
 def read_param_overrides(f: Fields, names: tuple[str, ...] | None = None) -> dict[str, float]:
-    """A ``[params]``/``[failsafe]`` table: PX4 names -> values, each range-checked; unknown refused."""
+    """A ``[sim_params]``/``[sim_failsafe]`` table: PX4 names -> values, each range-checked; unknown refused."""
     out: dict[str, float] = {}
     for spec in PARAM_SPECS:
         if names is not None and spec.name not in names:

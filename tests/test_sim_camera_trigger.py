@@ -17,7 +17,7 @@ from sim_bridge.simconfig import load_sim_config
 
 mavlink = pytest.importorskip("pymavlink.dialects.v20.common")
 
-PERIOD_US = 4000  # configs/sim.toml [link] lockstep_period
+PERIOD_US = 4000  # configs/sim.toml [sim_link] lockstep_period
 
 
 def rates_setpoint(mav, t_ms: int):

@@ -259,7 +259,11 @@ def test_sim_toml_loads_and_scenarios_keep_their_vehicle():
     assert cfg.link.api_port == 14540 and cfg.link.gcs_port == 14550
     with pytest.raises(ConfigError, match="sim_vehicle: unknown field"):
         config_from_data({"vehicle": dict(X4), "sim_vehicle": {"dtt": 0.01}})
-    with pytest.raises(ConfigError, match=r"failsafe\.COM_OBL_RC_ACT"):
-        config_from_data({"vehicle": dict(X4), "failsafe": {"COM_OBL_RC_ACT": 9}})
+    with pytest.raises(ConfigError, match=r"sim_failsafe\.COM_OBL_RC_ACT"):
+        config_from_data({"vehicle": dict(X4), "sim_failsafe": {"COM_OBL_RC_ACT": 9}})
     with pytest.raises(ConfigError, match="not a multiple"):
-        config_from_data({"vehicle": dict(X4), "link": {"lockstep_period": 0.003}})
+        config_from_data({"vehicle": dict(X4), "sim_link": {"lockstep_period": 0.003}})
+    # one file can carry the app's tables too (configs/link.toml's [link], [app], [failsafe]): not the sim's
+    app = {"link": {"connect": "udpin:127.0.0.1:14540"}, "failsafe": {"on_stop": "land"}, "app": {"output": "rates"}}
+    both = config_from_data({"vehicle": dict(X4), "sim_link": {"lockstep_timeout": 2.0}, **app})
+    assert both.link.lockstep_timeout == 2.0 and both.link.api_port == 14540
