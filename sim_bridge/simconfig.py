@@ -99,7 +99,7 @@ class SimConfig:
         n = self.link.lockstep_period / self.sim_vehicle.dt
         if abs(n - round(n)) > 1e-6 or round(n) < 1:
             raise ConfigError(
-                f"{self.source}: link.lockstep_period = {self.link.lockstep_period} is not a multiple of "
+                f"{self.source}: sim_link.lockstep_period = {self.link.lockstep_period} is not a multiple of "
                 f"sim_vehicle.dt = {self.sim_vehicle.dt}"
             )
         return round(n)
