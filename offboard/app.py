@@ -55,12 +55,13 @@ import sys
 import time
 from collections import deque
 from collections.abc import AsyncIterable, AsyncIterator, Callable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
+from .autopilots import PX4
 from .config import ConfigError, Fields
 from .features import FeaturesLost, LineFeatures
 from .geometry import quat_to_rot
@@ -72,8 +73,6 @@ from .mission import (
     ParamRequest,
     Phase,
     VehicleView,
-    mode_name,
-    px4_mode,
 )
 from .records import RunRecorder, new_run_dir
 from .setpoints import (
@@ -83,6 +82,7 @@ from .setpoints import (
 from .status import LatencyMeter, RateMeter, StatusLine
 from .step import ControlStep
 from .takeoff import HoldGains
+from .timesync import TimesyncResponder
 
 log = logging.getLogger(__name__)
 
@@ -483,7 +483,8 @@ class AppSettings:
         duration = app.float("servo_duration", 60.0, ge=0.0)
         mission = MissionConfig(
             streams=_stream_ids(streams),
-            hover_param=app.str("hover_thrust_param", "MPC_THR_HOVER"),
+            autopilot=app.str("autopilot", "auto", choices=("auto", "px4", "ardupilot")),
+            hover_param=app.str("hover_thrust_param", "auto"),
             hover_fallback=app.optional_float("hover_thrust_fallback", gt=0.0, lt=1.0),
             prestream_time=app.float("prestream_time", 1.2, ge=0.0),
             start_position=tuple(float(x) for x in app.vector("start_position", 3, start_default)),
@@ -689,8 +690,8 @@ class Telemetry:
         self.target = (int(target[0]), int(target[1]))
         self.heartbeat_at: float | None = None  # listener time
         self.armed = False
-        self.main_mode = self.sub_mode = 0
-        self.autopilot: int | None = None
+        self.custom_mode = 0
+        self.autopilot: int | None = None  # the heartbeat's MAV_AUTOPILOT
         self.landed: bool | None = None
         self.position: np.ndarray | None = None
         self.velocity_ned: np.ndarray | None = None
@@ -732,7 +733,7 @@ class Telemetry:
         self.heartbeat_at = self.listener.time()
         self.autopilot = msg.autopilot
         self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
-        self.main_mode, self.sub_mode = px4_mode(msg.custom_mode)
+        self.custom_mode = msg.custom_mode
         self.listener.on_heartbeat()
 
     def _on_command_ack(self, msg: Any) -> None:
@@ -852,7 +853,7 @@ class OffboardApp:
         self.controller = controller
         self.feature_source = feature_source
         self.estimator: Estimator = estimator or TelemetryEstimator()
-        self.mission = OffboardMission(settings.mission)
+        self.mission = OffboardMission(replace(settings.mission, output=settings.setpoints.mode))
         self.recorder = recorder
         self.stepper = ControlStep(settings, controller)  # the pure control step (offboard.step)
         self.loop: asyncio.AbstractEventLoop = None  # type: ignore[assignment]
@@ -1012,6 +1013,7 @@ class OffboardApp:
             loopback_only=s.link.loopback_only,
         )
         self.link.add_listener(self.telemetry)
+        self.link.add_listener(TimesyncResponder(self.link))  # the autopilot's TIMESYNC requests, as a companion must
         attach = getattr(self.feature_source, "attach_link", None)
         if attach is not None:  # e.g. offboard.timesync.TimesyncSource: its listener and requests on our link
             attach(self.link)
@@ -1091,8 +1093,8 @@ class OffboardApp:
             now=now,
             heartbeat_age=None if tel.heartbeat_at is None else wall - tel.heartbeat_at,
             armed=tel.armed,
-            main_mode=tel.main_mode,
-            sub_mode=tel.sub_mode,
+            custom_mode=tel.custom_mode,
+            autopilot=PX4.mav_autopilot if tel.autopilot is None else tel.autopilot,
             landed=tel.landed,
             position=tel.position,
             velocity=tel.velocity_ned,
@@ -1282,7 +1284,7 @@ class OffboardApp:
         lines = self._features.count if isinstance(self._features, LineFeatures) else (0 if self._features else None)
         return StatusLine(
             phase=self.mission.phase.value,
-            mode=mode_name(tel.main_mode, tel.sub_mode) if tel.heartbeat_at is not None else "-",
+            mode=self.mission.mode_name(tel.custom_mode) if tel.heartbeat_at is not None else "-",
             armed=tel.armed,
             delta1=delta1,
             vx=None if est is None else float(est.velocity[0]),

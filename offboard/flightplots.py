@@ -25,7 +25,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .mission import mode_name
 from .plots import trajectory_figure
 from .records import LINK_IN, LINK_OUT
 from .replay import RunData
@@ -206,7 +205,7 @@ def link_figure(run: RunData, s: FlightSeries, path: Path, top: int = 7) -> Path
         ax[3].text(v2w(t), 2.6, ph, fontsize=7, rotation=90, va="top")
     if s.modes:
         mt = [m[0] - w0 for m in s.modes] + [span]
-        labels = [mode_name(m[1], m[2]) for m in s.modes]
+        labels = [m[1] for m in s.modes]
         names = sorted(set(labels))
         y = [names.index(x) / max(len(names), 1) for x in labels]
         ax[3].step(mt, [*y, y[-1]], where="post", color="b", label="vehicle mode")
@@ -215,7 +214,7 @@ def link_figure(run: RunData, s: FlightSeries, path: Path, top: int = 7) -> Path
             if lab != shown:
                 ax[3].text(t, yy + 0.03, lab, fontsize=7, color="b")
                 shown = lab
-        arm = [1.2 if m[3] else 1.05 for m in s.modes]
+        arm = [1.2 if m[2] else 1.05 for m in s.modes]
         ax[3].step(mt, [*arm, arm[-1]], where="post", color="g", label="armed (high)")
     for e in run.events:
         if e.get("event") in FAILSAFE_KINDS and "t_wall" in e:

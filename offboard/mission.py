@@ -5,21 +5,29 @@ Phases, in order (each transition is logged with its reason):
 
 ``wait_vehicle``  until a heartbeat from the autopilot (``vehicle_timeout``);
 ``streams``       SET_MESSAGE_INTERVAL (MAV_CMD 511) for each configured stream, one at a time;
-``params``        PARAM_REQUEST_READ of the hover throttle (``MPC_THR_HOVER``) for thrust normalisation;
-``prestream``     setpoints streamed for ``prestream_time`` s: PX4 refuses OFFBOARD without them;
-``offboard``      MAV_CMD_DO_SET_MODE (176) with ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`` and PX4 custom main
-                  mode 6 (OFFBOARD); confirmed by the heartbeat's custom_mode;
+``params``        PARAM_REQUEST_READ of the hover throttle (PX4 ``MPC_THR_HOVER``, ArduPilot
+                  ``MOT_THST_HOVER``) for thrust normalisation, and of any parameter the autopilot needs
+                  checked (ArduPilot with body rates: ``GUID_OPTIONS`` bit 3, else the run fails here);
+``prestream``     setpoints streamed for ``prestream_time`` s: PX4 refuses OFFBOARD without them
+                  (ArduPilot: skipped);
+``offboard``      MAV_CMD_DO_SET_MODE (176) with ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`` and the autopilot's
+                  offboard mode (PX4 OFFBOARD, ArduPilot GUIDED); confirmed by the heartbeat's custom_mode;
 ``arm``           MAV_CMD_COMPONENT_ARM_DISARM (400), param1 = 1; confirmed by the heartbeat's armed flag;
-``takeoff``       the app flies to the start pose (position hold on LOCAL_POSITION_NED) until it is
-                  within tolerance and slow for ``takeoff_settle`` s;
+``takeoff``       (ArduPilot on the ground: MAV_CMD_NAV_TAKEOFF (22) to the start height first, no
+                  setpoints until it is near it) the app flies to the start pose (position hold on
+                  LOCAL_POSITION_NED) until it is within tolerance and slow for ``takeoff_settle`` s;
 ``servo``         the injected controller flies; ends after ``servo_duration`` s of *vehicle* time, on a
                   stop request (Ctrl-C) or on a failsafe (features or telemetry lost);
-``leave``         DO_SET_MODE to AUTO.LOITER (main 4, sub 3) or AUTO.LAND (main 4, sub 6), confirmed by
-                  the heartbeat; while it is pending the app holds the position it had at the stop;
+``leave``         DO_SET_MODE to the hold (PX4 AUTO.LOITER, ArduPilot LOITER) or land mode (AUTO.LAND,
+                  LAND), confirmed by the heartbeat; while it is pending the app holds the position it
+                  had at the stop;
 ``landing``       (LAND only) until EXTENDED_SYS_STATE says on ground, or the vehicle disarms itself;
 ``disarm``        MAV_CMD_COMPONENT_ARM_DISARM, param1 = 0 - only on the ground: after LOITER in the air
                   the vehicle is left holding, armed, and the summary says so;
 ``done`` / ``failed``.
+
+The autopilot (:mod:`offboard.autopilots`: mode numbers, parameters, take-off) is the heartbeat's
+``autopilot`` field unless ``MissionConfig.autopilot`` names one.
 
 Commands are retried (``command_retries``) when no COMMAND_ACK arrives within ``command_timeout``;
 ``MAV_RESULT_IN_PROGRESS`` extends the wait; any other refusal is reported with its MAV_RESULT name.
@@ -36,9 +44,12 @@ from enum import Enum
 
 import numpy as np
 
+from .autopilots import AUTOPILOTS, PX4, PX4_MODE_NAMES, Autopilot, autopilot_for, px4_custom_mode, px4_mode
+
 log = logging.getLogger(__name__)
 
 # MAVLink constants (common.xml) - spelled out so this module needs no pymavlink.
+MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
@@ -59,41 +70,15 @@ _RESULT_NAMES = {
     9: "MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME",
 }
 
-# PX4 custom mode (px4_custom_mode.h): custom_mode = main << 16 | sub << 24
-PX4_MAIN_AUTO = 4
-PX4_MAIN_OFFBOARD = 6
-PX4_SUB_AUTO_LOITER = 3
-PX4_SUB_AUTO_LAND = 6
-PX4_MODE_NAMES = {
-    (1, 0): "MANUAL",
-    (2, 0): "ALTCTL",
-    (3, 0): "POSCTL",
-    (4, 1): "AUTO.READY",
-    (4, 2): "AUTO.TAKEOFF",
-    (4, 3): "AUTO.LOITER",
-    (4, 4): "AUTO.MISSION",
-    (4, 5): "AUTO.RTL",
-    (4, 6): "AUTO.LAND",
-    (5, 0): "ACRO",
-    (6, 0): "OFFBOARD",
-    (7, 0): "STABILIZED",
-}
+__all__ = ["px4_custom_mode", "px4_mode"]  # re-exported for the app and the tests
 
 
 def result_name(result: int) -> str:
     return _RESULT_NAMES.get(result, f"MAV_RESULT({result})")
 
 
-def px4_mode(custom_mode: int) -> tuple[int, int]:
-    """``(main, sub)`` of a PX4 heartbeat custom_mode."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
-
-
 def mode_name(main: int, sub: int) -> str:
+    """A PX4 mode's name from ``(main, sub)``."""
     return PX4_MODE_NAMES.get((main, sub), PX4_MODE_NAMES.get((main, 0), f"mode({main},{sub})"))
 
 
@@ -120,7 +105,9 @@ TERMINAL = (Phase.DONE, Phase.FAILED)
 @dataclass(frozen=True)
 class MissionConfig:
     streams: tuple[tuple[int, float], ...] = ()  # (message id, rate Hz)
-    hover_param: str = "MPC_THR_HOVER"
+    autopilot: str = "auto"  # "auto" (the heartbeat's autopilot field), "px4" or "ardupilot"
+    output: str = "rates"  # the setpoints flown ("rates" / "torque"): which parameters must be checked
+    hover_param: str = "auto"  # hover throttle parameter; "auto": the autopilot's (MPC_THR_HOVER, MOT_THST_HOVER)
     hover_fallback: float | None = None  # used if the vehicle does not answer; None: fail
     prestream_time: float = 1.2  # s; PX4 wants > 1 s of setpoints before OFFBOARD
     command_timeout: float = 0.5  # s per attempt
@@ -146,6 +133,14 @@ class MissionConfig:
         for name in ("on_stop", "on_failsafe"):
             if getattr(self, name) not in ("land", "loiter"):
                 raise ValueError(f"{name} must be 'land' or 'loiter', not {getattr(self, name)!r}")
+        if self.autopilot != "auto" and self.autopilot not in AUTOPILOTS:
+            raise ValueError(f"autopilot must be 'auto', {' or '.join(map(repr, AUTOPILOTS))}, not {self.autopilot!r}")
+
+    def hover_params(self) -> set[str]:
+        """The parameter names the hover throttle may come from."""
+        if self.hover_param != "auto":
+            return {self.hover_param}
+        return {a.hover_param for a in AUTOPILOTS.values()}
 
 
 @dataclass(frozen=True)
@@ -155,8 +150,8 @@ class VehicleView:
     now: float  # wall (monotonic) time, s - for timeouts only
     heartbeat_age: float | None = None  # s since the vehicle's last heartbeat; None: never heard
     armed: bool = False
-    main_mode: int = 0
-    sub_mode: int = 0
+    custom_mode: int = 0  # the heartbeat's
+    autopilot: int = PX4.mav_autopilot  # the heartbeat's MAV_AUTOPILOT
     landed: bool | None = None  # EXTENDED_SYS_STATE on ground; None: unknown
     position: np.ndarray | None = None  # NED, m
     velocity: np.ndarray | None = None  # NED, m/s
@@ -164,9 +159,6 @@ class VehicleView:
     features_age: float | None = None  # s since the last usable features arrived
     vehicle_time: float | None = None  # latest vehicle clock, s
 
-    @property
-    def offboard(self) -> bool:
-        return self.main_mode == PX4_MAIN_OFFBOARD
 
 
 @dataclass(frozen=True)
@@ -217,11 +209,15 @@ class OffboardMission:
         self._phase_since = math.nan
         self._started = math.nan
         self._stream_index = 0
+        self.autopilot: Autopilot = AUTOPILOTS.get(cfg.autopilot, PX4)  # "auto": set by the first heartbeat
+        self.params: dict[str, float] = {}  # the parameters read (hover throttle, checks)
+        self._param_names: list[str] = []  # still to read
         self._param_attempts = 0
         self._param_sent = -math.inf
         self._stop: tuple[str, str, str] | None = None  # (outcome, reason, action)
-        self._leave_target: tuple[int, int] = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
+        self._leave_target = "land"  # the autopilot mode leaving to ("land" / "hold")
         self._leave_tried_land = False
+        self._climbed = False  # ArduPilot: MAV_CMD_NAV_TAKEOFF done (or not needed)
         self._settled_since: float | None = None
         self._servo_t0: float | None = None
         self.servo_time = 0.0  # vehicle seconds spent in servo
@@ -234,8 +230,18 @@ class OffboardMission:
 
     @property
     def streaming(self) -> bool:
-        """Whether setpoints must be streamed now."""
+        """Whether setpoints must be streamed now. ArduPilot: not before the take-off climb is done (in
+        GUIDED an attitude target would take over from its take-off)."""
+        if not self.autopilot.prestream:
+            return self.phase in (Phase.SERVO, Phase.LEAVE) or (self.phase == Phase.TAKEOFF and self._climbed)
         return self.phase in (Phase.PRESTREAM, Phase.OFFBOARD, Phase.ARM, Phase.TAKEOFF, Phase.SERVO, Phase.LEAVE)
+
+    def in_mode(self, v: VehicleView, mode: str) -> bool:
+        """Whether the heartbeat shows the autopilot's ``mode`` ("offboard", "hold", "land")."""
+        return self.autopilot.is_mode(v.custom_mode, mode)
+
+    def mode_name(self, custom_mode: int) -> str:
+        return self.autopilot.mode_name(custom_mode)
 
     @property
     def control(self) -> str:
@@ -261,13 +267,24 @@ class OffboardMission:
             p.result = result
 
     def on_param(self, name: str, value: float) -> None:
-        if self.phase != Phase.PARAMS or name != self.cfg.hover_param:
+        if self.phase != Phase.PARAMS or not self._param_names or name != self._param_names[0]:
+            return
+        self.params[name] = float(value)
+        self._param_names.pop(0)
+        self._param_attempts = 0
+        self._param_sent = -math.inf
+        if name != self._hover_param:
             return
         if 0.0 < value < 1.0 and math.isfinite(value):
             self.hover_thrust = float(value)
         else:
             self._event(self._phase_since, "warning", f"{name} = {value} is not a hover throttle in (0, 1)")
+            self._param_names.insert(0, name)
             self._param_attempts = 10**6  # fall back now
+
+    @property
+    def _hover_param(self) -> str:
+        return self.autopilot.hover_param if self.cfg.hover_param == "auto" else self.cfg.hover_param
 
     def request_stop(self, reason: str) -> None:
         """Ctrl-C or end of mission: leave offboard per ``on_stop``."""
@@ -302,11 +319,12 @@ class OffboardMission:
         if self.phase != Phase.WAIT_VEHICLE and heard and v.heartbeat_age > self.cfg.heartbeat_timeout:
             self._finish(Phase.FAILED, "failed", f"vehicle lost: no heartbeat for {v.heartbeat_age:.1f} s", v)
             return False
-        if self.phase in (Phase.TAKEOFF, Phase.SERVO) and not v.offboard:
+        if self.phase in (Phase.TAKEOFF, Phase.SERVO) and not self.in_mode(v, "offboard"):
             self._finish(
                 Phase.DONE,
                 "handed_over",
-                f"vehicle left OFFBOARD by itself (now {mode_name(v.main_mode, v.sub_mode)}): not fighting it",
+                f"vehicle left {self.mode_name(self.autopilot.custom_mode('offboard'))} by itself "
+                f"(now {self.mode_name(v.custom_mode)}): not fighting it",
                 v,
             )
             return False
@@ -332,7 +350,19 @@ class OffboardMission:
     # phase handlers
     def _step_wait_vehicle(self, v: VehicleView) -> None:
         if v.heartbeat_age is not None:
-            self._goto(Phase.STREAMS, "vehicle heartbeat received", v)
+            if self.cfg.autopilot == "auto":
+                found = autopilot_for(v.autopilot)
+                if found is None:
+                    self._finish(Phase.FAILED, "failed", f"unknown autopilot (HEARTBEAT autopilot = {v.autopilot}): "
+                                 f"set [app] autopilot to one of {', '.join(AUTOPILOTS)}", v)
+                    return
+                self.autopilot = found
+            if self.cfg.output not in self.autopilot.outputs:
+                self._finish(Phase.FAILED, "failed", f"{self.autopilot.name} takes no {self.cfg.output!r} setpoints "
+                             f"(it takes {', '.join(self.autopilot.outputs)}): set [app] output", v)
+                return
+            self._param_names = [self._hover_param, *self.autopilot.required_params(self.cfg.output)]
+            self._goto(Phase.STREAMS, f"vehicle heartbeat received ({self.autopilot.name})", v)
         elif v.now - self._phase_since > self.cfg.vehicle_timeout:
             self._finish(Phase.FAILED, "failed", f"no vehicle heartbeat within {self.cfg.vehicle_timeout:.0f} s", v)
 
@@ -353,42 +383,54 @@ class OffboardMission:
         self._goto(Phase.PARAMS, f"{len(self.cfg.streams)} stream rate(s) requested", v)
 
     def _step_params(self, v: VehicleView) -> None:
-        if self.hover_thrust is not None:
-            self._goto(Phase.PRESTREAM, f"{self.cfg.hover_param} = {self.hover_thrust:.3f}", v)
+        for name, value in self.params.items():
+            why = self.autopilot.check_param(name, value)
+            if why is not None:
+                self._event(v.now, "refused", why)
+                self._finish(Phase.FAILED, "failed", why, v)
+                return
+        if not self._param_names:
+            self._goto(Phase.PRESTREAM, ", ".join(f"{k} = {x:g}" for k, x in self.params.items()), v)
             return
+        name = self._param_names[0]
         if v.now - self._param_sent >= self.cfg.command_timeout:
             if self._param_attempts > self.cfg.command_retries:
-                if self.cfg.hover_fallback is None:
-                    self._finish(Phase.FAILED, "failed", f"{self.cfg.hover_param} not received", v)
-                    return
-                self.hover_thrust = self.cfg.hover_fallback
-                self._event(v.now, "warning", f"{self.cfg.hover_param} not received; using {self.hover_thrust}")
-                self._goto(Phase.PRESTREAM, f"{self.cfg.hover_param} fallback {self.hover_thrust:.3f}", v)
+                if name != self._hover_param:
+                    self._finish(Phase.FAILED, "failed", f"{name} not received (needed to check it)", v)
+                elif self.cfg.hover_fallback is None:
+                    self._finish(Phase.FAILED, "failed", f"{name} not received", v)
+                else:
+                    self.hover_thrust = self.cfg.hover_fallback
+                    self._event(v.now, "warning", f"{name} not received; using {self.hover_thrust}")
+                    self._param_names.pop(0)
+                    self._param_attempts = 0
                 return
-            self._actions.append(ParamRequest(self.cfg.hover_param))
+            self._actions.append(ParamRequest(name))
             self._param_attempts += 1
             self._param_sent = v.now
 
     def _step_prestream(self, v: VehicleView) -> None:
-        if v.now - self._phase_since >= self.cfg.prestream_time:
+        if not self.autopilot.prestream:
+            self._goto(Phase.OFFBOARD, f"{self.autopilot.name} needs no setpoints before the mode switch", v)
+        elif v.now - self._phase_since >= self.cfg.prestream_time:
             self._goto(Phase.OFFBOARD, f"setpoints streamed for {self.cfg.prestream_time:.1f} s", v)
 
+    def _set_mode(self, mode: str) -> Command:
+        label = self.mode_name(self.autopilot.custom_mode(mode))
+        return Command(MAV_CMD_DO_SET_MODE, (*self.autopilot.set_mode_params(mode), 0, 0, 0, 0), label=label)
+
     def _step_offboard(self, v: VehicleView) -> None:
-        if v.offboard and self._pending is None:
-            self._goto(Phase.ARM, "vehicle already in OFFBOARD", v)
+        name = self.mode_name(self.autopilot.custom_mode("offboard"))
+        if self.in_mode(v, "offboard") and self._pending is None:
+            self._goto(Phase.ARM, f"vehicle already in {name}", v)
             return
-        cmd = Command(
-            MAV_CMD_DO_SET_MODE,
-            (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(PX4_MAIN_OFFBOARD), 0.0, 0, 0, 0, 0),
-            label="OFFBOARD",
-        )
-        state = self._run(cmd, v, confirmed=v.offboard)
+        state = self._run(self._set_mode("offboard"), v, confirmed=self.in_mode(v, "offboard"))
         if state == "accepted":
             self._pending = None
-            self._goto(Phase.ARM, "vehicle in OFFBOARD", v)
+            self._goto(Phase.ARM, f"vehicle in {name}", v)
         elif state != "pending":
-            self._event(v.now, "refused", f"OFFBOARD: {state}")
-            self._finish(Phase.FAILED, "failed", f"OFFBOARD refused by the vehicle: {state}", v)
+            self._event(v.now, "refused", f"{name}: {state}")
+            self._finish(Phase.FAILED, "failed", f"{name} refused by the vehicle: {state}", v)
 
     def _step_arm(self, v: VehicleView) -> None:
         if v.armed and self._pending is None:
@@ -402,6 +444,7 @@ class OffboardMission:
         state = self._run(cmd, v, confirmed=v.armed)
         if state == "accepted":
             self._pending = None
+            self._climbed = False
             self._goto(Phase.TAKEOFF, "vehicle armed", v)
         elif state != "pending":
             # on the ground and disarmed: stopping the setpoints is enough, PX4 drops out of OFFBOARD
@@ -414,6 +457,8 @@ class OffboardMission:
             return
         if v.position is None or v.velocity is None or v.vehicle_time is None:
             return
+        if not self._climbed and not self._climb(v):
+            return
         err = float(np.linalg.norm(np.asarray(v.position) - np.asarray(self.cfg.start_position)))
         speed = float(np.linalg.norm(v.velocity))
         if err <= self.cfg.takeoff_tolerance and speed <= self.cfg.takeoff_speed_tolerance:
@@ -424,6 +469,27 @@ class OffboardMission:
                 self._goto(Phase.SERVO, f"at the start pose ({err:.2f} m, {speed:.2f} m/s)", v)
         else:
             self._settled_since = None
+
+    def _climb(self, v: VehicleView) -> bool:
+        """ArduPilot: MAV_CMD_NAV_TAKEOFF to the start height (relative to home, the local origin) and
+        wait until the vehicle is within ``takeoff_tolerance`` of it. True once done (or not needed)."""
+        height = -float(self.cfg.start_position[2])
+        first = self._pending is None or self._pending.command.command != MAV_CMD_NAV_TAKEOFF
+        if first and (not self.autopilot.takeoff_command or v.landed is False or height <= 0.0):
+            self._climbed = True  # nothing to climb, or in the air already when the phase began
+            return True
+        cmd = Command(MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, height), label=f"takeoff to {height:g} m")
+        state = self._run(cmd, v)
+        if state not in ("pending", "accepted"):
+            self._event(v.now, "refused", f"take-off: {state}")
+            self.failsafe(f"take-off refused by the vehicle: {state}")
+            return False
+        if -float(v.position[2]) >= height - self.cfg.takeoff_tolerance:
+            self._pending = None
+            self._climbed = True
+            self._event(v.now, "info", f"take-off climb done at {-float(v.position[2]):.2f} m; setpoints from now on")
+            return True
+        return False
 
     def _step_servo(self, v: VehicleView) -> None:
         if v.vehicle_time is not None and self._servo_t0 is not None:
@@ -441,49 +507,44 @@ class OffboardMission:
         self.outcome, self.reason = outcome, reason
         self._stop = (outcome, reason, action)
         self._pending = None
-        self._leave_target = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND if action == "land" else PX4_SUB_AUTO_LOITER)
+        self._leave_target = "land" if action == "land" else "hold"
         self._leave_tried_land = action == "land"
         if v.position is not None:
             self.hold_position = np.asarray(v.position, dtype=float).copy()
         if outcome == "failsafe":
             self._event(v.now, "failsafe", reason)
-        self._goto(Phase.LEAVE, f"{reason} -> {mode_name(*self._leave_target)}", v)
+        self._goto(Phase.LEAVE, f"{reason} -> {self.mode_name(self.autopilot.custom_mode(self._leave_target))}", v)
 
     def _step_leave(self, v: VehicleView) -> None:
-        main, sub = self._leave_target
-        there = v.main_mode == main and v.sub_mode == sub
-        if not v.armed and not v.offboard:
+        target = self._leave_target
+        name = self.mode_name(self.autopilot.custom_mode(target))
+        if not v.armed and not self.in_mode(v, "offboard"):
             self._finish(Phase.DONE, self.outcome, f"{self.reason}; vehicle disarmed", v)
             return
-        cmd = Command(
-            MAV_CMD_DO_SET_MODE,
-            (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub), 0, 0, 0, 0),
-            label=mode_name(main, sub),
-        )
-        state = self._run(cmd, v, confirmed=there)
+        state = self._run(self._set_mode(target), v, confirmed=self.in_mode(v, target))
         if state == "pending":
             return
         if state == "accepted":
             self._pending = None
-            if sub == PX4_SUB_AUTO_LAND:
-                self._goto(Phase.LANDING, "vehicle in AUTO.LAND", v)
+            if target == "land":
+                self._goto(Phase.LANDING, f"vehicle in {name}", v)
             elif v.landed:
-                self._goto(Phase.DISARM, "vehicle in AUTO.LOITER, on the ground", v)
+                self._goto(Phase.DISARM, f"vehicle in {name}, on the ground", v)
             else:
-                self._finish(Phase.DONE, self.outcome, f"{self.reason}; vehicle holding in AUTO.LOITER (armed)", v)
+                self._finish(Phase.DONE, self.outcome, f"{self.reason}; vehicle holding in {name} (armed)", v)
             return
-        # refused or no answer: try LAND if LOITER failed, otherwise give up and stop streaming
-        self._event(v.now, "refused", f"{mode_name(main, sub)}: {state}")
+        # refused or no answer: try LAND if the hold failed, otherwise give up and stop streaming
+        self._event(v.now, "refused", f"{name}: {state}")
         self._pending = None
         if not self._leave_tried_land:
             self._leave_tried_land = True
-            self._leave_target = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
+            self._leave_target = "land"
             return
         self._finish(
             Phase.FAILED,
             "failed",
-            f"{self.reason}; could not leave OFFBOARD ({state}): setpoints stopped, the vehicle's offboard-loss "
-            "failsafe takes over",
+            f"{self.reason}; could not leave {self.mode_name(self.autopilot.custom_mode('offboard'))} ({state}): "
+            "setpoints stopped, the vehicle's offboard-loss failsafe takes over",
             v,
         )
 

@@ -488,7 +488,7 @@ class _ReplayListener(TelemetryListener):
     def hover_thrust(self) -> float | None:
         """The hover throttle the mission took from the autopilot's parameter (as ``OffboardMission``)."""
         for name, value in self.params:
-            if name == self.cfg.hover_param and 0.0 < value < 1.0 and math.isfinite(value):
+            if name in self.cfg.hover_params() and 0.0 < value < 1.0 and math.isfinite(value):
                 return float(value)
         return None
 

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from .autopilots import PX4, autopilot_for
 from .features import LineFeatures
 from .geometry import quat_to_rot, rot_to_euler
 from .records import LINK_IN, LINK_OUT
@@ -62,7 +63,7 @@ class FlightSeries:
     phases: list[tuple[float, str]]  # (vehicle time, phase) at each change of control.csv's phase
     servo: tuple[float, float] | None  # servo window
     wall_to_vehicle: tuple[np.ndarray, np.ndarray]  # (wall, vehicle) pairs, for events
-    modes: list[tuple[float, int, int, bool]]  # (wall, main, sub, armed) at each change of the vehicle's mode
+    modes: list[tuple[float, str, bool]]  # (wall, mode name, armed) at each change of the vehicle's mode
     goal: dict[str, Any] | None = None  # goal_position, across, direction, v_d, q_star
     control: dict[str, np.ndarray] = field(default_factory=dict)  # control.csv numeric columns
 
@@ -89,7 +90,7 @@ def flight_series(
     att_t, quat = [], []
     sp_t, sp_w, sp = [], [], []
     pairs_w, pairs_v = [], []
-    modes: list[tuple[float, int, int, bool]] = []
+    modes: list[tuple[float, str, bool]] = []
     last_mode = None
     for r in run.records:
         m = r.msg
@@ -109,7 +110,7 @@ def flight_series(
                     pairs_w.append(r.t)
                     pairs_v.append(m.time_boot_ms * 1e-3)
             elif typ == "HEARTBEAT" and m.type not in (6, 18, 26, 27):
-                mode = ((m.custom_mode >> 16) & 0xFF, (m.custom_mode >> 24) & 0xFF, bool(m.base_mode & 128))
+                mode = ((autopilot_for(m.autopilot) or PX4).mode_name(m.custom_mode), bool(m.base_mode & 128))
                 if mode != last_mode:
                     modes.append((r.t, *mode))
                     last_mode = mode

@@ -1,4 +1,4 @@
-"""A scripted PX4-like vehicle for the app's tests: real UDP on 127.0.0.1, real pymavlink bytes.
+"""A scripted PX4-like (or ArduCopter-like) vehicle for the app's tests: real UDP on 127.0.0.1, real pymavlink bytes.
 
 Not the built-in simulator (``python -m sim_bridge``): a small, fast stand-in whose behaviour each test
 can script (refuse a command, drop ACKs, withhold a parameter, leave OFFBOARD by itself ...).
@@ -12,6 +12,12 @@ can script (refuse a command, drop ACKs, withhold a parameter, leave OFFBOARD by
   AUTO.LOITER freezes the vehicle level in place; AUTO.LAND descends at 2 m/s; on the ground it
   auto-disarms after 2 s. Offboard loss (no setpoint for 0.5 s) -> AUTO.LOITER.
 - PX4's rule: OFFBOARD is refused (DENIED) unless setpoints have been streaming for >= 0.5 s.
+- ``Script(autopilot="ardupilot")``: HEARTBEAT autopilot 3 and ArduCopter mode numbers (GUIDED 4 takes
+  the setpoints, LOITER 5, LAND 9, STABILIZE 0 at start); GUIDED is never refused; MAV_CMD_NAV_TAKEOFF
+  (armed, on the ground, GUIDED) climbs kinematically at 1 m/s to param7 m, and an attitude target
+  during the climb ends it (``takeover_height``: the height of the first one in GUIDED); parameters
+  MOT_THST_HOVER and
+  GUID_OPTIONS (bit 3 clear: thrust would be a climb rate - counted in ``climb_rate_setpoints``).
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ OFFBOARD = (6, 0)
 LOITER = (4, 3)
 LAND = (4, 6)
 POSCTL = (3, 0)
+PX4_MODES = {"offboard": OFFBOARD, "hold": LOITER, "land": LAND, "start": POSCTL}
+ARDUPILOT_MODES = {"offboard": 4, "hold": 5, "land": 9, "start": 0}  # GUIDED, LOITER, LAND, STABILIZE
 
 
 @dataclass
@@ -46,6 +54,8 @@ class Script:
     offboard_loss_timeout: float = 0.5
     heartbeat_hz: float = 10.0
     rate_p: tuple[float, float, float] = (20.0, 20.0, 5.0)
+    autopilot: str = "px4"  # or "ardupilot"
+    guid_options: int = 8  # ArduPilot GUID_OPTIONS (bit 3: SET_ATTITUDE_TARGET thrust is thrust)
 
 
 class ScriptedVehicle(asyncio.DatagramProtocol):
@@ -62,7 +72,13 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         self.transport: asyncio.DatagramTransport | None = None
         self.peer = None
         self.armed = False
-        self.mode = POSCTL
+        self.ardupilot = self.script.autopilot == "ardupilot"
+        self.modes = ARDUPILOT_MODES if self.ardupilot else PX4_MODES
+        self.mode = self.modes["start"]
+        self.takeoff_alt: float | None = None  # ArduPilot NAV_TAKEOFF climbing to this height
+        self.takeover_height: float | None = None
+        self.climb_rate_setpoints = 0
+        self.timesync_replies: list = []  # (ts1 we sent, tc1) of the app's answers to our TIMESYNC requests
         self.intervals: dict[int, float] = {105: 0.02, 31: 0.02, 32: 0.02, 245: 0.2}
         self._next_send: dict[int, float] = {}
         self.received: list = []  # every message from the app
@@ -109,7 +125,7 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
     def on_ground(self) -> bool:
         return self.state.position[2] >= -1e-6
 
-    def set_mode(self, mode: tuple[int, int]) -> None:
+    def set_mode(self, mode: tuple[int, int] | int) -> None:
         if mode != self.mode:
             self.mode = mode
             self.mode_log.append((self.t, mode))
@@ -148,9 +164,15 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         if c == 511:
             self.intervals[int(msg.param1)] = msg.param2 * 1e-6 if msg.param2 > 0 else 0.0
             self._ack(c, 0)
+        elif c == 22 and self.ardupilot:
+            if not (self.armed and self.on_ground and self.mode == self.modes["offboard"]):
+                self._ack(c, mavlink.MAV_RESULT_DENIED)
+                return
+            self._ack(c, 0)
+            self.takeoff_alt = float(msg.param7)
         elif c == 176:
-            mode = (int(msg.param2), int(msg.param3))
-            if mode == OFFBOARD:
+            mode = int(msg.param2) if self.ardupilot else (int(msg.param2), int(msg.param3))
+            if mode == OFFBOARD and not self.ardupilot:
                 streaming = self.setpoint_since is not None and self.t - self.setpoint_since >= 0.5
                 if not streaming:
                     self._ack(c, mavlink.MAV_RESULT_DENIED)
@@ -173,8 +195,11 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
             self._ack(c, mavlink.MAV_RESULT_UNSUPPORTED)
 
     def _on_param_request_read(self, msg) -> None:
-        if msg.param_id == "MPC_THR_HOVER" and self.script.hover_param is not None:
-            self.send(mavlink.MAVLink_param_value_message(b"MPC_THR_HOVER", self.script.hover_param, 9, 1, 0))
+        hover = "MOT_THST_HOVER" if self.ardupilot else "MPC_THR_HOVER"
+        if msg.param_id == hover and self.script.hover_param is not None:
+            self.send(mavlink.MAVLink_param_value_message(hover.encode(), self.script.hover_param, 9, 2, 0))
+        elif msg.param_id == "GUID_OPTIONS" and self.ardupilot:
+            self.send(mavlink.MAVLink_param_value_message(b"GUID_OPTIONS", float(self.script.guid_options), 6, 2, 1))
 
     def _setpoint_arrived(self, msg) -> None:
         stamp = getattr(msg, "time_boot_ms", None)
@@ -187,8 +212,18 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         self.last_setpoint = self.t
         self.setpoints.append((self.t, msg))
 
+    def _on_timesync(self, msg) -> None:
+        if msg.tc1 != 0:
+            self.timesync_replies.append((msg.ts1, msg.tc1))
+
     def _on_set_attitude_target(self, msg) -> None:
         self._setpoint_arrived(msg)
+        if self.ardupilot and self.mode == self.modes["offboard"]:
+            if self.takeover_height is None:
+                self.takeover_height = -float(self.state.position[2])
+            self.takeoff_alt = None  # Copter: an attitude target replaces the take-off
+            if not self.script.guid_options & 8:
+                self.climb_rate_setpoints += 1
         if msg.type_mask == 128:
             self.rates_sp = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate])
             self.thrust_sp = self.vp.mass * self.vp.gravity * min(max(msg.thrust, 0.0), 1.0) / self._hover
@@ -229,13 +264,15 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
             await asyncio.sleep(max(0.0, next_t - loop.time()))
 
     def _heartbeat(self) -> None:
-        main, sub = self.mode
+        if self.ardupilot:
+            autopilot, custom = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, self.mode
+        else:
+            main, sub = self.mode
+            autopilot, custom = mavlink.MAV_AUTOPILOT_PX4, (main << 16) | (sub << 24)
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
-        self.send(
-            mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, (main << 16) | (sub << 24), 4, 3
-            )
-        )
+        self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, autopilot, base, custom, 4, 3))
+        if round(self.t * 1e3) % 1000 < round(1e3 / self.script.heartbeat_hz):  # about once a second, as PX4
+            self.send(mavlink.MAVLink_timesync_message(0, round(self.t * 1e9)))
 
     def _telemetry(self) -> None:
         for msg_id, interval in self.intervals.items():
@@ -269,15 +306,20 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
     def _step(self) -> None:
         dt = self.DT
         s = self.state
+        offboard = self.mode == self.modes["offboard"]
         if (
-            self.mode == OFFBOARD
+            offboard
+            and not self.ardupilot
             and self.last_setpoint is not None
             and self.t - self.last_setpoint > self.script.offboard_loss_timeout
         ):
             self.set_mode(LOITER)
+        climbing = offboard and self.takeoff_alt is not None
+        if climbing and -s.position[2] >= self.takeoff_alt:
+            self.takeoff_alt, climbing = None, False
         if not self.armed:
             thrust, torque = 0.0, np.zeros(3)
-        elif self.mode == OFFBOARD:
+        elif offboard and not climbing and self.last_setpoint is not None:
             inertia = self.vp.inertia
             w = s.omega
             if self.torque_sp is not None:
@@ -285,11 +327,12 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
             else:
                 torque = inertia @ (np.array(self.script.rate_p) * (self.rates_sp - w)) + np.cross(w, inertia @ w)
             thrust = self.thrust_sp
-        else:  # LOITER / LAND / POSCTL: a kinematic autopilot - level, and hold or descend
+        else:  # LOITER / LAND / POSCTL / take-off: a kinematic autopilot - level, and hold, descend or climb
             yaw = math.atan2(s.rotation[1, 0], s.rotation[0, 0])
             s.quaternion = euler_to_quat(0.0, 0.0, yaw)
             s.omega = np.zeros(3)
-            s.velocity = np.array([0.0, 0.0, 2.0 if self.mode == LAND and not self.on_ground else 0.0])
+            vz = 2.0 if self.mode == self.modes["land"] and not self.on_ground else (-1.0 if climbing else 0.0)
+            s.velocity = np.array([0.0, 0.0, vz])
             s.position = s.position + dt * s.velocity
             s.position[2] = min(s.position[2], 0.0)
             self.state = PlantState(s.position, s.velocity, s.quaternion, s.omega, s.time + dt)
@@ -313,7 +356,7 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         if self.on_ground:
             if self.ground_since is None:
                 self.ground_since = self.t
-            if self.armed and self.mode == LAND and self.t - self.ground_since > 2.0:
+            if self.armed and self.mode == self.modes["land"] and self.t - self.ground_since > 2.0:
                 self.armed = False  # PX4's COM_DISARM_LAND
         else:
             self.ground_since = None

@@ -123,7 +123,7 @@ def test_a_marker_waits_for_the_announced_frame_and_goes_on_when_its_features_ar
         v.marker(12)
         assert (await v.setpoint(0.2))[0] == 12
 
-    app, summary = asyncio.run(_fly(script))
+    _app, summary = asyncio.run(_fly(script))
     assert summary.frame_wait_timeouts == 0 and summary.frame_triggers == 2 and summary.frames == 2
 
 
@@ -139,5 +139,5 @@ def test_a_frame_that_never_comes_holds_its_marker_for_the_timeout_only():
         v.marker(8)  # frame 3 is given up: the next marker is not held for it
         assert (await v.setpoint(0.2))[0] == 8
 
-    app, summary = asyncio.run(_fly(script))
+    _app, summary = asyncio.run(_fly(script))
     assert summary.frame_wait_timeouts == 1

@@ -120,7 +120,7 @@ def test_run_flies_from_a_live_mjpeg_camera_stamped_by_timesync(tmp_path):
     with open(run_dir / "control.csv", newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r["phase"] == "servo"]
     servo_time = float(rows[-1]["t"]) - float(rows[0]["t"])
-    assert SERVO - 0.005 <= servo_time < SERVO + 1.0  # the last servo setpoint may be one 4 ms step early
+    assert SERVO - 0.02 <= servo_time < SERVO + 1.0  # real time: the servo rows start a control tick late
     reference = run_scenario(load_scenario("paper_ideal_pixels").with_sensing(features="exact"), duration=servo_time)
     assert float(rows[-1]["y"]) == pytest.approx(reference.column("y")[-1], abs=0.10)
     assert float(rows[-1]["z"]) == pytest.approx(reference.column("z")[-1], abs=0.15)

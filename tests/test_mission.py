@@ -15,10 +15,12 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from offboard.app import AppSettings, LinkSettings, run_app
+from offboard.autopilots import ARDUPILOT, PX4, Autopilot
 from offboard.features import FeaturesLost, LineFeatures
 from offboard.mission import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
+    MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_SET_MESSAGE_INTERVAL,
     Command,
     MissionConfig,
@@ -44,11 +46,15 @@ def test_px4_custom_mode_encoding():
 class Harness:
     """Drives OffboardMission with synthetic views and an instant, obedient (or scripted) vehicle."""
 
-    def __init__(self, cfg: MissionConfig, refuse: dict[int, int] | None = None) -> None:
+    def __init__(self, cfg: MissionConfig, refuse: dict[int, int] | None = None, autopilot: Autopilot = PX4,
+                 params: dict[str, float] | None = None) -> None:
         self.m = OffboardMission(cfg)
         self.now = 0.0
         self.refuse = refuse or {}
-        self.view = VehicleView(now=0.0, heartbeat_age=0.0, telemetry_age=0.0, features_age=0.0)
+        self.ap = autopilot
+        self.params = {"MPC_THR_HOVER": 0.4, "MOT_THST_HOVER": 0.4, **(params or {})}
+        self.view = VehicleView(now=0.0, heartbeat_age=0.0, telemetry_age=0.0, features_age=0.0,
+                                autopilot=autopilot.mav_autopilot)
         self.sent: list = []
 
     def step(self, dt: float = 0.05, **view) -> list:
@@ -64,11 +70,12 @@ class Harness:
                 result = self.refuse.get(a.command, 0)
                 self.m.on_ack(a.command, result)
                 if obey and result == 0 and a.command == MAV_CMD_DO_SET_MODE:
-                    self.view = replace(self.view, main_mode=int(a.params[1]), sub_mode=int(a.params[2]))
+                    mode = px4_custom_mode(int(a.params[1]), int(a.params[2])) if self.ap is PX4 else int(a.params[1])
+                    self.view = replace(self.view, custom_mode=mode)
                 if obey and result == 0 and a.command == MAV_CMD_COMPONENT_ARM_DISARM:
                     self.view = replace(self.view, armed=a.params[0] == 1.0)
-            elif isinstance(a, ParamRequest):
-                self.m.on_param(a.name, 0.4)
+            elif isinstance(a, ParamRequest) and a.name in self.params:
+                self.m.on_param(a.name, self.params[a.name])
 
 
 CFG = MissionConfig(streams=((31, 250.0), (105, 250.0)), prestream_time=0.2, servo_duration=1.0, takeoff_settle=0.1)
@@ -91,7 +98,7 @@ def test_happy_path_transitions_in_order():
         h.answer(h.step(vehicle_time=h.now))
         if h.m.phase == Phase.LANDING:
             break
-    assert (h.view.main_mode, h.view.sub_mode) == (4, 6)
+    assert px4_mode(h.view.custom_mode) == (4, 6)
     assert h.m.servo_time == pytest.approx(1.0, abs=0.06)
     h.view = replace(h.view, landed=True)
     for _ in range(5):
@@ -174,12 +181,84 @@ def test_armed_vehicle_is_held_never_given_zero_thrust():
 def test_telemetry_loss_in_flight_is_a_failsafe():
     h = Harness(replace(CFG, streams=(), on_failsafe="loiter"))
     h.m.phase = Phase.SERVO  # as if it got there
-    h.view = replace(h.view, armed=True, main_mode=6, position=np.zeros(3))
+    h.view = replace(h.view, armed=True, custom_mode=px4_custom_mode(6), position=np.zeros(3))
     h.step(telemetry_age=2.0)
     assert h.m.phase == Phase.LEAVE and h.m.outcome == "failsafe" and "telemetry" in h.m.reason
     assert h.m.control == "hover"
     acts = h.step()
     assert [(a.params[1], a.params[2]) for a in acts] == [(4.0, 3.0)]  # AUTO.LOITER
+
+
+def ardupilot_run(params: dict[str, float]) -> Harness:
+    """Drive the machine against an obedient ArduCopter until servo (or failure)."""
+    h = Harness(CFG, autopilot=ARDUPILOT, params=params)
+    for _ in range(200):
+        acts = h.step(vehicle_time=h.now)
+        h.answer(acts)
+        if any(isinstance(a, Command) and a.command == MAV_CMD_NAV_TAKEOFF for a in acts):
+            h.view = replace(h.view, landed=False)
+        if h.m.phase == Phase.TAKEOFF:  # climbing: 0.5 m per step towards the start height
+            z = h.view.position[2] if h.view.position is not None else 0.0
+            if any(a.command == MAV_CMD_NAV_TAKEOFF for a in h.sent if isinstance(a, Command)):
+                z = max(z - 0.5, CFG.start_position[2])
+            h.view = replace(h.view, position=np.array([*CFG.start_position[:2], z]), velocity=np.zeros(3))
+        if h.m.phase in (Phase.SERVO, Phase.FAILED):
+            break
+    return h
+
+
+def test_ardupilot_guided_takeoff_command_then_setpoints():
+    h = ardupilot_run({"GUID_OPTIONS": 8.0})
+    assert h.m.phase == Phase.SERVO, h.m.events
+    assert h.m.autopilot is ARDUPILOT and h.m.hover_thrust == 0.4
+    assert [a.name for a in h.sent if isinstance(a, ParamRequest)] == ["MOT_THST_HOVER", "GUID_OPTIONS"]
+    cmds = [a for a in h.sent if isinstance(a, Command) and a.command != MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert [(a.command, a.params[:2]) for a in cmds[:2]] == [(MAV_CMD_DO_SET_MODE, (1.0, 4.0)),  # GUIDED
+                                                            (MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0))]
+    assert cmds[2].command == MAV_CMD_NAV_TAKEOFF and cmds[2].params[6] == -CFG.start_position[2]
+    order = [e.dst for e in h.m.events if e.kind == "transition"]
+    assert order == ["streams", "params", "prestream", "offboard", "arm", "takeoff", "servo"]
+    for _ in range(40):  # servo ends: LAND (9)
+        h.answer(h.step(vehicle_time=h.now))
+        if h.m.phase == Phase.LANDING:
+            break
+    assert h.view.custom_mode == 9
+
+
+def test_ardupilot_streams_nothing_before_the_takeoff_climb_is_done():
+    h = Harness(CFG, autopilot=ARDUPILOT, params={"GUID_OPTIONS": 8.0})
+    seen = []
+    for _ in range(200):
+        h.answer(h.step(vehicle_time=h.now, position=np.zeros(3), velocity=np.zeros(3)))
+        seen.append((h.m.phase, h.m.streaming))
+        if h.m.phase == Phase.TAKEOFF and len([p for p, _ in seen if p == Phase.TAKEOFF]) > 10:
+            break
+    assert {p for p, _ in seen} >= {Phase.OFFBOARD, Phase.ARM, Phase.TAKEOFF}
+    assert not any(streaming for _, streaming in seen)  # on the ground, the climb never done: no setpoints
+    h.step(position=np.array([*CFG.start_position[:2], CFG.start_position[2] + 0.1]))
+    assert h.m.streaming and h.m.control == "takeoff"
+
+
+def test_ardupilot_without_thrust_as_thrust_is_refused_before_arming():
+    h = ardupilot_run({"GUID_OPTIONS": 0.0})
+    assert h.m.phase == Phase.FAILED
+    assert "GUID_OPTIONS = 0" in h.m.reason and "set GUID_OPTIONS to 8" in h.m.reason
+    assert not any(isinstance(a, Command) and a.command in (MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM)
+                   for a in h.sent)
+
+
+def test_ardupilot_refuses_torque_output_and_unknown_autopilots_fail():
+    h = Harness(replace(CFG, output="torque"), autopilot=ARDUPILOT)
+    h.step()
+    assert h.m.phase == Phase.FAILED and "ArduPilot takes no 'torque' setpoints" in h.m.reason
+    assert not h.sent
+    h = Harness(CFG)
+    h.view = replace(h.view, autopilot=8)  # MAV_AUTOPILOT_INVALID
+    h.step()
+    assert h.m.phase == Phase.FAILED and "unknown autopilot" in h.m.reason
+    h = Harness(replace(CFG, autopilot="ardupilot"))  # forced: the heartbeat's field is not asked
+    h.step()
+    assert h.m.autopilot is ARDUPILOT
 
 
 # -- the app against the scripted vehicle --------------------------------------------------------------
@@ -293,6 +372,8 @@ def test_full_mission_against_scripted_vehicle(tmp_path):
     assert (511, 31.0, 4000.0, 0.0) in cmds and (511, 105.0, 4000.0, 0.0) in cmds
     assert (176, 1.0, 6.0, 0.0) in cmds and (400, 1.0, 0.0, 0.0) in cmds
     assert (176, 1.0, 4.0, 6.0) in cmds and (400, 0.0, 0.0, 0.0) in cmds  # AUTO.LAND, then disarm
+    # the vehicle's TIMESYNC requests were answered: ts1 echoed, tc1 our clock
+    assert len(veh.timesync_replies) >= 3 and all(ts1 >= 0 and tc1 > 0 for ts1, tc1 in veh.timesync_replies)
     assert [m for _, m in veh.mode_log] == [OFFBOARD, LAND]
     # setpoints: type_mask 128, hover throttle from MPC_THR_HOVER, stamped with vehicle time
     sps = [m for _, m in veh.setpoints]
@@ -317,6 +398,35 @@ def test_full_mission_against_scripted_vehicle(tmp_path):
     assert any(link == 0 and m.get_type() == "COMMAND_ACK" for _, link, m in rows)
     for name in ("frames.csv", "features.jsonl", "control.csv", "events.jsonl", "config.json", "summary.json"):
         assert os.path.getsize(os.path.join(summary.run_dir, name)) > 0
+
+
+def test_full_mission_against_a_scripted_ardupilot_copter(tmp_path):
+    summary, veh, _ = run(fly(Script(autopilot="ardupilot", hover_param=0.42), tmp_path))
+    assert summary.outcome == "completed", summary
+    assert [d for _, d, _ in summary.transitions] == [
+        "streams", "params", "prestream", "offboard", "arm", "takeoff", "servo", "leave", "landing", "disarm", "done"
+    ]  # fmt: skip
+    assert summary.hover_thrust == pytest.approx(0.42)
+    asked = [m.param_id for m in veh.received if m.get_type() == "PARAM_REQUEST_READ"]
+    assert asked[:2] == ["MOT_THST_HOVER", "GUID_OPTIONS"]
+    cmds = [(c.command, c.param1, c.param2) for c in veh.commands if c.command != 511]
+    guided, arm, takeoff = cmds[:3]
+    assert (guided, arm) == ((176, 1.0, 4.0), (400, 1.0, 0.0))  # GUIDED, arm
+    assert takeoff[0] == 22 and next(c.param7 for c in veh.commands if c.command == 22) == pytest.approx(0.6)
+    assert (176, 1.0, 9.0) in cmds and (400, 0.0, 0.0) in cmds  # LAND, then disarm on the ground
+    assert [m for _, m in veh.mode_log] == [4, 9]
+    assert not veh.armed and veh.on_ground
+    # nothing streamed on the ground or early in the climb (in GUIDED an attitude target ends the take-off):
+    # the first comes within takeoff_tolerance (0.2 m) of the 0.6 m start height, climbing at 1 m/s
+    assert 0.38 <= veh.takeover_height < 0.6 and veh.climb_rate_setpoints == 0
+    assert len(veh.setpoints) > 100
+
+
+def test_ardupilot_reading_thrust_as_climb_rate_is_refused_over_udp(tmp_path):
+    summary, veh, _ = run(fly(Script(autopilot="ardupilot", guid_options=0), tmp_path))
+    assert summary.outcome == "failed" and "GUID_OPTIONS = 0" in summary.reason
+    assert not any(c.command in (176, 400, 22) for c in veh.commands) and not veh.armed
+    assert veh.climb_rate_setpoints == 0
 
 
 def test_offboard_refused_is_reported_and_nothing_flies(tmp_path):
