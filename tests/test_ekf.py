@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -662,29 +663,42 @@ def test_forward_time_jumps_do_not_stall_or_wreck_the_filter(flight):
     assert _recovered(r, 3.1) < 4.5
 
 
+# -- the app's estimator interface: telemetry samples as offboard.app decodes them (duck-typed) -----------
+
+
+@dataclass(frozen=True)
+class Imu:  # HIGHRES_IMU
+    t: float
+    accel: np.ndarray
+    gyro: np.ndarray
+
+
+@dataclass(frozen=True)
+class Att:  # ATTITUDE_QUATERNION
+    t: float
+    q: np.ndarray
+    omega: np.ndarray
+
+
+@dataclass(frozen=True)
+class Pos:  # LOCAL_POSITION_NED
+    t: float
+    position: np.ndarray
+    velocity: np.ndarray
+
+
+@dataclass(frozen=True)
+class Odom:  # ODOMETRY
+    t: float
+    position: np.ndarray
+    q: np.ndarray
+    velocity_body: np.ndarray
+    omega: np.ndarray
+
+
 def test_telemetry_estimator_behind_the_app_interface(flight):
     """EkfTelemetryEstimator takes app-style samples (duck-typed) and returns a VehicleState-like estimate."""
-    from dataclasses import dataclass
-
     from estimator.telemetry import EkfTelemetryEstimator
-
-    @dataclass(frozen=True)
-    class Imu:
-        t: float
-        accel: np.ndarray
-        gyro: np.ndarray
-
-    @dataclass(frozen=True)
-    class Att:
-        t: float
-        q: np.ndarray
-        omega: np.ndarray
-
-    @dataclass(frozen=True)
-    class Pos:
-        t: float
-        position: np.ndarray
-        velocity: np.ndarray
 
     est = EkfTelemetryEstimator(EstimatorConfig(gravity=G))
     assert est.estimate() is None
@@ -706,23 +720,7 @@ def test_telemetry_estimator_behind_the_app_interface(flight):
 
 
 def test_telemetry_estimator_with_odometry_body_velocity(flight):
-    from dataclasses import dataclass
-
     from estimator.telemetry import EkfTelemetryEstimator
-
-    @dataclass(frozen=True)
-    class Imu:
-        t: float
-        accel: np.ndarray
-        gyro: np.ndarray
-
-    @dataclass(frozen=True)
-    class Odom:
-        t: float
-        position: np.ndarray
-        q: np.ndarray
-        velocity_body: np.ndarray
-        omega: np.ndarray
 
     est = EkfTelemetryEstimator(EstimatorConfig(gravity=G))
     rng = np.random.default_rng(9)
@@ -743,35 +741,7 @@ def test_telemetry_estimator_with_odometry_body_velocity(flight):
 def test_telemetry_estimator_fuses_one_velocity_when_odometry_repeats_local_position(flight):
     """PX4 (and the built-in sim) send the same velocity in LOCAL_POSITION_NED and ODOMETRY: only the NED one
     is fused once it has arrived, so no measurement counts twice."""
-    from dataclasses import dataclass
-
     from estimator.telemetry import EkfTelemetryEstimator
-
-    @dataclass(frozen=True)
-    class Imu:
-        t: float
-        accel: np.ndarray
-        gyro: np.ndarray
-
-    @dataclass(frozen=True)
-    class Position:
-        t: float
-        position: np.ndarray
-        velocity: np.ndarray
-
-    @dataclass(frozen=True)
-    class Odom:
-        t: float
-        position: np.ndarray
-        q: np.ndarray
-        velocity_body: np.ndarray
-        omega: np.ndarray
-
-    @dataclass(frozen=True)
-    class Att:
-        t: float
-        q: np.ndarray
-        omega: np.ndarray
 
     est = EkfTelemetryEstimator(EstimatorConfig(gravity=G))
     dt = flight.t[1] - flight.t[0]
@@ -783,7 +753,7 @@ def test_telemetry_estimator_fuses_one_velocity_when_odometry_repeats_local_posi
             est.handle(Att(s.t, s.quaternion, np.zeros(3)))
         else:
             n_velocity += 1
-            est.handle(Position(s.t, np.zeros(3), s.velocity_ned))
+            est.handle(Pos(s.t, np.zeros(3), s.velocity_ned))
             q = flight.quaternion[int(round(s.t / dt))]  # ODOMETRY: the same velocity, in the body frame
             est.handle(Odom(s.t, np.zeros(3), q, quat_to_rot_fast(q).T @ s.velocity_ned, np.zeros(3)))
     c = est.ekf.counters
