@@ -273,8 +273,10 @@ class LineExtractor:
         if found is None:
             return []
         fx, fy, cx, cy = self._detect_K[0, 0], self._detect_K[1, 1], self._detect_K[0, 2], self._detect_K[1, 2]
-        # Hough lines that stay within about half a stripe width of each other across the image (peaks
-        # of one edge, the two edges of a stripe) seed a single refinement; found is sorted by votes.
+        # Hough lines that stay within a stripe width (the widest expected, plus 3 px) of the strongest one
+        # across the image - peaks of one edge, the other edge of its stripe - seed a single refinement
+        # (found is sorted by votes). Half a width split stripes wider than half the widest into two lone
+        # edges, each refined in a window too narrow for the stripe (a line 1 m below missed 1 time in 4).
         m = 8 * cfg.max_candidates
         rho, theta = found[:m, 0, 0].astype(float), found[:m, 0, 1].astype(float)
         c, s = np.cos(theta), np.sin(theta)
@@ -285,7 +287,7 @@ class LineExtractor:
         py = centre[1] + foot * s
         ptx = np.stack([px, px - half_len * s, px + half_len * s], axis=1)
         pty = np.stack([py, py + half_len * c, py - half_len * c], axis=1)
-        tol = 0.5 * self._max_stripe * sw / self.camera.width + 3.0
+        tol = self._max_stripe * sw / self.camera.width + 3.0
         free = np.ones(rho.size, bool)
         seeds: list[tuple[np.ndarray, float]] = []
         px_per_detect = self.camera.fx / fx  # full-resolution pixels per detection-image pixel

@@ -128,8 +128,9 @@ def test_lines_leaving_the_image():
     # low and off to one side: the line at y = +1 is below the camera, the other one out of view
     pos, R = np.array([0.0, 1.3, -1.0]), euler_to_rot(0.0, 0.0, 0.0)
     assert visible_px(cam, LINES[0], pos, R) == 0.0 < visible_px(cam, LINES[1], pos, R)
-    f = ex.extract(_frame(cam, st, pos, R), 0.0)
-    assert isinstance(f, FeaturesLost) and "1 usable line" in f.reason
+    for seed in range(12):  # the visible stripe (32 px wide) is found under every noise draw
+        f = ex.extract(_frame(cam, st, pos, R, seed=seed), 0.0)
+        assert isinstance(f, FeaturesLost) and "1 usable line" in f.reason, (seed, f.reason)
     # three lines, the outer one out of view: the two visible ones are returned
     three = parallel_lines(3, 1.5)
     pos = np.array([0.0, 0.9, -1.2])
