@@ -34,13 +34,18 @@ Clock: ``clock = "wall"`` runs the control loop on a wall-clock timer (plus one 
 features arrive); ``clock = "vehicle"`` runs one step per ``1 / control_rate_hz`` of *vehicle* time as
 telemetry arrives. ``clock = "lockstep"`` (the built-in sim's lockstep, docs/sim.md): every end-of-step
 SYSTEM_TIME marker, from the first (t = 0) to the end of the run, is answered where it is parsed by one
-mission step when due (at 20 Hz of vehicle time and after an ACK/PARAM/heartbeat: its commands act at that
-marker) and one control step whose setpoint carries the marker's time (outside the streaming phases an
-"idle" setpoint, which the sim ignores outside OFFBOARD but which releases the step). A frame the vehicle
-announced with CAMERA_TRIGGER for a time <= the marker's holds the answer until its features are in
-(or ``frame_wait_timeout`` wall s, counted and logged), so the same scenario flies the same setpoints run
-after run. The mission's clock is then vehicle time too; only its link watchdogs (heartbeat, telemetry
-age) stay on the wall clock. Inside the math, time is always the message timestamps.
+mission step when due (at 20 Hz of vehicle time and after an ACK/PARAM: its commands act at that marker)
+and, in the streaming phases, one control step whose setpoint carries the marker's time; outside them (or
+when no setpoint could be made) the answer is the marker's echo, SYSTEM_TIME(time_unix_usec = 0,
+time_boot_ms = t_k) on the same link, which releases the step without being a setpoint (a vehicle someone
+switched to OFFBOARD meanwhile gets none and its offboard-loss failsafe acts). Heartbeats do not trigger a
+mission step in lockstep: the sim sends keepalive heartbeats at wall-clock points of the stream, and one
+in the block of every mode/arming change, so the mission reads the heartbeat state at its own sim-time
+steps. A frame the vehicle announced with CAMERA_TRIGGER for a time <= the marker's holds the answer until
+its features are in (or ``[app] frame_wait_timeout`` wall s, counted and logged), so the same scenario
+flies the same setpoints run after run. The mission's clock is then vehicle time too; only its link
+watchdogs (heartbeat, telemetry age) stay on the wall clock. Inside the math, time is always the message
+timestamps.
 """
 
 from __future__ import annotations
@@ -93,7 +98,8 @@ MAV_FRAME_BODY_NED = 8
 MAV_FRAME_LOCAL_FRD = 20
 GCS_OR_COMPANION_TYPES = {6, 18, 26, 27}  # GCS, ONBOARD_CONTROLLER, GIMBAL, ADSB: not a vehicle
 
-MISSION_PERIOD = 0.05  # s between mission steps (vehicle time in lockstep), plus one per ACK/PARAM/heartbeat
+MISSION_PERIOD = 0.05  # s between mission steps (vehicle time in lockstep), plus one per ACK/PARAM (/heartbeat
+# outside lockstep)
 LOCKSTEP_STALL = 2.0  # wall s without a marker after which, in lockstep, the mission steps by itself (watchdogs)
 
 DEFAULT_STREAMS: dict[str, float] = {
@@ -434,7 +440,7 @@ class AppSettings:
     status: bool = True  # one-line status on stderr
     status_interval: float = 0.5  # s
     wall_timeout: float | None = None  # s: request a stop after this long (tests, benchmarks)
-    frame_wait_timeout: float = 0.25  # lockstep: wall s to wait for an announced frame's features, then go on
+    frame_wait_timeout: float = 0.25  # lockstep: wall s to wait for an announced frame's features ([app])
     handle_signals: bool = True  # SIGINT/SIGTERM: first = leave offboard and land, second = abort
     config_sources: tuple[str, ...] = ()  # TOML files copied into the run folder
     config_data: Mapping[str, Any] | None = None  # the merged config, written as config.json
@@ -518,6 +524,7 @@ class AppSettings:
             records_dir=Path(records) if records else None,
             status=app.bool("status", True),
             status_interval=app.float("status_interval", 0.5, gt=0.0),
+            frame_wait_timeout=app.float("frame_wait_timeout", 0.25, gt=0.0, le=60.0),
             config_sources=(source,) if source else (),
             config_data=data,
         )
@@ -824,7 +831,8 @@ class _AppListener(TelemetryListener):
         self.app.on_camera_trigger(seq, t)
 
     def on_heartbeat(self) -> None:
-        self.app.wake_mission()
+        if self.app.settings.clock != "lockstep":  # lockstep: keepalive heartbeats come at wall-clock points
+            self.app.wake_mission()
 
     def on_ack(self, command: int, result: int) -> None:
         self.app.mission.on_ack(command, result)
@@ -873,7 +881,7 @@ class OffboardApp:
         self._frame_wait: asyncio.TimerHandle | None = None  # ... until this wall-clock safety timeout
         self._triggers: deque[tuple[int, float]] = deque()  # announced frames (seq, t) whose features are not in
         self._frames_done: tuple[int | None, float] = (None, -math.inf)  # (seq, t) of the newest features in
-        self._mission_due = True  # lockstep: step the mission at the next marker (ACK, heartbeat, param, stop)
+        self._mission_due = True  # lockstep: step the mission at the next marker (ACK, param, stop)
         self._mission_next = -math.inf  # lockstep: vehicle time of the next periodic mission step
         self._t_start = 0.0
         self._last_control_wall = -math.inf
@@ -965,10 +973,12 @@ class OffboardApp:
             self._mission_step()
             if m.done:
                 self._wake_mission_ev.set()
-        if not m.done and self._aborted is None:
-            # outside the streaming phases too: the built-in sim uses setpoints only in OFFBOARD, but any
-            # one for this step releases it (docs/sim.md, Clock)
-            self._control_step(self.estimator.estimate(), m.control if m.streaming else "idle")
+        if m.done or self._aborted is not None:
+            return
+        if not (m.streaming and self._control_step(self.estimator.estimate(), m.control)):
+            # no setpoint (outside the streaming phases, or refused): release the step with the marker's
+            # echo, which is no setpoint (a vehicle switched to OFFBOARD meanwhile gets none; docs/sim.md)
+            self.link.send(self.link.mav.system_time_encode(0, round(t * 1000.0)))
 
     def wake_mission(self) -> None:
         self._mission_due = True
@@ -1212,7 +1222,8 @@ class OffboardApp:
     def _last_output(self) -> Any:
         return self.stepper.last_output
 
-    def _control_step(self, est: VehicleState | None, mode: str | None = None) -> None:
+    def _control_step(self, est: VehicleState | None, mode: str | None = None) -> bool:
+        """One control step; True if it sent a setpoint."""
         s = self.settings
         m = self.mission
         tel = self.telemetry
@@ -1236,7 +1247,7 @@ class OffboardApp:
         if res.error.startswith("setpoint refused"):
             log.debug("%s", res.error)
         if res.message is None:
-            return
+            return False
         self.link.send(res.message)
         t_sent = time.perf_counter()
         self.setpoints_sent += 1
@@ -1254,6 +1265,7 @@ class OffboardApp:
             self._frame_trigger = None
         if self.recorder is not None:
             self.recorder.control(res.stamp, mode, res.output, res.setpoint.values(), tel.position)
+        return True
 
     async def _status_task(self) -> None:
         s = self.settings

@@ -13,12 +13,15 @@ marker. It then waits until an offboard setpoint *for that step* arrives: SET_AT
 SET_POSITION_TARGET_LOCAL_NED with ``time_boot_ms >= t_k`` (ms, rounded down) or
 SET_ACTUATOR_CONTROL_TARGET with ``time_usec >= t_k`` (us, rounded down to whole ms); a stamp of 0
 releases any step. (The lockstep period is at least 1 ms, so the previous step's stamp never counts.)
+An app that has no setpoint to send (outside its streaming phases) releases the step with an echo:
+SYSTEM_TIME on the API link with ``time_unix_usec = 0`` and ``time_boot_ms >= t_k`` (a stamp of 0 then
+only releases t = 0); it is no setpoint, so it does not keep OFFBOARD alive.
 Commands and parameter writes that arrive while it waits take effect at ``t_k``.
 
-- Before the first setpoint ever arrives the sim waits indefinitely at t = 0 (the t = 0 telemetry and
-  marker are repeated every wall second), so the start of a run does not depend on how long the app
-  takes to start.
-- Once attached, if no setpoint releases a step within ``lockstep_timeout`` wall seconds, the sim
+- Before the first releasing answer (setpoint or echo) ever arrives the sim waits indefinitely at
+  t = 0 (the t = 0 telemetry and marker are repeated every wall second), so the start of a run does
+  not depend on how long the app takes to start.
+- Once attached, if nothing releases a step within ``lockstep_timeout`` wall seconds, the sim
   runs on in real time (speed 1), like a vehicle whose companion has gone quiet - the offboard-loss
   failsafe then acts in sim time - until a releasing setpoint arrives again.
 
@@ -72,7 +75,7 @@ class LockstepGate:
     def __init__(self) -> None:
         self.paused_at_us: int | None = None
         self.released = False
-        self.attached = False  # a setpoint has arrived at least once
+        self.attached = False  # a setpoint or an echo has arrived at least once
         self.free_running = False  # timed out; running in real time until the app answers again
         self.timeouts = 0
         self.releases = 0
@@ -83,6 +86,11 @@ class LockstepGate:
 
     def offer_ms(self, time_boot_ms: int) -> bool:
         return self._offer(None if time_boot_ms == 0 else time_boot_ms, (self.paused_at_us or 0) // 1000)
+
+    def offer_echo(self, time_boot_ms: int) -> bool:
+        """The app's SYSTEM_TIME echo of a marker (no setpoint): releases a step with ``time_boot_ms >= t_k``
+        (0 only at t = 0)."""
+        return self._offer(time_boot_ms, (self.paused_at_us or 0) // 1000)
 
     def offer_us(self, time_usec: int) -> bool:
         # a stamp truncated to whole ms (an app that only knows time_boot_ms) still counts

@@ -378,6 +378,7 @@ class SimServer:
         self._meas: dict[str, Any] = {}
         self._state_step = -1  # _state()'s cache: the step it was computed at
         self._state_cache: _StateSample | None = None
+        self._announced = self._vehicle_status()  # (mode, armed, failsafe) the last heartbeat told
         self._stopping = False
         self.steps_taken = 0
         self.wall_started = 0.0
@@ -503,6 +504,8 @@ class SimServer:
         v.step(self.config.sim_vehicle.dt)
         self.clock.step += 1
         self.steps_taken += 1
+        if self._vehicle_status() != self._announced:
+            self._heartbeat_on_change()
         sensors, t = self.sensors, self.clock.t
         if sensors is not None and not sensors.idle(t):  # (idle: nothing to sample or deliver at t)
             st = v.state
@@ -778,6 +781,19 @@ class SimServer:
             if name == "HEARTBEAT":
                 link.last_heartbeat_wall = time.monotonic()
 
+    def _vehicle_status(self) -> tuple[int, bool, bool]:
+        v = self.vehicle
+        return v.mode.custom_mode, v.armed, v.failsafe
+
+    def _heartbeat_on_change(self) -> None:
+        """A HEARTBEAT on every link (whose HEARTBEAT stream is on) as soon as the mode, the armed state or
+        the failsafe state changed: in sim time, in the step or right after the input that changed it. So
+        any heartbeat, the wall-clock keepalive's too, tells what the last of these told."""
+        self._announced = self._vehicle_status()
+        for link in self.links:
+            if link.streams["HEARTBEAT"].interval > 0.0:
+                self._send_stream(link, "HEARTBEAT")
+
     def _heartbeat_keepalive(self) -> None:
         """Lockstep only: a HEARTBEAT at least every wall second on each link, whatever the sim rate.
 
@@ -815,6 +831,8 @@ class SimServer:
         handler: Callable[[Link, Any], None] | None = getattr(self, f"_on_{kind.lower()}", None)
         if handler is not None:
             handler(link, msg)
+            if self._vehicle_status() != self._announced:  # a command changed the mode or arming
+                self._heartbeat_on_change()
 
     @staticmethod
     def _for_me(msg: Any) -> bool:
@@ -982,6 +1000,13 @@ class SimServer:
 
     def _on_heartbeat(self, link: Link, msg: Any) -> None:
         pass
+
+    def _on_system_time(self, link: Link, msg: Any) -> None:
+        """Lockstep: the app's echo of a marker (``time_unix_usec = 0``, on the API link) releases the step
+        like a setpoint without being one (docs/sim.md, Clock). A GCS's clock (QGroundControl sends its
+        unix time) releases nothing."""
+        if link is self.api and msg.time_unix_usec == 0 and self.gate.offer_echo(msg.time_boot_ms):
+            self._signal_release()
 
     # params
     def _param_value(self, link: Link, name: str) -> None:

@@ -45,8 +45,14 @@ class Vehicle:
     def trigger(self, t_us: int, seq: int) -> None:
         self.send(mavlink.MAVLink_camera_trigger_message(t_us, seq))
 
-    async def setpoint(self, timeout: float) -> tuple[int, float] | None:
-        """(time_boot_ms of the next SET_ATTITUDE_TARGET, wall time it arrived), or None after ``timeout``."""
+    def heartbeat(self) -> None:
+        self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                                    mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4 << 16 | 3 << 24,
+                                                    mavlink.MAV_STATE_STANDBY, 3))
+
+    async def answer(self, timeout: float) -> tuple[str, int, float] | None:
+        """(type, time_boot_ms, wall time) of the app's next answer to a marker - a SET_ATTITUDE_TARGET or the
+        marker's SYSTEM_TIME echo - or None after ``timeout``."""
         loop = asyncio.get_running_loop()
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
@@ -55,9 +61,14 @@ class Vehicle:
             except asyncio.TimeoutError:
                 return None
             for m in self.rx.parse_buffer(data) or []:
-                if m.get_type() == "SET_ATTITUDE_TARGET":
-                    return m.time_boot_ms, time.monotonic()
+                if m.get_type() in ("SET_ATTITUDE_TARGET", "SYSTEM_TIME"):
+                    return m.get_type(), m.time_boot_ms, time.monotonic()
         return None
+
+    async def setpoint(self, timeout: float) -> tuple[int, float] | None:
+        """(time_boot_ms, wall time) of the next answer (setpoint or echo), or None after ``timeout``."""
+        a = await self.answer(timeout)
+        return None if a is None else (a[1], a[2])
 
 
 async def _fly(script, frame_wait_timeout: float = 0.3):
@@ -81,6 +92,7 @@ async def _fly(script, frame_wait_timeout: float = 0.3):
     run = asyncio.create_task(app.run())
     await asyncio.sleep(0.2)  # the app's link is bound
     vehicle = Vehicle(port)
+    vehicle.app_phase = lambda: app.mission.phase.value
     try:
         await script(vehicle, results)
     finally:
@@ -96,12 +108,32 @@ def lost(t: float, seq: int) -> FrameResult:
 
 def test_every_marker_is_answered_from_t0_in_any_phase():
     async def script(v: Vehicle, results):
-        for k in range(20):  # the mission is still waiting for a heartbeat: idle setpoints release the steps
+        for k in range(20):  # the mission is still waiting for a heartbeat: the markers' echoes release the steps
             v.marker(4 * k)
-            assert (await v.setpoint(2.0))[0] == 4 * k
+            assert (await v.answer(2.0))[:2] == ("SYSTEM_TIME", 4 * k)
 
     app, summary = asyncio.run(_fly(script))
-    assert app.mission.phase.value in ("wait_vehicle", "done") and summary.setpoints_sent == 20
+    # no setpoint outside streaming: a vehicle switched to OFFBOARD meanwhile must not get zero thrust
+    assert app.mission.phase.value in ("wait_vehicle", "done") and summary.setpoints_sent == 0
+
+
+def test_a_heartbeat_does_not_step_the_mission_in_lockstep():
+    """The sim's wall-clock keepalive heartbeats land at wall-clock points of the stream: the mission reads the
+    heartbeat at its own sim-time steps (every 50 ms of markers), not when one arrives."""
+
+    async def script(v: Vehicle, results):
+        v.marker(0)  # the first mission step (no vehicle heard yet)
+        assert (await v.answer(2.0))[:2] == ("SYSTEM_TIME", 0)
+        v.heartbeat()
+        for t_ms in range(4, 52, 4):
+            v.marker(t_ms)
+            assert (await v.answer(2.0))[1] == t_ms
+            assert v.app_phase() == "wait_vehicle", t_ms  # heard, but the mission has not stepped since
+        v.marker(52)  # >= 50 ms after the last mission step: it steps and finds the heartbeat
+        assert (await v.answer(2.0))[1] == 52
+        assert v.app_phase() != "wait_vehicle"
+
+    asyncio.run(_fly(script))
 
 
 def test_a_marker_waits_for_the_announced_frame_and_goes_on_when_its_features_are_in():

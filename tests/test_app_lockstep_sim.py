@@ -53,6 +53,12 @@ def setpoints(run_dir: Path) -> list[tuple]:
     return out
 
 
+def answers(run_dir: Path) -> list[tuple[str, int]]:
+    """(type, time_boot_ms) of every answer to a marker the app sent: setpoints and SYSTEM_TIME echoes."""
+    return [(m.get_type(), m.time_boot_ms) for _, link, m in read_tlog(run_dir / "flight.tlog")
+            if link == LINK_OUT and m.get_type() in ("SET_ATTITUDE_TARGET", "SYSTEM_TIME")]
+
+
 def frames(run_dir: Path) -> list[tuple[str, str, str]]:
     with open(run_dir / "frames.csv", newline="") as fh:
         return [(r["t"], r["seq"], r["status"]) for r in csv.DictReader(fh)]
@@ -68,8 +74,12 @@ def test_two_lockstep_pixel_runs_send_the_same_setpoints(tmp_path):
         assert summary.frames == summary.frame_triggers == len(seqs) > 25 * SERVO
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and summary.frame_wait_timeouts == 0
         assert "running on in real time" not in sim_log  # every marker was answered in time
-        sp = setpoints(run_dir)
-        assert [t for t, *_ in sp] == [4 * k for k in range(len(sp))]  # one per 4 ms block, from t = 0
+        ans = answers(run_dir)
+        assert [t for _, t in ans] == [4 * k for k in range(len(ans))]  # one answer per 4 ms block, from t = 0
+        kinds = [k for k, _ in ans]  # echoes before streaming starts, then setpoints only (until the end)
+        first = kinds.index("SET_ATTITUDE_TARGET")
+        assert first > 0 and set(kinds[:first]) == {"SYSTEM_TIME"}
+        assert kinds[first:first + 250 * int(SERVO + 1.0)] == ["SET_ATTITUDE_TARGET"] * (250 * int(SERVO + 1.0))
     (_, dir_a, _), (_, dir_b, _) = runs
     assert frames(dir_a) == frames(dir_b)
     assert (dir_a / "features.jsonl").read_text() == (dir_b / "features.jsonl").read_text()

@@ -515,3 +515,42 @@ def test_attitude_and_normalised_actuator_setpoints_over_mavlink():
                 c.mav.set_actuator_control_target_encode(m.time_boot_ms * 1000, 0, 1, 1, [0, 0.01, 0, 0.5, 0, 0, 0, 0])
             )
         assert (att.pitchspeed - q_rate0) == pytest.approx(0.0375, rel=0.05)
+
+
+def test_lockstep_echo_releases_and_mode_changes_are_told_in_their_block():
+    """The marker's SYSTEM_TIME echo (time_unix_usec 0, API link) releases a step without being a setpoint;
+    a GCS clock does not; a mode change is told by a HEARTBEAT in the block it happens in (a command's right
+    after its ACK; the offboard-loss failsafe's in sim time), not at the next 1 Hz tick."""
+    with SimProcess("--lockstep", "--lockstep-timeout", "10", "--scenario", "paper_ideal") as sim:
+        c = sim.api
+        assert c.recv("SYSTEM_TIME", 5.0).time_boot_ms == 0
+        c.send(c.mav.system_time_encode(0, 0))  # the echo attaches and releases t = 0
+        assert c.recv("SYSTEM_TIME", 2.0).time_boot_ms == 4
+        c.send(c.mav.system_time_encode(1_700_000_000_000_000, 4))  # a clock, not an echo
+        sim.gcs.send(sim.gcs.mav.system_time_encode(0, 4))  # an echo on the GCS link
+        c.send(c.mav.system_time_encode(0, 3))  # an echo of an older step
+        assert c.recv("SYSTEM_TIME", 0.5) is None  # still at 4 ms
+        t_ms = 4
+        for _ in range(50):  # setpoints, so that OFFBOARD is allowed
+            c.send(rates_setpoint(c, 0.5, t_ms))
+            t_ms = c.recv("SYSTEM_TIME", 2.0).time_boot_ms
+        t_sp = t_ms - 4  # the last setpoint's step
+        c.flush()
+        c.send(c.mav.command_long_encode(1, 1, SET_MODE, 0, CUSTOM, 6, 0, 0, 0, 0, 0))
+        m = c.recv(("COMMAND_ACK", "HEARTBEAT", "SYSTEM_TIME"), 2.0)
+        assert m.get_type() == "COMMAND_ACK" and m.result == mavlink.MAV_RESULT_ACCEPTED
+        m = c.recv(("HEARTBEAT", "SYSTEM_TIME"), 2.0)
+        assert m.get_type() == "HEARTBEAT" and main_sub(m) == (6, 0)  # before the next marker
+        hold_at = None
+        while hold_at is None:  # echoes only: no setpoint keeps OFFBOARD alive
+            c.send(c.mav.system_time_encode(0, t_ms))
+            m = c.recv(("HEARTBEAT", "SYSTEM_TIME"), 2.0)
+            while m.get_type() == "HEARTBEAT":
+                if main_sub(m) == (4, 3):
+                    hold_at = m
+                m = c.recv(("HEARTBEAT", "SYSTEM_TIME"), 2.0)
+            t_ms = m.time_boot_ms
+            assert t_ms < t_sp + 3000
+        assert hold_at.system_status == mavlink.MAV_STATE_CRITICAL
+        # COM_OF_LOSS_T = 1 s after the last setpoint: in the block where it fired
+        assert t_ms == t_sp + 1004, (t_sp, t_ms)
