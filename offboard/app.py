@@ -881,6 +881,8 @@ class OffboardApp:
         self._frame_wait: asyncio.TimerHandle | None = None  # ... until this wall-clock safety timeout
         self._triggers: deque[tuple[int, float]] = deque()  # announced frames (seq, t) whose features are not in
         self._frames_done: tuple[int | None, float] = (None, -math.inf)  # (seq, t) of the newest features in
+        self._feature_queue: deque[tuple[Any, int | None, float | None, float]] = deque()  # lockstep: not used yet
+        self._holding_link = False  # lockstep: the link's dispatch stopped at the marker that waits
         self._mission_due = True  # lockstep: step the mission at the next marker (ACK, param, stop)
         self._mission_next = -math.inf  # lockstep: vehicle time of the next periodic mission step
         self._t_start = 0.0
@@ -920,6 +922,9 @@ class OffboardApp:
         self._state_trigger = time.perf_counter()
         if self._triggers and self._triggers[0][1] <= t + 1e-9:
             self._marker_waiting = True
+            # nothing after the marker may count in its answer (a sim running a block ahead sends on)
+            self.link.hold()
+            self._holding_link = True
             if self._frame_wait is None:  # (a sim running on in real time sends markers while we wait)
                 self._frame_wait = self.loop.call_later(self.settings.frame_wait_timeout, self._frame_wait_expired)
             return
@@ -966,19 +971,25 @@ class OffboardApp:
             self._frame_wait = None
         t = self._marker_time
         assert t is not None
-        m = self.mission
-        if not m.done and self._aborted is None and (self._mission_due or t >= self._mission_next - 1e-9):
-            self._mission_due = False
-            self._mission_next = t + MISSION_PERIOD
-            self._mission_step()
-            if m.done:
-                self._wake_mission_ev.set()
-        if m.done or self._aborted is not None:
-            return
-        if not (m.streaming and self._control_step(self.estimator.estimate(), m.control)):
-            # no setpoint (outside the streaming phases, or refused): release the step with the marker's
-            # echo, which is no setpoint (a vehicle switched to OFFBOARD meanwhile gets none; docs/sim.md)
-            self.link.send(self.link.mav.system_time_encode(0, round(t * 1000.0)))
+        try:
+            self._features_due(t)
+            m = self.mission
+            if not m.done and self._aborted is None and (self._mission_due or t >= self._mission_next - 1e-9):
+                self._mission_due = False
+                self._mission_next = t + MISSION_PERIOD
+                self._mission_step()
+                if m.done:
+                    self._wake_mission_ev.set()
+            if m.done or self._aborted is not None:
+                return
+            if not (m.streaming and self._control_step(self.estimator.estimate(), m.control)):
+                # no setpoint (outside the streaming phases, or refused): release the step with the marker's
+                # echo, which is no setpoint (a vehicle switched to OFFBOARD meanwhile gets none; docs/sim.md)
+                self.link.send(self.link.mav.system_time_encode(0, round(t * 1000.0)))
+        finally:
+            if self._holding_link:  # what came after the marker, in order (a marker in it may hold again)
+                self._holding_link = False
+                self.link.resume()
 
     def wake_mission(self) -> None:
         self._mission_due = True
@@ -1046,6 +1057,7 @@ class OffboardApp:
         finally:
             if self._frame_wait is not None:
                 self._frame_wait.cancel()
+            self._features_due(math.inf)  # recorded and counted, though no answer used them
             for task in tasks:
                 task.cancel()
             for task in tasks:
@@ -1157,23 +1169,38 @@ class OffboardApp:
                 feats, seq, arrival, extract_ms = item.features, item.seq, item.t_arrival, item.extract_ms
             else:
                 feats, seq, arrival, extract_ms = item, getattr(item, "seq", None), None, None
-            self.frames += 1
-            self.frame_meter.tick(self.loop.time())
-            self._features = feats
-            if isinstance(feats, LineFeatures):
-                self._features_at = feats.t if self.settings.clock == "lockstep" else self.loop.time()
-            else:
-                self.features_lost += 1
-            self._frame_trigger = arrival if arrival is not None else now_pc
-            self._new_features = True
-            if self.recorder is not None:
-                self.recorder.frame(feats, seq=seq, extract_ms=extract_ms)
+            trigger = arrival if arrival is not None else now_pc
             if self.settings.clock == "lockstep":
+                # used from the answer to the first marker at or after the frame's time (a sim running a
+                # block ahead may already be past it: the answer to marker t_k sees frames up to t_k only)
+                self._feature_queue.append((feats, seq, extract_ms, trigger))
                 self._frames_in(seq, feats.t)
-            elif self.settings.clock == "wall" and self.mission.streaming:
+                continue
+            self._use_features(feats, seq, extract_ms, trigger)
+            if self.settings.clock == "wall" and self.mission.streaming:
                 self._control_step(self.estimator.estimate())  # at once: one wake-up less per frame
             else:
                 self._wake_control.set()
+
+    def _use_features(self, feats: LineFeatures | FeaturesLost, seq: int | None, extract_ms: float | None,
+                      trigger: float) -> None:
+        self.frames += 1
+        self.frame_meter.tick(self.loop.time())
+        self._features = feats
+        if isinstance(feats, LineFeatures):
+            self._features_at = feats.t if self.settings.clock == "lockstep" else self.loop.time()
+        else:
+            self.features_lost += 1
+        self._frame_trigger = trigger
+        self._new_features = True
+        if self.recorder is not None:
+            self.recorder.frame(feats, seq=seq, extract_ms=extract_ms)
+
+    def _features_due(self, t: float) -> None:
+        """Lockstep: the queued feature results of frames up to vehicle time ``t`` (all of them if inf)."""
+        q = self._feature_queue
+        while q and q[0][0].t <= t + 1e-9:
+            self._use_features(*q.popleft())
 
     async def _control_task(self) -> None:
         s = self.settings

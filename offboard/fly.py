@@ -26,6 +26,7 @@ from .scenario import Scenario, load_scenario
 
 HOST = "127.0.0.1"
 LOCKSTEP_WATCHDOG_S = 3.0  # s of wall time without telemetry before a failsafe, in lockstep
+FLY_LOCKSTEP_LEAD = 0  # blocks the lockstep sim runs ahead of the app's answers (docs/sim.md, Clock)
 
 
 def free_udp_port() -> int:
@@ -49,6 +50,7 @@ class SimulatorProcess:
     truth_port: int = 14560
     log_path: Path | None = None
     lockstep_timeout: float | None = None  # wall s the lockstep sim waits for a setpoint (None: its config's)
+    lockstep_lead: int | None = None  # 0 or 1 (None: its config's [sim_link] lockstep_lead)
     proc: subprocess.Popen[str] | None = None
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -60,7 +62,8 @@ class SimulatorProcess:
         if not self.lockstep:
             return [*cmd, "--speed", str(self.speed)]
         timeout = [] if self.lockstep_timeout is None else ["--lockstep-timeout", str(self.lockstep_timeout)]
-        return [*cmd, "--lockstep", *timeout]
+        lead = [] if self.lockstep_lead is None else ["--lockstep-lead", str(self.lockstep_lead)]
+        return [*cmd, "--lockstep", *timeout, *lead]
 
     def start(self, timeout: float = 60.0, python: tuple[str, ...] = ()) -> dict[str, Any]:
         err = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL  # closed in stop()
@@ -209,7 +212,7 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
     port = free_udp_port() if api_port == 0 else (api_port or 14540)
     sim = SimulatorProcess(str(sc.path), lockstep=lockstep, speed=speed,
                            sensors="model" if estimator == "ekf" else "ideal", api_port=port,
-                           log_path=records / f"sim-{sc.name}.log")
+                           log_path=records / f"sim-{sc.name}.log", lockstep_lead=FLY_LOCKSTEP_LEAD)
     settings = app_settings(sc, f"udpin:{HOST}:{port}", mode, "lockstep" if lockstep else "wall", duration, records,
                             status=status)
     print(f"offboard fly: {sc.name} ({sc.description}); {mode} setpoints, estimator {estimator}, "

@@ -30,6 +30,7 @@ import os
 import socket
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -161,7 +162,10 @@ class MavLink:
     ``link.mav`` is a pymavlink ``MAVLink`` object: ``link.mav.command_long_send(...)`` and friends, or
     ``link.send(msg)`` for a message built elsewhere, encode and send at once (no queue: the packet is
     on the wire, or in the kernel's socket buffer, when the call returns).
-    Received messages go to every listener (``add_listener``), synchronously, in arrival order.
+    Received messages go to every listener (``add_listener``), synchronously, in arrival order, and to the
+    recorder as they are dispatched. :meth:`hold` stops the dispatch after the current message (later ones
+    are parsed, counted and buffered), :meth:`resume` dispatches the buffered ones in order until a listener
+    holds again: a lockstep app holds an end-of-step marker without seeing what came after it.
     """
 
     def __init__(
@@ -191,6 +195,9 @@ class MavLink:
         self._serial_fd: int | None = None
         self._server: asyncio.AbstractServer | None = None
         self._closed = False
+        self._held = False
+        self._dispatching = False
+        self._buffered: deque[Any] = deque()  # received while held, not yet dispatched
         self.connected = asyncio.Event()
 
     # -- lifecycle --------------------------------------------------------------------------------
@@ -312,9 +319,7 @@ class MavLink:
             self.stats.bad_packets += 1
             self.stats.bad_bytes += self._parser.buf_len()
             self._reset_parser()
-        now = time.time()
-        recorder = self.recorder
-        listeners = tuple(self._listeners)  # as when the datagram arrived
+        good = []
         for msg in msgs:
             name = msg.get_type()
             if name == "BAD_DATA":
@@ -324,16 +329,50 @@ class MavLink:
             if name.startswith("UNKNOWN_"):
                 self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
             self._count_rx(msg, name)
-            if recorder is not None:
-                try:
-                    recorder("in", bytes(msg.get_msgbuf()), now)
-                except Exception:  # a full disk must not stop the flight
-                    log.exception("recorder failed")
-            for fn in listeners:
-                try:
-                    fn(msg)
-                except Exception:
-                    log.exception("link listener %r failed on %s", fn, name)
+            good.append(msg)
+        if self._held or self._buffered:
+            self._buffered.extend(good)
+        else:
+            self._dispatch(good)
+
+    def _dispatch(self, msgs: Any) -> None:
+        """Record and hand on each of ``msgs`` (an iterable of good messages); the rest are buffered if a
+        listener holds the link."""
+        now = time.time()
+        recorder = self.recorder
+        listeners = tuple(self._listeners)  # as when the datagram arrived
+        it = iter(msgs)
+        self._dispatching = True
+        try:
+            for msg in it:
+                if recorder is not None:
+                    try:
+                        recorder("in", bytes(msg.get_msgbuf()), now)
+                    except Exception:  # a full disk must not stop the flight
+                        log.exception("recorder failed")
+                for fn in listeners:
+                    try:
+                        fn(msg)
+                    except Exception:
+                        log.exception("link listener %r failed on %s", fn, msg.get_type())
+                if self._held:
+                    self._buffered.extendleft(reversed(list(it)))
+                    return
+        finally:
+            self._dispatching = False
+
+    def hold(self) -> None:
+        """Stop dispatching after the message being dispatched (see the class docstring)."""
+        self._held = True
+
+    def resume(self) -> None:
+        """Dispatch what was buffered while held, in order, until a listener holds again."""
+        self._held = False
+        if self._dispatching:  # called from a listener: the dispatch under way goes on by itself
+            return
+        buf = self._buffered
+        while buf and not self._held:
+            self._dispatch((buf.popleft(),))
 
     def _datagram(self, data: bytes) -> list[Any] | None:
         """The messages of a datagram of whole, unsigned MAVLink 2 packets of known types (what a MAVLink 2

@@ -37,6 +37,13 @@ def build_parser(prog: str = "python -m sim_bridge") -> argparse.ArgumentParser:
         default=None,
         help="wall seconds to wait for the app's setpoint before running on (default: [sim_link] lockstep_timeout)",
     )
+    p.add_argument(
+        "--lockstep-lead",
+        type=int,
+        default=None,
+        choices=(0, 1),
+        help="blocks the sim runs ahead of the app's answers (default: [sim_link] lockstep_lead)",
+    )
     p.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's [sim] seed, else 0)")
     p.add_argument(
         "--ports",
@@ -83,6 +90,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m sim_bridge") -> i
             print("error: --lockstep-timeout must be > 0", file=sys.stderr)
             return 2
         cfg.link = dataclasses.replace(cfg.link, lockstep_timeout=args.lockstep_timeout)
+    if args.lockstep_lead is not None:
+        cfg.link = dataclasses.replace(cfg.link, lockstep_lead=args.lockstep_lead)
     lc = cfg.link
     base = Ports(lc.api_port, lc.api_local_port, lc.gcs_port, lc.gcs_local_port, lc.truth_port, lc.camera_port)
     try:

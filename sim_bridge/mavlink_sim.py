@@ -51,6 +51,7 @@ import os
 import struct
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -279,15 +280,23 @@ class Link:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception:  # pymavlink raises on some garbage even with robust_parsing
                 return
+        server = self.server
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 continue
             self.rx += 1
             self.remote_sysid, self.remote_compid = msg.get_srcSystem(), msg.get_srcComponent()
-            try:
-                self.server.handle(self, msg)
-            except Exception:
-                log.exception("handling %s", msg.get_type())
+            if server.queueing():  # lockstep with a lead: handled at the next block boundary, in order
+                server.inbox.append((self, msg))
+                server.wake_input()
+            else:
+                self.dispatch(msg)
+
+    def dispatch(self, msg: Any) -> None:
+        try:
+            self.server.handle(self, msg)
+        except Exception:
+            log.exception("handling %s", msg.get_type())
 
     def send(self, msg: Any) -> None:
         """Send a pymavlink message object (with this link's sequence number)."""
@@ -358,6 +367,10 @@ class SimServer:
         self.links = (self.api, self.gcs)
         self.batching = False  # collect the links' packets until flush_links() (the work of a step)
         self.gate = LockstepGate()
+        self.lead = lc.lockstep_lead if lockstep else 0  # blocks run ahead of the app's answers
+        self._period_us = round(lc.lockstep_period * 1e6)
+        self._answered_us = -1  # lead > 0: the marker time whose answer released the newest block
+        self.inbox: deque[tuple[Link, Any]] = deque()  # lead > 0: input waiting for the next block boundary
         self._free_pacer = RealTimePacer(1.0)  # lockstep's run-on (real time) after a timeout
         self._release = asyncio.Event()
         self._release_waiter: asyncio.Future[bool] | None = None  # the lockstep wait's (cheap) future
@@ -422,6 +435,24 @@ class SimServer:
     def stop(self) -> None:
         self._stopping = True
         self._signal_release()
+
+    def queueing(self) -> bool:
+        """Is input queued for the block boundary (lockstep with a lead, attached, not running on)?"""
+        g = self.gate
+        return self.lead > 0 and g.attached and not g.free_running
+
+    def wake_input(self) -> None:
+        """Input was queued: a lockstep wait looks at it (without releasing anything by itself)."""
+        w = self._release_waiter
+        if w is not None and not w.done():
+            w.set_result(True)
+
+    def _handle_inbox(self) -> None:
+        """The queued input in arrival order, through the first answer that releases the block."""
+        inbox, g = self.inbox, self.gate
+        while inbox and not g.released:
+            link, msg = inbox.popleft()
+            link.dispatch(msg)
 
     def _signal_release(self) -> None:
         self._release.set()
@@ -525,11 +556,21 @@ class SimServer:
         self.api.send_packet(_P["SYSTEM_TIME"].pack(self.api.mav, self._unix_us(), self.t_ms))
 
     async def _lockstep_wait(self) -> None:
+        """Until the answer the next block needs: to the marker of ``t_k - lead * period`` (lead 0: this one).
+
+        With a lead the queued input is handled here, in order, through that answer; a block whose answer
+        came already (the first ``lead`` after attaching) takes no input, but the loop still reads its sockets."""
         g = self.gate
-        g.pause(self.t_us)
+        need_us = max(self.t_us - self.lead * self._period_us, 0)
+        if self.lead and g.attached and not g.free_running and need_us <= self._answered_us:
+            await asyncio.sleep(0)
+            return
+        g.pause(need_us)
         self._release.clear()
+        self._handle_inbox()
         timeout = self.config.link.lockstep_timeout
         last_beat = time.monotonic()
+        deadline: float | None = None
         while not g.released and not self._stopping:
             if not g.attached:
                 # Not attached yet: wait indefinitely, with a heartbeat each wall second.
@@ -548,14 +589,22 @@ class SimServer:
                 # running on in real time: the next block is due when the wall clock says so
                 wait = max(self._free_pacer.delay(self.clock.t + self.config.link.lockstep_period), 0.0)
             else:
-                wait = timeout
-            if not await self._wait_release(wait):
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                wait = max(deadline - time.monotonic(), 0.0)
+            woke = await self._wait_release(wait)
+            self._handle_inbox()
+            if g.released:
+                break
+            if not woke:
                 if not g.free_running:
                     g.timeouts += 1
                     g.free_running = True
                     self._free_pacer.rebase(self.clock.t)
                     self._statustext(4, "Lockstep: no setpoint from the app, running on in real time")
                 return
+        if g.released:
+            self._answered_us = need_us
 
     # -- telemetry ----------------------------------------------------------------------------------
     def _publish(self, first: bool = False) -> None:

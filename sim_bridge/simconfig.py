@@ -50,6 +50,7 @@ class LinkConfig:
     camera_rate_hz: float = 30.0
     lockstep_period: float = 0.004
     lockstep_timeout: float = 0.5
+    lockstep_lead: int = 0  # blocks the sim may run ahead of the app's answers (docs/sim.md, Clock)
     api_rates: dict[str, float] = field(default_factory=dict)
     gcs_rates: dict[str, float] = field(default_factory=dict)
 
@@ -75,6 +76,7 @@ class LinkConfig:
             camera_rate_hz=f.float("camera_rate_hz", 30.0, ge=0.0),
             lockstep_period=f.float("lockstep_period", 0.004, ge=0.001),
             lockstep_timeout=f.float("lockstep_timeout", 0.5, gt=0.0),
+            lockstep_lead=f.int("lockstep_lead", 0, ge=0, le=1),
             api_rates=rates("api_rates"),
             gcs_rates=rates("gcs_rates"),
         )

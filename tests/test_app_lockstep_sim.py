@@ -9,6 +9,8 @@ import csv
 import dataclasses
 from pathlib import Path
 
+import pytest
+
 from offboard.app import run_app
 from offboard.fly import (
     HOST,
@@ -25,13 +27,14 @@ from offboard.scenario import load_scenario
 SERVO = 2.0  # s of sim time
 
 
-def fly_once(folder: Path):
+def fly_once(folder: Path, lead: int):
     folder.mkdir()
     sc = load_scenario("paper_ideal_pixels")
     port = free_udp_port()
     # long timeouts: on a loaded machine a slow step must wait, not change the run
     sim = SimulatorProcess(str(sc.path), lockstep=True, sensors="model", api_port=port, gcs_port=free_udp_port(),
-                           truth_port=free_udp_port(), log_path=folder / "sim.log", lockstep_timeout=30.0)
+                           truth_port=free_udp_port(), log_path=folder / "sim.log", lockstep_timeout=30.0,
+                           lockstep_lead=lead)
     settings = app_settings(sc, f"udpin:{HOST}:{port}", "rates", "lockstep", SERVO, folder, status=False,
                             handle_signals=False, wall_timeout=240.0, frame_wait_timeout=20.0)
     settings = dataclasses.replace(settings, mission=dataclasses.replace(settings.mission, on_stop="loiter"))
@@ -64,8 +67,10 @@ def frames(run_dir: Path) -> list[tuple[str, str, str]]:
         return [(r["t"], r["seq"], r["status"]) for r in csv.DictReader(fh)]
 
 
-def test_two_lockstep_pixel_runs_send_the_same_setpoints(tmp_path):
-    runs = [fly_once(tmp_path / name) for name in ("a", "b")]
+@pytest.mark.parametrize("lead", [0, 1])
+def test_two_lockstep_pixel_runs_send_the_same_setpoints(tmp_path, lead):
+    """With ``lead`` 1 the sim runs the next block while the app answers the last marker (docs/sim.md)."""
+    runs = [fly_once(tmp_path / name, lead) for name in ("a", "b")]
     for summary, run_dir, sim_log in runs:
         assert summary.outcome == "completed", summary
         assert "servo" in [d for _, d, _ in summary.transitions]
