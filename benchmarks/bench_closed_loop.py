@@ -5,6 +5,7 @@
     python benchmarks/bench_closed_loop.py --scenario paper_perturbed_pixels --estimator telemetry
     python benchmarks/bench_closed_loop.py --no-profile --timers          # the app's CPU per 4 ms block
     python benchmarks/bench_closed_loop.py --no-profile --speed 1         # real time instead of lockstep
+    python benchmarks/bench_closed_loop.py --servo 8 --no-profile --lockstep-lead 1  # sim a block ahead
 
 What it runs is ``offboard fly`` (offboard/fly.py) piece by piece: the built-in simulator as a child
 process in lockstep (``SimulatorProcess``), the app's settings (``app_settings``, clock "lockstep"),
@@ -28,7 +29,8 @@ Figures:
 latency should be quoted from such a run. ``--timers`` (with ``--no-profile``) times the app's own work per
 lockstep block with the thread's CPU clock around the named pieces (exclusive: a piece's time excludes the pieces it
 calls), and the event-loop thread's CPU time as a whole (the rest is the event loop itself). ``--speed X``
-runs the sim in real time x X (the app on its wall-clock control loop) instead of lockstep.
+runs the sim in real time x X (the app on its wall-clock control loop) instead of lockstep. ``--lockstep-lead N``
+(0 or 1; default ``offboard fly``'s) lets the sim run N blocks ahead of the app's answers (docs/sim.md, Clock).
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from offboard.fly import (  # noqa: E402
+    FLY_LOCKSTEP_LEAD,
     HOST,
     SimulatorProcess,
     _controller,
@@ -208,6 +211,8 @@ def main() -> int:
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--timers", action="store_true", help="time the app's pieces per lockstep block (unprofiled)")
     ap.add_argument("--speed", type=float, help="real time x SPEED instead of lockstep")
+    ap.add_argument("--lockstep-lead", type=int, choices=(0, 1), default=FLY_LOCKSTEP_LEAD,
+                    help=f"blocks the sim runs ahead of the app's answers (default {FLY_LOCKSTEP_LEAD}: offboard fly)")
     args = ap.parse_args()
 
     sc = load_scenario(args.scenario)
@@ -217,7 +222,7 @@ def main() -> int:
     sim = ProfiledSimulator(str(sc.path), lockstep=lockstep, speed=args.speed or 1.0,
                             sensors="model" if args.estimator == "ekf" else "ideal",
                             api_port=port, gcs_port=free_udp_port(), truth_port=free_udp_port(),
-                            log_path=tmp / "sim.log")
+                            log_path=tmp / "sim.log", lockstep_lead=args.lockstep_lead)
     sim.profile_path = None if args.no_profile or args.profile == "app" else tmp / "sim.prof"
     settings = app_settings(sc, f"udpin:{HOST}:{port}", args.mode, "lockstep" if lockstep else "wall", args.servo,
                             tmp, status=False)
@@ -250,6 +255,7 @@ def main() -> int:
         "control_steps": summary.control_steps, "frames": summary.frames, "features_lost": summary.features_lost,
         "frame_triggers": summary.frame_triggers, "frames_dropped": summary.frame_triggers - summary.frames,
         "frame_wait_timeouts": summary.frame_wait_timeouts, "lockstep": lockstep, "speed": args.speed,
+        "lockstep_lead": args.lockstep_lead if lockstep else None,
         "app_thread_cpu_ms_per_step": cpu / summary.control_steps * 1e3 if summary.control_steps else None,
         "latency_frame_ms": lf, "latency_telemetry_ms": lt,
         "extract_ms_p50": float(np.median(ex)) if ex else None,

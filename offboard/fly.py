@@ -26,7 +26,7 @@ from .scenario import Scenario, load_scenario
 
 HOST = "127.0.0.1"
 LOCKSTEP_WATCHDOG_S = 3.0  # s of wall time without telemetry before a failsafe, in lockstep
-FLY_LOCKSTEP_LEAD = 0  # blocks the lockstep sim runs ahead of the app's answers (docs/sim.md, Clock)
+FLY_LOCKSTEP_LEAD = 1  # blocks the lockstep sim runs ahead of the app's answers (docs/sim.md, Clock)
 
 
 def free_udp_port() -> int:

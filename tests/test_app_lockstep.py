@@ -93,6 +93,8 @@ async def _fly(script, frame_wait_timeout: float = 0.3):
     await asyncio.sleep(0.2)  # the app's link is bound
     vehicle = Vehicle(port)
     vehicle.app_phase = lambda: app.mission.phase.value
+    vehicle.app_vehicle_time = lambda: app.telemetry.vehicle_time
+    vehicle.app_frames = lambda: app.frames
     try:
         await script(vehicle, results)
     finally:
@@ -173,3 +175,45 @@ def test_a_frame_that_never_comes_holds_its_marker_for_the_timeout_only():
 
     _app, summary = asyncio.run(_fly(script))
     assert summary.frame_wait_timeouts == 1
+
+
+def test_a_held_marker_sees_nothing_that_came_after_it():
+    """A sim running a block ahead (lockstep_lead 1) sends on while the app holds a marker: what came after the
+    marker is dispatched after its answer, in order (a marker in it may hold again)."""
+
+    async def script(v: Vehicle, results):
+        v.marker(0)
+        assert (await v.answer(2.0))[1] == 0
+        v.trigger(3000, 7)
+        v.marker(4)  # held for frame 7
+        v.trigger(7000, 8)
+        v.marker(8)  # the next block's, already here: held behind marker 4, then for frame 8
+        await asyncio.sleep(0.1)
+        assert v.app_vehicle_time() == 0.004 and await v.answer(0.05) is None
+        await results.put(lost(0.003, 7))
+        assert (await v.answer(2.0))[1] == 4
+        assert v.app_vehicle_time() == 0.008 and await v.answer(0.1) is None  # marker 8 holds for frame 8
+        await results.put(lost(0.007, 8))
+        assert (await v.answer(2.0))[1] == 8
+
+    _app, summary = asyncio.run(_fly(script))
+    assert summary.frame_wait_timeouts == 0 and summary.frames == 2
+
+
+def test_features_count_from_the_first_answer_at_or_after_their_frame_time():
+    """Features of a frame later than a marker (a sim a block ahead rendered it already) are not used in that
+    marker's answer, but in the first one at or after the frame's time."""
+
+    async def script(v: Vehicle, results):
+        v.marker(0)
+        assert (await v.answer(2.0))[1] == 0
+        await results.put(lost(0.006, 2))  # frame of t = 6 ms, in before marker 4 is answered
+        await asyncio.sleep(0.05)
+        v.marker(4)
+        assert (await v.answer(2.0))[1] == 4
+        assert v.app_frames() == 0
+        v.marker(8)
+        assert (await v.answer(2.0))[1] == 8
+        assert v.app_frames() == 1
+
+    asyncio.run(_fly(script))

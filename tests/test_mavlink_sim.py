@@ -554,3 +554,30 @@ def test_lockstep_echo_releases_and_mode_changes_are_told_in_their_block():
         assert hold_at.system_status == mavlink.MAV_STATE_CRITICAL
         # COM_OF_LOSS_T = 1 s after the last setpoint: in the block where it fired
         assert t_ms == t_sp + 1004, (t_sp, t_ms)
+
+
+def test_lockstep_lead_1_runs_a_block_ahead_and_handles_input_at_the_boundary():
+    """--lockstep-lead 1: after the marker of t_k the next block needs the answer to t_k - 4 ms; input is
+    queued and handled at the block boundary in order, through that answer (what follows waits a block)."""
+    with SimProcess("--lockstep", "--lockstep-timeout", "10", "--lockstep-lead", "1") as sim:
+        c = sim.api
+
+        def next_of(types, timeout=2.0):
+            return c.recv(types, timeout)
+
+        assert next_of("SYSTEM_TIME", 5.0).time_boot_ms == 0
+        c.send(rates_setpoint(c, 0.0, 0))  # attach: the answer to t = 0 releases the block to 4 ms ...
+        assert next_of("SYSTEM_TIME").time_boot_ms == 4
+        assert next_of("SYSTEM_TIME").time_boot_ms == 8  # ... and (lead 1) the one to 8 ms
+        assert next_of("SYSTEM_TIME", 0.3) is None  # the block to 12 ms waits for the answer to 4 ms
+        # a request before the answer is handled at this boundary, one after it at the next
+        c.send(c.mav.command_long_encode(1, 1, REQUEST_MESSAGE, 0, 2, 0, 0, 0, 0, 0, 0))  # SYSTEM_TIME: a reply
+        after = c.mav.command_long_encode(1, 1, SET_INTERVAL, 0, 0, 500000, 0, 0, 0, 0, 0)
+        c.sock.sendto(rates_setpoint(c, 0.0, 4).pack(c.mav) + after.pack(c.mav), c.remote)  # one datagram
+        seen = [(m.get_type(), getattr(m, "command", None) or getattr(m, "time_boot_ms", None))
+                for m in c.drain(0.3) if m.get_type() in ("COMMAND_ACK", "SYSTEM_TIME")]
+        assert seen == [("COMMAND_ACK", REQUEST_MESSAGE), ("SYSTEM_TIME", 8),  # at 8 ms, then the answer to 4
+                        ("SYSTEM_TIME", 12), ("COMMAND_ACK", SET_INTERVAL)]  # the marker, then the boundary at 12
+        assert next_of("SYSTEM_TIME", 0.3) is None  # the block to 16 ms waits for the answer to 8 ms
+        c.send(rates_setpoint(c, 0.0, 8))
+        assert next_of("SYSTEM_TIME").time_boot_ms == 16
