@@ -43,7 +43,11 @@ mission step in lockstep: the sim sends keepalive heartbeats at wall-clock point
 in the block of every mode/arming change, so the mission reads the heartbeat state at its own sim-time
 steps. A frame the vehicle announced with CAMERA_TRIGGER for a time <= the marker's holds the answer until
 its features are in (or ``[app] frame_wait_timeout`` wall s, counted and logged), so the same scenario
-flies the same setpoints run after run. The mission's clock is then vehicle time too; only its link
+flies the same setpoints run after run. The answer to marker t_k depends only on what came before it: a sim
+with ``lockstep_lead = 1`` runs the next block meanwhile and sends on, so while a marker waits the link
+stops dispatching (``MavLink.hold``; the packets after it are dispatched in order after the answer, where
+a marker may wait again), and a frame's features are queued and used from the first answer at or after
+the frame's time. The mission's clock is then vehicle time too; only its link
 watchdogs (heartbeat, telemetry age) stay on the wall clock. Inside the math, time is always the message
 timestamps.
 """

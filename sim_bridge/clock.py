@@ -25,6 +25,10 @@ Commands and parameter writes that arrive while it waits take effect at ``t_k``.
   runs on in real time (speed 1), like a vehicle whose companion has gone quiet - the offboard-loss
   failsafe then acts in sim time - until a releasing setpoint arrives again.
 
+With a lead (``[sim_link] lockstep_lead = 1``) the block after the marker of ``t_k`` needs the answer
+to the marker of ``t_k - lockstep_period`` (``SimServer`` pauses the gate there), and input is queued
+and handled at block boundaries through that answer (docs/sim.md, Clock).
+
 With the same scenario, seed and a deterministic app, the sequence of states is identical run after
 run: nothing in a step depends on wall time, and all input is applied at step boundaries.
 """
