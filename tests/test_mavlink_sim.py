@@ -460,6 +460,20 @@ def test_cli_refuses_bad_arguments(capsys):
     assert "no_such_scenario" in capsys.readouterr().err
     assert main(["--speed", "0"]) == 2
     assert main(["--lockstep", "--lockstep-timeout", "-1"]) == 2
+    with pytest.raises(SystemExit):
+        main(["--lockstep", "--lockstep-lead", "2"])
+    capsys.readouterr()
+
+
+def test_lockstep_lead_is_validated(tmp_path):
+    from offboard.config import ConfigError
+    from sim_bridge.simconfig import load_sim_config
+
+    assert load_sim_config().link.lockstep_lead == 0
+    bad = tmp_path / "lead.toml"
+    bad.write_text("[sim_link]\nlockstep_lead = 2\n")
+    with pytest.raises(ConfigError, match=r"sim_link\.lockstep_lead"):
+        load_sim_config(str(bad))
 
 
 def test_lockstep_heartbeat_keepalive_in_wall_time_when_the_app_is_slow():
