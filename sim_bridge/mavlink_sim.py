@@ -568,6 +568,8 @@ class SimServer:
         g.pause(need_us)
         self._release.clear()
         self._handle_inbox()
+        if g.released:  # the answer was queued already: still let the loop read the sockets once
+            await asyncio.sleep(0)
         timeout = self.config.link.lockstep_timeout
         last_beat = time.monotonic()
         deadline: float | None = None
