@@ -81,6 +81,7 @@ COPTER_MODE_NAMES = {
 }
 
 GUID_OPTIONS_THRUST_AS_THRUST = 8  # ArduCopter GUID_OPTIONS bit 3
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1  # DO_SET_MODE param1: param2.. are the autopilot's custom mode
 
 
 def px4_mode(custom_mode: int) -> tuple[int, int]:
@@ -116,14 +117,18 @@ class Autopilot:
         cm = self.modes[mode]
         if self.key == "px4":
             main, sub = px4_mode(cm)
-            return 1.0, float(main), float(sub)
-        return 1.0, float(cm), 0.0
+            return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+        return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(cm), 0.0
 
     def mode_name(self, custom_mode: int) -> str:
         if self.key == "px4":
             main, sub = px4_mode(custom_mode)
             return PX4_MODE_NAMES.get((main, sub), PX4_MODE_NAMES.get((main, 0), f"mode({main},{sub})"))
         return COPTER_MODE_NAMES.get(custom_mode, f"mode({custom_mode})")
+
+    def label(self, mode: str) -> str:
+        """The name of our ``mode`` ("offboard", "hold", "land") on this autopilot (OFFBOARD, GUIDED ...)."""
+        return self.mode_name(self.modes[mode])
 
     def required_params(self, output: str) -> tuple[str, ...]:
         """Parameters to read before flying with ``output`` ("rates" / "torque"), besides the hover thrust."""

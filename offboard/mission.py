@@ -44,7 +44,7 @@ from enum import Enum
 
 import numpy as np
 
-from .autopilots import AUTOPILOTS, PX4, PX4_MODE_NAMES, Autopilot, autopilot_for, px4_custom_mode, px4_mode
+from .autopilots import AUTOPILOTS, PX4, Autopilot, autopilot_for
 
 log = logging.getLogger(__name__)
 
@@ -53,8 +53,6 @@ MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_IN_PROGRESS = 5
 _RESULT_NAMES = {
@@ -70,16 +68,8 @@ _RESULT_NAMES = {
     9: "MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME",
 }
 
-__all__ = ["px4_custom_mode", "px4_mode"]  # re-exported for the app and the tests
-
-
 def result_name(result: int) -> str:
     return _RESULT_NAMES.get(result, f"MAV_RESULT({result})")
-
-
-def mode_name(main: int, sub: int) -> str:
-    """A PX4 mode's name from ``(main, sub)``."""
-    return PX4_MODE_NAMES.get((main, sub), PX4_MODE_NAMES.get((main, 0), f"mode({main},{sub})"))
 
 
 class Phase(str, Enum):
@@ -269,18 +259,17 @@ class OffboardMission:
     def on_param(self, name: str, value: float) -> None:
         if self.phase != Phase.PARAMS or not self._param_names or name != self._param_names[0]:
             return
+        hover = name == self._hover_param
+        if hover and not (0.0 < value < 1.0 and math.isfinite(value)):
+            self._event(self._phase_since, "warning", f"{name} = {value} is not a hover throttle in (0, 1)")
+            self._param_attempts = 10**6  # fall back now (_step_params)
+            return
         self.params[name] = float(value)
         self._param_names.pop(0)
         self._param_attempts = 0
         self._param_sent = -math.inf
-        if name != self._hover_param:
-            return
-        if 0.0 < value < 1.0 and math.isfinite(value):
+        if hover:
             self.hover_thrust = float(value)
-        else:
-            self._event(self._phase_since, "warning", f"{name} = {value} is not a hover throttle in (0, 1)")
-            self._param_names.insert(0, name)
-            self._param_attempts = 10**6  # fall back now
 
     @property
     def _hover_param(self) -> str:
@@ -323,7 +312,7 @@ class OffboardMission:
             self._finish(
                 Phase.DONE,
                 "handed_over",
-                f"vehicle left {self.mode_name(self.autopilot.custom_mode('offboard'))} by itself "
+                f"vehicle left {self.autopilot.label('offboard')} by itself "
                 f"(now {self.mode_name(v.custom_mode)}): not fighting it",
                 v,
             )
@@ -416,11 +405,11 @@ class OffboardMission:
             self._goto(Phase.OFFBOARD, f"setpoints streamed for {self.cfg.prestream_time:.1f} s", v)
 
     def _set_mode(self, mode: str) -> Command:
-        label = self.mode_name(self.autopilot.custom_mode(mode))
+        label = self.autopilot.label(mode)
         return Command(MAV_CMD_DO_SET_MODE, (*self.autopilot.set_mode_params(mode), 0, 0, 0, 0), label=label)
 
     def _step_offboard(self, v: VehicleView) -> None:
-        name = self.mode_name(self.autopilot.custom_mode("offboard"))
+        name = self.autopilot.label("offboard")
         if self.in_mode(v, "offboard") and self._pending is None:
             self._goto(Phase.ARM, f"vehicle already in {name}", v)
             return
@@ -513,11 +502,11 @@ class OffboardMission:
             self.hold_position = np.asarray(v.position, dtype=float).copy()
         if outcome == "failsafe":
             self._event(v.now, "failsafe", reason)
-        self._goto(Phase.LEAVE, f"{reason} -> {self.mode_name(self.autopilot.custom_mode(self._leave_target))}", v)
+        self._goto(Phase.LEAVE, f"{reason} -> {self.autopilot.label(self._leave_target)}", v)
 
     def _step_leave(self, v: VehicleView) -> None:
         target = self._leave_target
-        name = self.mode_name(self.autopilot.custom_mode(target))
+        name = self.autopilot.label(target)
         if not v.armed and not self.in_mode(v, "offboard"):
             self._finish(Phase.DONE, self.outcome, f"{self.reason}; vehicle disarmed", v)
             return
@@ -543,7 +532,7 @@ class OffboardMission:
         self._finish(
             Phase.FAILED,
             "failed",
-            f"{self.reason}; could not leave {self.mode_name(self.autopilot.custom_mode('offboard'))} ({state}): "
+            f"{self.reason}; could not leave {self.autopilot.label('offboard')} ({state}): "
             "setpoints stopped, the vehicle's offboard-loss failsafe takes over",
             v,
         )

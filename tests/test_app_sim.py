@@ -27,8 +27,9 @@ os.environ.setdefault("MAVLINK20", "1")
 pytest.importorskip("sim_bridge.mavlink_sim")
 
 from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp
+from offboard.autopilots import px4_mode
 from offboard.control import IbvsController
-from offboard.mission import MissionConfig, px4_mode
+from offboard.mission import MissionConfig
 from offboard.records import LINK_OUT, read_tlog
 from offboard.scenario import load_scenario
 from offboard.setpoints import SetpointConfig

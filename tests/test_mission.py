@@ -15,7 +15,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from offboard.app import AppSettings, LinkSettings, run_app
-from offboard.autopilots import ARDUPILOT, PX4, Autopilot
+from offboard.autopilots import ARDUPILOT, PX4, Autopilot, px4_custom_mode, px4_mode
 from offboard.features import FeaturesLost, LineFeatures
 from offboard.mission import (
     MAV_CMD_COMPONENT_ARM_DISARM,
@@ -28,8 +28,6 @@ from offboard.mission import (
     ParamRequest,
     Phase,
     VehicleView,
-    px4_custom_mode,
-    px4_mode,
 )
 from offboard.records import LINK_OUT, read_tlog
 from offboard.setpoints import SetpointConfig
@@ -166,6 +164,18 @@ def test_param_fallback_and_failure():
         assert h.m.phase == phase
         assert h.m.hover_thrust == fallback
         assert sum(isinstance(a, ParamRequest) for a in h.sent) == 2
+
+
+def test_a_hover_throttle_outside_0_1_is_not_used():
+    for fallback, phase in ((0.35, Phase.PRESTREAM), (None, Phase.FAILED)):
+        h = Harness(replace(CFG, streams=(), hover_fallback=fallback), params={"MPC_THR_HOVER": 1.5})
+        for _ in range(20):
+            h.answer(h.step())
+            if h.m.phase not in (Phase.WAIT_VEHICLE, Phase.STREAMS, Phase.PARAMS):
+                break
+        assert h.m.phase == phase and h.m.hover_thrust == fallback
+        assert any(e.kind == "warning" and "not a hover throttle" in e.text for e in h.m.events)
+        assert "MPC_THR_HOVER" not in h.m.params  # never taken as read
 
 
 def test_armed_vehicle_is_held_never_given_zero_thrust():
