@@ -649,16 +649,11 @@ class ErrorStateEkf:
         last = self._steps[-1]
         t_now = last.t if t_now is None else float(t_now)
         q, v, p = self._extrapolate(t_now)
-        qw, qx, qy, qz = q
-        r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
-        r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
-        r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
-        r = np.array(((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)))  # quat_to_rot_fast(q)
-        vx, vy, vz = v
-        bx, by, bz = r00 * vx + r10 * vy + r20 * vz, r01 * vx + r11 * vy + r21 * vz, r02 * vx + r12 * vy + r22 * vz
-        # output_jacobian(r, v): rows dV_body = (R^T v)^ dtheta + R^T dv; the others are constant
+        v_body, h = velocity_body_terms(q, v)
+        # output_jacobian(R, v): its dV_body rows are the body-velocity H, (R^T v)^ dtheta + R^T dv; the others
+        # are constant
         j = _OUTPUT_J.copy()
-        j[3:6, 0:6] = [[0.0, -bz, by, r00, r10, r20], [bz, 0.0, -bx, r01, r11, r21], [-by, bx, 0.0, r02, r12, r22]]
+        j[3:6, 0:6] = h[:, 0:6]
         cov = j @ p @ j.T
         cov += self._omega_noise()
         bg = self._bg
@@ -666,8 +661,8 @@ class ErrorStateEkf:
         miss = self.missing(t_now)
         return StateEstimate(
             t=t_now,
-            rotation=r,
-            velocity=np.array((bx, by, bz)),
+            rotation=quat_to_rot_fast(q),
+            velocity=np.array(v_body),
             omega=np.array((g[0] - bg[0], g[1] - bg[1], g[2] - bg[2])),
             covariance=0.5 * (cov + cov.T),
             degraded=self._degraded(miss, p),
