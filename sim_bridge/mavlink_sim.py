@@ -443,9 +443,8 @@ class SimServer:
 
     def wake_input(self) -> None:
         """Input was queued: a lockstep wait looks at it (without releasing anything by itself)."""
-        w = self._release_waiter
-        if w is not None and not w.done():
-            w.set_result(True)
+        if self._release_waiter is not None:
+            _resolve(self._release_waiter, True)
 
     def _handle_inbox(self) -> None:
         """The queued input in arrival order, through the first answer that releases the block."""
@@ -456,9 +455,7 @@ class SimServer:
 
     def _signal_release(self) -> None:
         self._release.set()
-        w = self._release_waiter
-        if w is not None and not w.done():
-            w.set_result(True)
+        self.wake_input()  # a wait in progress returns (and finds the event set)
 
     async def _wait_release(self, timeout: float) -> bool:
         """Until the release event is set (True) or ``timeout`` wall seconds pass (False).
