@@ -578,9 +578,8 @@ class SimServer:
                     # for an app that starts late: this instant's telemetry again (same t, same
                     # state), then the marker; stream schedules are not touched
                     for link in self.links:
-                        for name, st in link.streams.items():
-                            if st.interval > 0.0 and not (link is self.api and name == "SYSTEM_TIME"):
-                                self._send_stream(link, name)
+                        for name, _ in self._active_streams(link):
+                            self._send_stream(link, name)
                     self._end_of_step_marker()
                     last_beat = time.monotonic()
                 continue
@@ -606,6 +605,14 @@ class SimServer:
             self._answered_us = need_us
 
     # -- telemetry ----------------------------------------------------------------------------------
+    def _active_streams(self, link: Link) -> list[tuple[str, Stream]]:
+        """The link's streams that are on, listed again after a schedule change (``link.active = None``)."""
+        if link.active is None:
+            # in lockstep SYSTEM_TIME on the API link is the end-of-step marker only
+            skip = "SYSTEM_TIME" if self.lockstep and link is self.api else None
+            link.active = [(n, st) for n, st in link.streams.items() if st.interval > 0.0 and n != skip]
+        return link.active
+
     def _publish(self, first: bool = False) -> None:
         t = self.clock.t
         eps = 1e-9
@@ -613,12 +620,8 @@ class SimServer:
             nxt = math.inf
             for link in self.links:
                 if first or t >= link.next_due - eps:  # else none of this link's streams is due
-                    if link.active is None:
-                        # in lockstep SYSTEM_TIME on the API link is the end-of-step marker only
-                        skip = "SYSTEM_TIME" if self.lockstep and link is self.api else None
-                        link.active = [(n, st) for n, st in link.streams.items() if st.interval > 0.0 and n != skip]
                     link_next = math.inf
-                    for name, s in link.active:
+                    for name, s in self._active_streams(link):
                         if first or t >= s.next_due - eps:
                             self._send_stream(link, name)
                             s.next_due = (t if first else s.next_due) + s.interval
