@@ -3,7 +3,7 @@
 The nonlinear parts - nominal propagation, innovations, Jacobians - are :mod:`estimator.models`; what is left
 for the 12-dimensional error state (kept at zero between steps) is a *linear* Kalman step, which filterpy's
 ``KalmanFilter`` does: ``predict(F, Q)`` (``P <- F P F^T + Q``) and the Joseph-form ``update(y, R, H)``. The
-gate's NIS comes first, from :func:`estimator.models.innovation` (closed-form ``S^-1``). After each update
+gate's NIS comes first, from :func:`estimator.models.innovation_nis` (closed-form ``S^-1``). After each update
 the error estimate is injected into the nominal state and ``P <- G P G^T``. The nominal state is kept as
 tuples of floats (the hot path is scalar Python; numpy only for the 12x12 products).
 
@@ -44,7 +44,7 @@ from estimator.config import EstimatorConfig, chi2_ppf
 from estimator.models import (
     N_ERR,
     attitude_residual,
-    innovation,
+    innovation_nis,
     output_jacobian,
     predict_step,
     quat_times_exp_floats,
@@ -546,7 +546,7 @@ class ErrorStateEkf:
         p = self._P
         if m.decision == "reset":
             p = _inflated(p, j, y)
-        nis = innovation(p, y, r_m, h, j)[2]
+        nis = innovation_nis(p, y, r_m, h, j)
         if m.decision is None:  # first time: NIS of the prior, then decide
             m.nis = nis
             if self.record_nis:

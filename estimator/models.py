@@ -353,16 +353,15 @@ def reset_jacobian_attitude(dtheta: np.ndarray) -> np.ndarray:
     return _rodrigues_like(1.0, -0.5, 0.0, float(dtheta[0]), float(dtheta[1]), float(dtheta[2]))
 
 
-def innovation(p: np.ndarray, y, r_var: float, h: np.ndarray | None = None, j: int = 0):
-    """``(P H^T, S^-1, NIS)`` of a 3-dimensional measurement with noise ``r_var I``: ``H`` is ``h`` (3 x 12), or
-    with ``h`` None the selection of error states ``j..j+2`` (attitude: 0, NED velocity: 3), where ``P H^T`` and
-    ``H P H^T`` are just blocks of ``P``. ``S^-1`` in closed form (``S`` symmetric positive definite)."""
+def innovation_nis(p: np.ndarray, y, r_var: float, h: np.ndarray | None = None, j: int = 0) -> float:
+    """NIS ``y^T S^-1 y`` of a 3-dimensional innovation ``y`` with noise ``r_var I``, ``S = H P H^T + r_var I``:
+    ``H`` is ``h`` (3 x 12), or with ``h`` None the selection of error states ``j..j+2`` (attitude: 0, NED
+    velocity: 3), where ``H P H^T`` is just a block of ``P``. ``S^-1`` in closed form (``S`` symmetric positive
+    definite)."""
     if h is None:
-        pht = p[:, j : j + 3]
         s = p[j : j + 3, j : j + 3]
     else:
-        pht = p @ h.T
-        s = h @ pht
+        s = h @ (p @ h.T)
     (a, b, c), (_, d, e), (_, _, f) = s.tolist()
     a += r_var
     d += r_var
@@ -372,8 +371,7 @@ def innovation(p: np.ndarray, y, r_var: float, h: np.ndarray | None = None, j: i
     inv = 1.0 / (a * c00 + b * c01 + c * c02)
     i00, i01, i02, i11, i12, i22 = c00 * inv, c01 * inv, c02 * inv, c11 * inv, c12 * inv, c22 * inv
     y0, y1, y2 = y[0], y[1], y[2]
-    nis = i00 * y0 * y0 + i11 * y1 * y1 + i22 * y2 * y2 + 2.0 * (i01 * y0 * y1 + i02 * y0 * y2 + i12 * y1 * y2)
-    return pht, np.array([[i00, i01, i02], [i01, i11, i12], [i02, i12, i22]]), nis
+    return i00 * y0 * y0 + i11 * y1 * y1 + i22 * y2 * y2 + 2.0 * (i01 * y0 * y1 + i02 * y0 * y2 + i12 * y1 * y2)
 
 
 def reset_covariance(p: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
@@ -422,7 +420,7 @@ __all__ = [
     "error_transition",
     "exp_so3",
     "inject",
-    "innovation",
+    "innovation_nis",
     "output_jacobian",
     "predict_step",
     "process_noise",

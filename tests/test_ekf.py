@@ -18,7 +18,7 @@ from estimator.models import (
     attitude_residual,
     error_transition,
     inject,
-    innovation,
+    innovation_nis,
     output_jacobian,
     predict_step,
     propagate_nominal,
@@ -120,7 +120,7 @@ def test_measurement_jacobians_match_central_differences():
 
 
 def test_gate_nis_is_filterpys_and_the_reset_is_g_p_gt():
-    """The gate's NIS (innovation: closed-form S^-1, blocks of P for a selection H) is filterpy's y^T S^-1 y for
+    """The gate's NIS (innovation_nis: closed-form S^-1, blocks of P for a selection H) is filterpy's y^T S^-1 y for
     the attitude, NED velocity and body velocity updates; reset_covariance is G P+ G^T."""
     from filterpy.kalman import KalmanFilter
 
@@ -135,7 +135,7 @@ def test_gate_nis_is_filterpys_and_the_reset_is_g_p_gt():
         kf = KalmanFilter(dim_x=12, dim_z=3)
         kf.x, kf.P = np.zeros(12), p.copy()
         kf.update(y, R=r_var * np.eye(3), H=h_full)
-        nis = innovation(p, y, r_var, h, j)[2]
+        nis = innovation_nis(p, y, r_var, h, j)
         assert nis == pytest.approx(float(y @ kf.SI @ y), rel=1e-10)
         g = reset_jacobian(kf.x[0:3])
         p_reset = reset_covariance(kf.P.copy(), kf.x[0:3])
