@@ -93,12 +93,12 @@ class Decoder:
         plen = buf[1]
         if len(buf) != 12 + plen or (buf[7] | buf[8] << 8 | buf[9] << 16) != self.msg_id:
             return None
-        if crc_mcrf4xx(buf[1 : 10 + plen] + self._extra) != _CRC.unpack_from(buf, 10 + plen)[0]:
+        crc = _CRC.unpack_from(buf, 10 + plen)[0]
+        if crc_mcrf4xx(buf[1 : 10 + plen] + self._extra) != crc:
             return None
         size = self._struct.size
-        payload = buf[10 : 10 + plen]
-        if plen < size:
-            payload += bytes(size - plen)  # trailing zeros that MAVLink 2 truncated
+        raw = buf[10 : 10 + plen]
+        payload = raw + bytes(size - plen) if plen < size else raw  # trailing zeros that MAVLink 2 truncated
         values = self._struct.unpack(payload[:size])
         args: list[Any] = [None] * self._n_args
         j = 0
@@ -112,6 +112,6 @@ class Decoder:
         msg = self.cls(*args)
         msg._header = self._header_cls(self.msg_id, 0, buf[3], plen, buf[4], buf[5], buf[6])
         msg._msgbuf = bytearray(buf)
-        msg._payload = buf[10 : 10 + plen]
-        msg._crc = _CRC.unpack_from(buf, 10 + plen)[0]
+        msg._payload = raw
+        msg._crc = crc
         return msg
