@@ -28,10 +28,6 @@ import numpy as np
 from offboard.geometry import so3_exp, so3_log
 
 N_ERR = 12
-ATT = slice(0, 3)
-VEL = slice(3, 6)
-BG = slice(6, 9)
-BA = slice(9, 12)
 E3 = np.array([0.0, 0.0, 1.0])
 _I3 = np.eye(3)
 _EYE12 = np.eye(N_ERR)
@@ -262,19 +258,6 @@ def predict_step(q, v, b_g, b_a, gyro, accel, dt: float, gravity: float) -> tupl
     return _times_unit(q, ch, a * hx, a * hy, a * hz), v_next, fb
 
 
-def process_noise(
-    dt: float, gyro_noise: float, accel_noise: float, gyro_bias_walk: float, accel_bias_walk: float
-) -> np.ndarray:
-    """Discrete ``Q_d`` (diagonal) for densities: gyro (rad/s/sqrt(Hz)), accel (m/s^2/sqrt(Hz)), and bias
-    random walks (rad/s/sqrt(s), m/s^2/sqrt(s)). The velocity block is ``R M sigma^2 M^T R^T = sigma^2 I``."""
-    d = np.empty(N_ERR)
-    d[0:3] = gyro_noise * gyro_noise * dt
-    d[3:6] = accel_noise * accel_noise * dt
-    d[6:9] = gyro_bias_walk * gyro_bias_walk * dt
-    d[9:12] = accel_bias_walk * accel_bias_walk * dt
-    return np.diag(d)
-
-
 # -- measurement models ---------------------------------------------------------------------------
 
 H_ATTITUDE = np.hstack((np.eye(3), np.zeros((3, 9))))
@@ -409,13 +392,9 @@ def output_jacobian(r: np.ndarray, v_ned: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
-    "ATT",
-    "BA",
-    "BG",
     "H_ATTITUDE",
     "H_VELOCITY_NED",
     "N_ERR",
-    "VEL",
     "attitude_residual",
     "error_transition",
     "exp_so3",
@@ -423,7 +402,6 @@ __all__ = [
     "innovation_nis",
     "output_jacobian",
     "predict_step",
-    "process_noise",
     "propagate_nominal",
     "quat_times_exp",
     "quat_times_exp_floats",
