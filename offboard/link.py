@@ -370,9 +370,10 @@ class MavLink:
         self._held = False
         if self._dispatching:  # called from a listener: the dispatch under way goes on by itself
             return
-        buf = self._buffered
-        while buf and not self._held:
-            self._dispatch((buf.popleft(),))
+        if self._buffered:  # one dispatch for all of them: it buffers the rest again if a listener holds
+            msgs = list(self._buffered)
+            self._buffered.clear()
+            self._dispatch(msgs)
 
     def _datagram(self, data: bytes) -> list[Any] | None:
         """The messages of a datagram of whole, unsigned MAVLink 2 packets of known types (what a MAVLink 2
