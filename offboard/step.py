@@ -16,6 +16,7 @@ for this servo phase, the last output, error counters).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -92,12 +93,11 @@ class ControlStep:
         except SetpointError as exc:
             self.setpoint_errors += 1
             err = f"setpoint refused: {exc}"
-            out = self._hold_output(est, "hover", position, velocity_ned, hold_position) if est is not None else None
-            try:
-                ok = out is not None and est is not None
-                sp = setpoint(out, est.omega, s.setpoints, hover_thrust) if ok else None
-            except SetpointError:
-                sp = None
+            out = sp = None
+            if est is not None:  # the hover hold instead
+                out = self._hold_output(est, "hover", position, velocity_ned, hold_position)
+                with contextlib.suppress(SetpointError):
+                    sp = setpoint(out, est.omega, s.setpoints, hover_thrust)
             if sp is None:
                 return StepResult(mode, out, None, None, stamp, err, ran, failure)
         if out is not None:
