@@ -71,10 +71,18 @@ from typing import Any, Protocol
 import numpy as np
 
 from .autopilots import PX4
-from .config import ConfigError, Fields
+from .config import ConfigError, Fields, load_toml, resolve_config
 from .features import FeaturesLost, LineFeatures
 from .geometry import quat_to_rot
-from .link import MAV_COMP_ID_ONBOARD_COMPUTER, LinkStats, MavLink, message_id, parse_endpoint
+from .link import (
+    MAV_COMP_ID_ONBOARD_COMPUTER,
+    LinkError,
+    LinkStats,
+    MavLink,
+    is_loopback,
+    message_id,
+    parse_endpoint,
+)
 from .mission import (
     Command,
     MissionConfig,
@@ -370,8 +378,6 @@ async def camera_stream_frames(host: str, port: int, *, loopback_only: bool = Tr
     consumer gets the newest frame, never a backlog (and in lockstep the sim writes every frame at once).
     Each frame's pixels are read from the socket straight into its array. Ends when the stream closes.
     """
-    from .link import LinkError, is_loopback
-
     if loopback_only and not is_loopback(host):
         raise LinkError(f"camera host {host!r} is not a loopback address (loopback_only)")
     loop = asyncio.get_running_loop()
@@ -544,8 +550,6 @@ def _stream_ids(streams: Mapping[str, float]) -> tuple[tuple[int, float], ...]:
 
 def load_app_settings(path: str | Path, **overrides: Any) -> AppSettings:
     """``AppSettings`` from a TOML file (with its ``extends`` chain), e.g. configs/link.toml."""
-    from .config import load_toml, resolve_config
-
     p = resolve_config(path)
     return AppSettings.from_config(load_toml(p), str(p), **overrides)
 
@@ -593,8 +597,6 @@ def describe_estimator(estimator: Any) -> dict[str, Any]:
 def describe_scenario(settings: AppSettings) -> dict[str, Any] | None:
     """Name, path and tables of the scenario: ``settings.scenario`` (read from its file), else the scenario
     tables of ``settings.config_data`` (a scenario merged into the config); None if neither."""
-    from .config import load_toml, resolve_config
-
     data: Mapping[str, Any] = settings.config_data if isinstance(settings.config_data, Mapping) else {}
     path: str | None = None
     if settings.scenario is not None:
