@@ -152,6 +152,7 @@ class ErrorStateEkf:
         self.kf = KalmanFilter(dim_x=N_ERR, dim_z=3)  # the linear error-state step; P lives in self._P
         self.kf.x = np.zeros(N_ERR)  # the error state, zero between updates (1-D: z and dx are 1-D too)
         self._h_select = {j: np.eye(3, N_ERR, j) for j in (0, 3)}  # attitude, NED velocity: selections
+        self._r_mat = {r: r * _EYE3 for r in (self._r_att, self._r_vel)}  # filterpy's R, built once
         self.initialized = False
         self._reset_bookkeeping()
 
@@ -569,7 +570,7 @@ class ErrorStateEkf:
         # dtheta^/2, I); both keep P symmetric to rounding, _run_step symmetrises it at the end of the step
         kf = self.kf
         kf.P = p
-        kf.update(np.asarray(y), R=r_m * _EYE3, H=self._h_select[j] if h is None else h)
+        kf.update(np.asarray(y), R=self._r_mat[r_m], H=self._h_select[j] if h is None else h)
         dx = kf.x
         kf.x = np.zeros(N_ERR)  # injected below: the error state is zero again
         self._P = reset_covariance(kf.P, dx[0:3])  # kf.P is update's new array, no snapshot's
