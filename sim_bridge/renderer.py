@@ -216,6 +216,7 @@ class Renderer:
         cw, ch = self._cw, self._ch
         self._cu = np.arange(cw, dtype=np.float64)
         self._cv = np.arange(ch, dtype=np.float64)
+        self._cu32 = self._cu.astype(np.float32)  # for _canvas_form
         self._cxn = ((self._cu - self._ccx) / cam.fx).astype(np.float32)  # canvas normalised coordinates
         self._cyn = ((self._cv - self._ccy) / cam.fy).astype(np.float32)
         bu = np.concatenate([self._cu, self._cu, np.zeros(ch), np.full(ch, cw - 1.0)])
@@ -282,6 +283,11 @@ class Renderer:
         bn2 = bx * bx + by * by + 1.0
         return bool(np.all(bz > 1e-6) and np.all(height**2 * bn2 < (self.stripes.max_range_m * bz) ** 2))
 
+    def _canvas_form(self, f: np.ndarray) -> np.ndarray:
+        """The linear form ``f[0] u + f[1] v + f[2]`` at every canvas pixel, float32 (rows v, columns u)."""
+        f32 = np.float32
+        return (f32(f[0]) * self._cu32)[None, :] + (f[1] * self._cv + f[2]).astype(f32)[:, None]
+
     def _shade_homography(self, c: np.ndarray, r: np.ndarray, height: float, lines: list[WorldLine]) -> np.ndarray:
         """The undistorted canvas: texture by a homography of the tile, stripes by their edge lines, sky."""
         st, cam = self.stripes, self.camera
@@ -328,8 +334,7 @@ class Renderer:
             fa, fb = fa / na, fb / nb
             band = _stripe_band(fa, fb, cw, ch)
             if band is None:  # no narrow band (near the vanishing point): the whole canvas
-                a = (f32(fa[0]) * self._cu.astype(f32))[None, :] + (fa[1] * self._cv + fa[2]).astype(f32)[:, None]
-                b = (f32(fb[0]) * self._cu.astype(f32))[None, :] + (fb[1] * self._cv + fb[2]).astype(f32)[:, None]
+                a, b = self._canvas_form(fa), self._canvas_form(fb)
                 np.minimum(a, f32(0.5), out=a)
                 np.minimum(b, f32(0.5), out=b)
                 a += b
@@ -359,7 +364,7 @@ class Renderer:
             flat_img[idx] = vals + cb * (level - vals)
 
         if not self._all_ground(r, height):
-            dz = (f32(q[2, 0]) * self._cu.astype(f32))[None, :] + (q[2, 1] * self._cv + q[2, 2]).astype(f32)[:, None]
+            dz = self._canvas_form(q[2])
             n2 = self._cxn[None, :] ** 2 + (self._cyn**2 + f32(1.0))[:, None]
             sky = (dz <= f32(1e-6)) | (f32(height**2) * n2 >= f32(st.max_range_m**2) * dz * dz)
             img[sky] = f32(st.sky_level)
