@@ -988,7 +988,7 @@ class OffboardApp:
                     self._wake_mission_ev.set()
             if m.done or self._aborted is not None:
                 return
-            if not (m.streaming and self._control_step(self.estimator.estimate(), m.control)):
+            if not (m.streaming and self._control_step()):
                 # no setpoint (outside the streaming phases, or refused): release the step with the marker's
                 # echo, which is no setpoint (a vehicle switched to OFFBOARD meanwhile gets none; docs/sim.md)
                 self.link.send(self.link.mav.system_time_encode(0, round(t * 1000.0)))
@@ -1184,7 +1184,7 @@ class OffboardApp:
                 continue
             self._use_features(feats, seq, extract_ms, trigger)
             if self.settings.clock == "wall" and self.mission.streaming:
-                self._control_step(self.estimator.estimate())  # at once: one wake-up less per frame
+                self._control_step()  # at once: one wake-up less per frame
             else:
                 self._wake_control.set()
 
@@ -1240,7 +1240,7 @@ class OffboardApp:
                 due = vt is not None and (self._last_control_vt is None or vt - self._last_control_vt >= period - 1e-6)
                 run = due or self._new_features or now - self._last_control_wall >= keepalive
             if run:
-                self._control_step(self.estimator.estimate())
+                self._control_step()
 
     # counters and the last output live in the pure step (offboard.step.ControlStep)
     @property
@@ -1255,16 +1255,17 @@ class OffboardApp:
     def _last_output(self) -> Any:
         return self.stepper.last_output
 
-    def _control_step(self, est: VehicleState | None, mode: str | None = None) -> bool:
-        """One control step; True if it sent a setpoint."""
+    def _control_step(self) -> bool:
+        """One control step (the estimate now, the mission's control mode); True if it sent a setpoint."""
         s = self.settings
         m = self.mission
         tel = self.telemetry
         now = self.loop.time()
         self._new_features = False
         vt = tel.vehicle_time
-        mode = m.control if mode is None else mode
+        mode = m.control
         hover = m.hover_thrust if m.hover_thrust is not None else s.setpoints.hover_thrust
+        est = self.estimator.estimate()
         res = self.stepper.step(est, mode, self._features, tel.position, tel.velocity_ned, m.hold_position, hover, vt)
         if res.controller_error is not None:
             exc = res.controller_error
