@@ -363,7 +363,7 @@ class Vehicle:
         self.thrust = 0.0  # achieved collective thrust, N
         self.torque = np.zeros(3)
         self.saturated = False
-        self._rate_integ = np.zeros(3)
+        self._rate_integ = [0.0, 0.0, 0.0]
         self._pos = _PosCtl()
         self._hold_pos = self.state.position.copy()
         self._hold_yaw = self.yaw
@@ -543,7 +543,7 @@ class Vehicle:
         self._pos.integ = [0.0, 0.0, 0.0]
 
     def _reset_integrators(self) -> None:
-        self._rate_integ = np.zeros(3)
+        self._rate_integ = [0.0, 0.0, 0.0]
         self._pos.integ = [0.0, 0.0, 0.0]
 
     # -- supervision (failsafe, auto-disarm) ---------------------------------------------------------
@@ -590,19 +590,19 @@ class Vehicle:
         p = self.params.values
         kp = (p["SIM_RATE_RP_P"], p["SIM_RATE_RP_P"], p["SIM_RATE_Y_P"])
         ki = (p["SIM_RATE_RP_I"], p["SIM_RATE_RP_I"], p["SIM_RATE_Y_I"])
-        w1, w2, w3 = w = self.state.omega.tolist()
+        w1, w2, w3 = self.state.omega.tolist()
         sp = rates_sp.tolist()
         err = [sp[0] - w1, sp[1] - w2, sp[2] - w3]
-        integ = self._rate_integ.tolist()
+        integ = self._rate_integ
         if not self.on_ground and not self.saturated:
             integ = [min(max(integ[i] + err[i] * dt, -0.5), 0.5) for i in range(3)]
-            self._rate_integ = np.array(integ)
+            self._rate_integ = integ
         ix, iy, iz = self.plant._inertia  # diagonal (the plant refuses any other)
         u = [kp[i] * err[i] + ki[i] * integ[i] for i in range(3)]
         return np.array([
-            ix * u[0] + (w[1] * (iz * w3) - w[2] * (iy * w2)),
-            iy * u[1] + (w[2] * (ix * w1) - w[0] * (iz * w3)),
-            iz * u[2] + (w[0] * (iy * w2) - w[1] * (ix * w1)),
+            ix * u[0] + (w2 * (iz * w3) - w3 * (iy * w2)),
+            iy * u[1] + (w3 * (ix * w1) - w1 * (iz * w3)),
+            iz * u[2] + (w1 * (iy * w2) - w2 * (ix * w1)),
         ])  # fmt: skip
 
     def _attitude_control(self, q_sp: np.ndarray, rates_ff: np.ndarray) -> np.ndarray:
@@ -722,7 +722,7 @@ class Vehicle:
         if not self.on_ground:
             self.ground_since = self.t
         self.on_ground = True
-        self._rate_integ = np.zeros(3)
+        self._rate_integ = [0.0, 0.0, 0.0]
 
     def step(self, dt: float | None = None) -> None:
         """Advance by ``dt`` (default: the configured step): supervise, control, allocate, integrate."""
