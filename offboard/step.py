@@ -31,7 +31,6 @@ CONTROLLER_OUTPUT_FIELDS = ("t", "thrust", "tau", "torque")
 
 @dataclass
 class StepResult:
-    mode: str
     output: Any  # controller / hold output, or None (idle)
     setpoint: Any  # RatesSetpoint | TorqueSetpoint | None (refused)
     message: Any  # the pymavlink message, or None (nothing to send)
@@ -99,11 +98,11 @@ class ControlStep:
                 with contextlib.suppress(SetpointError):
                     sp = setpoint(out, est.omega, s.setpoints, hover_thrust)
             if sp is None:
-                return StepResult(mode, out, None, None, stamp, err, ran, failure)
+                return StepResult(out, None, None, stamp, err, ran, failure)
         if out is not None:
             self.last_output = out
         msg = setpoint_message(sp, s.link.target_system, s.link.target_component, stamp)
-        return StepResult(mode, out, sp, msg, stamp, err, ran, failure)
+        return StepResult(out, sp, msg, stamp, err, ran, failure)
 
     def _servo_output(self, est: Any, features: Any) -> tuple[Any, BaseException | None]:
         s = self.settings
