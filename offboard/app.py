@@ -1251,10 +1251,6 @@ class OffboardApp:
     def setpoint_errors(self) -> int:
         return self.stepper.setpoint_errors
 
-    @property
-    def _last_output(self) -> Any:
-        return self.stepper.last_output
-
     def _control_step(self) -> bool:
         """One control step (the estimate now, the mission's control mode); True if it sent a setpoint."""
         s = self.settings
@@ -1319,7 +1315,7 @@ class OffboardApp:
     def status_line(self) -> StatusLine:
         now = self.loop.time()
         tel = self.telemetry
-        out = self._last_output
+        out = self.stepper.last_output
         delta1 = None
         law = getattr(out, "law", None)
         primary = getattr(law, "primary", None)
