@@ -44,6 +44,7 @@ from offboard.app import AttitudeSample, ImuSample, OdometrySample, PositionSamp
 from offboard.config import load_toml  # noqa: E402
 from offboard.geometry import quat_to_rot  # noqa: E402
 from sim_bridge.sensors import SensorConfig, SensorSuite  # noqa: E402
+from sim_bridge.simconfig import load_sim_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -121,8 +122,8 @@ def fly_stream(duration: float = 8.0) -> tuple[list, dict[str, float]]:
     (``estimate()``) per ``lockstep_period``, after that block's messages. Returns the calls (a sample or
     None for ``estimate()``) and, per measurement kind, the median lateness behind the newest IMU sample when a
     stamp is first sent."""
-    sim = load_toml(REPO / "configs" / "sim.toml")
-    dt, period = float(sim["sim_vehicle"]["dt"]), float(sim["link"]["lockstep_period"])
+    sim = load_sim_config()  # configs/sim.toml through the sim's own loader (its table names, defaults)
+    dt, period = float(sim.sim_vehicle.dt), float(sim.link.lockstep_period)
     rates = load_toml(REPO / "configs" / "link.toml")["app"]["streams"]
     names = ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY")
     interval = {n: 1.0 / float(rates[n]) for n in names}
