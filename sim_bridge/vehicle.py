@@ -763,4 +763,3 @@ _ZERO3.flags.writeable = False  # shared: the noise of a noiseless IMU
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
-
