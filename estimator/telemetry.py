@@ -35,7 +35,7 @@ class EkfTelemetryEstimator:
         self._vel_ned: np.ndarray | None = None
         self._position: np.ndarray | None = None
         self.ignored = 0  # samples of no known shape
-        self.duplicate_velocity = 0  # ODOMETRY body velocities not fused: LOCAL_POSITION_NED's velocity is
+        self.duplicate_velocity = 0  # ODOMETRY body velocities not fused (a LOCAL_POSITION_NED velocity came)
 
     def _stamp(self, t: float, used: bool | str) -> None:
         if used is True or used in ("accept", "pending", "reject", "reset"):
@@ -71,10 +71,11 @@ class EkfTelemetryEstimator:
                     return
                 self._start(t, q)
             self._stamp(t, self.ekf.push_attitude(t, q))
-            if hasattr(sample, "velocity_body") and self._vel_ned is None:
-                self._stamp(t, self.ekf.push_velocity_body(t, sample.velocity_body))
-            elif hasattr(sample, "velocity_body"):
-                self.duplicate_velocity += 1
+            if hasattr(sample, "velocity_body"):
+                if self._vel_ned is None:
+                    self._stamp(t, self.ekf.push_velocity_body(t, sample.velocity_body))
+                else:
+                    self.duplicate_velocity += 1
             return
         if hasattr(sample, "position") and hasattr(sample, "velocity"):
             self._position = np.asarray(sample.position, dtype=float)
