@@ -883,12 +883,12 @@ class OffboardApp:
         self._last_control_vt: float | None = None
         self._marker_time: float | None = None  # newest lockstep end-of-step marker (vehicle time)
         self._marker_wall = -math.inf  # loop time it arrived
-        self._marker_waiting = False  # lockstep: the newest marker waits for an announced frame's features
+        self._marker_waiting = False  # lockstep: the newest marker waits for an announced frame's features (and
+        # holds the link's dispatch meanwhile)
         self._frame_wait: asyncio.TimerHandle | None = None  # ... until this wall-clock safety timeout
         self._triggers: deque[tuple[int, float]] = deque()  # announced frames (seq, t) whose features are not in
         self._frames_done: tuple[int | None, float] = (None, -math.inf)  # (seq, t) of the newest features in
         self._feature_queue: deque[tuple[Any, int | None, float | None, float]] = deque()  # lockstep: not used yet
-        self._holding_link = False  # lockstep: the link's dispatch stopped at the marker that waits
         self._mission_due = True  # lockstep: step the mission at the next marker (ACK, param, stop)
         self._mission_next = -math.inf  # lockstep: vehicle time of the next periodic mission step
         self._t_start = 0.0
@@ -930,7 +930,6 @@ class OffboardApp:
             self._marker_waiting = True
             # nothing after the marker may count in its answer (a sim running a block ahead sends on)
             self.link.hold()
-            self._holding_link = True
             if self._frame_wait is None:  # (a sim running on in real time sends markers while we wait)
                 self._frame_wait = self.loop.call_later(self.settings.frame_wait_timeout, self._frame_wait_expired)
             return
@@ -971,6 +970,7 @@ class OffboardApp:
 
     def _answer_marker(self) -> None:
         """Lockstep: the mission's step when due (its commands act at this marker), then the control step."""
+        held = self._marker_waiting  # it held the link (on_step_marker)
         self._marker_waiting = False
         if self._frame_wait is not None:
             self._frame_wait.cancel()
@@ -993,8 +993,7 @@ class OffboardApp:
                 # echo, which is no setpoint (a vehicle switched to OFFBOARD meanwhile gets none; docs/sim.md)
                 self.link.send(self.link.mav.system_time_encode(0, round(t * 1000.0)))
         finally:
-            if self._holding_link:  # what came after the marker, in order (a marker in it may hold again)
-                self._holding_link = False
+            if held:  # what came after the marker, in order (a marker in it may hold again)
                 self.link.resume()
 
     def wake_mission(self) -> None:
