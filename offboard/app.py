@@ -926,7 +926,7 @@ class OffboardApp:
         self._marker_time = t
         self._marker_wall = self.loop.time()
         self._state_trigger = time.perf_counter()
-        if self._triggers and self._triggers[0][1] <= t + 1e-9:
+        if self._frame_pending(t):
             self._marker_waiting = True
             # nothing after the marker may count in its answer (a sim running a block ahead sends on)
             self.link.hold()
@@ -943,6 +943,10 @@ class OffboardApp:
         if not ((done_seq is not None and seq <= done_seq) or t <= done_t + 1e-9):  # features not in already
             self._triggers.append((seq, t))
 
+    def _frame_pending(self, t: float) -> bool:
+        """A frame announced for a time <= ``t`` has no features yet (the oldest such comes first)."""
+        return bool(self._triggers) and self._triggers[0][1] <= t + 1e-9
+
     def _frames_in(self, seq: int | None, t: float) -> None:
         """Features of frame ``seq`` (or of time ``t``) are in: the frames announced up to it are done (their
         CAMERA_TRIGGER may come after the frame itself: another socket)."""
@@ -950,7 +954,7 @@ class OffboardApp:
         trig = self._triggers
         while trig and ((seq is not None and trig[0][0] <= seq) or trig[0][1] <= t + 1e-9):
             trig.popleft()
-        if self._marker_waiting and not (trig and trig[0][1] <= self._marker_time + 1e-9):
+        if self._marker_waiting and not self._frame_pending(self._marker_time):
             self._answer_marker()
 
     def _frame_wait_expired(self) -> None:
@@ -960,7 +964,7 @@ class OffboardApp:
         self.frame_wait_timeouts += 1
         trig = self._triggers
         late = []
-        while trig and trig[0][1] <= self._marker_time + 1e-9:
+        while self._frame_pending(self._marker_time):
             late.append(trig.popleft()[0])
         log.warning("lockstep: no features of frame(s) %s after %.2f s: going on without them (%d so far)",
                     late, self.settings.frame_wait_timeout, self.frame_wait_timeouts)
