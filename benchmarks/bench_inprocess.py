@@ -6,10 +6,14 @@ Run: python3 benchmarks/bench_inprocess.py [--duration S]
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 import timeit
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runs without `pip install -e .` too
 
 from offboard.control import control_law
 from offboard.features import exact_features

@@ -18,10 +18,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runs without `pip install -e .` too
 
 from offboard.camera import CameraConfig
 from offboard.features import FeaturesLost, WorldLine, exact_features
