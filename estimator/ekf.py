@@ -45,6 +45,7 @@ from estimator.models import (
     N_ERR,
     attitude_residual,
     innovation_nis,
+    inverse_3x3,
     output_jacobian,
     predict_step,
     quat_times_exp_floats,
@@ -151,6 +152,7 @@ class ErrorStateEkf:
         self._P = np.eye(N_ERR)
         self.kf = KalmanFilter(dim_x=N_ERR, dim_z=3)  # the linear error-state step; P lives in self._P
         self.kf.x = np.zeros(N_ERR)  # the error state, zero between updates (1-D: z and dx are 1-D too)
+        self.kf.inv = inverse_3x3  # S^-1 of update's 3x3 S in closed form (filterpy's hook; default np.linalg.inv)
         self._h_select = {j: np.eye(3, N_ERR, j) for j in (0, 3)}  # attitude, NED velocity: selections
         self._r_mat = {r: r * _EYE3 for r in (self._r_att, self._r_vel)}  # filterpy's R, built once
         self.initialized = False
@@ -310,7 +312,10 @@ class ErrorStateEkf:
         elif t1 > tc:
             mid = (0.5 * (tc + t1) - t0) / span
             self._predict(t1 - tc, _lerp(g0, g1, mid), _lerp(a0, a1, mid), gap)
-        if meas:  # F P F^T and the Joseph update keep P symmetric to rounding; symmetrised once per update step
+        self._close(step)
+
+    def _close(self, step: _Step) -> None:
+        if step.meas:  # F P F^T and the Joseph update keep P symmetric to rounding; symmetrised once per update step
             p = self._P
             self._P = 0.5 * (p + p.T)
         self._store(step)
@@ -321,7 +326,9 @@ class ErrorStateEkf:
         return step.mean
 
     def _append_step(self, step: _Step) -> None:
-        """Close the newest step with ``step``: take the pending measurements inside it and run it."""
+        """Close the newest step with ``step``: take the pending measurements inside it and run it - at once if
+        it has any (their decisions are due), else when the newest state is next needed (:meth:`_sync`): a
+        delayed measurement arriving before that would make the run a wasted one."""
         if self._valid < len(self._steps) - 1:
             self._sync()
         if self._pending:
@@ -329,15 +336,19 @@ class ErrorStateEkf:
             if inside:
                 self._pending = [m for m in self._pending if m.t > step.t]
                 step.meas = sorted(inside, key=_meas_order)
-        self._run_step(self._steps[-1], step)
+        if step.meas:
+            self._run_step(self._steps[-1], step)
+            self._valid += 1
         self._steps.append(step)
         self._times.append(step.t)
         horizon = step.t - self.cfg.max_delay
         k = bisect.bisect_left(self._times, horizon) - 1  # keep one step at or before the horizon
         if k > 0:
+            if k > self._valid:
+                self._sync()
             del self._steps[:k]
             del self._times[:k]
-        self._valid = len(self._steps) - 1
+            self._valid -= k
 
     def _replay_to(self, k: int, m: _Meas) -> None:
         """Re-run step ``k``, to which ``m`` was just added, from the snapshot of step ``k - 1`` - or, if steps
@@ -347,12 +358,20 @@ class ErrorStateEkf:
         self.counters["replays"] += 1
         steps = self._steps
         if k <= self._valid:
-            i = steps[k].meas.index(m)
-            if i:
-                self._q, self._v, self._bg, self._ba, self._P = steps[k].meas[i - 1].post
+            step = steps[k]
+            i = step.meas.index(m)
+            if i == 0 and m.t == step.t and len(step.meas) == 1:
+                # m alone at the end of the step: the state before it is the step's own prediction, its snapshot
+                self._load(step)
+                self._fuse(m)
+                m.post = (self._q, self._v, self._bg, self._ba, self._P)
+                self._close(step)
             else:
-                self._load(steps[k - 1])
-            self._run_step(steps[k - 1], steps[k], i)
+                if i:
+                    self._q, self._v, self._bg, self._ba, self._P = step.meas[i - 1].post
+                else:
+                    self._load(steps[k - 1])
+                self._run_step(steps[k - 1], step, i)
         else:
             for j in range(self._valid + 1, k + 1):
                 self._run_step(steps[j - 1], steps[j])
@@ -571,10 +590,9 @@ class ErrorStateEkf:
         kf = self.kf
         kf.P = p
         kf.update(np.asarray(y), R=self._r_mat[r_m], H=self._h_select[j] if h is None else h)
-        dx = kf.x
+        d = kf.x.tolist()
         kf.x = np.zeros(N_ERR)  # injected below: the error state is zero again
-        self._P = reset_covariance(kf.P, dx[0:3])  # kf.P is update's new array, no snapshot's
-        d = dx.tolist()
+        self._P = reset_covariance(kf.P, d[0:3])  # kf.P is update's new array, no snapshot's
         self._q = quat_times_exp_floats(self._q, d[0], d[1], d[2])
         v, bg, ba = self._v, self._bg, self._ba
         self._v = (v[0] + d[3], v[1] + d[4], v[2] + d[5])

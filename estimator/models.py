@@ -151,21 +151,6 @@ def error_transition(r: np.ndarray, w: np.ndarray, f: np.ndarray, dt: float) -> 
     return f_big
 
 
-def _rodrigues_like(alpha: float, beta: float, gamma: float, x: float, y: float, z: float) -> np.ndarray:
-    """``alpha I + beta K + gamma K^2`` for ``K = skew((x, y, z))``, with ``K^2 = u u^T - |u|^2 I``."""
-    n2 = x * x + y * y + z * z
-    d = alpha - gamma * n2
-    gxy, gxz, gyz = gamma * x * y, gamma * x * z, gamma * y * z
-    bx, by, bz = beta * x, beta * y, beta * z
-    return np.array(
-        [
-            [d + gamma * x * x, gxy - bz, gxz + by],
-            [gxy + bz, d + gamma * y * y, gyz - bx],
-            [gxz - by, gyz + bx, d + gamma * z * z],
-        ]
-    )
-
-
 def predict_step(q, v, b_g, b_a, gyro, accel, dt: float, gravity: float) -> tuple[tuple, tuple, np.ndarray]:
     """``(q+, v+, F)``: :func:`propagate_nominal` and :func:`error_transition` in one pass, the filter's hot path.
 
@@ -331,9 +316,11 @@ def reset_jacobian(dtheta: np.ndarray) -> np.ndarray:
     return g
 
 
-def reset_jacobian_attitude(dtheta: np.ndarray) -> np.ndarray:
-    """The attitude block ``I - dtheta^ / 2`` of :func:`reset_jacobian` (the only non-identity block)."""
-    return _rodrigues_like(1.0, -0.5, 0.0, float(dtheta[0]), float(dtheta[1]), float(dtheta[2]))
+def reset_jacobian_attitude(dtheta) -> np.ndarray:
+    """The attitude block ``I - dtheta^ / 2`` of :func:`reset_jacobian` (the only non-identity block); ``dtheta``
+    any sequence of 3 floats."""
+    hx, hy, hz = 0.5 * float(dtheta[0]), 0.5 * float(dtheta[1]), 0.5 * float(dtheta[2])
+    return np.array([[1.0, hz, -hy], [-hz, 1.0, hx], [hy, -hx, 1.0]])
 
 
 def innovation_nis(p: np.ndarray, y, r_var: float, h: np.ndarray | None = None, j: int = 0) -> float:
@@ -357,7 +344,18 @@ def innovation_nis(p: np.ndarray, y, r_var: float, h: np.ndarray | None = None, 
     return i00 * y0 * y0 + i11 * y1 * y1 + i22 * y2 * y2 + 2.0 * (i01 * y0 * y1 + i02 * y0 * y2 + i12 * y1 * y2)
 
 
-def reset_covariance(p: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
+def inverse_3x3(s: np.ndarray) -> np.ndarray:
+    """``S^-1`` of a regular 3x3 matrix in closed form (adjugate over determinant): the innovation covariance's
+    inverse in filterpy's update (``KalmanFilter.inv``), cheaper than ``numpy.linalg.inv`` on 3x3."""
+    (a, b, c), (d, e, f), (g, h, i) = s.tolist()
+    c00, c01, c02 = e * i - f * h, c * h - b * i, b * f - c * e
+    c10, c11, c12 = f * g - d * i, a * i - c * g, c * d - a * f
+    c20, c21, c22 = d * h - e * g, b * g - a * h, a * e - b * d
+    k = 1.0 / (a * c00 + b * c10 + c * c20)
+    return np.array([[c00 * k, c01 * k, c02 * k], [c10 * k, c11 * k, c12 * k], [c20 * k, c21 * k, c22 * k]])
+
+
+def reset_covariance(p: np.ndarray, dtheta) -> np.ndarray:
     """``G P G^T`` for the error reset after injecting ``dtheta`` (:func:`reset_jacobian`), on the attitude rows
     and columns only (the other blocks of ``G`` are the identity). Writes into ``p`` and returns it."""
     g3 = reset_jacobian_attitude(dtheta)
@@ -400,6 +398,7 @@ __all__ = [
     "exp_so3",
     "inject",
     "innovation_nis",
+    "inverse_3x3",
     "output_jacobian",
     "predict_step",
     "propagate_nominal",
