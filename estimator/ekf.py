@@ -46,7 +46,7 @@ from estimator.models import (
     attitude_residual,
     innovation_nis,
     inverse_3x3,
-    output_jacobian,
+    output_terms,
     predict_step,
     quat_times_exp_floats,
     quat_to_rot_fast,
@@ -668,11 +668,7 @@ class ErrorStateEkf:
         last = self._steps[-1]
         t_now = last.t if t_now is None else float(t_now)
         q, v, p = self._extrapolate(t_now)
-        v_body, h = velocity_body_terms(q, v)
-        # output_jacobian(R, v): its dV_body rows are the body-velocity H, (R^T v)^ dtheta + R^T dv; the others
-        # are constant
-        j = _OUTPUT_J.copy()
-        j[3:6, 0:6] = h[:, 0:6]
+        rotation, v_body, j = output_terms(q, v)
         cov = j @ p @ j.T
         cov += self._omega_noise()
         bg = self._bg
@@ -680,7 +676,7 @@ class ErrorStateEkf:
         miss = self.missing(t_now)
         return StateEstimate(
             t=t_now,
-            rotation=quat_to_rot_fast(q),
+            rotation=rotation,
             velocity=np.array(v_body),
             omega=np.array((g[0] - bg[0], g[1] - bg[1], g[2] - bg[2])),
             covariance=0.5 * (cov + cov.T),
@@ -692,9 +688,6 @@ class ErrorStateEkf:
             accel_bias=np.array(self._ba),
             position=position,
         )
-
-
-_OUTPUT_J = output_jacobian(np.eye(3), np.zeros(3))  # the constant rows of the output Jacobian
 
 
 def _lerp(a: tuple, b: tuple, u: float) -> tuple[float, float, float]:

@@ -388,6 +388,22 @@ def output_jacobian(r: np.ndarray, v_ned: np.ndarray) -> np.ndarray:
     j[6:9, 6:9] = -_I3
     return j
 
+_OUTPUT_J_CONSTANT = output_jacobian(_I3, np.zeros(3))  # its rows but dV_body's (dtheta, dv) block
+
+
+def output_terms(q, v) -> tuple[np.ndarray, tuple[float, float, float], np.ndarray]:
+    """``(R, R^T v, J)``: :func:`quat_to_rot_fast`, :func:`velocity_body_predict` and :func:`output_jacobian` from
+    the nominal ``q`` and ``v`` (float sequences) in one pass, for the filter's estimate (equal to them, tests)."""
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
+    r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
+    r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+    vx, vy, vz = v[0], v[1], v[2]
+    bx, by, bz = r00 * vx + r10 * vy + r20 * vz, r01 * vx + r11 * vy + r21 * vz, r02 * vx + r12 * vy + r22 * vz
+    j = _OUTPUT_J_CONSTANT.copy()
+    j[3:6, 0:6] = [[0.0, -bz, by, r00, r10, r20], [bz, 0.0, -bx, r01, r11, r21], [-by, bx, 0.0, r02, r12, r22]]
+    return np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]]), (bx, by, bz), j
+
 
 __all__ = [
     "H_ATTITUDE",
@@ -400,6 +416,7 @@ __all__ = [
     "innovation_nis",
     "inverse_3x3",
     "output_jacobian",
+    "output_terms",
     "predict_step",
     "propagate_nominal",
     "quat_times_exp",

@@ -6,7 +6,15 @@ import numpy as np
 
 from estimator.config import EstimatorConfig
 from estimator.ekf import ErrorStateEkf
-from estimator.models import inverse_3x3, reset_jacobian_attitude, skew
+from estimator.models import (
+    inverse_3x3,
+    output_jacobian,
+    output_terms,
+    quat_to_rot_fast,
+    reset_jacobian_attitude,
+    skew,
+    velocity_body_predict,
+)
 
 G = 9.81
 DT = 0.004
@@ -23,6 +31,17 @@ def test_inverse_3x3_is_numpys_inverse():
 def test_reset_jacobian_attitude_is_i_minus_half_skew():
     dtheta = [0.01, -0.02, 0.03]
     np.testing.assert_array_equal(reset_jacobian_attitude(dtheta), np.eye(3) - 0.5 * skew(np.array(dtheta)))
+
+
+def test_output_terms_are_the_rotation_body_velocity_and_output_jacobian():
+    q = np.array([0.9, 0.2, -0.3, 0.25])
+    q /= np.linalg.norm(q)
+    v = np.array([1.5, -0.7, 0.3])
+    rotation, v_body, j = output_terms(tuple(q.tolist()), tuple(v.tolist()))
+    r = quat_to_rot_fast(q)
+    np.testing.assert_array_equal(rotation, r)
+    np.testing.assert_allclose(v_body, velocity_body_predict(r, v), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(j, output_jacobian(r, v), rtol=0, atol=1e-15)
 
 
 def _counting(ekf: ErrorStateEkf) -> list[int]:
