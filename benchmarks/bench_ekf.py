@@ -69,7 +69,8 @@ def bench_speed(n: int = 5000) -> dict[str, float]:
         q = np.array([1.0, 0.001, -0.001, 0.0005]) + 0.001 * rng.standard_normal(4)
         if i % 3 == 0:
             t0 = time.perf_counter_ns()
-            ekf.push_imu(t, g, a)
+            ekf.push_imu(t, g, a)  # a step without measurements is run when the state is next read:
+            ekf.P  # noqa: B018
             pred.append(time.perf_counter_ns() - t0)
         elif i % 3 == 1:  # attitude stamped at the IMU sample's time (as the simulated sensors do)
             t0 = time.perf_counter_ns()
