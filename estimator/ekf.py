@@ -17,7 +17,9 @@ Timing. Every sample is processed at its own timestamp, never at its arrival tim
   filter is replayed from the snapshot before it (buffer + replay, ``max_delay`` deep) - but only up to the
   step that contains it, which decides the measurement (gate) at once; the steps after it are re-run when the
   newest state is next needed (the next IMU sample, or any read), so several delayed measurements arriving
-  between two IMU samples cost one replay of the steps after them;
+  between two IMU samples cost one replay of the steps after them; likewise a new step without measurements
+  is first run when the newest state is needed, so the delayed measurement that often follows its IMU sample
+  does not make that run a wasted one;
 - when the IMU is silent for ``imu_timeout`` while measurements keep arriving, *virtual* steps holding the
   last IMU sample are created at the measurements' stamps, with extra process noise (``gap_*_walk``); the
   same noise is added to any step longer than ``imu_gap``.
@@ -315,6 +317,7 @@ class ErrorStateEkf:
         self._close(step)
 
     def _close(self, step: _Step) -> None:
+        """End of ``step``'s run: symmetrise P if a measurement was fused, store the state as its snapshot."""
         if step.meas:  # F P F^T and the Joseph update keep P symmetric to rounding; symmetrised once per update step
             p = self._P
             self._P = 0.5 * (p + p.T)

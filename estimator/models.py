@@ -388,6 +388,7 @@ def output_jacobian(r: np.ndarray, v_ned: np.ndarray) -> np.ndarray:
     j[6:9, 6:9] = -_I3
     return j
 
+
 _OUTPUT_J_CONSTANT = output_jacobian(_I3, np.zeros(3))  # its rows but dV_body's (dtheta, dv) block
 
 
