@@ -41,15 +41,17 @@ time_boot_ms = t_k) on the same link, which releases the step without being a se
 switched to OFFBOARD meanwhile gets none and its offboard-loss failsafe acts). Heartbeats do not trigger a
 mission step in lockstep: the sim sends keepalive heartbeats at wall-clock points of the stream, and one
 in the block of every mode/arming change, so the mission reads the heartbeat state at its own sim-time
-steps. A frame the vehicle announced with CAMERA_TRIGGER for a time <= the marker's holds the answer until
-its features are in (or ``[app] frame_wait_timeout`` wall s, counted and logged), so the same scenario
+steps. A frame the vehicle announced with CAMERA_TRIGGER for a time <= the marker's minus ``frame_latency``
+(the camera's ``exposure_latency_s``, 0 for the paper's ideal camera) holds the answer until its features are
+in (or ``[app] frame_wait_timeout`` wall s, counted and logged), so the same scenario
 flies the same setpoints run after run. The answer to marker t_k depends only on what came before it: a sim
 with ``lockstep_lead = 1`` runs the next block meanwhile and sends on, so while a marker waits the link
 stops dispatching (``MavLink.hold``; the packets after it are dispatched in order after the answer, where
 a marker may wait again), and a frame's features are queued and used from the first answer at or after
-the frame's time. The mission's clock is then vehicle time too; only its link
-watchdogs (heartbeat, telemetry age) stay on the wall clock. Inside the math, time is always the message
-timestamps.
+the frame's time plus ``frame_latency``. With a latency of a few blocks the frame is rendered and its lines
+extracted while the sim and the app go on, instead of both waiting for it. The mission's clock is then
+vehicle time too; only its link watchdogs (heartbeat, telemetry age) stay on the wall clock. Inside the math,
+time is always the message timestamps.
 """
 
 from __future__ import annotations
@@ -451,6 +453,8 @@ class AppSettings:
     status_interval: float = 0.5  # s
     wall_timeout: float | None = None  # s: request a stop after this long (tests, benchmarks)
     frame_wait_timeout: float = 0.25  # lockstep: wall s to wait for an announced frame's features ([app])
+    frame_latency: float = 0.0  # lockstep: vehicle s from a frame's time to the first answer that uses its features
+    # ([camera] exposure_latency_s, as the in-process runner applies it)
     handle_signals: bool = True  # SIGINT/SIGTERM: first = leave offboard and land, second = abort
     config_sources: tuple[str, ...] = ()  # TOML files copied into the run folder
     config_data: Mapping[str, Any] | None = None  # the merged config, written as config.json
@@ -535,6 +539,7 @@ class AppSettings:
             status=app.bool("status", True),
             status_interval=app.float("status_interval", 0.5, gt=0.0),
             frame_wait_timeout=app.float("frame_wait_timeout", 0.25, gt=0.0, le=60.0),
+            frame_latency=_exposure_latency(data, src),
             config_sources=(source,) if source else (),
             config_data=data,
         )
@@ -542,6 +547,15 @@ class AppSettings:
         failsafe.done()
         values.update(overrides)
         return cls(**values)
+
+
+def _exposure_latency(data: Mapping[str, Any], src: str) -> float:
+    """``[camera] exposure_latency_s`` of a merged scenario config (0 without a [camera] table); the other
+    camera fields are the extractor's to read."""
+    camera = data.get("camera")
+    if not isinstance(camera, Mapping):
+        return 0.0
+    return Fields(camera, "camera", src).float("exposure_latency_s", 0.0, ge=0.0, le=10.0)
 
 
 def _stream_ids(streams: Mapping[str, float]) -> tuple[tuple[int, float], ...]:
@@ -944,8 +958,9 @@ class OffboardApp:
             self._triggers.append((seq, t))
 
     def _frame_pending(self, t: float) -> bool:
-        """A frame announced for a time <= ``t`` has no features yet (the oldest such comes first)."""
-        return bool(self._triggers) and self._triggers[0][1] <= t + 1e-9
+        """A frame whose features are due by ``t`` (announced for a time <= ``t - frame_latency``) has no
+        features yet (the oldest such comes first)."""
+        return bool(self._triggers) and self._triggers[0][1] + self.settings.frame_latency <= t + 1e-9
 
     def _frames_in(self, seq: int | None, t: float) -> None:
         """Features of frame ``seq`` (or of time ``t``) are in: the frames announced up to it are done (their
@@ -1180,7 +1195,7 @@ class OffboardApp:
                 feats, seq, arrival, extract_ms = item, getattr(item, "seq", None), None, None
             trigger = arrival if arrival is not None else now_pc
             if self.settings.clock == "lockstep":
-                # used from the answer to the first marker at or after the frame's time (a sim running a
+                # used from the answer to the first marker at or after the frame's time + frame_latency (a sim running a
                 # block ahead may already be past it: the answer to marker t_k sees frames up to t_k only)
                 self._feature_queue.append((feats, seq, extract_ms, trigger))
                 self._frames_in(seq, feats.t)
@@ -1206,9 +1221,11 @@ class OffboardApp:
             self.recorder.frame(feats, seq=seq, extract_ms=extract_ms)
 
     def _features_due(self, t: float) -> None:
-        """Lockstep: the queued feature results of frames up to vehicle time ``t`` (all of them if inf)."""
+        """Lockstep: the queued feature results due by vehicle time ``t`` (frames up to ``t - frame_latency``;
+        all of them if inf)."""
         q = self._feature_queue
-        while q and q[0][0].t <= t + 1e-9:
+        latency = self.settings.frame_latency
+        while q and q[0][0].t + latency <= t + 1e-9:
             self._use_features(*q.popleft())
 
     async def _control_task(self) -> None:

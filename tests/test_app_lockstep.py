@@ -10,6 +10,7 @@ import socket
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp
@@ -71,7 +72,7 @@ class Vehicle:
         return None if a is None else (a[1], a[2])
 
 
-async def _fly(script, frame_wait_timeout: float = 0.3):
+async def _fly(script, frame_wait_timeout: float = 0.3, frame_latency: float = 0.0):
     port = free_port()
     results: asyncio.Queue = asyncio.Queue()
 
@@ -87,6 +88,7 @@ async def _fly(script, frame_wait_timeout: float = 0.3):
         status=False,
         handle_signals=False,
         frame_wait_timeout=frame_wait_timeout,
+        frame_latency=frame_latency,
     )
     app = OffboardApp(settings, controller=None, feature_source=features())
     run = asyncio.create_task(app.run())
@@ -217,3 +219,49 @@ def test_features_count_from_the_first_answer_at_or_after_their_frame_time():
         assert v.app_frames() == 1
 
     asyncio.run(_fly(script))
+
+
+def test_with_a_frame_latency_markers_go_on_until_the_features_are_due_then_wait_for_them():
+    """``frame_latency`` (the camera's exposure_latency_s): the features of a frame of time t_f are used from the
+    first answer at or after t_f + latency, and only that marker waits for them; the ones before are answered
+    at once while the frame is extracted."""
+
+    async def script(v: Vehicle, results):
+        v.marker(0)
+        assert (await v.answer(2.0))[1] == 0
+        v.trigger(3000, 7)  # frame of t = 3 ms: due at 3 + 10 = 13 ms
+        for t_ms in (4, 8, 12):
+            v.marker(t_ms)
+            assert (await v.answer(0.2))[1] == t_ms  # not held
+        await results.put(lost(0.003, 7))
+        await asyncio.sleep(0.05)
+        assert v.app_frames() == 0  # in, but not due before 13 ms
+        v.marker(16)
+        assert (await v.answer(2.0))[1] == 16
+        assert v.app_frames() == 1
+        v.trigger(19000, 8)  # due at 29 ms
+        v.marker(20)
+        assert (await v.answer(0.2))[1] == 20
+        v.marker(28)
+        assert (await v.answer(0.2))[1] == 28
+        v.marker(32)
+        assert await v.answer(0.1) is None  # due and not in: held
+        await results.put(lost(0.019, 8))
+        assert (await v.answer(2.0))[1] == 32
+        assert v.app_frames() == 2
+
+    _app, summary = asyncio.run(_fly(script, frame_latency=0.010))
+    assert summary.frame_wait_timeouts == 0 and summary.frames == 2
+
+
+def test_frame_latency_is_the_scenarios_camera_exposure_latency_and_a_bad_one_is_named():
+    from offboard.config import ConfigError, load_toml, resolve_config
+
+    merged = {**load_toml(resolve_config("paper_ideal_pixels")), **load_toml(resolve_config("link"))}
+    assert AppSettings.from_config(merged).frame_latency == 0.0
+    merged["camera"] = {**merged["camera"], "exposure_latency_s": 0.02}
+    assert AppSettings.from_config(merged).frame_latency == 0.02
+    merged["camera"]["exposure_latency_s"] = -0.01
+    with pytest.raises(ConfigError, match=r"camera\.exposure_latency_s"):
+        AppSettings.from_config(merged, "x.toml")
+    assert AppSettings.from_config(load_toml(resolve_config("link"))).frame_latency == 0.0  # no [camera]
