@@ -27,9 +27,9 @@ from offboard.scenario import load_scenario
 SERVO = 2.0  # s of sim time
 
 
-def fly_once(folder: Path, lead: int):
+def fly_once(folder: Path, lead: int, scenario: str = "paper_ideal_pixels"):
     folder.mkdir()
-    sc = load_scenario("paper_ideal_pixels")
+    sc = load_scenario(scenario)
     port = free_udp_port()
     # long timeouts: on a loaded machine a slow step must wait, not change the run
     sim = SimulatorProcess(str(sc.path), lockstep=True, sensors="model", api_port=port, gcs_port=free_udp_port(),
@@ -38,6 +38,7 @@ def fly_once(folder: Path, lead: int):
     settings = app_settings(sc, f"udpin:{HOST}:{port}", "rates", "lockstep", SERVO, folder, status=False,
                             handle_signals=False, wall_timeout=240.0, frame_wait_timeout=20.0)
     settings = dataclasses.replace(settings, mission=dataclasses.replace(settings.mission, on_stop="loiter"))
+    assert settings.frame_latency == sc.raw["camera"].get("exposure_latency_s", 0.0)
     with sim:
         summary = asyncio.run(run_app(settings, controller=_controller(sc),
                                       feature_source=pixel_feature_source(sc, sim.info["ports"]["camera"]),
@@ -67,10 +68,12 @@ def frames(run_dir: Path) -> list[tuple[str, str, str]]:
         return [(r["t"], r["seq"], r["status"]) for r in csv.DictReader(fh)]
 
 
-@pytest.mark.parametrize("lead", [0, 1])
-def test_two_lockstep_pixel_runs_send_the_same_setpoints(tmp_path, lead):
-    """With ``lead`` 1 the sim runs the next block while the app answers the last marker (docs/sim.md)."""
-    runs = [fly_once(tmp_path / name, lead) for name in ("a", "b")]
+@pytest.mark.parametrize(("lead", "scenario"), [(0, "paper_ideal_pixels"), (1, "paper_ideal_pixels"),
+                                                (1, "paper_ideal_pixels_latency")])
+def test_two_lockstep_pixel_runs_send_the_same_setpoints(tmp_path, lead, scenario):
+    """With ``lead`` 1 the sim runs the next block while the app answers the last marker (docs/sim.md); with a
+    camera latency the frames are rendered and extracted while both go on."""
+    runs = [fly_once(tmp_path / name, lead, scenario) for name in ("a", "b")]
     for summary, run_dir, sim_log in runs:
         assert summary.outcome == "completed", summary
         assert "servo" in [d for _, d, _ in summary.transitions]
