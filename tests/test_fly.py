@@ -10,19 +10,21 @@ estimator, not the MAVLink path.
 Tolerances (30 s of servo): torque mode is the paper-exact input, so the MAVLink flight must land within
 2 cm of the in-process position and 10 % of its |delta1|; rates mode adds the vehicle's inner rate loop
 (a first-order lag the law does not model; it also rejects the perturbed scenario's torque surge, which
-the law meets in torque mode), so 5 cm, 20 % and 5 % on the forward speed (3 % in torque mode).
+the law meets in torque mode), so 5 cm, 20 % and 5 % on the forward speed (3 % in torque mode). With a
+camera latency (paper_ideal_pixels_latency) the reference's features come as late.
 """
 
 import csv
 import json
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from offboard.scenario import load_scenario
-from sim_bridge.inprocess import run_scenario
+from sim_bridge.inprocess import ExactFeatures, run_scenario
 
 SERVO = 30.0
 
@@ -50,6 +52,7 @@ def servo_rows(run_dir):
         ("paper_perturbed_pixels", "torque", 0.02, 0.10, 0.03),
         ("paper_ideal_pixels", "rates", 0.05, 0.20, 0.05),
         ("paper_perturbed_pixels", "rates", 0.05, 0.20, 0.05),
+        ("paper_ideal_pixels_latency", "rates", 0.05, 0.20, 0.05),
     ],
 )
 def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_tol, d1_rel, v_rel):
@@ -65,8 +68,12 @@ def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_to
     assert SERVO - 0.005 <= servo_time < SERVO + 1.0
     assert len(rows) == pytest.approx(servo_time * 250, rel=0.01)  # one setpoint per 4 ms lockstep step
 
-    reference = run_scenario(load_scenario(scenario).with_sensing(features="exact", estimator="ekf"),
-                             duration=servo_time)
+    sc = load_scenario(scenario)
+    # exact features, delivered after the camera's exposure latency as over MAVLink (the runner applies it)
+    latency = SimpleNamespace(exposure_latency_s=sc.raw["camera"].get("exposure_latency_s", 0.0))
+    exact = SimpleNamespace(measure=ExactFeatures(sc.lines).measure, camera=latency)
+    reference = run_scenario(sc.with_sensing(features="exact", estimator="ekf"), duration=servo_time,
+                             features=exact)
     last = rows[-1]
     assert float(last["y"]) == pytest.approx(reference.column("y")[-1], abs=pos_tol)
     assert float(last["z"]) == pytest.approx(reference.column("z")[-1], abs=pos_tol)
