@@ -314,15 +314,17 @@ class LineExtractor:
 
     def _refine_all(self, img: np.ndarray, seeds: list[tuple[np.ndarray, float]],
                     have: list[DetectedLine] | None) -> list[DetectedLine]:
+        """The lines ``have`` plus the refined ``seeds``, in the seeds' order: a seed on a line already
+        kept is skipped, a refined line that duplicates a kept one replaces it when more confident."""
         out = list(have or [])
-        for n, half in seeds:
-            fx = self.camera.fx
-            if any(abs(float(n @ ln.n)) > np.cos((0.5 * ln.width_px + 4.0) / fx) for ln in out):
+        fx = self.camera.fx
+        cos_merge = np.cos(np.radians(self.config.merge_deg))
+        for (n, _), ln in zip(seeds, self._refine(img, seeds), strict=True):
+            if any(abs(float(n @ o.n)) > np.cos((0.5 * o.width_px + 4.0) / fx) for o in out):
                 continue  # a seed on (an edge of) a stripe already refined
-            ln = self._refine(img, n, half)
             if ln is None:
                 continue
-            dup = [i for i, o in enumerate(out) if abs(float(ln.n @ o.n)) > np.cos(np.radians(self.config.merge_deg))]
+            dup = [i for i, o in enumerate(out) if abs(float(ln.n @ o.n)) > cos_merge]
             if dup:
                 i = dup[0]
                 if ln.confidence > out[i].confidence:
@@ -331,114 +333,143 @@ class LineExtractor:
                 out.append(ln)
         return out
 
-    def _sample_line(self, n: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Points (k, 2) of the line ``n . (x, y, 1) = 0`` inside the image, ideal normalised coords, and
-        the unit in-plane normal of the line."""
-        a, b, c = n
-        ab = float(np.hypot(a, b))
-        if ab < 1e-9:
-            return None
-        nrm = np.array([a, b]) / ab
-        p0 = -c / ab * nrm
-        d = np.array([-nrm[1], nrm[0]])
-        # clip to the normalised bounding box of the image (Liang-Barsky)
+    def _sample_lines(self, n: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points along each line ``n_l . (x, y, 1) = 0`` (rows of ``n``, (L, 3)) inside the image, ideal
+        normalised coords (``x`` and ``y``, (L, profiles) each), the unit in-plane normals (L, 2) of the
+        lines, and which lines have enough of their length in view (the points of the others are
+        meaningless)."""
+        cfg = self.config
         x0, x1, y0, y1 = self._box
-        lo, hi = -np.inf, np.inf
-        for pc, dc, mn, mx in ((p0[0], d[0], x0, x1), (p0[1], d[1], y0, y1)):
-            if abs(dc) < 1e-12:
-                if pc < mn or pc > mx:
-                    return None
+        geom = []  # per line: unit normal, foot point p0, direction d and the part [lo, hi] inside the box
+        for a, b, c in n.tolist():
+            ab = float(np.hypot(a, b))
+            if ab < 1e-9:
+                geom.append((0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, False))
                 continue
-            ta, tb = (mn - pc) / dc, (mx - pc) / dc
-            lo, hi = max(lo, min(ta, tb)), min(hi, max(ta, tb))
-        if not hi > lo:
-            return None
-        lam = np.linspace(lo, hi, 3 * self.config.profiles)
-        pts = p0[None, :] + lam[:, None] * d[None, :]
-        u, v = self.camera.normalized_to_pixel(pts[:, 0], pts[:, 1])
+            na, nb = a / ab, b / ab
+            p0, d = (-c / ab * na, -c / ab * nb), (-nb, na)
+            # clip to the normalised bounding box of the image (Liang-Barsky)
+            lo, hi, inside = -np.inf, np.inf, True
+            for pc, dc, mn, mx in ((p0[0], d[0], x0, x1), (p0[1], d[1], y0, y1)):
+                if abs(dc) < 1e-12:
+                    inside = inside and mn <= pc <= mx
+                    continue
+                ta, tb = (mn - pc) / dc, (mx - pc) / dc
+                lo, hi = max(lo, min(ta, tb)), min(hi, max(ta, tb))
+            inside = inside and hi > lo
+            geom.append((na, nb, *p0, *d, lo, hi, True) if inside else (na, nb, *p0, *d, 0.0, 1.0, False))
+        na, nb, px, py, dx, dy, lo, hi, valid = (np.array(col) for col in zip(*geom, strict=True))
+        px, py, dx, dy = px[:, None], py[:, None], dx[:, None], dy[:, None]
+        lam = _linspace(lo, hi, 3 * cfg.profiles)
+        u, v = self.camera.normalized_to_pixel(px + lam * dx, py + lam * dy)
         w, h = self.camera.width, self.camera.height
-        idx = np.nonzero((u >= 2.0) & (u <= w - 3.0) & (v >= 2.0) & (v <= h - 3.0))[0]
-        if idx.size < self.config.min_points:
-            return None
+        vis = (u >= 2.0) & (u <= w - 3.0) & (v >= 2.0) & (v <= h - 3.0)
         # spread the profiles evenly between the first and last visible points (with a distorted lens the
         # image is not convex in the ideal plane: profiles falling outside find no edges and are dropped)
-        lam_in = np.linspace(lam[idx[0]], lam[idx[-1]], self.config.profiles)
-        span_px = np.hypot(u[idx[-1]] - u[idx[0]], v[idx[-1]] - v[idx[0]])
-        if span_px < 4.0 * self.config.min_points:
-            return None
-        return p0[None, :] + lam_in[:, None] * d[None, :], nrm
+        rows = np.arange(n.shape[0])
+        first = np.argmax(vis, axis=1)
+        last = lam.shape[1] - 1 - np.argmax(vis[:, ::-1], axis=1)
+        lam_in = _linspace(lam[rows, first], lam[rows, last], cfg.profiles)
+        span_px = np.hypot(u[rows, last] - u[rows, first], v[rows, last] - v[rows, first])
+        valid &= (vis.sum(axis=1) >= cfg.min_points) & (span_px >= 4.0 * cfg.min_points)
+        return px + lam_in * dx, py + lam_in * dy, np.stack([na, nb], axis=1), valid
 
-    def _refine(self, img: np.ndarray, n: np.ndarray, half_px: float) -> DetectedLine | None:
-        """Sub-pixel centre line of the stripe near the line ``n`` (camera frame), or None."""
+    def _refine(self, img: np.ndarray, seeds: list[tuple[np.ndarray, float]]) -> list[DetectedLine | None]:
+        """Sub-pixel centre line of the stripe near each seed (camera-frame normal ``n``, profile half-window
+        ``half_px``), or None, in the seeds' order.
+
+        All the seeds' profiles are sampled and processed together (numpy's per-call cost dominates at this
+        size): one array row per profile, every line's profiles as long as the widest line's, each row
+        looking only at its own line's window of samples ``[J - J_l, J + J_l]``.
+        """
         cfg = self.config
         cam = self.camera
-        sampled = self._sample_line(n)
-        if sampled is None:
-            return None
-        pts, nrm = sampled
-        J = int(np.ceil(half_px)) + 3
+        out: list[DetectedLine | None] = [None] * len(seeds)
+        if not seeds:
+            return out
+        px, py, nrm, valid = self._sample_lines(np.array([n for n, _ in seeds]))
+        lines = np.nonzero(valid)[0].tolist()
+        if not lines:
+            return out
+        px, py, nrm = px[lines], py[lines], nrm[lines]
+        count_l, P = len(lines), cfg.profiles
+        J_l = [int(np.ceil(seeds[i][1])) + 3 for i in lines]
+        J = max(J_l)
         step = 1.0 / cam.fx  # ~one pixel in ideal normalised units near the centre
         s = np.arange(-J, J + 1) * step
-        mu, mv = cam.normalized_to_pixel(pts[:, 0:1] + s[None, :] * nrm[0], pts[:, 1:2] + s[None, :] * nrm[1])
+        mu, mv = cam.normalized_to_pixel((px[:, :, None] + s * nrm[:, 0, None, None]).reshape(count_l * P, -1),
+                                         (py[:, :, None] + s * nrm[:, 1, None, None]).reshape(count_l * P, -1))
         prof = cv2.remap(img, mu.astype(np.float32), mv.astype(np.float32), cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+        first = np.repeat(J - np.array(J_l), P)  # each row's window: samples [first, last]
+        last = 2 * J - first
         # pixels per profile step at each profile's centre (distortion changes it away from the centre)
         scale = np.maximum(0.5 * np.hypot(mu[:, J + 1] - mu[:, J - 1], mv[:, J + 1] - mv[:, J - 1]), 1e-3)
-        pol = cfg.polarity if cfg.polarity != 0 else self._polarity(prof)
-        # smoothed central difference of the profile, sign-normalised (index i <-> sample i + 1)
-        g = prof[:, 2:] - prof[:, :-2]
-        g[:, 1:-1] = 0.5 * g[:, 1:-1] + 0.25 * (g[:, :-2] + g[:, 2:])
-        g *= (0.5 * pol) / scale[:, None]
+        # central difference of the profile (index i <-> sample i + 1), smoothed inside each row's window
+        # (its end samples as they are), sign-normalised, zero outside the window (an edge found there is
+        # weaker than any threshold)
+        g_raw = prof[:, 2:] - prof[:, :-2]
+        g = g_raw.copy()
+        g[:, 1:-1] = 0.5 * g_raw[:, 1:-1] + 0.25 * (g_raw[:, :-2] + g_raw[:, 2:])
+        g3, g_raw3 = g.reshape(count_l, P, -1), g_raw.reshape(count_l, P, -1)
+        for k, J_k in enumerate(J_l):
+            if J_k < J:
+                g3[k, :, J - J_k] = g_raw3[k, :, J - J_k]
+                g3[k, :, J + J_k - 2] = g_raw3[k, :, J + J_k - 2]
+                g3[k, :, : J - J_k] = 0.0
+                g3[k, :, J + J_k - 1:] = 0.0
+        if cfg.polarity != 0:
+            pol: int | np.ndarray = cfg.polarity
+        else:  # +1 when bright-on-dark stripes explain a line's profiles better than dark-on-bright, else -1
+            col = np.arange(g_raw.shape[1])
+            inside = (col >= first[:, None]) & (col <= last[:, None] - 2)
+            rising_first = (np.argmax(np.where(inside, g_raw, -np.inf), axis=1)
+                            < np.argmin(np.where(inside, g_raw, np.inf), axis=1))
+            pol = np.repeat(np.where(rising_first.reshape(count_l, P).mean(axis=1) >= 0.5, 1, -1), P)
+        g *= ((0.5 * pol) / scale)[:, None]
         ia = np.argmax(g, axis=1)
         ib = np.argmin(g, axis=1)
         rows = np.arange(g.shape[0])
         strength = np.minimum(g[rows, ia], -g[rows, ib])
-        thr = self._edge_thr
         width = (ib - ia) * scale
-        ok = (ia < ib) & (strength > thr) & (width < 2.0 * self._max_stripe + 4.0)
-        if np.count_nonzero(ok) < cfg.min_points:
-            return None
-        ok &= strength > 0.35 * _median(strength[ok])
-        cen, good = _stripe_centroid(prof, ia + 1, ib + 1, pol)
-        ok &= good
-        if np.count_nonzero(ok) < cfg.min_points:
-            return None
-        mid = (cen - J) * step  # offset from the seed line, ideal normalised units
-        rays = np.empty((pts.shape[0], 3))
-        rays[:, 0] = pts[:, 0] + mid * nrm[0]
-        rays[:, 1] = pts[:, 1] + mid * nrm[1]
-        rays[:, 2] = 1.0
-        rays /= np.sqrt(np.einsum("ij,ij->i", rays, rays))[:, None]
+        ok = (ia < ib) & (strength > self._edge_thr) & (width < 2.0 * self._max_stripe + 4.0)
+        alive = np.count_nonzero(ok.reshape(count_l, P), axis=1) >= cfg.min_points
+        ok &= strength > 0.35 * np.repeat(_masked_median(strength.reshape(count_l, P), ok.reshape(count_l, P)), P)
+        cen, good = _stripe_centroid(prof, ia + 1, ib + 1, pol, first, last)
+        ok = (ok & good).reshape(count_l, P)
+        alive &= np.count_nonzero(ok, axis=1) >= cfg.min_points
+        mid = ((cen - J) * step).reshape(count_l, P)  # offset from the seed line, ideal normalised units
+        rays = np.empty((count_l, P, 3))
+        rays[:, :, 0] = px + mid * nrm[:, 0:1]
+        rays[:, :, 1] = py + mid * nrm[:, 1:2]
+        rays[:, :, 2] = 1.0
+        rays /= np.sqrt(np.einsum("lpi,lpi->lp", rays, rays))[:, :, None]
+        # the plane through the optical centre fitted to each line's rays, with outlier rejection (a line
+        # whose kept rays stop changing stays as it is: the same rays give the same fit)
         keep = ok
-        normal = None
-        res_px = np.zeros(0)
         for _ in range(3):
-            if np.count_nonzero(keep) < cfg.min_points:
-                return None
-            r = rays[keep]
-            normal = np.linalg.eigh(r.T @ r)[1][:, 0]
-            res_px = (rays @ normal) * cam.fx
-            sigma = 1.4826 * _median(np.abs(res_px[keep]))
-            new = ok & (np.abs(res_px) < max(cfg.fit_tol_px, 3.0 * sigma))
+            alive &= np.count_nonzero(keep, axis=1) >= cfg.min_points
+            normal = np.linalg.eigh(np.matmul((rays * keep[:, :, None]).transpose(0, 2, 1), rays))[1][:, :, 0]
+            res_px = np.matmul(rays, normal[:, :, None])[:, :, 0] * cam.fx
+            res_abs = np.abs(res_px)
+            sigma = 1.4826 * _masked_median(res_abs, keep)
+            new = ok & (res_abs < np.maximum(cfg.fit_tol_px, 3.0 * sigma)[:, None])
             if np.array_equal(new, keep):
                 break
             keep = new
-        count = int(np.count_nonzero(keep))
-        coverage = count / float(cfg.profiles)
-        if count < cfg.min_points or coverage < cfg.min_coverage:
-            return None
-        rms = float(np.sqrt(np.mean(res_px[keep] ** 2)))
-        conf = float(min(coverage, 1.0) / (1.0 + (rms / 0.5) ** 2))
-        if rms > cfg.max_rms_px or conf < cfg.min_confidence:
-            return None
-        centre = rays[keep][count // 2]
-        return DetectedLine(normal, centre / centre[2], conf, _median(width[keep]), rms, count)
-
-    @staticmethod
-    def _polarity(prof: np.ndarray) -> int:
-        """+1 when bright-on-dark stripes explain the profiles better than dark-on-bright, else -1."""
-        g = prof[:, 2:] - prof[:, :-2]
-        return 1 if float(np.mean(np.argmax(g, axis=1) < np.argmin(g, axis=1))) >= 0.5 else -1
+        count = np.count_nonzero(keep, axis=1)
+        coverage = count / float(P)
+        rms = np.sqrt(np.sum((res_px * keep) ** 2, axis=1) / np.maximum(count, 1))
+        conf = np.minimum(coverage, 1.0) / (1.0 + (rms / 0.5) ** 2)
+        alive &= (count >= cfg.min_points) & (coverage >= cfg.min_coverage)
+        alive &= (rms <= cfg.max_rms_px) & (conf >= cfg.min_confidence)
+        width_l = _masked_median(width.reshape(count_l, P), keep)
+        middle = np.argmax(np.cumsum(keep, axis=1) > (count // 2)[:, None], axis=1)  # the median kept ray
+        for k in np.nonzero(alive)[0].tolist():
+            centre = rays[k, middle[k]]
+            out[lines[k]] = DetectedLine(normal[k], centre / centre[2], conf.item(k), width_l.item(k), rms.item(k),
+                                         count.item(k))
+        return out
 
     def _select(self, lines: list[DetectedLine], ref_cam: np.ndarray) -> list[DetectedLine]:
         """The largest set of lines sharing one direction (parallel in space), trimmed by confidence."""
@@ -472,52 +503,57 @@ def _percentiles(img: np.ndarray) -> tuple[int, int, int]:
     return int(p1), int(p50), int(p99)
 
 
-def _median(x: np.ndarray) -> float:
-    """Median of a small 1-D array (np.median's overhead dominates at this size)."""
-    s = np.sort(x)
-    n = s.size
-    return float(s[n // 2]) if n % 2 else 0.5 * float(s[n // 2 - 1] + s[n // 2])
+def _linspace(start: np.ndarray, stop: np.ndarray, num: int) -> np.ndarray:
+    """``np.linspace(start, stop, num, axis=1)`` for 1-D ``start`` and ``stop`` (the same formula, less overhead)."""
+    out = np.arange(num, dtype=np.float64) * ((stop - start) / (num - 1))[:, None] + start[:, None]
+    out[:, -1] = stop
+    return out
+
+
+def _masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median of each row of ``x`` over its ``mask``-ed entries (rows without any give an arbitrary value)."""
+    s = np.sort(np.where(mask, x, np.inf), axis=1)
+    n = np.count_nonzero(mask, axis=1)
+    rows = np.arange(x.shape[0])
+    return 0.5 * (s[rows, np.maximum(n - 1, 0) // 2] + s[rows, n // 2]).astype(np.float64)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def _stripe_centroid(prof: np.ndarray, a: np.ndarray, b: np.ndarray, pol: int,
-                     margin: int = 3, bg: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def _stripe_centroid(prof: np.ndarray, a: np.ndarray, b: np.ndarray, pol: int | np.ndarray, first: np.ndarray,
+                     last: np.ndarray, margin: int = 3, bg: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Sub-sample centre of each profile's stripe, whose edges are near samples ``a < b``.
 
     The first moment of the stripe's intensity over ``[a - margin, b + margin]``, above a linear
-    background through the means of ``bg`` samples on each side. Unlike interpolating the edge peaks it
-    is not biased by the edges' sampling phase. Sums over index ranges come from cumulative sums, so
-    the cost is O(samples) per profile. Returns the centres (sample indices) and a validity mask.
+    background through the means of ``bg`` samples on each side, all within the row's samples
+    ``[first, last]``. Unlike interpolating the edge peaks it is not biased by the edges' sampling
+    phase. Sums over index ranges come from cumulative sums, so the cost is O(samples) per profile.
+    Returns the centres (sample indices) and a validity mask.
     """
     k, n = prof.shape
     lo = a - margin
     hi = b + margin
-    good = (lo - bg >= 0) & (hi + bg <= n - 1)
-    lo = np.clip(lo, bg, n - 1 - bg)
-    hi = np.clip(hi, lo, n - 1 - bg)
-    j = np.arange(n, dtype=np.float64)
-    c0 = np.zeros((k, n + 1))
-    c1 = np.zeros((k, n + 1))
-    np.cumsum(prof, axis=1, out=c0[:, 1:])
-    np.cumsum(prof * j[None, :], axis=1, out=c1[:, 1:])
-    rows = np.arange(k)
-
-    def span(c: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:  # sum over [x0, x1]
-        return c[rows, x1 + 1] - c[rows, x0]
-
-    bl = span(c0, lo - bg, lo - 1) / bg
-    br = span(c0, hi + 1, hi + bg) / bg
+    good = (lo - bg >= first) & (hi + bg <= last)
+    lo = np.minimum(np.maximum(lo, first + bg), last - bg)
+    hi = np.minimum(np.maximum(hi, lo), last - bg)
+    # prefix sums of the intensity and its first moment, both at the row's sample indices that bound the
+    # background and stripe ranges: lo - bg, lo, hi + 1, hi + bg + 1
+    c = np.zeros((2, k, n + 1))
+    np.cumsum(prof, axis=1, out=c[0, :, 1:])
+    np.cumsum(prof * np.arange(n, dtype=np.float64), axis=1, out=c[1, :, 1:])
+    at = c[:, np.arange(k)[:, None], np.stack([lo - bg, lo, hi + 1, hi + bg + 1], axis=1)]
+    bl = (at[0, :, 1] - at[0, :, 0]) / bg
+    br = (at[0, :, 3] - at[0, :, 2]) / bg
     xl = lo - (bg + 1) / 2.0
     xr = hi + (bg + 1) / 2.0
     slope = (br - bl) / (xr - xl)
     m = (hi - lo + 1).astype(float)
     sj = (lo + hi) * m / 2.0  # sum of j over [lo, hi]
     sjj = (hi * (hi + 1) * (2 * hi + 1) - (lo - 1) * lo * (2 * lo - 1)) / 6.0  # sum of j^2
-    s0 = span(c0, lo, hi) - (m * bl + slope * (sj - m * xl))
-    s1 = span(c1, lo, hi) - (bl * sj + slope * (sjj - xl * sj))
+    s0 = (at[0, :, 2] - at[0, :, 1]) - (m * bl + slope * (sj - m * xl))
+    s1 = (at[1, :, 2] - at[1, :, 1]) - (bl * sj + slope * (sjj - xl * sj))
     s0 *= pol
     s1 *= pol
     good &= s0 > 0.0

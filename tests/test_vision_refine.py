@@ -1,0 +1,229 @@
+"""The batched refinement (``LineExtractor._refine``: all seeds' profiles in one set of array operations)
+against the previous one-line-at-a-time formulas, kept here as the reference: the same lines, to rounding."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from offboard.camera import CameraConfig
+from offboard.geometry import euler_to_rot
+from offboard.vision import DetectedLine, ExtractorConfig, LineExtractor
+from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
+
+LINES = parallel_lines(2, 2.0)
+DIST = {"k1": -0.12, "k2": 0.02, "p1": 0.0005, "p2": -0.0003}
+
+
+def _median(x: np.ndarray) -> float:
+    s = np.sort(x)
+    n = s.size
+    return float(s[n // 2]) if n % 2 else 0.5 * float(s[n // 2 - 1] + s[n // 2])
+
+
+def ref_sample_line(ex: LineExtractor, n: np.ndarray):
+    a, b, c = n
+    ab = float(np.hypot(a, b))
+    if ab < 1e-9:
+        return None
+    nrm = np.array([a, b]) / ab
+    p0 = -c / ab * nrm
+    d = np.array([-nrm[1], nrm[0]])
+    x0, x1, y0, y1 = ex._box
+    lo, hi = -np.inf, np.inf
+    for pc, dc, mn, mx in ((p0[0], d[0], x0, x1), (p0[1], d[1], y0, y1)):
+        if abs(dc) < 1e-12:
+            if pc < mn or pc > mx:
+                return None
+            continue
+        ta, tb = (mn - pc) / dc, (mx - pc) / dc
+        lo, hi = max(lo, min(ta, tb)), min(hi, max(ta, tb))
+    if not hi > lo:
+        return None
+    lam = np.linspace(lo, hi, 3 * ex.config.profiles)
+    pts = p0[None, :] + lam[:, None] * d[None, :]
+    u, v = ex.camera.normalized_to_pixel(pts[:, 0], pts[:, 1])
+    w, h = ex.camera.width, ex.camera.height
+    idx = np.nonzero((u >= 2.0) & (u <= w - 3.0) & (v >= 2.0) & (v <= h - 3.0))[0]
+    if idx.size < ex.config.min_points:
+        return None
+    lam_in = np.linspace(lam[idx[0]], lam[idx[-1]], ex.config.profiles)
+    span_px = np.hypot(u[idx[-1]] - u[idx[0]], v[idx[-1]] - v[idx[0]])
+    if span_px < 4.0 * ex.config.min_points:
+        return None
+    return p0[None, :] + lam_in[:, None] * d[None, :], nrm
+
+
+def ref_centroid(prof, a, b, pol, margin=3, bg=3):
+    k, n = prof.shape
+    lo, hi = a - margin, b + margin
+    good = (lo - bg >= 0) & (hi + bg <= n - 1)
+    lo = np.clip(lo, bg, n - 1 - bg)
+    hi = np.clip(hi, lo, n - 1 - bg)
+    j = np.arange(n, dtype=np.float64)
+    c0, c1 = np.zeros((k, n + 1)), np.zeros((k, n + 1))
+    np.cumsum(prof, axis=1, out=c0[:, 1:])
+    np.cumsum(prof * j[None, :], axis=1, out=c1[:, 1:])
+    rows = np.arange(k)
+
+    def span(c, x0, x1):
+        return c[rows, x1 + 1] - c[rows, x0]
+
+    bl = span(c0, lo - bg, lo - 1) / bg
+    br = span(c0, hi + 1, hi + bg) / bg
+    xl, xr = lo - (bg + 1) / 2.0, hi + (bg + 1) / 2.0
+    slope = (br - bl) / (xr - xl)
+    m = (hi - lo + 1).astype(float)
+    sj = (lo + hi) * m / 2.0
+    sjj = (hi * (hi + 1) * (2 * hi + 1) - (lo - 1) * lo * (2 * lo - 1)) / 6.0
+    s0 = (span(c0, lo, hi) - (m * bl + slope * (sj - m * xl))) * pol
+    s1 = (span(c1, lo, hi) - (bl * sj + slope * (sjj - xl * sj))) * pol
+    good &= s0 > 0.0
+    return np.where(good, s1 / np.where(good, s0, 1.0), 0.5 * (a + b)), good
+
+
+def ref_refine(ex: LineExtractor, img: np.ndarray, n: np.ndarray, half_px: float) -> DetectedLine | None:
+    """The previous ``LineExtractor._refine`` of one seed (commit a762601)."""
+    cfg, cam = ex.config, ex.camera
+    sampled = ref_sample_line(ex, n)
+    if sampled is None:
+        return None
+    pts, nrm = sampled
+    J = int(np.ceil(half_px)) + 3
+    step = 1.0 / cam.fx
+    s = np.arange(-J, J + 1) * step
+    mu, mv = cam.normalized_to_pixel(pts[:, 0:1] + s[None, :] * nrm[0], pts[:, 1:2] + s[None, :] * nrm[1])
+    prof = cv2.remap(img, mu.astype(np.float32), mv.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    scale = np.maximum(0.5 * np.hypot(mu[:, J + 1] - mu[:, J - 1], mv[:, J + 1] - mv[:, J - 1]), 1e-3)
+    if cfg.polarity != 0:
+        pol = cfg.polarity
+    else:
+        g0 = prof[:, 2:] - prof[:, :-2]
+        pol = 1 if float(np.mean(np.argmax(g0, axis=1) < np.argmin(g0, axis=1))) >= 0.5 else -1
+    g = prof[:, 2:] - prof[:, :-2]
+    g[:, 1:-1] = 0.5 * g[:, 1:-1] + 0.25 * (g[:, :-2] + g[:, 2:])
+    g *= (0.5 * pol) / scale[:, None]
+    ia, ib = np.argmax(g, axis=1), np.argmin(g, axis=1)
+    rows = np.arange(g.shape[0])
+    strength = np.minimum(g[rows, ia], -g[rows, ib])
+    width = (ib - ia) * scale
+    ok = (ia < ib) & (strength > ex._edge_thr) & (width < 2.0 * ex._max_stripe + 4.0)
+    if np.count_nonzero(ok) < cfg.min_points:
+        return None
+    ok &= strength > 0.35 * _median(strength[ok])
+    cen, good = ref_centroid(prof, ia + 1, ib + 1, pol)
+    ok &= good
+    if np.count_nonzero(ok) < cfg.min_points:
+        return None
+    mid = (cen - J) * step
+    rays = np.stack([pts[:, 0] + mid * nrm[0], pts[:, 1] + mid * nrm[1], np.ones(len(mid))], axis=1)
+    rays /= np.linalg.norm(rays, axis=1)[:, None]
+    keep, normal, res_px = ok, None, np.zeros(0)
+    for _ in range(3):
+        if np.count_nonzero(keep) < cfg.min_points:
+            return None
+        r = rays[keep]
+        normal = np.linalg.eigh(r.T @ r)[1][:, 0]
+        res_px = (rays @ normal) * cam.fx
+        sigma = 1.4826 * _median(np.abs(res_px[keep]))
+        new = ok & (np.abs(res_px) < max(cfg.fit_tol_px, 3.0 * sigma))
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    count = int(np.count_nonzero(keep))
+    coverage = count / float(cfg.profiles)
+    if count < cfg.min_points or coverage < cfg.min_coverage:
+        return None
+    rms = float(np.sqrt(np.mean(res_px[keep] ** 2)))
+    conf = float(min(coverage, 1.0) / (1.0 + (rms / 0.5) ** 2))
+    if rms > cfg.max_rms_px or conf < cfg.min_confidence:
+        return None
+    centre = rays[keep][count // 2]
+    return DetectedLine(normal, centre / centre[2], conf, _median(width[keep]), rms, count)
+
+
+def _cases():
+    """(camera, stripes, polarity) with bright, dark and either-polarity stripes, pinhole and distorted."""
+    return [
+        (CameraConfig(), StripeConfig(noise_sigma=2.0), 1),
+        (CameraConfig(**DIST), StripeConfig(noise_sigma=3.0, brightness_jitter=0.1), 1),
+        (CameraConfig(), StripeConfig(stripe_level=30.0, ground_level=140.0, noise_sigma=2.0), -1),
+        (CameraConfig(**DIST), StripeConfig(noise_sigma=2.0, motion_blur_px=5.0), 0),
+    ]
+
+
+@pytest.mark.parametrize("case", range(4))
+def test_batched_refinement_matches_the_one_line_reference(case):
+    cam, st, pol = _cases()[case]
+    ex = LineExtractor(cam, ExtractorConfig(expected_lines=2, polarity=pol, tracking=False))
+    ren = Renderer(cam, st, seed=case)
+    rng = np.random.default_rng(10 + case)
+    compared = found = 0
+    for k in range(12):
+        pos = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), -rng.uniform(1.0, 6.0)])
+        R = euler_to_rot(*np.radians(rng.uniform(-20, 20, 3)))
+        img = ren.render(pos, R, LINES, frame=k)
+        lines = ex.detect(img)  # sets the frame's edge threshold
+        small = cv2.resize(img, ex._small_size, interpolation=cv2.INTER_AREA)
+        seeds = list(ex._coarse(small))
+        # the tracker's seeds (narrow windows of different widths), perturbed seeds, and lines off the image
+        seeds += [(ln.n, ln.width_px / 2.0 + 0.03 * cam.fx) for ln in lines]
+        for n, half in list(seeds):
+            tilt = n + rng.normal(0.0, 0.01, 3)
+            seeds.append((tilt / np.linalg.norm(tilt), half * rng.uniform(0.3, 1.5)))
+        # narrow windows beside a stripe, its edges just outside them (processed with the wide windows above)
+        for ln in lines:
+            for shift_px in (-14.0, -9.0, -6.0, 6.0, 9.0, 14.0):
+                n = ln.n - np.array([0.0, 0.0, shift_px / cam.fx * np.hypot(ln.n[0], ln.n[1])])
+                seeds.append((n / np.linalg.norm(n), 4.0))
+        seeds += [(np.array([0.0, 0.0, 1.0]), 10.0), (np.array([1.0, 0.0, 5.0]) / np.sqrt(26.0), 10.0)]
+        got = ex._refine(img, seeds)
+        assert len(got) == len(seeds)
+        for (n, half), ln in zip(seeds, got, strict=True):
+            ref = ref_refine(ex, img, n, half)
+            compared += 1
+            assert (ln is None) == (ref is None), (k, n, half)
+            if ref is None:
+                continue
+            found += 1
+            assert abs(abs(float(ln.n @ ref.n)) - 1.0) < 1e-12
+            np.testing.assert_allclose(ln.point, ref.point, rtol=0, atol=1e-12)
+            assert ln.inliers == ref.inliers
+            assert ln.width_px == pytest.approx(ref.width_px, abs=1e-9)
+            assert ln.rms_px == pytest.approx(ref.rms_px, rel=1e-9, abs=1e-12)
+            assert ln.confidence == pytest.approx(ref.confidence, rel=1e-9)
+    assert found > compared // 4  # the comparison is not only of rejections
+
+
+def test_each_line_sees_only_its_own_window():
+    """A stronger stripe just outside a narrow window does not capture that line's profiles, although a
+    wider window in the same batch covers it."""
+    cam = CameraConfig()
+    ex = LineExtractor(cam, ExtractorConfig(expected_lines=2))
+    rng = np.random.default_rng(5)
+    img = np.clip(90.0 + rng.normal(0.0, 2.0, cam.shape), 0, 255)
+    img[:, 296:306] = 170.0  # the stripe
+    img[:, 330:342] = 255.0  # a brighter one 30 px to its right
+    img = cv2.GaussianBlur(img.astype(np.uint8), (0, 0), 0.8)
+    ex.detect(img)
+    x_centre = (300.5 - cam.cx) / cam.fx
+    seeds = [(np.array([1.0, 0.0, -x_centre]) / np.hypot(1.0, x_centre), 14.0),
+             (np.array([1.0, 0.0, -x_centre]) / np.hypot(1.0, x_centre), 45.0)]
+    got = ex._refine(img, seeds)
+    for (n, half), ln in zip(seeds, got, strict=True):
+        ref = ref_refine(ex, img, n, half)
+        assert ln is not None and ref is not None
+        np.testing.assert_allclose(ln.point, ref.point, rtol=0, atol=1e-12)
+    assert abs(got[0].point[0] * cam.fx + cam.cx - 300.5) < 0.5  # the narrow window's own stripe
+    assert got[1].point[0] * cam.fx + cam.cx > 320.0  # the wide window: the brighter stripe
+
+
+def test_batched_refinement_of_no_seed_and_of_unusable_seeds():
+    cam = CameraConfig()
+    ex = LineExtractor(cam, ExtractorConfig(expected_lines=2))
+    img = Renderer(cam, StripeConfig(), 0).render(np.array([0.0, 0.0, -3.0]), np.eye(3), LINES)
+    assert ex._refine(img, []) == []
+    assert ex._refine(img, [(np.array([0.0, 0.0, 1.0]), 8.0), (np.array([0.0, 1.0, 3.0]) / np.sqrt(10.0), 8.0)]) \
+        == [None, None]
