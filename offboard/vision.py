@@ -433,11 +433,13 @@ class LineExtractor:
         strength = np.minimum(g[rows, ia], -g[rows, ib])
         width = (ib - ia) * scale
         ok = (ia < ib) & (strength > self._edge_thr) & (width < 2.0 * self._max_stripe + 4.0)
-        alive = np.count_nonzero(ok.reshape(count_l, P), axis=1) >= cfg.min_points
-        ok &= strength > 0.35 * np.repeat(_masked_median(strength.reshape(count_l, P), ok.reshape(count_l, P)), P)
+        ok3, strength3 = ok.reshape(count_l, P), strength.reshape(count_l, P)
+        n_ok = ok3.sum(axis=1)
+        alive = n_ok >= cfg.min_points
+        ok3 &= strength3 > 0.35 * _masked_median(strength3, ok3, n_ok)[:, None]
         cen, good = _stripe_centroid(prof, ia + 1, ib + 1, pol, first, last)
         ok = (ok & good).reshape(count_l, P)
-        alive &= np.count_nonzero(ok, axis=1) >= cfg.min_points
+        alive &= ok.sum(axis=1) >= cfg.min_points
         mid = ((cen - J) * step).reshape(count_l, P)  # offset from the seed line, ideal normalised units
         rays = np.empty((count_l, P, 3))
         rays[:, :, 0] = px + mid * nrm[:, 0:1]
@@ -448,11 +450,12 @@ class LineExtractor:
         # whose kept rays stop changing stays as it is: the same rays give the same fit)
         keep = ok
         for _ in range(3):
-            alive &= np.count_nonzero(keep, axis=1) >= cfg.min_points
+            count = keep.sum(axis=1)
+            alive &= count >= cfg.min_points
             normal = np.linalg.eigh(np.matmul((rays * keep[:, :, None]).transpose(0, 2, 1), rays))[1][:, :, 0]
             res_px = np.matmul(rays, normal[:, :, None])[:, :, 0] * cam.fx
             res_abs = np.abs(res_px)
-            sigma = 1.4826 * _masked_median(res_abs, keep)
+            sigma = 1.4826 * _masked_median(res_abs, keep, count)
             new = ok & (res_abs < np.maximum(cfg.fit_tol_px, 3.0 * sigma)[:, None])
             if np.array_equal(new, keep):
                 break
@@ -463,7 +466,7 @@ class LineExtractor:
         conf = np.minimum(coverage, 1.0) / (1.0 + (rms / 0.5) ** 2)
         alive &= (count >= cfg.min_points) & (coverage >= cfg.min_coverage)
         alive &= (rms <= cfg.max_rms_px) & (conf >= cfg.min_confidence)
-        width_l = _masked_median(width.reshape(count_l, P), keep)
+        width_l = _masked_median(width.reshape(count_l, P), keep, count)
         middle = np.argmax(np.cumsum(keep, axis=1) > (count // 2)[:, None], axis=1)  # the median kept ray
         for k in np.nonzero(alive)[0].tolist():
             centre = rays[k, middle[k]]
@@ -498,7 +501,8 @@ class LineExtractor:
 
 def _percentiles(img: np.ndarray) -> tuple[int, int, int]:
     """1st, 50th and 99th percentiles of a uint8 image (from a 2x2-subsampled histogram)."""
-    hist = np.bincount(img[::2, ::2].ravel(), minlength=256).cumsum()
+    hist = cv2.calcHist([np.ascontiguousarray(img[::2, ::2])], [0], None, [256], [0, 256]).ravel()
+    hist = hist.cumsum(dtype=np.float64)
     p1, p50, p99 = np.searchsorted(hist, np.array([0.01, 0.5, 0.99]) * hist[-1])
     return int(p1), int(p50), int(p99)
 
@@ -510,10 +514,10 @@ def _linspace(start: np.ndarray, stop: np.ndarray, num: int) -> np.ndarray:
     return out
 
 
-def _masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Median of each row of ``x`` over its ``mask``-ed entries (rows without any give an arbitrary value)."""
+def _masked_median(x: np.ndarray, mask: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Median of each row of ``x`` over its ``mask``-ed entries, ``n`` of them (rows without any give an
+    arbitrary value)."""
     s = np.sort(np.where(mask, x, np.inf), axis=1)
-    n = np.count_nonzero(mask, axis=1)
     rows = np.arange(x.shape[0])
     return 0.5 * (s[rows, np.maximum(n - 1, 0) // 2] + s[rows, n // 2]).astype(np.float64)
 
@@ -529,7 +533,7 @@ def _stripe_centroid(prof: np.ndarray, a: np.ndarray, b: np.ndarray, pol: int | 
     The first moment of the stripe's intensity over ``[a - margin, b + margin]``, above a linear
     background through the means of ``bg`` samples on each side, all within the row's samples
     ``[first, last]``. Unlike interpolating the edge peaks it is not biased by the edges' sampling
-    phase. Sums over index ranges come from cumulative sums, so the cost is O(samples) per profile.
+    phase. The cost is O(samples) per profile.
     Returns the centres (sample indices) and a validity mask.
     """
     k, n = prof.shape
@@ -538,22 +542,24 @@ def _stripe_centroid(prof: np.ndarray, a: np.ndarray, b: np.ndarray, pol: int | 
     good = (lo - bg >= first) & (hi + bg <= last)
     lo = np.minimum(np.maximum(lo, first + bg), last - bg)
     hi = np.minimum(np.maximum(hi, lo), last - bg)
-    # prefix sums of the intensity and its first moment, both at the row's sample indices that bound the
-    # background and stripe ranges: lo - bg, lo, hi + 1, hi + bg + 1
-    c = np.zeros((2, k, n + 1))
-    np.cumsum(prof, axis=1, out=c[0, :, 1:])
-    np.cumsum(prof * np.arange(n, dtype=np.float64), axis=1, out=c[1, :, 1:])
-    at = c[:, np.arange(k)[:, None], np.stack([lo - bg, lo, hi + 1, hi + bg + 1], axis=1)]
-    bl = (at[0, :, 1] - at[0, :, 0]) / bg
-    br = (at[0, :, 3] - at[0, :, 2]) / bg
+    # the sums over the background ranges [lo - bg, lo - 1] and [hi + 1, hi + bg] and the stripe [lo, hi]
+    # of each row, the rows laid end to end with a zero after each (every range ends inside its row)
+    w = np.zeros((2, k, n + 1))
+    w[0, :, :n] = prof
+    w[1, :, :n] = prof * np.arange(n, dtype=np.float64)
+    start = np.arange(k)[:, None] * (n + 1)
+    at = np.add.reduceat(w.reshape(2, -1), (start + np.stack([lo - bg, lo, hi + 1, hi + bg + 1], axis=1)).ravel(),
+                         axis=1).reshape(2, k, 4)
+    bl = at[0, :, 0] / bg
+    br = at[0, :, 2] / bg
     xl = lo - (bg + 1) / 2.0
     xr = hi + (bg + 1) / 2.0
     slope = (br - bl) / (xr - xl)
     m = (hi - lo + 1).astype(float)
     sj = (lo + hi) * m / 2.0  # sum of j over [lo, hi]
     sjj = (hi * (hi + 1) * (2 * hi + 1) - (lo - 1) * lo * (2 * lo - 1)) / 6.0  # sum of j^2
-    s0 = (at[0, :, 2] - at[0, :, 1]) - (m * bl + slope * (sj - m * xl))
-    s1 = (at[1, :, 2] - at[1, :, 1]) - (bl * sj + slope * (sjj - xl * sj))
+    s0 = at[0, :, 1] - (m * bl + slope * (sj - m * xl))
+    s1 = at[1, :, 1] - (bl * sj + slope * (sjj - xl * sj))
     s0 *= pol
     s1 *= pol
     good &= s0 > 0.0

@@ -1,5 +1,6 @@
-"""The batched refinement (``LineExtractor._refine``: all seeds' profiles in one set of array operations)
-against the previous one-line-at-a-time formulas, kept here as the reference: the same lines, to rounding."""
+"""The extractor's fast paths against the previous formulas, kept here as the references: the batched
+refinement (``LineExtractor._refine``: all seeds' profiles in one set of array operations) gives the same
+lines as the one-line-at-a-time refinement, to rounding, and the frame's percentiles are numpy's."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 
 from offboard.camera import CameraConfig
 from offboard.geometry import euler_to_rot
-from offboard.vision import DetectedLine, ExtractorConfig, LineExtractor
+from offboard.vision import DetectedLine, ExtractorConfig, LineExtractor, _percentiles
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 LINES = parallel_lines(2, 2.0)
@@ -227,3 +228,16 @@ def test_batched_refinement_of_no_seed_and_of_unusable_seeds():
     assert ex._refine(img, []) == []
     assert ex._refine(img, [(np.array([0.0, 0.0, 1.0]), 8.0), (np.array([0.0, 1.0, 3.0]) / np.sqrt(10.0), 8.0)]) \
         == [None, None]
+
+
+def test_percentiles_match_numpy():
+    rng = np.random.default_rng(2)
+    for k in range(60):
+        img = rng.integers(0, 256, (int(rng.integers(16, 400)), int(rng.integers(16, 500))), dtype=np.uint8)
+        if k % 3 == 0:
+            img[:] = k  # a flat frame
+        elif k % 3 == 1:
+            img = np.clip(rng.normal(90.0, 5.0, img.shape), 0, 255).astype(np.uint8)  # a narrow histogram
+        hist = np.bincount(img[::2, ::2].ravel(), minlength=256).cumsum()
+        ref = np.searchsorted(hist, np.array([0.01, 0.5, 0.99]) * hist[-1])
+        assert _percentiles(img) == tuple(int(x) for x in ref)
