@@ -468,10 +468,12 @@ class LineExtractor:
         alive &= (rms <= cfg.max_rms_px) & (conf >= cfg.min_confidence)
         width_l = _masked_median(width.reshape(count_l, P), keep, count)
         middle = np.argmax(np.cumsum(keep, axis=1) > (count // 2)[:, None], axis=1)  # the median kept ray
-        for k in np.nonzero(alive)[0].tolist():
-            centre = rays[k, middle[k]]
-            out[lines[k]] = DetectedLine(normal[k], centre / centre[2], conf.item(k), width_l.item(k), rms.item(k),
-                                         count.item(k))
+        centre = rays[np.arange(count_l), middle]
+        centre /= centre[:, 2:3]
+        found = zip(normal, centre, conf.tolist(), width_l.tolist(), rms.tolist(), count.tolist(), strict=True)
+        for i, use, line in zip(lines, alive.tolist(), found, strict=True):
+            if use:
+                out[i] = DetectedLine(*line)
         return out
 
     def _select(self, lines: list[DetectedLine], ref_cam: np.ndarray) -> list[DetectedLine]:
@@ -519,7 +521,7 @@ def _masked_median(x: np.ndarray, mask: np.ndarray, n: np.ndarray) -> np.ndarray
     arbitrary value)."""
     s = np.sort(np.where(mask, x, np.inf), axis=1)
     rows = np.arange(x.shape[0])
-    return 0.5 * (s[rows, np.maximum(n - 1, 0) // 2] + s[rows, n // 2]).astype(np.float64)
+    return 0.5 * (s[rows, (n - 1) // 2] + s[rows, n // 2]).astype(np.float64)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
