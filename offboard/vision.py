@@ -378,8 +378,8 @@ class LineExtractor:
         """Sub-pixel centre line of the stripe near each seed (camera-frame normal ``n``, profile half-window
         ``half_px``), or None, in the seeds' order.
 
-        All the seeds' profiles are sampled and processed together (numpy's per-call cost dominates at this
-        size): one array row per profile, every line's profiles as long as the widest line's, each row
+        All the seeds' profiles are sampled and processed together (numpy's per-call cost is much of the
+        work at this size): one array row per profile, every line's profiles as long as the widest line's, each row
         looking only at its own line's window of samples ``[J - J_l, J + J_l]``.
         """
         cfg = self.config
@@ -392,13 +392,13 @@ class LineExtractor:
         if not lines:
             return out
         px, py, nrm = px[lines], py[lines], nrm[lines]
-        count_l, P = len(lines), cfg.profiles
+        n_lines, P = len(lines), cfg.profiles
         J_l = [int(np.ceil(seeds[i][1])) + 3 for i in lines]
         J = max(J_l)
         step = 1.0 / cam.fx  # ~one pixel in ideal normalised units near the centre
         s = np.arange(-J, J + 1) * step
-        mu, mv = cam.normalized_to_pixel((px[:, :, None] + s * nrm[:, 0, None, None]).reshape(count_l * P, -1),
-                                         (py[:, :, None] + s * nrm[:, 1, None, None]).reshape(count_l * P, -1))
+        mu, mv = cam.normalized_to_pixel((px[:, :, None] + s * nrm[:, 0, None, None]).reshape(n_lines * P, -1),
+                                         (py[:, :, None] + s * nrm[:, 1, None, None]).reshape(n_lines * P, -1))
         prof = cv2.remap(img, mu.astype(np.float32), mv.astype(np.float32), cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
         first = np.repeat(J - np.array(J_l), P)  # each row's window: samples [first, last]
@@ -411,7 +411,7 @@ class LineExtractor:
         g_raw = prof[:, 2:] - prof[:, :-2]
         g = g_raw.copy()
         g[:, 1:-1] = 0.5 * g_raw[:, 1:-1] + 0.25 * (g_raw[:, :-2] + g_raw[:, 2:])
-        g3, g_raw3 = g.reshape(count_l, P, -1), g_raw.reshape(count_l, P, -1)
+        g3, g_raw3 = g.reshape(n_lines, P, -1), g_raw.reshape(n_lines, P, -1)
         for k, J_k in enumerate(J_l):
             if J_k < J:
                 g3[k, :, J - J_k] = g_raw3[k, :, J - J_k]
@@ -425,7 +425,7 @@ class LineExtractor:
             inside = (col >= first[:, None]) & (col <= last[:, None] - 2)
             rising_first = (np.argmax(np.where(inside, g_raw, -np.inf), axis=1)
                             < np.argmin(np.where(inside, g_raw, np.inf), axis=1))
-            pol = np.repeat(np.where(rising_first.reshape(count_l, P).mean(axis=1) >= 0.5, 1, -1), P)
+            pol = np.repeat(np.where(rising_first.reshape(n_lines, P).mean(axis=1) >= 0.5, 1, -1), P)
         g *= ((0.5 * pol) / scale)[:, None]
         ia = np.argmax(g, axis=1)
         ib = np.argmin(g, axis=1)
@@ -433,15 +433,15 @@ class LineExtractor:
         strength = np.minimum(g[rows, ia], -g[rows, ib])
         width = (ib - ia) * scale
         ok = (ia < ib) & (strength > self._edge_thr) & (width < 2.0 * self._max_stripe + 4.0)
-        ok3, strength3 = ok.reshape(count_l, P), strength.reshape(count_l, P)
+        ok3, strength3 = ok.reshape(n_lines, P), strength.reshape(n_lines, P)
         n_ok = ok3.sum(axis=1)
         alive = n_ok >= cfg.min_points
         ok3 &= strength3 > 0.35 * _masked_median(strength3, ok3, n_ok)[:, None]
         cen, good = _stripe_centroid(prof, ia + 1, ib + 1, pol, first, last)
-        ok = (ok & good).reshape(count_l, P)
+        ok = (ok & good).reshape(n_lines, P)
         alive &= ok.sum(axis=1) >= cfg.min_points
-        mid = ((cen - J) * step).reshape(count_l, P)  # offset from the seed line, ideal normalised units
-        rays = np.empty((count_l, P, 3))
+        mid = ((cen - J) * step).reshape(n_lines, P)  # offset from the seed line, ideal normalised units
+        rays = np.empty((n_lines, P, 3))
         rays[:, :, 0] = px + mid * nrm[:, 0:1]
         rays[:, :, 1] = py + mid * nrm[:, 1:2]
         rays[:, :, 2] = 1.0
@@ -466,9 +466,9 @@ class LineExtractor:
         conf = np.minimum(coverage, 1.0) / (1.0 + (rms / 0.5) ** 2)
         alive &= (count >= cfg.min_points) & (coverage >= cfg.min_coverage)
         alive &= (rms <= cfg.max_rms_px) & (conf >= cfg.min_confidence)
-        width_l = _masked_median(width.reshape(count_l, P), keep, count)
+        width_l = _masked_median(width.reshape(n_lines, P), keep, count)
         middle = np.argmax(np.cumsum(keep, axis=1) > (count // 2)[:, None], axis=1)  # the median kept ray
-        centre = rays[np.arange(count_l), middle]
+        centre = rays[np.arange(n_lines), middle]
         centre /= centre[:, 2:3]
         found = zip(normal, centre, conf.tolist(), width_l.tolist(), rms.tolist(), count.tolist(), strict=True)
         for i, use, line in zip(lines, alive.tolist(), found, strict=True):
