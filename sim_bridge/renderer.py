@@ -151,18 +151,13 @@ class Renderer:
         u, v = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
         x, y = camera.pixel_to_normalized(u, v)
         self._noise: np.ndarray | None = None
-        self._noise_min = 0.0
         self._motion_kernel = self._make_motion_kernel()
         tile = _texture(self.seed)
-        # the darkest level a shaded frame can have (blur, remap and the stripe/sky mixing only average
-        # levels), less a margin for float32 rounding: no clip at 0 is needed unless noise can go below it
-        ground_min = max(0.0, stripes.ground_level + stripes.texture_contrast * float(tile.min()))
-        self._darkest = min(ground_min, stripes.stripe_level, stripes.sky_level) - 1e-3
         self.method = self._setup_canvas(x, y, stripes.method)
         if self.method == "homography":
             # the tile repeated 2 x 2: every homography is shifted by whole periods so that the ground under
-            # the canvas centre falls in its middle, and remap's slow BORDER_WRAP path is only taken by
-            # footprints wider than a period (~20 m at the default texel size)
+            # the canvas centre falls in its middle, and the slow BORDER_WRAP is only needed by footprints
+            # wider than about a period (~20 m at the default texel size; see _texture_border)
             tex = np.float32(stripes.ground_level) + np.float32(stripes.texture_contrast) * tile
             np.maximum(tex, np.float32(0.0), out=tex)  # no negative brightness (the quantisation would clip it)
             self._tex_dn = np.ascontiguousarray(np.tile(tex.astype(np.float32), (2, 2)))
@@ -313,11 +308,11 @@ class Renderer:
         along_y = abs(wc * m[1, 0] - yc * m[2, 0]) > abs(wc * m[0, 0] - xc * m[2, 0])
         tex, mt = (self._tex_dn_t, m[[1, 0, 2]]) if along_y else (self._tex_dn, m)
         img = cv2.warpPerspective(tex, mt, (cw, ch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_WRAP)  # fmt: skip
+                                  borderMode=_texture_border(mt, cw, ch, tex.shape[0]))  # fmt: skip
 
         half = st.width_m / 2.0
-        cover: np.ndarray | None = None  # full-canvas coverage (lines without a narrow band)
-        bands: list[tuple[np.ndarray, np.ndarray]] = []
+        edges: list[tuple[np.ndarray, np.ndarray]] = []  # (fa, fb) of every stripe
+        windows: list[_Window | None] = []
         for line in lines:
             u = np.asarray(line.direction, dtype=float)
             u = u / np.linalg.norm(u[:2])
@@ -331,37 +326,35 @@ class Renderer:
             na, nb = float(np.hypot(fa[0], fa[1])), float(np.hypot(fb[0], fb[1]))
             if na < 1e-15 or nb < 1e-15:
                 continue  # an edge at infinity (the camera's optical centre on the edge's vertical plane ...)
-            fa, fb = fa / na, fb / nb
-            band = _stripe_band(fa, fb, cw, ch)
-            if band is None:  # no narrow band (near the vanishing point): the whole canvas
-                a, b = self._canvas_form(fa), self._canvas_form(fb)
-                np.minimum(a, f32(0.5), out=a)
-                np.minimum(b, f32(0.5), out=b)
-                a += b
-                np.maximum(a, f32(0.0), out=a)
-                cover = a if cover is None else np.maximum(cover, a, out=cover)
-            elif band[0].size:
-                bands.append(band)
+            edges.append((fa / na, fb / nb))
+            windows.append(_stripe_window(*edges[-1], cw, ch))
         level = f32(st.stripe_level)
-        flat_img = img.reshape(-1)  # warpPerspective's output is contiguous: a view
-        if cover is not None:
-            flat_cover = cover.reshape(-1)
-            for idx, cb in bands:
-                flat_cover[idx] = np.maximum(flat_cover[idx], cb)
+        if any(w is None for w in windows):  # a stripe without a narrow band (near the vanishing point)
+            cover = None
+            for fa, fb in edges:
+                ca, cb = self._canvas_form(fa), self._canvas_form(fb)
+                np.minimum(ca, f32(0.5), out=ca)
+                np.minimum(cb, f32(0.5), out=cb)
+                ca += cb
+                np.maximum(ca, f32(0.0), out=ca)
+                cover = ca if cover is None else np.maximum(cover, ca, out=cover)
             tmp = level - img
             tmp *= cover
             img += tmp
-        elif bands:
-            if len(bands) == 1:
-                idx, cb = bands[0]
-            else:  # overlapping stripes: the largest coverage, as the ray cast does
-                acc = np.zeros(ch * cw, np.float32)
-                for bidx, bcb in bands:
-                    acc[bidx] = np.maximum(acc[bidx], bcb)
-                idx = np.concatenate([b_[0] for b_ in bands])
-                cb = acc[idx]
-            vals = flat_img[idx]
-            flat_img[idx] = vals + cb * (level - vals)
+        else:
+            shown = [(w, edge) for w, edge in zip(windows, edges, strict=True) if w.rows.size]
+            # each window's pixels, all read before any is written (windows may share pixels), and where
+            # stripes overlap the largest coverage, as the ray cast does
+            views = [w.view(img) for w, _ in shown]
+            vals = [view[w.rows, w.starts] for view, (w, _) in zip(views, shown, strict=True)]
+            boxes = [w.box() for w, _ in shown]
+            for view, val, box, (w, edge) in zip(views, vals, boxes, shown, strict=True):
+                cov = w.coverage(*edge)
+                for other_box, (_, other) in zip(boxes, shown, strict=True):
+                    if other is not edge and _boxes_meet(box, other_box):
+                        np.maximum(cov, w.coverage(*other), out=cov)
+                val += cov * (level - val)
+                view[w.rows, w.starts] = val
 
         if not self._all_ground(r, height):
             dz = self._canvas_form(q[2])
@@ -483,42 +476,90 @@ class Renderer:
         return gain, window
 
     def _sensor(self, img: np.ndarray, frame: int) -> np.ndarray:
-        """Optics, exposure, noise and quantisation of a shaded (non-negative) float32 image: the noise by
-        ``cv2.scaleAdd`` in place, gain and rounding to uint8 (half to even, saturated) by one
-        ``cv2.convertScaleAbs``. The clip at 0 before it (convertScaleAbs takes the absolute value) is
-        skipped when the noise bank's most negative sample cannot take the darkest level below 0 (blur,
-        remap and shading only mix levels, so nothing is darker than the darkest of them)."""
+        """Optics, exposure, noise and quantisation of a shaded (non-negative) float32 image. Gain, noise and
+        rounding to uint8 (half to even, saturated: negative values to 0) in one pass, ``cv2.addWeighted``
+        into uint8 (``cv2.convertScaleAbs`` without noise, where the image cannot be negative)."""
         img = self._optics(img)
         gain, window = self._exposure(frame, img.shape)
-        sigma = self.stripes.noise_sigma
-        if window is not None:
-            if gain > 0.0:  # gain * (img + noise sigma / gain) = gain img + sigma noise
-                k = sigma / gain
-                cv2.scaleAdd(window, k, img, dst=img)
-                if self._darkest + k * self._noise_min < 0.0:
-                    np.maximum(img, np.float32(0.0), out=img)
-            else:
-                img, gain = window * np.float32(sigma), 1.0
-                np.maximum(img, np.float32(0.0), out=img)
-        return cv2.convertScaleAbs(img, alpha=gain)
+        if window is None:
+            return cv2.convertScaleAbs(img, alpha=gain)
+        return cv2.addWeighted(img, gain, window, self.stripes.noise_sigma, 0.0, dtype=cv2.CV_8U)
 
     def _noise_bank(self) -> np.ndarray:
         if self._noise is None:
             h, w = self.camera.shape
             rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, 0x401CE]))
             self._noise = rng.standard_normal((2 * h, 2 * w), dtype=np.float32)
-            self._noise_min = float(self._noise.min())
         return self._noise
 
 
-def _stripe_band(fa: np.ndarray, fb: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """The canvas pixels where a stripe's coverage can be > 0, and that coverage.
+def _texture_border(m: np.ndarray, width: int, height: int, size: int) -> int:
+    """The border mode for warping the (periodic) ``size`` x ``size`` texture by ``m`` (canvas pixel ->
+    texel, projective) onto a ``width`` x ``height`` canvas: ``cv2.BORDER_REPLICATE`` when every bilinear
+    sample lies inside the texture, where it gives the pixels of ``cv2.BORDER_WRAP`` (to float rounding) in
+    about half the time,
+    else ``cv2.BORDER_WRAP``. With ``w > 0`` at the four corners (so on the whole canvas) the canvas maps
+    onto the convex quadrilateral of its corners' images, and checking those suffices (one texel of margin
+    for the interpolation's rounding)."""
+    corners = m @ np.array([[0.0, width - 1.0, 0.0, width - 1.0], [0.0, 0.0, height - 1.0, height - 1.0], [1.0] * 4])
+    w = corners[2]
+    if np.all(w > 0.0):
+        xy = corners[:2] / w
+        if np.all(xy >= 1.0) and np.all(xy <= size - 2.0):
+            return cv2.BORDER_REPLICATE
+    return cv2.BORDER_WRAP
 
-    ``fa``, ``fb``: the signed pixel distances ``a, b`` to the stripe's two edges (positive inside) as
-    linear forms of ``(u, v, 1)``; coverage ``max(0, min(a, 1/2) + min(b, 1/2))`` (the overlap of the
-    pixel's unit box across the edges with the stripe). Returns ``(flat pixel indices, coverage)``
-    (float32), or None when the stripe has no narrow band along rows or columns (e.g. at the vanishing
-    point). Indices may repeat (with the same coverage) where the band is clipped."""
+
+@dataclass(frozen=True)
+class _Window:
+    """The canvas pixels near one stripe: in each of the rows ``rows`` (canvas rows if ``by_rows``, else
+    columns), the ``span`` pixels from ``starts`` on. Where a stripe's coverage can be > 0 lies inside."""
+
+    by_rows: bool
+    rows: np.ndarray  # intp
+    starts: np.ndarray  # intp
+    span: int
+
+    def view(self, img: np.ndarray) -> np.ndarray:
+        """A writeable view ``(row, start, k)`` of ``img``'s windows: ``view[rows, starts]`` are the pixels."""
+        lines = img if self.by_rows else img.T
+        s0, s1 = lines.strides
+        shape = (lines.shape[0], lines.shape[1] - self.span + 1, self.span)
+        return np.lib.stride_tricks.as_strided(lines, shape, (s0, s1, s1), writeable=True)
+
+    def box(self) -> tuple[int, int, int, int]:
+        """The canvas rectangle ``(u0, u1, v0, v1)`` (inclusive) holding the window's pixels."""
+        r0, r1 = int(self.rows[0]), int(self.rows[-1])  # rows ascend
+        s0, s1 = int(self.starts.min()), int(self.starts.max()) + self.span - 1
+        return (s0, s1, r0, r1) if self.by_rows else (r0, r1, s0, s1)
+
+    def coverage(self, fa: np.ndarray, fb: np.ndarray) -> np.ndarray:
+        """A stripe's coverage ``max(0, min(a, 1/2) + min(b, 1/2))`` at the window's pixels (float32,
+        ``(rows, span)``), ``a, b`` the signed pixel distances to its edges as linear forms of ``(u, v, 1)``
+        (the overlap of the pixel's unit box across the edges with the stripe; 0 outside the stripe)."""
+        along, across = (0, 1) if self.by_rows else (1, 0)
+        f32 = np.float32
+        k = np.arange(self.span, dtype=f32)
+        i0, j = self.starts.astype(float), self.rows.astype(float)
+        a = (fa[along] * i0 + fa[across] * j + fa[2]).astype(f32)[:, None] + f32(fa[along]) * k
+        b = (fb[along] * i0 + fb[across] * j + fb[2]).astype(f32)[:, None] + f32(fb[along]) * k
+        np.minimum(a, f32(0.5), out=a)
+        np.minimum(b, f32(0.5), out=b)
+        a += b
+        np.maximum(a, f32(0.0), out=a)
+        return a
+
+
+def _boxes_meet(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
+    """Do two inclusive pixel rectangles ``(u0, u1, v0, v1)`` share a pixel?"""
+    return a[0] <= b[1] and b[0] <= a[1] and a[2] <= b[3] and b[2] <= a[3]
+
+
+def _stripe_window(fa: np.ndarray, fb: np.ndarray, width: int, height: int) -> _Window | None:
+    """The window of canvas pixels where a stripe's coverage can be > 0 (see :class:`_Window`; no rows when
+    the stripe is outside the canvas), or None when the stripe has no narrow band along rows or columns
+    (e.g. at the vanishing point). ``fa``, ``fb``: the signed pixel distances ``a, b`` to the stripe's two
+    edges (positive inside) as linear forms of ``(u, v, 1)``."""
     by_rows = abs(fa[0]) + abs(fb[0]) >= abs(fa[1]) + abs(fb[1])
     if by_rows:  # i = u along the row, j = v the row
         ka, la, kb, lb, n_along, n_across = fa[0], fa[1], fb[0], fb[1], width, height
@@ -528,30 +569,18 @@ def _stripe_band(fa: np.ndarray, fb: np.ndarray, width: int, height: int) -> tup
         return None
     j = np.arange(n_across, dtype=np.float64)
     edge_a = (-0.5 - la * j - fa[2]) / ka  # a > -1/2 on one side of it ...
-    edge_b = (-0.5 - lb * j - fb[2]) / kb  # ... b > -1/2 on the other
+    edge_b = (-0.5 - lb * j - fb[2]) / kb  # ... b > -1/2 on the other (the coverage is 0 unless both)
     lo, hi = (edge_a, edge_b) if ka > 0.0 else (edge_b, edge_a)
     lo = np.maximum(np.ceil(np.clip(lo, -1.0, n_along)), 0.0)
     hi = np.minimum(np.floor(np.clip(hi, -1.0, n_along)), n_along - 1.0)
     ok = hi >= lo
     if not ok.any():
-        return np.zeros(0, np.intp), np.zeros(0, np.float32)
-    j, lo, hi = j[ok], lo[ok].astype(np.intp), hi[ok].astype(np.intp)
+        return _Window(by_rows, np.zeros(0, np.intp), np.zeros(0, np.intp), 1)
+    lo, hi = lo[ok].astype(np.intp), hi[ok].astype(np.intp)
     span = int((hi - lo).max()) + 1
     if span > max(8, n_along // 3):
         return None
-    i = np.minimum(lo[:, None] + np.arange(span), hi[:, None])
-    ji = j.astype(np.intp)[:, None]
-    flat = ji * width + i if by_rows else i * width + ji
-    fi = i.astype(np.float32)
-    a = fi * np.float32(ka)
-    a += (la * j + fa[2]).astype(np.float32)[:, None]
-    b = fi * np.float32(kb)
-    b += (lb * j + fb[2]).astype(np.float32)[:, None]
-    np.minimum(a, np.float32(0.5), out=a)
-    np.minimum(b, np.float32(0.5), out=b)
-    a += b
-    np.maximum(a, np.float32(0.0), out=a)
-    return flat.ravel(), a.ravel()
+    return _Window(by_rows, np.nonzero(ok)[0], np.minimum(lo, n_along - span), span)
 
 
 def render(
