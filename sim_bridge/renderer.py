@@ -214,8 +214,10 @@ class Renderer:
         self._cu32 = self._cu.astype(np.float32)  # for _canvas_form
         self._cxn = ((self._cu - self._ccx) / cam.fx).astype(np.float32)  # canvas normalised coordinates
         self._cyn = ((self._cv - self._ccy) / cam.fy).astype(np.float32)
-        bu = np.concatenate([self._cu, self._cu, np.zeros(ch), np.full(ch, cw - 1.0)])
-        bv = np.concatenate([np.zeros(cw), np.full(cw, ch - 1.0), self._cv, self._cv])
+        # the canvas corners: the canvas rays fill the convex cone of the corner rays, over which dz (linear)
+        # and, once dz > 0 at the corners, the angle from the nadir (quasi-convex) are extreme at a corner
+        bu = np.array([0.0, cw - 1.0, 0.0, cw - 1.0])
+        bv = np.array([0.0, 0.0, ch - 1.0, ch - 1.0])
         self._border_x = (bu - self._ccx) / cam.fx
         self._border_y = (bv - self._ccy) / cam.fy
         return "homography"
@@ -271,8 +273,8 @@ class Renderer:
         return self._sensor(img, frame)
 
     def _all_ground(self, r: np.ndarray, height: float) -> bool:
-        """Does every ray of the (canvas or image) border hit the ground within range? (dz is linear in
-        the ideal coordinates, and the angle from the nadir is largest on the border.)"""
+        """Does every ray of the canvas (its corners) or image (its border) hit the ground within range? (dz is
+        linear in the ideal coordinates, and the angle from the nadir is largest on the border.)"""
         bx, by = self._border_x, self._border_y
         bz = bx * r[2, 0] + by * r[2, 1] + r[2, 2]
         bn2 = bx * bx + by * by + 1.0
