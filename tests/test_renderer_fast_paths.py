@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from offboard.camera import CameraConfig
+from offboard.features import WorldLine
 from offboard.geometry import euler_to_rot
 from sim_bridge import renderer as rd
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
@@ -61,7 +62,7 @@ def test_stripe_windows_hold_the_whole_coverage():
 def test_overlapping_stripes_take_the_largest_coverage():
     # a stripe crossing two others: the frame equals the frame blended over the full canvas
     cam = CameraConfig(width=320, height=240, fx=160.0)
-    lines = [*parallel_lines(2, 1.0), rd.WorldLine(np.array([1.0, 0.0, 0.0]), np.array([0.3, 1.0, 0.0]))]
+    lines = [*parallel_lines(2, 1.0), WorldLine(np.array([1.0, 0.0, 0.0]), np.array([0.3, 1.0, 0.0]))]
     st = StripeConfig(texture_contrast=0.0, psf_sigma_px=0.0, width_m=0.3)
     ren = Renderer(cam, st)
     pos, rot = np.array([0.2, 0.1, -2.0]), euler_to_rot(0.1, -0.05, 0.2)
