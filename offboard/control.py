@@ -18,7 +18,7 @@ import numpy as np
 
 from .config import Fields
 from .features import FeaturesLost, LineFeatures
-from .geometry import cross, projector, skew
+from .geometry import cross
 
 E1 = np.array([1.0, 0.0, 0.0])
 E3 = np.array([0.0, 0.0, 1.0])
@@ -172,9 +172,47 @@ class ModelParams:
     inertia: np.ndarray
 
 
+# The law is some forty small expressions in 3-vectors per step: it evaluates them on Python floats (lists of
+# three), where numpy's per-call overhead on 3-vectors would be 10-20x the arithmetic; the IEEE double
+# operations are the same. The public functions take and return numpy arrays.
+Vec3 = list[float]
+
+
+def _cross(a: Vec3, b: Vec3) -> Vec3:
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _dot(a: Vec3, b: Vec3) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _transposed_times(r: list[Vec3], x: Vec3) -> Vec3:
+    """``R^T x`` for ``R`` as nested lists (rows)."""
+    return [r[0][i] * x[0] + r[1][i] * x[1] + r[2][i] * x[2] for i in range(3)]
+
+
+def _times(m: list[Vec3], x: Vec3) -> Vec3:
+    """``M x`` for ``M`` as nested lists (rows)."""
+    return [_dot(row, x) for row in m]
+
+
+_F = THRUST_AXIS.tolist()
+_F2 = YAW_REFERENCE.tolist()
+_E3 = E3.tolist()
+
+
+def _thrust_force(thrust: float, r: list[Vec3], p: ModelParams) -> Vec3:
+    mg = p.mass * p.gravity
+    return [-thrust * f + mg * g for f, g in zip(_F, _transposed_times(r, _E3))]  # (5)/(60)
+
+
+def _thrust_force_rate(thrust: float, thrust_rate: float, omega: Vec3) -> Vec3:
+    return [-thrust_rate * f - thrust * w for f, w in zip(_F, _cross(omega, _F))]  # D(F)
+
+
 def thrust_force(thrust: float, rotation: np.ndarray, p: ModelParams) -> np.ndarray:
     """Eq. (5)/(60): ``F = -T F + m g R^T E3`` (body frame, the model's force, no drag)."""
-    return -thrust * THRUST_AXIS + p.mass * p.gravity * (rotation.T @ E3)
+    return np.array(_thrust_force(float(thrust), rotation.tolist(), p))
 
 
 def thrust_force_rate(thrust: float, thrust_rate: float, omega: np.ndarray) -> np.ndarray:
@@ -183,7 +221,34 @@ def thrust_force_rate(thrust: float, thrust_rate: float, omega: np.ndarray) -> n
     Gravity is fixed in the world, so only the thrust term moves: ``D(F) = -dT/dt F - T Omega x F``.
     This gives ``d/dt(F x U) + Omega x (F x U) = D(F) x U`` and ``d/dt(F^T U) = U^T D(F)`` (note 3).
     """
-    return -thrust_rate * THRUST_AXIS - thrust * cross(omega, THRUST_AXIS)
+    return np.array(_thrust_force_rate(float(thrust), float(thrust_rate), np.asarray(omega, dtype=float).tolist()))
+
+
+def _primary_errors(
+    delta1: Vec3,
+    U: Vec3,
+    r: list[Vec3],
+    velocity: Vec3,
+    omega: Vec3,
+    thrust: float,
+    thrust_rate: float,
+    gains: Gains,
+    target: ControlTarget,
+    p: ModelParams,
+) -> tuple[Vec3, Vec3, Vec3, float, float, float]:
+    """``(delta2, delta3, delta4, eta2, eta3, eta4)`` on floats (see :func:`primary_errors`)."""
+    k1, k2, k3, l2, l3 = gains.k1, gains.k2, gains.k3, gains.l2, gains.l3
+    m = p.mass
+    force = _thrust_force(thrust, r, p)
+    force_rate = _thrust_force_rate(thrust, thrust_rate, omega)
+    c2, c3, c4 = m / k1, m / (k1**2 * k2), m**2 / (k1**2 * k2 * (k1 * k2 + k3))
+    delta2 = [c2 * a - d for a, d in zip(_cross(velocity, U), delta1)]  # (24)
+    delta3 = [c3 * a + d for a, d in zip(_cross(force, U), delta2)]  # (28)
+    delta4 = [c4 * a + d for a, d in zip(_cross(force_rate, U), delta3)]  # (31)
+    eta2 = m * (_dot(U, velocity) - target.v_d)  # (18)
+    eta3 = _dot(force, U) / l2 + eta2  # (29)
+    eta4 = _dot(U, force_rate) / (l2 * (l2 + l3)) + eta3  # (31), corrected l2 factor (note 4)
+    return delta2, delta3, delta4, eta2, eta3, eta4
 
 
 def primary_errors(
@@ -198,17 +263,15 @@ def primary_errors(
     target: ControlTarget,
     p: ModelParams,
 ) -> PrimaryErrors:
-    k1, k2, k3, l2, l3 = gains.k1, gains.k2, gains.k3, gains.l2, gains.l3
-    m = p.mass
-    force = thrust_force(thrust, rotation, p)
-    force_rate = thrust_force_rate(thrust, thrust_rate, omega)
-    delta2 = (m / k1) * cross(velocity, U) - delta1  # (24)
-    delta3 = (m / (k1**2 * k2)) * cross(force, U) + delta2  # (28)
-    delta4 = (m**2 / (k1**2 * k2 * (k1 * k2 + k3))) * cross(force_rate, U) + delta3  # (31)
-    eta2 = m * (float(U @ velocity) - target.v_d)  # (18)
-    eta3 = float(force @ U) / l2 + eta2  # (29)
-    eta4 = float(U @ force_rate) / (l2 * (l2 + l3)) + eta3  # (31), corrected l2 factor (note 4)
-    return PrimaryErrors(delta1, delta2, delta3, delta4, eta2, eta3, eta4)
+    d2, d3, d4, eta2, eta3, eta4 = _primary_errors(
+        _floats(delta1), _floats(U), rotation.tolist(), _floats(velocity), _floats(omega), float(thrust),
+        float(thrust_rate), gains, target, p,
+    )  # fmt: skip
+    return PrimaryErrors(np.asarray(delta1, dtype=float), np.array(d2), np.array(d3), np.array(d4), eta2, eta3, eta4)
+
+
+def _floats(v: np.ndarray) -> Vec3:
+    return np.asarray(v, dtype=float).tolist()
 
 
 @dataclass(frozen=True)
@@ -218,11 +281,19 @@ class SecondaryErrors:
     Y: np.ndarray  # (51)
 
 
+_Y = _cross(_F2, _F)  # (51)
+
+
+def _secondary_errors(q2_0: Vec3, omega: Vec3, gains: Gains) -> tuple[Vec3, float]:
+    """``(sigma1, sigma2)`` on floats (see :func:`secondary_errors`)."""
+    sigma1 = [q - f2 for q, f2 in zip(q2_0, _F2)]  # (48)
+    sigma2 = _dot(_F, omega) / gains.c1 + _dot(_Y, sigma1)  # (53)
+    return sigma1, sigma2
+
+
 def secondary_errors(q2_0: np.ndarray, omega: np.ndarray, gains: Gains) -> SecondaryErrors:
-    sigma1 = q2_0 - YAW_REFERENCE  # (48)
-    Y = cross(YAW_REFERENCE, THRUST_AXIS)  # (51)
-    sigma2 = float(THRUST_AXIS @ omega) / gains.c1 + float(Y @ sigma1)  # (53)
-    return SecondaryErrors(sigma1, sigma2, Y)
+    sigma1, sigma2 = _secondary_errors(_floats(q2_0), _floats(omega), gains)
+    return SecondaryErrors(np.array(sigma1), sigma2, np.array(_Y))
 
 
 @dataclass(frozen=True)
@@ -252,44 +323,53 @@ def control_law(
     k1, k2, k3, k4 = gains.k1, gains.k2, gains.k3, gains.k4
     l2, l3, l4 = gains.l2, gains.l3, gains.l4
     m = p.mass
-    U = features.U
-    q_star_body = rotation.T @ target.goal(features.t)  # q* is fixed in the world (Section II)
-    delta1 = q_star_body - np.sum(features.h, axis=0)  # (10)-(11)
-    e = primary_errors(delta1, U, rotation, velocity, omega, thrust, thrust_rate, gains, target, p)
+    thrust, thrust_rate = float(thrust), float(thrust_rate)
+    r = rotation.tolist()
+    V, W = _floats(velocity), _floats(omega)
+    U = features.U.tolist()
+    q_star_body = _transposed_times(r, target.goal(features.t).tolist())  # q* is fixed in the world (Section II)
+    q = [sum(column) for column in zip(*features.h.tolist())]  # q = sum h_i, (10)
+    delta1 = [a - b for a, b in zip(q_star_body, q)]  # (11)
+    delta2, delta3, delta4, eta2, eta3, eta4 = _primary_errors(
+        delta1, U, r, V, W, thrust, thrust_rate, gains, target, p
+    )
 
     # (42): intermediary inputs; w2 with the l2 factors of the corrected (31) (note 4)
-    w1 = (k1**2 * k2 * (k1 * k2 + k3) / m**3) * (
-        m * cross(omega, e.delta3) - k1 * k2 * e.delta3 - (k1 * k2 + k3 + k4) * e.delta4
-    )
-    w2 = l2 * (l2 + l3) * (l2 * e.eta2 - l2 * e.eta3 - (l2 + l3 + l4) * e.eta4)
+    c_w1, k12, k1234 = k1**2 * k2 * (k1 * k2 + k3) / m**3, k1 * k2, k1 * k2 + k3 + k4
+    w1 = [c_w1 * (m * a - k12 * d3 - k1234 * d4) for a, d3, d4 in zip(_cross(W, delta3), delta3, delta4)]
+    w2 = l2 * (l2 + l3) * (l2 * eta2 - l2 * eta3 - (l2 + l3 + l4) * eta4)
 
     # (39)-(41), corrected (note 3). With D(x) = dx/dt + Omega x x (the world-frame rate, in the body),
     # (35)-(36) read w1 = D(D(F)) x U - Omega x (D(F) x U) and w2 = U^T D(D(F)), so
     #   D(D(F)) = U w2 + U x (w1 + Omega x (D(F) x U)) = -(f F + 2 dT Omega x F + T tau x F + T Omega x (Omega x F))
-    bold_f = THRUST_AXIS
-    d3 = cross(thrust_force_rate(thrust, thrust_rate, omega), U)  # D3 = d/dt(F x U) + Omega x (F x U)
-    d2_force = U * w2 + skew(U) @ (w1 + cross(omega, d3))
-    b = -d2_force - 2.0 * thrust_rate * cross(omega, bold_f) - thrust * cross(omega, cross(omega, bold_f))
+    d3 = _cross(_thrust_force_rate(thrust, thrust_rate, W), U)  # D3 = d/dt(F x U) + Omega x (F x U)
+    u_cross = _cross(U, [a + b for a, b in zip(w1, _cross(W, d3))])
+    d2_force = [u * w2 + c for u, c in zip(U, u_cross)]
+    omega_f = _cross(W, _F)
+    b = [-d - 2.0 * thrust_rate * a - thrust * c for d, a, c in zip(d2_force, omega_f, _cross(W, omega_f))]
     # b = f F + T tau x F (66, corrected: (T tau2, -T tau1, f) for F = E3); solve for f and pi_F tau
-    f = float(bold_f @ b)
-    tau_perp = cross(bold_f, b) / thrust
+    f = _dot(_F, b)
+    tau_perp = [c / thrust for c in _cross(_F, b)]
 
     # (57): the free component F^T tau drives the secondary task
-    s = secondary_errors(U, omega, gains)
+    sigma1, sigma2 = _secondary_errors(U, W, gains)
     c1, c2 = gains.c1, gains.c2
-    pi_f_omega = projector(bold_f) @ omega
+    f_omega = _dot(_F, W)
+    pi_f_omega = [w - fi * f_omega for w, fi in zip(W, _F)]  # pi_F Omega
     tau_axial = (
-        c1 * float(s.Y @ cross(omega, s.sigma1))
-        - c1 * float(s.Y @ cross(YAW_REFERENCE, pi_f_omega))
-        - c1 * (c1 * float(s.Y @ s.Y) + c2) * s.sigma2
+        c1 * _dot(_Y, _cross(W, sigma1))
+        - c1 * _dot(_Y, _cross(_F2, pi_f_omega))
+        - c1 * (c1 * _dot(_Y, _Y) + c2) * sigma2
     )
-    tau = tau_perp + tau_axial * bold_f
-    return LawOutput(tau, f, w1, w2, e, s)
+    tau = np.array([t + tau_axial * fi for t, fi in zip(tau_perp, _F)])
+    primary = PrimaryErrors(np.array(delta1), np.array(delta2), np.array(delta3), np.array(delta4), eta2, eta3, eta4)
+    return LawOutput(tau, f, np.array(w1), w2, primary, SecondaryErrors(np.array(sigma1), sigma2, np.array(_Y)))
 
 
 def torque_from_tau(tau: np.ndarray, omega: np.ndarray, inertia: np.ndarray) -> np.ndarray:
     """Invert (37): ``Gamma = I tau + Omega x I Omega``."""
-    return inertia @ tau + cross(omega, inertia @ omega)
+    i, w = inertia.tolist(), _floats(omega)
+    return np.array([a + b for a, b in zip(_times(i, _floats(tau)), _cross(w, _times(i, w)))])
 
 
 # -- sampled controller ----------------------------------------------------------------------------

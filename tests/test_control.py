@@ -161,3 +161,55 @@ def test_goal_ramp_starts_at_the_first_image_and_ends_at_q_star(sc):
     assert np.linalg.norm(out.law.primary.delta1) < 1e-12  # the goal starts at the seen image
     np.testing.assert_allclose(c.target.goal(3.0), sc.control_target().q_star_world)
     np.testing.assert_allclose(c.target.goal(2.0), 0.5 * (c.target.q_start_world + c.target.q_star_world))
+
+
+def _numpy_law(feats, R, V, W, T, Td, g, target, p):
+    """The law as numpy expressions on 3-vectors (the reference the float evaluation is checked against)."""
+    F, F2, E3 = THRUST_AXIS, np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    m, U = p.mass, feats.U
+    force = -T * F + m * p.gravity * (R.T @ E3)
+    force_rate = -Td * F - T * np.cross(W, F)
+    d1 = R.T @ target.goal(feats.t) - feats.h.sum(axis=0)
+    d2 = (m / g.k1) * np.cross(V, U) - d1
+    d3 = (m / (g.k1**2 * g.k2)) * np.cross(force, U) + d2
+    d4 = (m**2 / (g.k1**2 * g.k2 * (g.k1 * g.k2 + g.k3))) * np.cross(force_rate, U) + d3
+    eta2 = m * (U @ V - target.v_d)
+    eta3 = force @ U / g.l2 + eta2
+    eta4 = U @ force_rate / (g.l2 * (g.l2 + g.l3)) + eta3
+    w1 = (g.k1**2 * g.k2 * (g.k1 * g.k2 + g.k3) / m**3) * (
+        m * np.cross(W, d3) - g.k1 * g.k2 * d3 - (g.k1 * g.k2 + g.k3 + g.k4) * d4
+    )
+    w2 = g.l2 * (g.l2 + g.l3) * (g.l2 * eta2 - g.l2 * eta3 - (g.l2 + g.l3 + g.l4) * eta4)
+    d2_force = U * w2 + np.cross(U, w1 + np.cross(W, np.cross(force_rate, U)))
+    b = -d2_force - 2.0 * Td * np.cross(W, F) - T * np.cross(W, np.cross(W, F))
+    sigma1, Y = U - F2, np.cross(F2, F)
+    sigma2 = F @ W / g.c1 + Y @ sigma1
+    tau_axial = (g.c1 * Y @ np.cross(W, sigma1) - g.c1 * Y @ np.cross(F2, W - F * (F @ W))
+                 - g.c1 * (g.c1 * Y @ Y + g.c2) * sigma2)
+    tau = np.cross(F, b) / T + tau_axial * F
+    return tau, F @ b, w1, w2, (d1, d2, d3, d4, eta2, eta3, eta4), (sigma1, sigma2, Y)
+
+
+def test_float_evaluation_of_the_law_matches_numpy(sc):
+    """control_law evaluates its 3-vector expressions on Python floats: the same values as numpy's, to rounding."""
+    rng = np.random.default_rng(7)
+    target, model = sc.control_target(), sc.model()
+    for _ in range(200):
+        V, W = rng.normal(scale=0.5, size=3), rng.normal(scale=0.5, size=3)
+        T, Td = rng.uniform(4, 8), rng.normal()
+        law, feats, r = _law_at(sc, rng.uniform([-3, -2, -5], [3, 2, -1]), rng.uniform(-0.3, 0.3, 3), V, W, T, Td)
+        tau, f, w1, w2, primary, secondary = _numpy_law(feats, r, V, W, T, Td, sc.gains, target, model)
+        close = {"rtol": 1e-12, "atol": 1e-12}
+        np.testing.assert_allclose(law.tau, tau, **close)
+        np.testing.assert_allclose([law.f, law.w2], [f, w2], **close)
+        np.testing.assert_allclose(law.w1, w1, **close)
+        e = law.primary
+        for got, want in zip((e.delta1, e.delta2, e.delta3, e.delta4, e.eta2, e.eta3, e.eta4), primary):
+            np.testing.assert_allclose(got, want, **close)
+        s = law.secondary
+        for got, want in zip((s.sigma1, s.sigma2, s.Y), secondary):
+            np.testing.assert_allclose(got, want, **close)
+        for got in (law.tau, law.w1, e.delta2, s.sigma1):
+            assert type(got) is np.ndarray and got.dtype == np.float64 and got.shape == (3,)
+        np.testing.assert_allclose(torque_from_tau(tau, W, model.inertia),
+                                   model.inertia @ tau + np.cross(W, model.inertia @ W), **close)
