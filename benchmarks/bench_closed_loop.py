@@ -36,7 +36,6 @@ runs the sim in real time x X (the app on its wall-clock control loop) instead o
 from __future__ import annotations
 
 import argparse
-import asyncio
 import cProfile
 import csv
 import io
@@ -231,14 +230,14 @@ def main() -> int:
     timers = install_timers(estimator) if args.timers and prof is None else None
     with sim:
         features = pixel_feature_source(sc, sim.info["ports"]["camera"])
-        from offboard.app import run_app
+        from offboard.app import run_app, run_event_loop
 
         coro = run_app(settings, controller=_controller(sc), feature_source=features, estimator=estimator)
         t0 = time.perf_counter()
         cpu0 = time.thread_time()
         if prof is not None:
             prof.enable()
-        summary = asyncio.run(coro)
+        summary = run_event_loop(coro)
         if prof is not None:
             prof.disable()
         cpu = time.thread_time() - cpu0

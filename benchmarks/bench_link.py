@@ -37,7 +37,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("MAVLINK20", "1")
 
-from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp  # noqa: E402
+from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp, run_event_loop  # noqa: E402
 from offboard.features import exact_features  # noqa: E402
 from offboard.mission import MissionConfig  # noqa: E402
 from offboard.setpoints import SetpointConfig  # noqa: E402
@@ -172,7 +172,7 @@ def main() -> int:
     p.add_argument("--servo", type=float, default=8.0, help="seconds of servo (vehicle time)")
     p.add_argument("--controller", choices=("ibvs", "fake"), default="ibvs")
     args = p.parse_args()
-    result = asyncio.run(bench(args))
+    result = run_event_loop(bench(args))
     print(json.dumps(result, indent=2))
     return 0
 

@@ -63,10 +63,10 @@ import struct
 import sys
 import time
 from collections import deque
-from collections.abc import AsyncIterable, AsyncIterator, Callable, Mapping
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Coroutine, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -102,6 +102,7 @@ from .takeoff import HoldGains
 from .timesync import TimesyncResponder
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_LANDED_STATE_ON_GROUND = 1
@@ -1381,6 +1382,16 @@ class OffboardApp:
         )
 
 
+def run_event_loop(main: Coroutine[Any, Any, T]) -> T:
+    """``asyncio.run(main)`` on uvloop's event loop where uvloop is installed (a dependency except on Windows:
+    its loop costs the 250 Hz lockstep a fraction of asyncio's), else on asyncio's own."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(main)
+    return uvloop.run(main)
+
+
 async def run_app(
     settings: AppSettings,
     *,
@@ -1421,4 +1432,5 @@ __all__ = [
     "flight_record",
     "load_app_settings",
     "run_app",
+    "run_event_loop",
 ]

@@ -9,7 +9,6 @@ the run folder. Everything else lives in the modules it names.
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import json
 import select
@@ -202,7 +201,7 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
         duration: float | None = None, records: Path = Path("runs"), api_port: int | None = None,
         status: bool = True) -> int:
     """Start the built-in simulator, fly ``scenario`` from its camera, write the run folder and figures."""
-    from .app import run_app
+    from .app import run_app, run_event_loop
 
     sc = load_scenario(scenario)
     if "camera" not in sc.raw:
@@ -220,7 +219,7 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
     with sim:
         print(f"simulator up: API link on udp {port}, GCS on udp {sim.gcs_port}, "
               f"camera on tcp {sim.info['ports']['camera']}")
-        summary = asyncio.run(run_app(settings, controller=_controller(sc),
+        summary = run_event_loop(run_app(settings, controller=_controller(sc),
                                       feature_source=pixel_feature_source(sc, sim.info["ports"]["camera"]),
                                       estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)
@@ -236,7 +235,7 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
     its frames are stamped at arrival on the vehicle clock that TIMESYNC on the app's link measures
     (:mod:`offboard.timesync`), minus ``camera_latency`` s; frames before the first reply are dropped.
     """
-    from .app import extract_in_thread, extractor_function, run_app
+    from .app import extract_in_thread, extractor_function, run_app, run_event_loop
     from .camera_sources import is_file, parse_source, videocapture_frames
 
     sc = load_scenario(scenario)
@@ -248,7 +247,7 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
         features = extract_in_thread(videocapture_frames(camera, realtime=True), extractor_function(extractor))
     else:
         features = live_feature_source(sc, camera, camera_latency)
-    summary = asyncio.run(run_app(settings, controller=_controller(sc), feature_source=features,
+    summary = run_event_loop(run_app(settings, controller=_controller(sc), feature_source=features,
                                   estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)
 
