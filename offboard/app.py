@@ -780,13 +780,13 @@ class Telemetry:
 
     def _on_attitude_quaternion(self, msg: Any) -> None:
         t = msg.time_boot_ms * 1e-3
-        q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-        n = float(np.linalg.norm(q))
+        q = [msg.q1, msg.q2, msg.q3, msg.q4]
+        n = math.hypot(*q)  # |q| (np.linalg.norm costs ~20x more on 4 floats)
         if not 0.5 < n < 1.5:
             self.rejected += 1
             return
         w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        if self._sample(AttitudeSample(t, q / n, np.array(w)), w, state=True):  # q is finite: 0.5 < |q| < 1.5
+        if self._sample(AttitudeSample(t, np.array(q) / n, np.array(w)), w, state=True):  # q is finite: 0.5 < |q| < 1.5
             self.attitude_at = self.listener.time()
 
     def _on_local_position_ned(self, msg: Any) -> None:
@@ -799,12 +799,11 @@ class Telemetry:
 
     def _on_odometry(self, msg: Any) -> None:
         t = msg.time_usec * 1e-6
-        q = np.array(msg.q, dtype=float)
-        n = float(np.linalg.norm(q))
+        n = math.hypot(*msg.q)
         if not 0.5 < n < 1.5:
             self.rejected += 1
             return
-        q = q / n
+        q = np.array(msg.q, dtype=float) / n
         values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         pos = np.array(values[:3])
         vel = np.array(values[3:6])
