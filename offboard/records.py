@@ -205,7 +205,7 @@ class RunRecorder:
                 *[f"{float(v):.6g}" for v in sp],
                 getattr(output, "status", ""),
                 *[f"{v:.4f}" for v in pos],
-                "" if d1 is None else f"{float(np.linalg.norm(d1)):.6g}",
+                "" if d1 is None else f"{math.hypot(*np.asarray(d1, dtype=float).tolist()):.6g}",  # |delta1|
             )
         )
         self.flush_if_due()
