@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import ipaddress
 import logging
+import operator
 import os
 import socket
 import struct
@@ -306,15 +307,28 @@ class MavLink:
                 self._peer = addr
                 self.connected.set()
         self.stats.rx_bytes += len(data)
+        good = self._datagram(data) if addr is not None else None
+        if good:  # whole packets of known types (the usual datagram): all good
+            for msg in good:
+                self._count_rx(msg, msg.get_type())
+        else:
+            good = self._parse(data, udp=addr is not None)
+        if self._held or self._buffered:
+            self._buffered.extend(good)
+        else:
+            self._dispatch(good)
+
+    def _parse(self, data: bytes, udp: bool) -> list[Any]:
+        """The good messages in ``data`` through pymavlink's robust parser; counts them and the bad bytes."""
         try:
-            msgs = (self._datagram(data) if addr is not None else None) or self._parser.parse_buffer(data) or []
+            msgs = self._parser.parse_buffer(data) or []
         except Exception as exc:  # robust parsing should not raise; never let a packet kill the link
             log.debug("parser raised %r; resetting the parser", exc)
             msgs = []
             self._reset_parser()
             self.stats.bad_packets += 1
             self.stats.bad_bytes += len(data)
-        if addr is not None and self._parser.buf_len() > 0:
+        if udp and self._parser.buf_len() > 0:
             # MAVLink over UDP never splits a packet across datagrams: a leftover is a truncated packet.
             self.stats.bad_packets += 1
             self.stats.bad_bytes += self._parser.buf_len()
@@ -330,10 +344,7 @@ class MavLink:
                 self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
             self._count_rx(msg, name)
             good.append(msg)
-        if self._held or self._buffered:
-            self._buffered.extend(good)
-        else:
-            self._dispatch(good)
+        return good
 
     def _dispatch(self, msgs: Any) -> None:
         """Record and hand on each of ``msgs`` (an iterable of good messages); the rest are buffered if a
@@ -399,8 +410,9 @@ class MavLink:
         st = self.stats
         st.rx_packets += 1
         st.by_type[name] = st.by_type.get(name, 0) + 1
-        key = (msg.get_srcSystem(), msg.get_srcComponent())
-        seq = msg.get_seq()
+        header = msg._header  # what get_srcSystem(), get_srcComponent() and get_seq() read
+        key = (header.srcSystem, header.srcComponent)
+        seq = header.seq
         last = self._last_seq.get(key)
         if last is not None:
             gap = (seq - last - 1) % 256
@@ -558,6 +570,9 @@ class _Layout:
         self.plain = sum(lengths) == len(lengths)  # no arrays: arguments are the wire fields reordered
         # per argument: (first wire item, count); count 1 for scalars and strings
         self.items = [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
+        first = [i for i, _ in self.items]
+        # the arguments of a plain layout in one call (itemgetter of one index returns the item, not a tuple)
+        self.arguments = operator.itemgetter(*first) if len(first) > 1 else lambda t: (t[first[0]],)
         self.strings = "s" in cls.unpacker.format
 
 
@@ -593,7 +608,7 @@ def _decode(data: bytes, start: int, end: int) -> Any | None:
         payload.extend(bytes(layout.size - len(payload)))
     t = layout.unpack(payload[: layout.size])
     if layout.plain:
-        args = [t[i] for i, _ in layout.items]
+        args = layout.arguments(t)
     else:
         args = [t[i] if n == 1 or isinstance(t[i], bytes) else list(t[i : i + n]) for i, n in layout.items]
     if layout.strings:

@@ -6,8 +6,10 @@ import asyncio
 import os
 import random
 import socket
+import struct
 import time
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -407,3 +409,33 @@ def test_a_datagram_of_packets_decodes_like_the_pymavlink_parser():
     unknown[7] = 0xFE  # a message id pymavlink does not know
     assert link._datagram(bytes(bad_crc)) is None and link._datagram(bytes(unknown)) is None
     assert link._datagram(datagram[:-1]) is None and link._datagram(b"\x00" + datagram) is None
+
+
+def test_every_message_type_decodes_like_pymavlink():
+    """The fast path on a packet of every type of the dialect, random payload bytes (NaNs, odd strings, zero tails
+    included): the same message object as pymavlink's parser makes, attribute for attribute."""
+    rng = np.random.default_rng(11)
+    link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
+
+    def same(a, b):
+        if isinstance(a, list | tuple):
+            return type(a) is type(b) and len(a) == len(b) and all(map(same, a, b))
+        if isinstance(a, mavlink.MAVLink_header):
+            return vars(a) == vars(b)
+        return a == b or (a != a and b != b)
+
+    for msg_id, cls in sorted(mavlink.mavlink_map.items()):
+        for tail in (0, 3):
+            payload = bytearray(rng.integers(0, 256, cls.unpacker.size, dtype=np.uint8).tobytes())
+            payload[len(payload) - tail :] = bytes(tail)
+            payload = payload.rstrip(b"\x00") or b"\x00"  # as a MAVLink 2 sender cuts it
+            header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, 7, 1, 1, msg_id & 0xFFFF, msg_id >> 16)
+            crc = mavlink.x25crc(header[1:] + payload)
+            crc.accumulate(bytes((cls.crc_extra,)))
+            packet = header + payload + struct.pack("<H", crc.crc)
+            (slow,) = mavlink.MAVLink(None).parse_buffer(packet)
+            (fast,) = link._datagram(packet)
+            assert type(fast) is type(slow), cls.msgname
+            assert vars(fast).keys() == vars(slow).keys(), cls.msgname
+            for k, v in vars(slow).items():
+                assert same(vars(fast)[k], v), (cls.msgname, k)
