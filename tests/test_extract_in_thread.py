@@ -46,8 +46,10 @@ def _workers():
     return sum(t.name == "extract" for t in threading.enumerate())
 
 
-def test_every_frame_of_a_slow_source_is_extracted_in_order():
-    results = _run(_frames(20, period=0.005), _extract())
+def test_every_frame_of_a_camera_paced_source_is_extracted_in_order():
+    """A frame waits in the slot until the thread takes it; only a newer one replaces it (a frame period, 33 ms
+    at 30 fps, covers the thread's wake-up on a loaded machine)."""
+    results = _run(_frames(20, period=0.033), _extract())
     assert [r.seq for r in results] == list(range(20))
     assert all(r.features.t == pytest.approx(0.01 * r.seq) for r in results)
     assert all(r.t_arrival is not None and 0.0 <= r.extract_ms < 1000.0 for r in results)
