@@ -328,7 +328,7 @@ def control_law(
     V, W = _floats(velocity), _floats(omega)
     U = features.U.tolist()
     q_star_body = _transposed_times(r, target.goal(features.t).tolist())  # q* is fixed in the world (Section II)
-    q = [sum(column) for column in zip(*features.h.tolist())]  # q = sum h_i, (10)
+    q = features.h.sum(axis=0).tolist()  # q = sum h_i, (10)
     delta1 = [a - b for a, b in zip(q_star_body, q)]  # (11)
     delta2, delta3, delta4, eta2, eta3, eta4 = _primary_errors(
         delta1, U, r, V, W, thrust, thrust_rate, gains, target, p
