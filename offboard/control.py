@@ -326,8 +326,8 @@ def control_law(
     thrust, thrust_rate = float(thrust), float(thrust_rate)
     r = rotation.tolist()
     V, W = _floats(velocity), _floats(omega)
-    U = features.U.tolist()
-    q_star_body = _transposed_times(r, target.goal(features.t).tolist())  # q* is fixed in the world (Section II)
+    U = _floats(features.U)
+    q_star_body = _transposed_times(r, _floats(target.goal(features.t)))  # q* is fixed in the world (Section II)
     q = features.h.sum(axis=0).tolist()  # q = sum h_i, (10)
     delta1 = [a - b for a, b in zip(q_star_body, q)]  # (11)
     delta2, delta3, delta4, eta2, eta3, eta4 = _primary_errors(
