@@ -308,10 +308,13 @@ async def extract_in_thread(
             post(FrameResult(features, getattr(frame, "seq", None), t_arrival, (time.perf_counter() - t0) * 1e3))
         post(None)
 
-    def end() -> None:
+    def end(drop: bool = False) -> None:
+        """No more frames; with ``drop`` the one waiting is not extracted either (nobody takes its result)."""
         nonlocal ended
         with changed:
             ended = True
+            if drop:
+                slot.clear()
             changed.notify()
 
     async def pump() -> None:
@@ -320,7 +323,7 @@ async def extract_in_thread(
                 with changed:
                     slot[:] = [(frame, time.perf_counter())]
                     changed.notify()
-        except BaseException as exc:
+        except Exception as exc:
             results.put_nowait(exc)
             raise
         finally:
@@ -337,7 +340,7 @@ async def extract_in_thread(
                 raise item
             yield item
     finally:
-        end()
+        end(drop=True)
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):  # a failure of the frames was raised above
             await task
