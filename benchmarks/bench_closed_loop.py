@@ -26,7 +26,9 @@ Figures:
   the top functions by own time and a few named totals (render, physics step, MAVLink send).
 
 ``--no-profile`` runs without cProfile (profiling slows both processes down by 1.3-2x); RTF and
-latency should be quoted from such a run. ``--timers`` (with ``--no-profile``) times the app's own work per
+latency should be quoted from such a run. The app runs on uvloop's event loop where it is installed, as
+``offboard fly`` does (``offboard.app.run_event_loop``), except under cProfile (asyncio's own loop: the
+profile sees its select and callbacks). ``--timers`` (with ``--no-profile``) times the app's own work per
 lockstep block with the thread's CPU clock around the named pieces (exclusive: a piece's time excludes the pieces it
 calls), and the event-loop thread's CPU time as a whole (the rest is the event loop itself). ``--speed X``
 runs the sim in real time x X (the app on its wall-clock control loop) instead of lockstep. ``--lockstep-lead N``
@@ -36,6 +38,7 @@ runs the sim in real time x X (the app on its wall-clock control loop) instead o
 from __future__ import annotations
 
 import argparse
+import asyncio
 import cProfile
 import csv
 import io
@@ -237,7 +240,9 @@ def main() -> int:
         cpu0 = time.thread_time()
         if prof is not None:
             prof.enable()
-        summary = run_event_loop(coro)
+        # as offboard fly runs (uvloop where installed); under cProfile asyncio's own loop, whose select and
+        # callbacks the profile can see (uvloop's are C code)
+        summary = run_event_loop(coro) if prof is None else asyncio.run(coro)
         if prof is not None:
             prof.disable()
         cpu = time.thread_time() - cpu0
