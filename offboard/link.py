@@ -565,6 +565,7 @@ class _Layout:
         self.cls = cls
         self.crc_extra = bytes((cls.crc_extra,))
         self.unpack = cls.unpacker.unpack
+        self.unpack_from = cls.unpacker.unpack_from
         self.size = cls.unpacker.size
         lengths = cls.lengths
         self.plain = sum(lengths) == len(lengths)  # no arrays: arguments are the wire fields reordered
@@ -603,10 +604,10 @@ def _decode(data: bytes, start: int, end: int) -> Any | None:
         check = x25.crc
     if check != crc:
         return None
-    payload = buf[10:-2]
-    if len(payload) < layout.size:  # MAVLink 2 drops trailing zeros
-        payload.extend(bytes(layout.size - len(payload)))
-    t = layout.unpack(payload[: layout.size])
+    if mlen >= layout.size:
+        t = layout.unpack_from(buf, 10)
+    else:  # MAVLink 2 drops trailing zeros
+        t = layout.unpack(buf[10:-2] + bytes(layout.size - mlen))
     if layout.plain:
         args = layout.arguments(t)
     else:
