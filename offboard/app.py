@@ -63,12 +63,13 @@ import math
 import signal
 import struct
 import sys
+import threading
 import time
 from collections import deque
-from collections.abc import AsyncIterable, AsyncIterator, Callable, Mapping
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Coroutine, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -104,6 +105,7 @@ from .takeoff import HoldGains
 from .timesync import TimesyncResponder
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_LANDED_STATE_ON_GROUND = 1
@@ -276,39 +278,73 @@ async def extract_in_thread(
 ) -> AsyncIterator[FrameResult]:
     """Run ``extractor(frame)`` in a worker thread for each frame (latest frame wins when it is slow).
 
-    A frame needs ``.t`` (vehicle time) and may have ``.seq``; the extractor gets the frame object.
+    A frame needs ``.t`` (vehicle time) and may have ``.seq``; the extractor gets the frame object. The thread
+    takes the newest frame from a one-frame slot and hands each result back with one ``call_soon_threadsafe``
+    (no executor future per frame: the event loop's share of a frame is then a third smaller); an exception of
+    the extractor, or of ``frames``, is raised here. ``extract_ms`` is the extractor's own time.
     """
     loop = asyncio.get_running_loop()
-    latest: list[Any] = []
-    ready = asyncio.Event()
-    finished = False
+    results: asyncio.Queue[FrameResult | BaseException | None] = asyncio.Queue()  # None: the frames ended
+    slot: list[tuple[Any, float]] = []  # the newest frame not taken yet, with its time.perf_counter() of arrival
+    ended = False  # no more frames will come (the source ended, or the iteration stopped)
+    changed = threading.Condition()
+
+    def post(item: FrameResult | BaseException | None) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody is waiting any more
+            loop.call_soon_threadsafe(results.put_nowait, item)
+
+    def work() -> None:
+        while True:
+            with changed:
+                while not slot and not ended:
+                    changed.wait()
+                if not slot:
+                    break
+                frame, t_arrival = slot.pop()
+            t0 = time.perf_counter()
+            try:
+                features = extractor(frame)
+            except BaseException as exc:  # raised in the consumer, as an awaited executor call would
+                post(exc)
+                return
+            post(FrameResult(features, getattr(frame, "seq", None), t_arrival, (time.perf_counter() - t0) * 1e3))
+        post(None)
+
+    def end(drop: bool = False) -> None:
+        """No more frames; with ``drop`` the one waiting is not extracted either (nobody takes its result)."""
+        nonlocal ended
+        with changed:
+            ended = True
+            if drop:
+                slot.clear()
+            changed.notify()
 
     async def pump() -> None:
-        nonlocal finished
-        async for frame in frames:
-            latest[:] = [(frame, time.perf_counter())]
-            ready.set()
-        finished = True
-        ready.set()
+        try:
+            async for frame in frames:
+                with changed:
+                    slot[:] = [(frame, time.perf_counter())]
+                    changed.notify()
+        except Exception as exc:
+            results.put_nowait(exc)
+            raise
+        finally:
+            end()
 
+    threading.Thread(target=work, name="extract", daemon=True).start()
     task = asyncio.create_task(pump())
     try:
         while True:
-            if finished and not latest:  # the source ended while the last frame was being extracted
+            item = await results.get()
+            if item is None:
                 return
-            await ready.wait()
-            ready.clear()
-            if not latest:
-                if finished:
-                    return
-                continue
-            (frame, t_arrival), latest[:] = latest[0], []
-            t0 = time.perf_counter()
-            features = await loop.run_in_executor(None, extractor, frame)
-            yield FrameResult(features, getattr(frame, "seq", None), t_arrival, (time.perf_counter() - t0) * 1e3)
+            if isinstance(item, BaseException):
+                raise item
+            yield item
     finally:
+        end(drop=True)
         task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
+        with contextlib.suppress(asyncio.CancelledError, Exception):  # a failure of the frames was raised above
             await task
 
 
@@ -793,13 +829,13 @@ class Telemetry:
 
     def _on_attitude_quaternion(self, msg: Any) -> None:
         t = msg.time_boot_ms * 1e-3
-        q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-        n = float(np.linalg.norm(q))
+        q = [msg.q1, msg.q2, msg.q3, msg.q4]
+        n = math.hypot(*q)  # |q| (np.linalg.norm costs ~20x more on 4 floats)
         if not 0.5 < n < 1.5:
             self.rejected += 1
             return
         w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        if self._sample(AttitudeSample(t, q / n, np.array(w)), w, state=True):  # q is finite: 0.5 < |q| < 1.5
+        if self._sample(AttitudeSample(t, np.array(q) / n, np.array(w)), w, state=True):  # q is finite: 0.5 < |q| < 1.5
             self.attitude_at = self.listener.time()
 
     def _on_local_position_ned(self, msg: Any) -> None:
@@ -812,12 +848,11 @@ class Telemetry:
 
     def _on_odometry(self, msg: Any) -> None:
         t = msg.time_usec * 1e-6
-        q = np.array(msg.q, dtype=float)
-        n = float(np.linalg.norm(q))
+        n = math.hypot(*msg.q)
         if not 0.5 < n < 1.5:
             self.rejected += 1
             return
-        q = q / n
+        q = np.array(msg.q, dtype=float) / n
         values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         pos = np.array(values[:3])
         vel = np.array(values[3:6])
@@ -1398,6 +1433,16 @@ class OffboardApp:
         )
 
 
+def run_event_loop(main: Coroutine[Any, Any, T]) -> T:
+    """``asyncio.run(main)`` on uvloop's event loop where uvloop is installed (a dependency except on Windows:
+    its loop costs the 250 Hz lockstep a fraction of asyncio's), else on asyncio's own."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(main)
+    return uvloop.run(main)
+
+
 async def run_app(
     settings: AppSettings,
     *,
@@ -1438,4 +1483,5 @@ __all__ = [
     "flight_record",
     "load_app_settings",
     "run_app",
+    "run_event_loop",
 ]
