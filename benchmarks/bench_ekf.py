@@ -151,10 +151,11 @@ def fly_stream(duration: float = 8.0) -> tuple[list, dict[str, float]]:
                     calls.append(ImuSample(round(imu.t * 1e6) * 1e-6, imu.accel, imu.gyro))
                     t_imu = imu.t
                 elif n == "ATTITUDE_QUATERNION":
-                    calls.append(AttitudeSample(t_att_us // 1000 * 1e-3, att.quaternion, imu.gyro))
+                    calls.append(AttitudeSample(t_att_us // 1000 * 1000 * 1e-6, att.quaternion, imu.gyro))
                     _first(late, "attitude", att.t, t_imu)
                 elif n == "LOCAL_POSITION_NED":
-                    calls.append(PositionSample(round(vel.t * 1e6) // 1000 * 1e-3, np.zeros(3), vel.velocity_ned))
+                    t_vel_ms = round(vel.t * 1e6) // 1000
+                    calls.append(PositionSample(t_vel_ms * 1000 * 1e-6, np.zeros(3), vel.velocity_ned))
                     _first(late, "velocity", vel.t, t_imu)
                 else:
                     v_body = quat_to_rot(att.quaternion).T @ vel.velocity_ned

@@ -714,6 +714,13 @@ class RunSummary:
 # -- the app ---------------------------------------------------------------------------------------
 
 
+def ms_to_s(time_boot_ms: int) -> float:
+    """A ``time_boot_ms`` stamp in seconds, the very float its instant gives in ``time_usec`` (``us * 1e-6``):
+    ``ms * 1e-3`` is one bit off for about a third of the stamps, so an ATTITUDE_QUATERNION stamped with the
+    HIGHRES_IMU's instant would look a few 1e-17 s apart from it to the EKF (a split step, no shortcut)."""
+    return time_boot_ms * 1000 * 1e-6
+
+
 class TelemetryListener:
     """What :class:`Telemetry` hands on, and the clock it stamps arrivals with: a small explicit interface
     (``OffboardApp`` acts on it; ``offboard.replay`` feeds the estimator and keeps the parameters). Every
@@ -815,7 +822,7 @@ class Telemetry:
         self.listener.on_statustext(int(msg.severity), text)
 
     def _on_system_time(self, msg: Any) -> None:
-        t = msg.time_boot_ms * 1e-3
+        t = ms_to_s(msg.time_boot_ms)
         self._clock(t)
         self.listener.on_step_marker(t)
 
@@ -828,7 +835,7 @@ class Telemetry:
         self._sample(ImuSample(t, np.array(acc), np.array(gyro)), acc + gyro, state=True)
 
     def _on_attitude_quaternion(self, msg: Any) -> None:
-        t = msg.time_boot_ms * 1e-3
+        t = ms_to_s(msg.time_boot_ms)
         q = [msg.q1, msg.q2, msg.q3, msg.q4]
         n = math.hypot(*q)  # |q| (np.linalg.norm costs ~20x more on 4 floats)
         if not 0.5 < n < 1.5:
@@ -839,7 +846,7 @@ class Telemetry:
             self.attitude_at = self.listener.time()
 
     def _on_local_position_ned(self, msg: Any) -> None:
-        t = msg.time_boot_ms * 1e-3
+        t = ms_to_s(msg.time_boot_ms)
         values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
         pos, vel = np.array(values[:3]), np.array(values[3:])
         if all(map(math.isfinite, values)):

@@ -59,6 +59,7 @@ from .app import (
     TelemetryEstimator,
     TelemetryListener,
     VehicleState,
+    ms_to_s,
 )
 from .config import ConfigError, Fields
 from .features import FeaturesLost, LineFeatures
@@ -506,7 +507,7 @@ def setpoint_values(msg: Any) -> tuple[float, float, float, float]:
 
 def setpoint_stamp(msg: Any) -> float:
     if msg.get_type() == "SET_ATTITUDE_TARGET":
-        return msg.time_boot_ms * 1e-3
+        return ms_to_s(msg.time_boot_ms)
     return msg.time_usec * 1e-6
 
 
@@ -817,7 +818,7 @@ def replay(
                     if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
                         ref_att = tuple(float(x) for x in rot_to_euler(quat_to_rot(q / np.linalg.norm(q))))
                     e = est.estimate()
-                    t_att = r.msg.time_boot_ms * 1e-3
+                    t_att = ms_to_s(r.msg.time_boot_ms)
                     if e is not None and t_att - last_point_t >= 0.02 - 1e-9:
                         last_point_t = t_att
                         v_ned = e.rotation @ e.velocity

@@ -6,7 +6,15 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.app import MAV_FRAME_BODY_FRD, AttitudeSample, OdometrySample, Telemetry, TelemetryListener
+from offboard.app import (
+    MAV_FRAME_BODY_FRD,
+    AttitudeSample,
+    ImuSample,
+    OdometrySample,
+    Telemetry,
+    TelemetryListener,
+    ms_to_s,
+)
 
 
 class _Samples(TelemetryListener):
@@ -42,3 +50,19 @@ def test_quaternions_are_normalised_like_numpy_and_implausible_ones_rejected():
     rejected = tel.rejected
     tel(_message(mavlink.MAVLink_attitude_quaternion_message(10, math.nan, 0, 0, 0, 0, 0, 0)))
     assert tel.rejected == rejected + 1 and not out.samples
+
+
+def test_a_millisecond_stamp_is_the_same_float_as_its_instant_in_microseconds():
+    """ATTITUDE_QUATERNION (time_boot_ms) and HIGHRES_IMU (time_usec) of one instant reach the EKF equal."""
+    ms = np.arange(0, 200_000)
+    assert all(ms_to_s(int(m)) == int(m) * 1000 * 1e-6 for m in ms[::7])
+    assert sum(int(m) * 1e-3 != int(m) * 1000 * 1e-6 for m in ms[:3000]) > 300  # what ms * 1e-3 would give
+    out = _Samples()
+    tel = Telemetry((1, 1), out)
+    for t_ms in (7, 9, 13, 14, 1236):  # ms * 1e-3 differs from us * 1e-6 at each of these
+        tel(_message(mavlink.MAVLink_highres_imu_message(t_ms * 1000, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                         0b111111)))
+        tel(_message(mavlink.MAVLink_attitude_quaternion_message(t_ms, 1, 0, 0, 0, 0, 0, 0)))
+    imu = [x.t for x in out.samples if isinstance(x, ImuSample)]
+    att = [x.t for x in out.samples if isinstance(x, AttitudeSample)]
+    assert len(imu) == len(att) == 5 and imu == att
