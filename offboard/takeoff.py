@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import vee
+from .geometry import cross, vee
 
 E3 = np.array([0.0, 0.0, 1.0])
 
@@ -50,13 +50,13 @@ def desired_rotation(thrust_dir: np.ndarray, yaw: float) -> np.ndarray:
     """Body z along ``thrust_dir`` (unit, NED, pointing *down* at hover), body x toward ``yaw``."""
     b3 = thrust_dir / np.linalg.norm(thrust_dir)
     b1c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    b2 = np.cross(b3, b1c)
+    b2 = cross(b3, b1c)
     n = np.linalg.norm(b2)
     if n < 1e-6:  # thrust horizontal along the heading: pick any
-        b2 = np.cross(b3, np.array([0.0, 1.0, 0.0]))
+        b2 = cross(b3, np.array([0.0, 1.0, 0.0]))
         n = np.linalg.norm(b2)
     b2 /= n
-    b1 = np.cross(b2, b3)
+    b1 = cross(b2, b3)
     return np.column_stack((b1, b2, b3))
 
 
@@ -97,5 +97,5 @@ class PoseHold:
         e_r = 0.5 * vee(r_d.T @ rotation - rotation.T @ r_d)
         w_d = -g.k_att * e_r
         tau = g.k_rate * (w_d - omega)
-        torque = self.inertia @ tau + np.cross(omega, self.inertia @ omega)
+        torque = self.inertia @ tau + cross(omega, self.inertia @ omega)
         return HoldOutput(t, max(thrust, 0.0), 0.0, tau, torque, status)
