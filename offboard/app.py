@@ -124,6 +124,7 @@ DEFAULT_STREAMS: dict[str, float] = {
     "LOCAL_POSITION_NED": 50.0,
     "ODOMETRY": 50.0,
     "EXTENDED_SYS_STATE": 5.0,
+    "ATTITUDE": 0.0,  # stopped on our link: ATTITUDE_QUATERNION carries the same
 }
 
 
