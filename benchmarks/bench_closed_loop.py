@@ -6,6 +6,12 @@
     python benchmarks/bench_closed_loop.py --no-profile --timers          # the app's CPU per 4 ms block
     python benchmarks/bench_closed_loop.py --no-profile --speed 1         # real time instead of lockstep
     python benchmarks/bench_closed_loop.py --servo 8 --no-profile --lockstep-lead 1  # sim a block ahead
+    python benchmarks/bench_closed_loop.py --servo 8 --no-profile --scenario paper_ideal_pixels_latency
+
+With the paper's ideal camera (no latency) each frame's features act in the block of its exposure, so every
+frame is a serial render -> stream -> extract chain that the sim and the app both wait for; with a camera
+latency (``[camera] exposure_latency_s``, 20 ms in paper_ideal_pixels_latency) the frame is rendered and
+extracted while the flight goes on, and only the control loop's own cost per block is left.
 
 What it runs is ``offboard fly`` (offboard/fly.py) piece by piece: the built-in simulator as a child
 process in lockstep (``SimulatorProcess``), the app's settings (``app_settings``, clock "lockstep"),
