@@ -263,7 +263,8 @@ def main() -> int:
         "scenario": sc.name, "profiled": not args.no_profile, "servo_sim_s": sim_s, "servo_wall_s": servo_wall,
         "rtf_servo": rtf, "run_sim_s": t_last, "run_wall_s": wall, "rtf_run": t_last / wall,
         "control_steps": summary.control_steps, "frames": summary.frames, "features_lost": summary.features_lost,
-        "frame_triggers": summary.frame_triggers, "frames_dropped": summary.frame_triggers - summary.frames,
+        "frame_triggers": summary.frame_triggers, "frames_not_due": summary.frames_not_due,
+        "frames_dropped": summary.frame_triggers - summary.frames - summary.frames_not_due,
         "frame_wait_timeouts": summary.frame_wait_timeouts, "lockstep": lockstep, "speed": args.speed,
         "lockstep_lead": args.lockstep_lead if lockstep else None,
         "app_thread_cpu_ms_per_step": cpu / summary.control_steps * 1e3 if summary.control_steps else None,
@@ -277,8 +278,9 @@ def main() -> int:
     print(f"whole run (take-off included): {t_last:.2f} sim s in {wall:.2f} wall s -> RTF {t_last / wall:.2f}; "
           f"servo {total_sim:.2f} s, {summary.control_steps} control steps, {summary.frames} frames "
           f"({summary.features_lost} without features)")
-    print(f"frames: {summary.frame_triggers} announced by the sim, {summary.frames} extracted "
-          f"({summary.frame_triggers - summary.frames} dropped), "
+    print(f"frames: {summary.frame_triggers} announced by the sim, {summary.frames} extracted and used, "
+          f"{summary.frames_not_due} not due by the end of the run, "
+          f"{summary.frame_triggers - summary.frames - summary.frames_not_due} dropped, "
           f"{summary.frame_wait_timeouts} lockstep waits timed out")
     for name, d in (("frame -> setpoint", lf), ("telemetry -> setpoint", lt)):
         if d:

@@ -706,6 +706,7 @@ class RunSummary:
     run_dir: str | None
     frame_triggers: int = 0  # frames the vehicle announced (CAMERA_TRIGGER)
     frame_wait_timeouts: int = 0  # lockstep: markers answered without an announced frame's features
+    frames_not_due: int = 0  # lockstep: announced frames whose features were not due by the last answer (not used)
 
     @property
     def ok(self) -> bool:
@@ -957,6 +958,7 @@ class OffboardApp:
         self.frames = 0
         self.features_lost = 0
         self.frame_triggers = 0  # frames the vehicle announced (CAMERA_TRIGGER)
+        self.frames_not_due = 0  # lockstep: of those, not due by the last answer (counted at the end)
         self.frame_wait_timeouts = 0  # lockstep: markers answered without the announced frame's features
         self.lat_state = LatencyMeter()
         self.lat_frame = LatencyMeter()
@@ -1124,7 +1126,10 @@ class OffboardApp:
         finally:
             if self._frame_wait is not None:
                 self._frame_wait.cancel()
-            self._features_due(math.inf)  # recorded and counted, though no answer used them
+            # lockstep: frames not due by the last answer (the sim a block ahead, a camera latency) are left out
+            # of the records, whether or not their features came in before the end, so the records do not
+            # depend on that race
+            self.frames_not_due = len(self._triggers) + len(self._feature_queue)
             for task in tasks:
                 task.cancel()
             for task in tasks:
@@ -1438,6 +1443,7 @@ class OffboardApp:
             run_dir=str(self.recorder.folder) if self.recorder is not None else None,
             frame_triggers=self.frame_triggers,
             frame_wait_timeouts=self.frame_wait_timeouts,
+            frames_not_due=self.frames_not_due,
         )
 
 

@@ -77,9 +77,12 @@ def test_two_lockstep_pixel_runs_send_the_same_setpoints(tmp_path, lead, scenari
     for summary, run_dir, sim_log in runs:
         assert summary.outcome == "completed", summary
         assert "servo" in [d for _, d, _ in summary.transitions]
-        # every frame the sim announced was extracted: consecutive frame numbers, nothing timed out
+        # every frame the sim announced was extracted and used: consecutive frame numbers, nothing timed out -
+        # but those not due by the last answer (rendered in the block the sim ran ahead, or within the camera's
+        # latency of the end)
         seqs = [int(s) for _, s, _ in frames(run_dir)]
-        assert summary.frames == summary.frame_triggers == len(seqs) > 25 * SERVO
+        assert summary.frames == len(seqs) > 25 * SERVO
+        assert summary.frames + summary.frames_not_due == summary.frame_triggers and summary.frames_not_due <= 2
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and summary.frame_wait_timeouts == 0
         assert "running on in real time" not in sim_log  # every marker was answered in time
         ans = answers(run_dir)
