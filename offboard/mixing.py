@@ -17,6 +17,7 @@ these against ``r x F``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,7 @@ class X4Mixer:
         self.m_inv = np.linalg.inv(self.m)
         self.t_min = t_min
         self.t_max = t_max
+        self._m_inv_rows = tuple(tuple(float(v) for v in row) for row in self.m_inv)  # for allocate_floats
 
     @property
     def limited(self) -> bool:
@@ -95,6 +97,24 @@ class X4Mixer:
         rotors = np.clip(base + b * yaw, lo, hi)
         t_out, g_out = self.wrench(rotors)
         return Allocation(rotors, t_out, g_out, True)
+
+    def allocate_floats(
+        self, thrust: float, torque: tuple[float, float, float]
+    ) -> tuple[tuple[float, ...], float, tuple[float, ...], bool]:
+        """:meth:`allocate` in floats for a flight controller's step: ``(rotor_thrusts, thrust, torque,
+        saturated)``. A demand inside the limits (or without limits) is passed through, with the rotor
+        thrusts of the inverse of (62)-(65) written out; one that is not goes through :meth:`allocate`."""
+        g1, g2, g3 = torque
+        raw = tuple(a * thrust + b * g1 + c * g2 + d * g3 for a, b, c, d in self._m_inv_rows)
+        lo, hi = self.t_min, self.t_max
+        if lo is None and hi is None:
+            return raw, thrust, (g1, g2, g3), False
+        lo = -math.inf if lo is None else lo
+        hi = math.inf if hi is None else hi
+        if min(raw) >= lo - 1e-12 and max(raw) <= hi + 1e-12:
+            return tuple(min(max(r, lo), hi) for r in raw), thrust, (g1, g2, g3), False
+        a = self.allocate(thrust, np.array(torque))
+        return tuple(a.rotor_thrusts.tolist()), a.thrust, tuple(a.torque.tolist()), True
 
 
 def _largest_fraction(base: np.ndarray, step: np.ndarray, lo: float, hi: float) -> float:

@@ -359,9 +359,9 @@ class Vehicle:
         self.have_taken_off = False
         self.ground_since: float | None = None
         self.battery = 1.0
-        self.rotor_thrusts = np.zeros(4)
+        self._rotor_thrusts: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
         self.thrust = 0.0  # achieved collective thrust, N
-        self.torque = np.zeros(3)
+        self._torque: tuple[float, ...] = (0.0, 0.0, 0.0)
         self.saturated = False
         self._rate_integ = [0.0, 0.0, 0.0]
         self._pos = _PosCtl()
@@ -387,6 +387,16 @@ class Vehicle:
     def yaw(self) -> float:
         r = self.state.rotation
         return math.atan2(r[1, 0], r[0, 0])
+
+    @property
+    def rotor_thrusts(self) -> np.ndarray:
+        """The rotor thrusts of the last step, N, order (fr, fl, rr, rl)."""
+        return np.array(self._rotor_thrusts)
+
+    @property
+    def torque(self) -> np.ndarray:
+        """The achieved body torque of the last step, N m."""
+        return np.array(self._torque)
 
     @property
     def hover_thrust_n(self) -> float:
@@ -584,26 +594,27 @@ class Vehicle:
                     self._disarm("auto preflight disarming")
 
     # -- controllers ------------------------------------------------------------------------------------
-    def _rate_control(self, rates_sp: np.ndarray, dt: float) -> np.ndarray:
+    def _rate_control(self, rates_sp: np.ndarray, dt: float) -> tuple[float, float, float]:
         """Rate PI with gyroscopic feed-forward: ``I (kp e + ki int e) + w x I w`` (scalar arithmetic on
         purpose: this runs every physics step, numpy on 3-vectors is several times slower)."""
         p = self.params.values
-        kp = (p["SIM_RATE_RP_P"], p["SIM_RATE_RP_P"], p["SIM_RATE_Y_P"])
-        ki = (p["SIM_RATE_RP_I"], p["SIM_RATE_RP_I"], p["SIM_RATE_Y_I"])
+        kp_rp, kp_y = p["SIM_RATE_RP_P"], p["SIM_RATE_Y_P"]
+        ki_rp, ki_y = p["SIM_RATE_RP_I"], p["SIM_RATE_Y_I"]
         w1, w2, w3 = self.state.omega.tolist()
-        sp = rates_sp.tolist()
-        err = [sp[0] - w1, sp[1] - w2, sp[2] - w3]
-        integ = self._rate_integ
+        s1, s2, s3 = rates_sp.tolist()
+        e1, e2, e3 = s1 - w1, s2 - w2, s3 - w3
+        i1, i2, i3 = self._rate_integ
         if not self.on_ground and not self.saturated:
-            integ = [min(max(integ[i] + err[i] * dt, -0.5), 0.5) for i in range(3)]
-            self._rate_integ = integ
+            i1 = min(max(i1 + e1 * dt, -0.5), 0.5)
+            i2 = min(max(i2 + e2 * dt, -0.5), 0.5)
+            i3 = min(max(i3 + e3 * dt, -0.5), 0.5)
+            self._rate_integ = [i1, i2, i3]
         ix, iy, iz = self.plant._inertia  # diagonal (the plant refuses any other)
-        u = [kp[i] * err[i] + ki[i] * integ[i] for i in range(3)]
-        return np.array([
-            ix * u[0] + (w2 * (iz * w3) - w3 * (iy * w2)),
-            iy * u[1] + (w3 * (ix * w1) - w1 * (iz * w3)),
-            iz * u[2] + (w1 * (iy * w2) - w2 * (ix * w1)),
-        ])  # fmt: skip
+        return (
+            ix * (kp_rp * e1 + ki_rp * i1) + (w2 * (iz * w3) - w3 * (iy * w2)),
+            iy * (kp_rp * e2 + ki_rp * i2) + (w3 * (ix * w1) - w1 * (iz * w3)),
+            iz * (kp_y * e3 + ki_y * i3) + (w1 * (iy * w2) - w2 * (ix * w1)),
+        )
 
     def _attitude_control(self, q_sp: np.ndarray, rates_ff: np.ndarray) -> np.ndarray:
         p = self.params
@@ -663,15 +674,16 @@ class Vehicle:
         r = np.array([[b1[0], b2[0], b3[0]], [b1[1], b2[1], b3[1]], [b1[2], b2[2], b3[2]]])
         return rot_to_quat(r), thrust_n * p["MPC_THR_HOVER"] / self.hover_thrust_n
 
-    def _wrench_demand(self, dt: float) -> tuple[float, np.ndarray]:
+    def _wrench_demand(self, dt: float) -> tuple[float, tuple[float, float, float]]:
         """(collective thrust N, body torque N m) the flight controller asks for at this step."""
         if not self.armed:
-            return 0.0, np.zeros(3)
+            return 0.0, _NO_TORQUE
         mode = self.mode
         if mode == Mode.OFFBOARD:
             sp = self.setpoint
             if isinstance(sp, TorqueThrust):
-                return float(sp.thrust), np.asarray(sp.torque, float)
+                g1, g2, g3 = (float(g) for g in sp.torque)
+                return float(sp.thrust), (g1, g2, g3)
             if isinstance(sp, RatesThrust):
                 return self.thrust_from_normalised(sp.thrust), self._rate_control(sp.rates, dt)
             if isinstance(sp, AttitudeThrust):
@@ -684,10 +696,10 @@ class Vehicle:
                 q_sp, u = self._position_control(sp.position, sp.velocity, yaw, dt)
                 rates = self._attitude_control(q_sp, np.zeros(3))
                 return self.thrust_from_normalised(u), self._rate_control(rates, dt)
-            return 0.0, np.zeros(3)
+            return 0.0, _NO_TORQUE
         # AUTO modes
         if mode == Mode.HOLD and self.on_ground:
-            return 0.0, np.zeros(3)  # armed on the ground in Hold: idle, as PX4
+            return 0.0, _NO_TORQUE  # armed on the ground in Hold: idle, as PX4
         pos_sp = self._hold_pos.copy()
         vel_ff = None
         if mode == Mode.TAKEOFF:
@@ -729,9 +741,7 @@ class Vehicle:
         dt = self.config.dt if dt is None else dt
         self._supervise()
         thrust, torque = self._wrench_demand(dt)
-        alloc = self.mixer.allocate(thrust, torque)
-        self.rotor_thrusts = alloc.rotor_thrusts
-        self.thrust, self.torque, self.saturated = alloc.thrust, alloc.torque, alloc.saturated
+        self._rotor_thrusts, self.thrust, self._torque, self.saturated = self.mixer.allocate_floats(thrust, torque)
         if self.armed and self.battery > self.params["SIM_BAT_MIN_PCT"] / 100.0:
             self.battery = max(self.params["SIM_BAT_MIN_PCT"] / 100.0, self.battery - dt / self.params["SIM_BAT_DRAIN"])
         g = self.vp.gravity
@@ -747,7 +757,7 @@ class Vehicle:
                 self._specific_force = self._measured_specific_force()
                 self._draw_imu_noise()
                 return
-        self.state = self.plant.step_wrench(self.state, dt, self.thrust, self.torque)  # the achieved wrench
+        self.state = self.plant.step_wrench(self.state, dt, self.thrust, self._torque)  # the achieved wrench
         self.t = self.state.time
         if self.armed and not self.have_taken_off and self.state.position[2] < self.config.ground_z - 0.05:
             self.have_taken_off = True
@@ -759,6 +769,7 @@ class Vehicle:
 
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False  # shared: the noise of a noiseless IMU
+_NO_TORQUE = (0.0, 0.0, 0.0)
 
 
 def _wrap(a: float) -> float:

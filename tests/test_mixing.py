@@ -60,3 +60,23 @@ def test_allocation_clips_impossible_total_thrust():
     np.testing.assert_allclose(a.rotor_thrusts, 3.0)
     a = X4Mixer(D, KAPPA, 0.0, 3.0).allocate(-1.0, np.zeros(3))
     np.testing.assert_allclose(a.rotor_thrusts, 0.0)
+
+
+@pytest.mark.parametrize(("t_min", "t_max"), [(None, None), (0.0, 3.0), (None, 3.0), (0.5, None)])
+def test_allocate_floats_is_allocate(t_min, t_max):
+    """The vehicle's float path against the numpy allocation: feasible, saturated and unlimited demands."""
+    mixer = X4Mixer(D, KAPPA, t_min, t_max)
+    rng = np.random.default_rng(7)
+    seen = set()
+    for _ in range(300):
+        thrust = float(rng.uniform(-2.0, 16.0))
+        torque = rng.normal(0.0, [0.4, 0.4, 0.02]) * rng.choice([0.01, 1.0])
+        ref = mixer.allocate(thrust, torque)
+        rotors, t, g, saturated = mixer.allocate_floats(thrust, tuple(torque.tolist()))
+        assert saturated == ref.saturated
+        seen.add(saturated)
+        np.testing.assert_allclose(rotors, ref.rotor_thrusts, rtol=0.0, atol=1e-12)
+        assert t == pytest.approx(ref.thrust, rel=0.0, abs=1e-12)
+        np.testing.assert_allclose(g, ref.torque, rtol=0.0, atol=1e-12)
+        assert all(type(v) is float for v in (*rotors, t, *g))
+    assert seen == ({False} if t_min is None and t_max is None else {False, True})
