@@ -105,7 +105,13 @@ class X4Mixer:
         saturated)``. A demand inside the limits (or without limits) is passed through, with the rotor
         thrusts of the inverse of (62)-(65) written out; one that is not goes through :meth:`allocate`."""
         g1, g2, g3 = torque
-        raw = tuple(a * thrust + b * g1 + c * g2 + d * g3 for a, b, c, d in self._m_inv_rows)
+        (a1, b1, c1, d1), (a2, b2, c2, d2), (a3, b3, c3, d3), (a4, b4, c4, d4) = self._m_inv_rows
+        raw = (
+            a1 * thrust + b1 * g1 + c1 * g2 + d1 * g3,
+            a2 * thrust + b2 * g1 + c2 * g2 + d2 * g3,
+            a3 * thrust + b3 * g1 + c3 * g2 + d3 * g3,
+            a4 * thrust + b4 * g1 + c4 * g2 + d4 * g3,
+        )
         lo, hi = self.t_min, self.t_max
         if lo is None and hi is None:
             return raw, thrust, (g1, g2, g3), False

@@ -87,17 +87,20 @@ class Mode(IntEnum):
 
     @property
     def main_sub(self) -> tuple[int, int]:
-        return {
-            Mode.HOLD: (MainMode.AUTO, AutoSubMode.LOITER),
-            Mode.TAKEOFF: (MainMode.AUTO, AutoSubMode.TAKEOFF),
-            Mode.LAND: (MainMode.AUTO, AutoSubMode.LAND),
-            Mode.OFFBOARD: (MainMode.OFFBOARD, 0),
-        }[self]
+        return _MAIN_SUB[self]
 
     @property
     def custom_mode(self) -> int:
-        main, sub = self.main_sub
-        return (int(main) << 16) | (int(sub) << 24)
+        return _CUSTOM_MODE[self]  # main << 16 | sub << 24 (read every step: looked up, not computed)
+
+
+_MAIN_SUB: dict[Mode, tuple[int, int]] = {
+    Mode.HOLD: (MainMode.AUTO, AutoSubMode.LOITER),
+    Mode.TAKEOFF: (MainMode.AUTO, AutoSubMode.TAKEOFF),
+    Mode.LAND: (MainMode.AUTO, AutoSubMode.LAND),
+    Mode.OFFBOARD: (MainMode.OFFBOARD, 0),
+}
+_CUSTOM_MODE = {mode: (int(main) << 16) | (int(sub) << 24) for mode, (main, sub) in _MAIN_SUB.items()}
 
 
 def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
@@ -404,14 +407,15 @@ class Vehicle:
 
     def thrust_from_normalised(self, u: float) -> float:
         """The thrust curve: ``T = m g u / MPC_THR_HOVER`` for ``u`` clipped to [0, 1]."""
-        return self.hover_thrust_n * min(max(u, 0.0), 1.0) / self.params["MPC_THR_HOVER"]
+        return self.hover_thrust_n * min(max(u, 0.0), 1.0) / self.params.values["MPC_THR_HOVER"]
 
     @property
     def full_thrust_n(self) -> float:
         return self.thrust_from_normalised(1.0)
 
     def offboard_available(self) -> bool:
-        return self.last_setpoint_t is not None and self.t - self.last_setpoint_t <= self.params["COM_OF_LOSS_T"]
+        last = self.last_setpoint_t
+        return last is not None and self.t - last <= self.params.values["COM_OF_LOSS_T"]
 
     @property
     def landed_state(self) -> LandedState:
@@ -742,8 +746,9 @@ class Vehicle:
         self._supervise()
         thrust, torque = self._wrench_demand(dt)
         self._rotor_thrusts, self.thrust, self._torque, self.saturated = self.mixer.allocate_floats(thrust, torque)
-        if self.armed and self.battery > self.params["SIM_BAT_MIN_PCT"] / 100.0:
-            self.battery = max(self.params["SIM_BAT_MIN_PCT"] / 100.0, self.battery - dt / self.params["SIM_BAT_DRAIN"])
+        p = self.params.values
+        if self.armed and self.battery > p["SIM_BAT_MIN_PCT"] / 100.0:
+            self.battery = max(p["SIM_BAT_MIN_PCT"] / 100.0, self.battery - dt / p["SIM_BAT_DRAIN"])
         g = self.vp.gravity
         if self.on_ground:
             # Lift-off once the vertical thrust beats the weight; until then the ground holds it.
