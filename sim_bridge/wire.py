@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import binascii
 import inspect
+import operator
 import struct
 from typing import Any
 
 _REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-_HEADER = struct.Struct("<BBBBBBBHB")  # STX, len, incompat, compat, seq, sysid, compid, msgid (24 bit)
 _CRC = struct.Struct("<H")
 STX2 = 0xFD
+_STX2 = bytes((STX2,))
 
 
 def crc_mcrf4xx(data: bytes) -> int:
@@ -48,13 +49,15 @@ class Packer:
         self._extra = bytes([cls.crc_extra])
         self._plan = _wire_plan(cls)
         self._plain = all(k == 0 for _, k in self._plan)
-        self._order = [i for i, _ in self._plan]
+        # the wire order of a message without array fields, picked from the arguments in C
+        self._wire_order = operator.itemgetter(*(i for i, _ in self._plan)) if self._plain else None
+        self._msg_id_bytes = struct.pack("<I", self.msg_id)[:3]  # 24-bit little-endian
 
     def pack(self, mav: Any, *args: Any) -> bytes:
         if len(args) < self._n_args:
             args += self._defaults[len(args) - self._n_args :]
-        if self._plain:
-            values: list[Any] = [args[i] for i in self._order]
+        if self._wire_order is not None:
+            values = self._wire_order(args)
         else:
             values = []
             for i, k in self._plan:
@@ -65,10 +68,9 @@ class Packer:
         payload = self._struct.pack(*values).rstrip(b"\0") or b"\0"  # MAVLink 2 trailing-zero truncation
         seq = mav.seq
         mav.seq = (seq + 1) % 256
-        mid = self.msg_id
-        head = _HEADER.pack(STX2, len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF, mid >> 16)
-        body = head + payload
-        packet = body + _CRC.pack(crc_mcrf4xx(body[1:] + self._extra))
+        # the header after STX: len, incompat, compat, seq, sysid, compid, msgid; the CRC covers it and the payload
+        body = bytes((len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent)) + self._msg_id_bytes + payload
+        packet = _STX2 + body + _CRC.pack(crc_mcrf4xx(body + self._extra))
         mav.total_packets_sent += 1
         mav.total_bytes_sent += len(packet)
         return packet
