@@ -142,3 +142,28 @@ def test_rates_latency_and_stamps():
 def test_disabled_sources_produce_nothing():
     samples = _stream(SensorConfig(attitude_rate=0.0, velocity_rate=0.0), 5, n=100)
     assert samples and all(s.kind == "imu" for s in samples)
+
+
+def test_imu_float_path_is_the_numpy_formulas():
+    """ImuModel.sample (floats) against the model written with numpy on 3-vectors, the same draws: equal bits."""
+    cfg = SensorConfig()
+    imu, rng = ImuModel(cfg, np.random.default_rng(5)), np.random.default_rng(5)
+    bg, ba = cfg.gyro_bias_sigma * rng.standard_normal(3), cfg.accel_bias_sigma * rng.standard_normal(3)
+    sg, sa = cfg.gyro_noise_density * math.sqrt(cfg.imu_rate), cfg.accel_noise_density * math.sqrt(cfg.imu_rate)
+    inputs, t_last = np.random.default_rng(6), None
+    for k in range(50):
+        t = 0.004 * (k // 2 * 2)  # each time twice: no walk the second time
+        omega, force = inputs.normal(size=3), inputs.normal(size=3)
+        sample = imu.sample(t, omega, force)
+        walk = t_last is not None and t > t_last
+        n = rng.standard_normal(12 if walk else 6)
+        if walk:
+            sq = math.sqrt(t - t_last)
+            bg = bg + cfg.gyro_bias_random_walk * sq * n[0:3]
+            ba = ba + cfg.accel_bias_random_walk * sq * n[3:6]
+            n = n[6:]
+        t_last = t
+        np.testing.assert_array_equal(sample.gyro, omega + bg + sg * n[0:3])
+        np.testing.assert_array_equal(sample.accel, force + ba + sa * n[3:6])
+        np.testing.assert_array_equal(imu.gyro_bias, bg)
+        np.testing.assert_array_equal(imu.accel_bias, ba)
