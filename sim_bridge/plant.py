@@ -181,11 +181,10 @@ class X4Plant:
     def _rk4(self, t: float, x: list[float], dt: float, thrust: float, torque: list[float]) -> list[float]:
         h = 0.5 * dt
         k1 = self._derivative(t, x, thrust, torque)
-        k2 = self._derivative(t + h, [a + h * b for a, b in zip(x, k1)], thrust, torque)
-        k3 = self._derivative(t + h, [a + h * b for a, b in zip(x, k2)], thrust, torque)
-        k4 = self._derivative(t + dt, [a + dt * b for a, b in zip(x, k3)], thrust, torque)
-        c = dt / 6.0
-        y = [a + c * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
+        k2 = self._derivative(t + h, _axpy(x, h, k1), thrust, torque)
+        k3 = self._derivative(t + h, _axpy(x, h, k2), thrust, torque)
+        k4 = self._derivative(t + dt, _axpy(x, dt, k3), thrust, torque)
+        y = _rk4_sum(x, dt / 6.0, k1, k2, k3, k4)
         n = (y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9]) ** 0.5  # back onto |q| = 1
         y[6], y[7], y[8], y[9] = y[6] / n, y[7] / n, y[8] / n, y[9] / n
         return y
@@ -210,3 +209,46 @@ class X4Plant:
         """One step with the four rotor thrusts (fr, fl, rr, rl) held; (62)-(65) give the wrench."""
         thrust, torque = self.mixer.wrench(np.asarray(rotor_thrusts, dtype=float))
         return self.step_wrench(state, dt, thrust, torque)
+
+
+# The RK4 combinations on the 13 floats of (xi, V, q, Omega), element by element: written out, they cost half
+# what a comprehension over zip() does (four of them per physics step). The same operations in the same order:
+# test_plant_numbers_are_pinned holds the results to the bit.
+
+
+def _axpy(x: list[float], h: float, k: list[float]) -> list[float]:
+    """``x + h k``, the state of an RK4 stage."""
+    x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11, x12, x13 = x
+    k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13 = k
+    return [
+        x1 + h * k1, x2 + h * k2, x3 + h * k3,  # xi
+        x4 + h * k4, x5 + h * k5, x6 + h * k6,  # V
+        x7 + h * k7, x8 + h * k8, x9 + h * k9, x10 + h * k10,  # q
+        x11 + h * k11, x12 + h * k12, x13 + h * k13,  # Omega
+    ]  # fmt: skip
+
+
+def _rk4_sum(
+    x: list[float], dt6: float, k1: list[float], k2: list[float], k3: list[float], k4: list[float]
+) -> list[float]:
+    """``x + dt6 (k1 + 2 k2 + 2 k3 + k4)``, the RK4 step (``dt6 = dt / 6``)."""
+    x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11, x12, x13 = x
+    a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13 = k1
+    b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13 = k2
+    c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13 = k3
+    d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11, d12, d13 = k4
+    return [
+        x1 + dt6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
+        x2 + dt6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
+        x3 + dt6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
+        x4 + dt6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4),
+        x5 + dt6 * (a5 + 2.0 * b5 + 2.0 * c5 + d5),
+        x6 + dt6 * (a6 + 2.0 * b6 + 2.0 * c6 + d6),
+        x7 + dt6 * (a7 + 2.0 * b7 + 2.0 * c7 + d7),
+        x8 + dt6 * (a8 + 2.0 * b8 + 2.0 * c8 + d8),
+        x9 + dt6 * (a9 + 2.0 * b9 + 2.0 * c9 + d9),
+        x10 + dt6 * (a10 + 2.0 * b10 + 2.0 * c10 + d10),
+        x11 + dt6 * (a11 + 2.0 * b11 + 2.0 * c11 + d11),
+        x12 + dt6 * (a12 + 2.0 * b12 + 2.0 * c12 + d12),
+        x13 + dt6 * (a13 + 2.0 * b13 + 2.0 * c13 + d13),
+    ]
