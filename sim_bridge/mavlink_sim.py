@@ -54,7 +54,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -125,9 +125,8 @@ _P = {
 _STREAM_BY_ID = {v: k for k, v in STREAMS.items()}
 
 
-@dataclass(frozen=True)
-class _StateSample:
-    """The values of the state messages at one step (plain floats; times in us)."""
+class _StateSample(NamedTuple):
+    """The values of the state messages at one step (plain floats; times in us; a tuple: built every step)."""
 
     t_imu: int
     accel: list[float]
@@ -156,6 +155,11 @@ def _rotate(r: tuple[float, ...], v: Any) -> list[float]:
     """``R v``."""
     return [r[0] * v[0] + r[1] * v[1] + r[2] * v[2], r[3] * v[0] + r[4] * v[1] + r[5] * v[2],
             r[6] * v[0] + r[7] * v[1] + r[8] * v[2]]  # fmt: skip
+
+
+def _velocity_ned(s: Any) -> list[float]:
+    """``R(q) V`` of a plant state (``PlantState.velocity_ned`` in floats)."""
+    return _rotate(_rot(s.quaternion.tolist()), s.velocity.tolist())
 
 
 def _rotate_t(r: tuple[float, ...], v: Any) -> list[float]:
@@ -537,7 +541,7 @@ class SimServer:
         sensors, t = self.sensors, self.clock.t
         if sensors is not None and not sensors.idle(t):  # (idle: nothing to sample or deliver at t)
             st = v.state
-            v_ned = st.velocity_ned if sensors.velocity_due(t) else None
+            v_ned = np.array(_velocity_ned(st)) if sensors.velocity_due(t) else None
             for sample in sensors.step(t, st.quaternion, st.omega, v_ned, v.specific_force):
                 self._meas[sample.kind] = sample  # latest delivered sample of each kind
         self._publish()
@@ -691,7 +695,7 @@ class SimServer:
 
     def _geo(self) -> tuple[int, int, int, int]:
         lat0, lon0, alt0 = self.home
-        n, e, d = self.vehicle.state.position
+        n, e, d = self.vehicle.state.position.tolist()
         lat = lat0 + math.degrees(n / EARTH_RADIUS)
         lon = lon0 + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(lat0))))
         ground = self.config.sim_vehicle.ground_z
@@ -721,6 +725,8 @@ class SimServer:
         """The packet of message ``name`` from the current state, or None if the sim cannot produce it."""
         v, mav = self.vehicle, link.mav
         t_ms, t_us = self.t_ms, self.t_us
+        if name in _STATE_MESSAGES:  # the most frequent: first
+            return self._state_message(mav, name)
         if name == "HEARTBEAT":
             return self._heartbeat(link)
         if name == "SYS_STATUS":
@@ -730,8 +736,6 @@ class SimServer:
             return _P[name].pack(mav, self._unix_us(), t_ms)
         if name == "EXTENDED_SYS_STATE":
             return _P[name].pack(mav, mavlink.MAV_VTOL_STATE_UNDEFINED, int(v.landed_state))
-        if name in _STATE_MESSAGES:
-            return self._state_message(mav, name)
         if name == "GLOBAL_POSITION_INT":
             lat, lon, alt, rel = self._geo()
             q = v.state.quaternion.tolist()
@@ -863,7 +867,7 @@ class SimServer:
         v, mav = self.vehicle, truth.mav
         s = v.state
         lat, lon, alt, _ = self._geo()
-        vn = s.velocity_ned.tolist()
+        vn = _velocity_ned(s)
         q, w, pos = s.quaternion.tolist(), s.omega.tolist(), s.position.tolist()
         acc_mg = [_int16(a / 9.80665 * 1000) for a in v.specific_force.tolist()]
         cm = [_int16(x * 100) for x in vn]
@@ -873,7 +877,7 @@ class SimServer:
         send(_P["HIL_STATE_QUATERNION"].pack(mav, t_us, q, *w, lat, lon, alt, *cm, speed, speed, *acc_mg))
         send(_P["LOCAL_POSITION_NED"].pack(mav, t_ms, *pos, *vn))
         send(_P["ATTITUDE_QUATERNION"].pack(mav, t_ms, *q, *w))
-        act = np.asarray(v.rotor_thrusts, dtype=float).tolist() + [0.0] * 28
+        act = v.rotor_thrusts.tolist() + [0.0] * 28
         send(_P["ACTUATOR_OUTPUT_STATUS"].pack(mav, t_us, 0xF if v.armed else 0, act))
 
     # -- input ---------------------------------------------------------------------------------
