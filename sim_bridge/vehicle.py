@@ -26,8 +26,9 @@ What it models, and how closely
 - **Inner loops**: PX4's cascade shape - attitude P (MC_*_P, quaternion error, rate limits
   MC_*RATE_MAX) -> body-rate PI with gyroscopic feed-forward (SIM_RATE_*; in rad/s^2 per rad/s, scaled
   by the inertia, because the plant takes torques and not PX4's normalised actuator outputs) ->
-  :meth:`X4Mixer.allocate` (rotor limits, PX4-like priorities). The position loop of Hold/Takeoff/
-  Land follows mc_pos_control (MPC_XY_P, MPC_Z_P, MPC_*_VEL_P_ACC/I_ACC, MPC_TILTMAX_AIR).
+  :meth:`X4Mixer.allocate` (rotor limits, PX4-like priorities; per step as ``allocate_floats``). The
+  position loop of Hold/Takeoff/Land follows mc_pos_control (MPC_XY_P, MPC_Z_P, MPC_*_VEL_P_ACC/I_ACC,
+  MPC_TILTMAX_AIR).
 - **Thrust curve**: normalised thrust ``u`` in [0, 1] gives ``T = m g u / MPC_THR_HOVER`` (linear,
   so hover is exactly MPC_THR_HOVER; PX4's THR_MDL_FAC = 0). Above what the rotors can give, the
   mixer saturates.
