@@ -280,15 +280,21 @@ def velocity_body_jacobian(r: np.ndarray, v_ned: np.ndarray) -> np.ndarray:
     return h
 
 
-def velocity_body_terms(q, v) -> tuple[tuple[float, float, float], np.ndarray]:
-    """``(R^T v, H)``: :func:`velocity_body_predict` and :func:`velocity_body_jacobian` from the nominal ``q``
-    and ``v`` (float sequences) in one pass, for the filter's hot path (equal to them, see the tests)."""
+def _rotation_and_body_velocity(q, v) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    """``R(q)`` row by row and ``R^T v`` as floats: the common part of the hot-path terms below."""
     qw, qx, qy, qz = q[0], q[1], q[2], q[3]
     r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
     r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
     r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
     vx, vy, vz = v[0], v[1], v[2]
     bx, by, bz = r00 * vx + r10 * vy + r20 * vz, r01 * vx + r11 * vy + r21 * vz, r02 * vx + r12 * vy + r22 * vz
+    return (r00, r01, r02, r10, r11, r12, r20, r21, r22), (bx, by, bz)
+
+
+def velocity_body_terms(q, v) -> tuple[tuple[float, float, float], np.ndarray]:
+    """``(R^T v, H)``: :func:`velocity_body_predict` and :func:`velocity_body_jacobian` from the nominal ``q``
+    and ``v`` (float sequences) in one pass, for the filter's hot path (equal to them, see the tests)."""
+    (r00, r01, r02, r10, r11, r12, r20, r21, r22), (bx, by, bz) = _rotation_and_body_velocity(q, v)
     h = np.array(
         [
             [0.0, -bz, by, r00, r10, r20, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -395,12 +401,7 @@ _OUTPUT_J_CONSTANT = output_jacobian(_I3, np.zeros(3))  # its rows but dV_body's
 def output_terms(q, v) -> tuple[np.ndarray, tuple[float, float, float], np.ndarray]:
     """``(R, R^T v, J)``: :func:`quat_to_rot_fast`, :func:`velocity_body_predict` and :func:`output_jacobian` from
     the nominal ``q`` and ``v`` (float sequences) in one pass, for the filter's estimate (equal to them, tests)."""
-    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
-    r00, r01, r02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
-    r10, r11, r12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
-    r20, r21, r22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
-    vx, vy, vz = v[0], v[1], v[2]
-    bx, by, bz = r00 * vx + r10 * vy + r20 * vz, r01 * vx + r11 * vy + r21 * vz, r02 * vx + r12 * vy + r22 * vz
+    (r00, r01, r02, r10, r11, r12, r20, r21, r22), (bx, by, bz) = _rotation_and_body_velocity(q, v)
     j = _OUTPUT_J_CONSTANT.copy()
     j[3:6, 0:6] = [[0.0, -bz, by, r00, r10, r20], [bz, 0.0, -bx, r01, r11, r21], [-by, bx, 0.0, r02, r12, r22]]
     return np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]]), (bx, by, bz), j
