@@ -10,8 +10,8 @@
 
 With the paper's ideal camera (no latency) each frame's features act in the block of its exposure, so every
 frame is a serial render -> stream -> extract chain that the sim and the app both wait for; with a camera
-latency (``[camera] exposure_latency_s``, 20 ms in paper_ideal_pixels_latency) the frame is rendered and
-extracted while the flight goes on, and only the control loop's own cost per block is left.
+latency (``[camera] exposure_latency_s``, 20 ms in paper_ideal_pixels_latency) the frame is extracted while
+the flight goes on (the sim still renders it in the block of its exposure).
 
 What it runs is ``offboard fly`` (offboard/fly.py) piece by piece: the built-in simulator as a child
 process in lockstep (``SimulatorProcess``), the app's settings (``app_settings``, clock "lockstep"),

@@ -48,8 +48,8 @@ flies the same setpoints run after run. The answer to marker t_k depends only on
 with ``lockstep_lead = 1`` runs the next block meanwhile and sends on, so while a marker waits the link
 stops dispatching (``MavLink.hold``; the packets after it are dispatched in order after the answer, where
 a marker may wait again), and a frame's features are queued and used from the first answer at or after
-the frame's time plus ``frame_latency``. With a latency of a few blocks the frame is rendered and its lines
-extracted while the sim and the app go on, instead of both waiting for it. The mission's clock is then
+the frame's time plus ``frame_latency``. With a latency of a few blocks the frame's lines are extracted
+while the sim and the app go on, instead of both waiting for them. The mission's clock is then
 vehicle time too; only its link watchdogs (heartbeat, telemetry age) stay on the wall clock. Inside the math,
 time is always the message timestamps.
 """

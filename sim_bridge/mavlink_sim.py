@@ -387,8 +387,7 @@ class SimServer:
         self._camera_interval = 1.0 / cam_hz if cam_hz > 0 else 0.0
         self._camera_due = 0.0
         self._camera_tick = 0  # frame seq = camera tick, so skipped ticks show as gaps
-        self._render_busy = False  # a frame is rendering on the pool ...
-        self._render_last: asyncio.Future[Any] | None = None  # ... this one the newest
+        self._render_busy = False
         self._render_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self.frames_skipped = 0
         # sim_bridge.sensors models (None: telemetry is the true state, plus [sim_vehicle] IMU noise)
@@ -654,43 +653,36 @@ class SimServer:
             self._statustext(severity, text)
 
     def _render(self, tick: int, t: float) -> None:
-        """Render the frame of camera tick ``tick`` from the pose at ``t`` and announce it (CAMERA_TRIGGER, at
-        once: in the block of its exposure, before that block's marker).
+        """Render the frame of camera tick ``tick`` from the pose at ``t``.
 
-        A cheap source renders synchronously. A source marked ``slow`` (the renderer) runs on a worker thread
-        from a copy of the state, so it does not stall the physics: in real time a tick that comes while the
-        previous frame is still rendering is skipped; in lockstep every frame is rendered, in order (the
-        frame depends only on the pose and the tick, so the stream is the same run after run), while the
-        sim goes on - the app waits for its features only at the answer they are due at."""
+        Lockstep, or a cheap source: synchronously (in lockstep the frame of step k is then on its way
+        before step k's marker). A source marked ``slow`` in real time: on a worker thread, so it does
+        not stall the physics; a tick that comes while the previous frame is still rendering is skipped."""
         assert self.camera is not None and self.frame_source is not None
         t_us = self.t_us
-        if not getattr(self.frame_source, "slow", False):
-            self._frame_out(tick, t_us)
-            self.camera.publish(t_us, self.frame_source(self.vehicle.state, t), seq=tick)
+        if self.lockstep or not getattr(self.frame_source, "slow", False):
+            self._frame_out(self.camera.publish(t_us, self.frame_source(self.vehicle.state, t), seq=tick), t_us)
             return
-        if self._render_busy and not self.lockstep:
+        if self._render_busy:
             self.frames_skipped += 1
             return
         if self._render_pool is None:
             self._render_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="render")
         self._render_busy = True
-        self._frame_out(tick, t_us)
-        fut = asyncio.get_running_loop().run_in_executor(
-            self._render_pool, self.frame_source, self.vehicle.state.copy(), t)
+        state = self.vehicle.state.copy()
+        fut = asyncio.get_running_loop().run_in_executor(self._render_pool, self.frame_source, state, t)
 
         def done(f: asyncio.Future[Any], tick: int = tick, t_us: int = t_us) -> None:
-            if f is self._render_last:
-                self._render_busy = False
+            self._render_busy = False
             if not f.cancelled() and f.exception() is None and self.camera is not None:
-                self.camera.publish(t_us, f.result(), seq=tick)
+                self._frame_out(self.camera.publish(t_us, f.result(), seq=tick), t_us)
             elif not f.cancelled():
                 log.error("frame source failed: %r", f.exception())
 
-        self._render_last = fut
         fut.add_done_callback(done)
 
     def _frame_out(self, seq: int, t_us: int) -> None:
-        """A frame is being rendered for the camera readers: CAMERA_TRIGGER on the API link, as PX4 sends when
+        """A frame has been handed to the camera readers: CAMERA_TRIGGER on the API link, as PX4 sends when
         its camera trigger fires, with the frame's header ``t_us`` (sim time of the pose) and ``seq``."""
         self.api.send_packet(_P["CAMERA_TRIGGER"].pack(self.api.mav, t_us, seq))
 

@@ -72,7 +72,7 @@ def frames(run_dir: Path) -> list[tuple[str, str, str]]:
                                                 (1, "paper_ideal_pixels_latency")])
 def test_two_lockstep_pixel_runs_send_the_same_setpoints(tmp_path, lead, scenario):
     """With ``lead`` 1 the sim runs the next block while the app answers the last marker (docs/sim.md); with a
-    camera latency the frames are rendered and extracted while both go on."""
+    camera latency the frames are extracted while both go on."""
     runs = [fly_once(tmp_path / name, lead, scenario) for name in ("a", "b")]
     for summary, run_dir, sim_log in runs:
         assert summary.outcome == "completed", summary
