@@ -48,6 +48,7 @@ import asyncio
 import cProfile
 import csv
 import io
+import itertools
 import json
 import os
 import pstats
@@ -61,6 +62,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from offboard.app import ms_to_s  # noqa: E402
 from offboard.fly import (  # noqa: E402
     FLY_LOCKSTEP_LEAD,
     HOST,
@@ -71,6 +73,7 @@ from offboard.fly import (  # noqa: E402
     make_estimator,
     pixel_feature_source,
 )
+from offboard.records import LINK_OUT, read_tlog  # noqa: E402
 from offboard.scenario import load_scenario  # noqa: E402
 
 
@@ -103,6 +106,38 @@ def servo_rtf(run_dir: Path) -> tuple[float, float, float]:
     sim = inside[-1][0] - inside[0][0]
     wall = inside[-1][1] - inside[0][1]
     return sim, wall, sim / wall
+
+
+def block_times(run_dir: Path) -> dict[str, float]:
+    """Wall time of the servo's 4 ms lockstep blocks, from the tlog: the interval between the app's receipt of
+    two consecutive end-of-step markers (SYSTEM_TIME from the vehicle; in lockstep the tlog's receive time is
+    the dispatch time), split by whether a frame was announced (CAMERA_TRIGGER) inside the block. ms; and the
+    share of the servo's wall time the frame blocks took."""
+    t_servo = [float(r["t"]) for r in _csv(run_dir / "control.csv") if r["phase"] == "servo"]
+    markers, triggers = [], []
+    for t_rx, link, m in read_tlog(run_dir / "flight.tlog"):
+        if link == LINK_OUT:
+            continue
+        if m.get_type() == "SYSTEM_TIME":
+            markers.append((ms_to_s(m.time_boot_ms), t_rx))
+        elif m.get_type() == "CAMERA_TRIGGER":
+            triggers.append(m.time_usec * 1e-6)
+    if not t_servo:
+        return {}
+    t0, t1 = min(t_servo), max(t_servo)
+    markers = [(t, w) for t, w in markers if t0 <= t <= t1]
+    frame_ms, plain_ms = [], []
+    j = 0
+    triggers.sort()
+    for (ta, wa), (tb, wb) in itertools.pairwise(markers):
+        while j < len(triggers) and triggers[j] <= ta + 1e-9:
+            j += 1
+        (frame_ms if j < len(triggers) and triggers[j] <= tb + 1e-9 else plain_ms).append((wb - wa) * 1e3)
+    if not frame_ms or not plain_ms:
+        return {}
+    return {"frame_block_ms_mean": float(np.mean(frame_ms)), "plain_block_ms_median": float(np.median(plain_ms)),
+            "plain_block_ms_mean": float(np.mean(plain_ms)),
+            "frame_block_wall_share": float(np.sum(frame_ms) / (np.sum(frame_ms) + np.sum(plain_ms)))}
 
 
 def _top(stats: pstats.Stats, n: int, title: str, sort: str = "tottime") -> str:
@@ -282,6 +317,12 @@ def main() -> int:
           f"{summary.frames_not_due} not due by the end of the run, "
           f"{summary.frame_triggers - summary.frames - summary.frames_not_due} dropped, "
           f"{summary.frame_wait_timeouts} lockstep waits timed out")
+    blocks = block_times(Path(summary.run_dir)) if summary.run_dir and lockstep else {}
+    figures.update(blocks)
+    if blocks:
+        print(f"servo blocks: with a frame {blocks['frame_block_ms_mean']:.2f} ms (mean), without "
+              f"{blocks['plain_block_ms_median']:.2f} ms (median; mean {blocks['plain_block_ms_mean']:.2f}); the "
+              f"frame blocks take {100 * blocks['frame_block_wall_share']:.0f} % of the servo's wall time")
     for name, d in (("frame -> setpoint", lf), ("telemetry -> setpoint", lt)):
         if d:
             print(f"latency {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in d.items() if isinstance(v, float)))
