@@ -61,7 +61,6 @@ import contextlib
 import logging
 import math
 import signal
-import struct
 import sys
 import threading
 import time
@@ -73,6 +72,7 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
+from . import frame_wire
 from .autopilots import PX4
 from .config import ConfigError, Fields, load_toml, resolve_config
 from .features import FeaturesLost, LineFeatures
@@ -349,11 +349,6 @@ async def extract_in_thread(
             await task
 
 
-CAMERA_HEADER = struct.Struct("<4sHHIQIII")  # the built-in sim's frame header (docs/sim.md, Camera)
-CAMERA_MAGIC = b"X4FR"
-_CHANNELS = {1: 1, 2: 3, 3: 3}  # GRAY8, RGB8, BGR8
-
-
 @dataclass(frozen=True)
 class CameraFrame:
     t: float  # vehicle time of the exposure, s
@@ -368,7 +363,7 @@ class _CameraProtocol(asyncio.BufferedProtocol):
 
     def __init__(self) -> None:
         self.frames: asyncio.Queue[CameraFrame | BaseException | None] = asyncio.Queue()  # None: stream ended
-        self._head = bytearray(CAMERA_HEADER.size)
+        self._head = bytearray(frame_wire.HEADER.size)
         self._buf = memoryview(self._head)
         self._pos = 0
         self._frame: tuple[int, int, int, tuple[int, ...], np.ndarray] | None = None  # (seq, t_us, fmt, shape, data)
@@ -387,13 +382,14 @@ class _CameraProtocol(asyncio.BufferedProtocol):
             return
         self._pos = 0
         if self._frame is None:  # a header
-            magic, _version, fmt, seq, t_us, width, height, length = CAMERA_HEADER.unpack(self._head)
-            if magic != CAMERA_MAGIC or fmt not in _CHANNELS or length != width * height * _CHANNELS[fmt]:
+            magic, _version, fmt, seq, t_us, width, height, length = frame_wire.HEADER.unpack(self._head)
+            channels = frame_wire.CHANNELS.get(fmt)
+            if magic != frame_wire.MAGIC or channels is None or length != width * height * channels:
                 self.frames.put_nowait(ValueError(f"camera stream: bad frame header {bytes(self._head)!r}"))
                 assert self.transport is not None
                 self.transport.close()
                 return
-            shape = (height, width) if _CHANNELS[fmt] == 1 else (height, width, 3)
+            shape = (height, width) if channels == 1 else (height, width, 3)
             data = np.empty(length, np.uint8)
             self._frame = (seq, t_us, fmt, shape, data)
             self._buf = memoryview(data)

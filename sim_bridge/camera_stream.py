@@ -30,19 +30,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from offboard.frame_wire import GRAY8, HEADER, MAGIC, RGB8, VERSION
 from sim_bridge.plant import PlantState
-
-HEADER = struct.Struct("<4sHHIQIII")
-MAGIC = b"X4FR"
-VERSION = 1
-GRAY8, RGB8, BGR8 = 1, 2, 3
-CHANNELS = {GRAY8: 1, RGB8: 3, BGR8: 3}
 
 FrameSource = Callable[[PlantState, float], np.ndarray]
 

@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from offboard.app import extract_in_thread, extractor_function
+from offboard import frame_wire
+from offboard.app import camera_stream_frames, extract_in_thread, extractor_function
 from offboard.camera import CameraConfig
 from offboard.camera_sources import videocapture_frames
 from offboard.config import ConfigError, Fields
@@ -92,3 +93,34 @@ def test_missing_file_and_live_source_without_clock_are_refused(tmp_path):
     (tmp_path / "garbage.avi").write_bytes(b"not a video at all")
     with pytest.raises(ConfigError, match="cannot open"):
         asyncio.run(first(videocapture_frames(str(tmp_path / "garbage.avi"))))
+
+
+def test_the_sim_camera_stream_reader_takes_frames_and_names_a_bad_header():
+    """offboard.app.camera_stream_frames against a loopback TCP server writing the frame header of
+    offboard.frame_wire (the one sim_bridge.camera_stream writes): two good frames, then a bad magic."""
+    image = np.arange(12, dtype=np.uint8).reshape(3, 4)
+
+    def header(seq: int, magic: bytes = frame_wire.MAGIC) -> bytes:
+        return frame_wire.HEADER.pack(magic, frame_wire.VERSION, frame_wire.GRAY8, seq, 1000 * seq, 4, 3, 12)
+
+    async def serve(reader, writer):
+        for seq in (1, 2):
+            await reader.readexactly(1)  # a credit per frame
+            writer.write(header(seq) + (image + seq).tobytes())
+        await reader.readexactly(1)
+        writer.write(header(3, magic=b"NOPE") + image.tobytes())
+        await writer.drain()
+
+    async def main():
+        server = await asyncio.start_server(serve, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        got = []
+        with pytest.raises(ValueError, match="bad frame header"):
+            async for frame in camera_stream_frames("127.0.0.1", port):
+                got.append(frame)
+        server.close()
+        return got
+
+    got = asyncio.run(main())
+    assert [(f.seq, f.t) for f in got] == [(1, 0.001), (2, 0.002)]
+    assert all(np.array_equal(f.image, image + f.seq) for f in got) and got[0].fmt == frame_wire.GRAY8
