@@ -111,8 +111,9 @@ def servo_rtf(run_dir: Path) -> tuple[float, float, float]:
 def block_times(run_dir: Path) -> dict[str, float]:
     """Wall time of the servo's 4 ms lockstep blocks, from the tlog: the interval between the app's receipt of
     two consecutive end-of-step markers (SYSTEM_TIME from the vehicle; in lockstep the tlog's receive time is
-    the dispatch time), split by whether a frame was announced (CAMERA_TRIGGER) inside the block. ms; and the
-    share of the servo's wall time the frame blocks took."""
+    the dispatch time), in three kinds: blocks in which a frame was announced (CAMERA_TRIGGER; the sim renders
+    it), the block after each (its marker is dispatched once the frame's features are in) and the others.
+    Mean ms per kind (and the others' median), and the share of the servo's wall time the first two took."""
     t_servo = [float(r["t"]) for r in _csv(run_dir / "control.csv") if r["phase"] == "servo"]
     markers, triggers = [], []
     for t_rx, link, m in read_tlog(run_dir / "flight.tlog"):
@@ -126,18 +127,25 @@ def block_times(run_dir: Path) -> dict[str, float]:
         return {}
     t0, t1 = min(t_servo), max(t_servo)
     markers = [(t, w) for t, w in markers if t0 <= t <= t1]
-    frame_ms, plain_ms = [], []
+    kinds: dict[str, list[float]] = {"frame": [], "after": [], "other": []}
     j = 0
+    previous = "other"
     triggers.sort()
     for (ta, wa), (tb, wb) in itertools.pairwise(markers):
         while j < len(triggers) and triggers[j] <= ta + 1e-9:
             j += 1
-        (frame_ms if j < len(triggers) and triggers[j] <= tb + 1e-9 else plain_ms).append((wb - wa) * 1e3)
-    if not frame_ms or not plain_ms:
+        framed = j < len(triggers) and triggers[j] <= tb + 1e-9
+        kind = "frame" if framed else "after" if previous == "frame" else "other"
+        kinds[kind].append((wb - wa) * 1e3)
+        previous = kind
+    if not all(kinds.values()):
         return {}
-    return {"frame_block_ms_mean": float(np.mean(frame_ms)), "plain_block_ms_median": float(np.median(plain_ms)),
-            "plain_block_ms_mean": float(np.mean(plain_ms)),
-            "frame_block_wall_share": float(np.sum(frame_ms) / (np.sum(frame_ms) + np.sum(plain_ms)))}
+    total = sum(sum(v) for v in kinds.values())
+    return {"frame_block_ms_mean": float(np.mean(kinds["frame"])),
+            "after_block_ms_mean": float(np.mean(kinds["after"])),
+            "other_block_ms_mean": float(np.mean(kinds["other"])),
+            "other_block_ms_median": float(np.median(kinds["other"])),
+            "frame_blocks_wall_share": (sum(kinds["frame"]) + sum(kinds["after"])) / total}
 
 
 def _top(stats: pstats.Stats, n: int, title: str, sort: str = "tottime") -> str:
@@ -320,9 +328,10 @@ def main() -> int:
     blocks = block_times(Path(summary.run_dir)) if summary.run_dir and lockstep else {}
     figures.update(blocks)
     if blocks:
-        print(f"servo blocks: with a frame {blocks['frame_block_ms_mean']:.2f} ms (mean), without "
-              f"{blocks['plain_block_ms_median']:.2f} ms (median; mean {blocks['plain_block_ms_mean']:.2f}); the "
-              f"frame blocks take {100 * blocks['frame_block_wall_share']:.0f} % of the servo's wall time")
+        print(f"servo blocks (ms): with a frame {blocks['frame_block_ms_mean']:.2f}, the one after "
+              f"{blocks['after_block_ms_mean']:.2f}, the others {blocks['other_block_ms_mean']:.2f} (median "
+              f"{blocks['other_block_ms_median']:.2f}); the first two take "
+              f"{100 * blocks['frame_blocks_wall_share']:.0f} % of the servo's wall time")
     for name, d in (("frame -> setpoint", lf), ("telemetry -> setpoint", lt)):
         if d:
             print(f"latency {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in d.items() if isinstance(v, float)))
