@@ -35,6 +35,36 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def launch_simulator(cmd: list[str], stderr: Any, timeout: float, cwd: Path | None = None
+                     ) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+    """Start a ``python -m sim_bridge`` command line and wait up to ``timeout`` s for its ready line (the JSON
+    object it prints on stdout: ports, clock, ...). Returns the process and that object, empty if the sim
+    exited or said nothing in time (the caller stops it and says why)."""
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=stderr, text=True)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        ready, _, _ = select.select([proc.stdout], [], [], 0.5)
+        if ready:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            if line.startswith("{"):
+                return proc, json.loads(line)
+    return proc, {}
+
+
+def stop_simulator(proc: subprocess.Popen[str] | None, wait: float = 10.0) -> None:
+    """SIGTERM (the sim stops cleanly and flushes), SIGKILL if it has not exited after ``wait`` s."""
+    if proc is not None and proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(wait)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 @dataclass
 class SimulatorProcess:
     """The built-in X4 (``python -m sim_bridge``) as a child process; its stderr goes to ``log_path``."""
@@ -67,16 +97,7 @@ class SimulatorProcess:
     def start(self, timeout: float = 60.0, python: tuple[str, ...] = ()) -> dict[str, Any]:
         err = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL  # closed in stop()
         self._err = err
-        self.proc = subprocess.Popen(self.command(python), stdout=subprocess.PIPE, stderr=err, text=True)
-        assert self.proc.stdout is not None
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and self.proc.poll() is None:
-            ready, _, _ = select.select([self.proc.stdout], [], [], 0.5)
-            if ready:
-                line = self.proc.stdout.readline()
-                if line.startswith("{"):
-                    self.info = json.loads(line)
-                    break
+        self.proc, self.info = launch_simulator(self.command(python), err, timeout)
         if not self.info.get("ready"):
             self.stop()
             where = f" (see {self.log_path})" if self.log_path else ""
@@ -84,13 +105,7 @@ class SimulatorProcess:
         return self.info
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_simulator(self.proc)
         err = getattr(self, "_err", None)
         if err not in (None, subprocess.DEVNULL):
             err.close()

@@ -6,7 +6,6 @@ binds its own ports ephemerally too (``api_local=0``...) and reports them on its
 
 from __future__ import annotations
 
-import json
 import os
 import select
 import socket
@@ -19,6 +18,8 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from offboard.fly import launch_simulator, stop_simulator
 
 REPO = Path(__file__).resolve().parent.parent
 HOST = "127.0.0.1"
@@ -119,23 +120,10 @@ class SimProcess:
         cmd = [sys.executable, "-m", "sim_bridge", "--ports", ports, *self.args]
         if not self.camera:
             cmd += ["--camera", "off"]
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + timeout
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:
-            r, _, _ = select.select([self.proc.stdout], [], [], 0.5)
-            if r:
-                line = self.proc.stdout.readline()
-                if not line:
-                    break
-                if line.startswith("{"):
-                    self.info = json.loads(line)
-                    break
-            if self.proc.poll() is not None:
-                break
+        self.proc, self.info = launch_simulator(cmd, subprocess.PIPE, timeout, cwd=REPO)
         if not self.info.get("ready"):
-            err = self.proc.stderr.read() if self.proc.poll() is not None and self.proc.stderr else ""
-            self.stop()
+            self.stop()  # (it has exited, or is stopped now: its stderr is complete)
+            err = self.proc.stderr.read() if self.proc.stderr else ""
             raise RuntimeError(f"sim did not start: {err}")
         p = self.info["ports"]
         self.api.remote = (HOST, p["api_local"])
@@ -143,13 +131,7 @@ class SimProcess:
         return self
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        stop_simulator(self.proc, wait=5.0)
         for c in ("api", "gcs", "truth"):
             client = getattr(self, c, None)
             if client is not None:

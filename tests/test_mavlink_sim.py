@@ -595,3 +595,16 @@ def test_lockstep_lead_1_runs_a_block_ahead_and_handles_input_at_the_boundary():
         assert next_of("SYSTEM_TIME", 0.3) is None  # the block to 16 ms waits for the answer to 8 ms
         c.send(rates_setpoint(c, 0.0, 8))
         assert next_of("SYSTEM_TIME").time_boot_ms == 16
+
+
+def test_a_sim_that_cannot_start_is_stopped_and_its_error_shown():
+    """The shared launcher (offboard.fly.launch_simulator): the sim exits at once on a bad option; the harness
+    says so with the sim's own error, and offboard fly's launcher points at its log."""
+    from offboard.fly import SimulatorProcess
+
+    with pytest.raises(RuntimeError, match=r"sim did not start(.|\n)*no_such_scenario"):
+        SimProcess("--scenario", "no_such_scenario").start(timeout=20.0)
+    sim = SimulatorProcess("no_such_scenario", log_path=None)
+    with pytest.raises(RuntimeError, match="the simulator did not start"):
+        sim.start(timeout=20.0)
+    assert sim.proc is not None and sim.proc.poll() is not None
