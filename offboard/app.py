@@ -1338,7 +1338,7 @@ class OffboardApp:
                 self.wake_mission()
         elif res.controller_ran:
             self._controller_fail_since = None
-        if res.error.startswith("setpoint refused"):
+        if res.setpoint_refused:
             log.debug("%s", res.error)
         if res.message is None:
             return False

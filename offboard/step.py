@@ -38,6 +38,7 @@ class StepResult:
     error: str = ""
     controller_ran: bool = False  # the controller was asked (servo) ...
     controller_error: BaseException | None = None  # ... and failed with this
+    setpoint_refused: bool = False  # the output made no valid setpoint (``error`` says why); the hover hold's instead
 
 
 class ControlStep:
@@ -75,6 +76,7 @@ class ControlStep:
         out = None
         err = ""
         ran, failure = False, None
+        refused = False
         if mode != "servo":
             self.servo_started = False
         try:
@@ -91,6 +93,7 @@ class ControlStep:
                 sp = setpoint(out, est.omega, s.setpoints, hover_thrust)
         except SetpointError as exc:
             self.setpoint_errors += 1
+            refused = True
             err = f"setpoint refused: {exc}"
             out = sp = None
             if est is not None:  # the hover hold instead
@@ -98,11 +101,11 @@ class ControlStep:
                 with contextlib.suppress(SetpointError):
                     sp = setpoint(out, est.omega, s.setpoints, hover_thrust)
             if sp is None:
-                return StepResult(out, None, None, stamp, err, ran, failure)
+                return StepResult(out, None, None, stamp, err, ran, failure, setpoint_refused=refused)
         if out is not None:
             self.last_output = out
         msg = setpoint_message(sp, s.link.target_system, s.link.target_component, stamp)
-        return StepResult(out, sp, msg, stamp, err, ran, failure)
+        return StepResult(out, sp, msg, stamp, err, ran, failure, setpoint_refused=refused)
 
     def _servo_output(self, est: Any, features: Any) -> tuple[Any, BaseException | None]:
         s = self.settings

@@ -145,3 +145,38 @@ def test_hold_setpoint_is_harmless():
 def test_bad_mode_refused():
     with pytest.raises(ValueError):
         SetpointConfig(mode="attitude")
+
+
+
+def test_the_control_step_flags_a_refused_setpoint_and_sends_the_hover_hold_instead():
+    """offboard.step.ControlStep: a servo output that makes no setpoint (NaN thrust) is flagged
+    ``setpoint_refused``, says why, and the hover hold's setpoint goes out in its place."""
+    from types import SimpleNamespace
+
+    from offboard.app import AppSettings
+    from offboard.step import ControlStep
+
+    @dataclass
+    class Out:
+        t: float
+        thrust: float
+        tau: np.ndarray
+        torque: np.ndarray
+
+    class Controller:
+        thrust = 5.0
+
+        def update(self, est, features):
+            return Out(est.t, self.thrust, np.zeros(3), np.zeros(3))
+
+    est = SimpleNamespace(t=1.0, rotation=np.eye(3), velocity=np.zeros(3), omega=np.zeros(3), position=np.zeros(3))
+    controller = Controller()
+    step = ControlStep(AppSettings(), controller)
+    args = (est, "servo", None, np.zeros(3), np.zeros(3), np.zeros(3), 0.5, 1.0)
+    ok = step.step(*args)
+    assert not ok.setpoint_refused and ok.error == "" and ok.message is not None
+    controller.thrust = float("nan")
+    res = step.step(*args)
+    assert res.setpoint_refused and res.error.startswith("setpoint refused")
+    assert res.message is not None and np.isfinite(res.message.thrust) and res.setpoint is not None
+    assert step.setpoint_errors == 1
