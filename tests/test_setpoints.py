@@ -156,13 +156,6 @@ def test_the_control_step_flags_a_refused_setpoint_and_sends_the_hover_hold_inst
     from offboard.app import AppSettings
     from offboard.step import ControlStep
 
-    @dataclass
-    class Out:
-        t: float
-        thrust: float
-        tau: np.ndarray
-        torque: np.ndarray
-
     class Controller:
         thrust = 5.0
 
