@@ -214,7 +214,7 @@ def _finish(summary: Any, sc: Scenario) -> int:
 
 def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep: bool = True, speed: float = 1.0,
         duration: float | None = None, records: Path = Path("runs"), api_port: int | None = None,
-        status: bool = True) -> int:
+        status: bool = True, lockstep_lead: int = FLY_LOCKSTEP_LEAD) -> int:
     """Start the built-in simulator, fly ``scenario`` from its camera, write the run folder and figures."""
     from .app import run_app, run_event_loop
 
@@ -226,7 +226,7 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
     port = free_udp_port() if api_port == 0 else (api_port or 14540)
     sim = SimulatorProcess(str(sc.path), lockstep=lockstep, speed=speed,
                            sensors="model" if estimator == "ekf" else "ideal", api_port=port,
-                           log_path=records / f"sim-{sc.name}.log", lockstep_lead=FLY_LOCKSTEP_LEAD)
+                           log_path=records / f"sim-{sc.name}.log", lockstep_lead=lockstep_lead)
     settings = app_settings(sc, f"udpin:{HOST}:{port}", mode, "lockstep" if lockstep else "wall", duration, records,
                             status=status)
     print(f"offboard fly: {sc.name} ({sc.description}); {mode} setpoints, estimator {estimator}, "

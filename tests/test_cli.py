@@ -42,9 +42,32 @@ def test_region_prints_the_68_estimate(tmp_path):
         (["simulate", "--scenario", "nope"], "scenario 'nope' not found"),
         (["simulate"], "--scenario"),
         (["simulate", "--scenario", "paper_ideal", "--duration", "x"], "invalid float value"),
+        (["fly", "--lockstep-lead", "2"], "--lockstep-lead: invalid choice: 2"),
     ],
 )
 def test_errors_name_the_bad_option(args, message):
     res = offboard(*args)
     assert res.returncode == 2
     assert message in res.stderr
+
+
+@pytest.mark.parametrize(("argv", "lead"), [([], 1), (["--lockstep-lead", "0"], 0), (["--lockstep-lead", "1"], 1)])
+def test_fly_hands_its_lockstep_lead_to_the_simulator(monkeypatch, tmp_path, argv, lead):
+    """`offboard fly --lockstep-lead N` (default offboard.fly.FLY_LOCKSTEP_LEAD) starts the sim with that lead."""
+    import offboard.fly as fly_module
+    from offboard.cli import main
+
+    seen = {}
+
+    class Started(Exception):
+        pass
+
+    class Simulator:  # records what fly() asks for instead of starting a process
+        def __init__(self, scenario, **kwargs):
+            seen.update(kwargs)
+            raise Started
+
+    monkeypatch.setattr(fly_module, "SimulatorProcess", Simulator)
+    with pytest.raises(Started):
+        main(["fly", *argv, "--api-port", "0", "--out", str(tmp_path), "--quiet"])
+    assert seen["lockstep_lead"] == lead and seen["lockstep"] is True
