@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from .app import ms_to_s
 from .autopilots import PX4, autopilot_for
 from .features import LineFeatures
 from .geometry import quat_to_rot, rot_to_euler
@@ -99,16 +100,16 @@ def flight_series(
         typ = r.type
         if from_vehicle:
             if typ == "LOCAL_POSITION_NED":
-                pos_t.append(m.time_boot_ms * 1e-3)
+                pos_t.append(ms_to_s(m.time_boot_ms))
                 pos.append((m.x, m.y, m.z))
                 vel.append((m.vx, m.vy, m.vz))
             elif typ == "ATTITUDE_QUATERNION":
                 q = (m.q1, m.q2, m.q3, m.q4)
                 if all(map(math.isfinite, q)) and 0.5 < math.sqrt(sum(x * x for x in q)) < 1.5:
-                    att_t.append(m.time_boot_ms * 1e-3)
+                    att_t.append(ms_to_s(m.time_boot_ms))
                     quat.append(q)
                     pairs_w.append(r.t)
-                    pairs_v.append(m.time_boot_ms * 1e-3)
+                    pairs_v.append(ms_to_s(m.time_boot_ms))
             elif typ == "HEARTBEAT" and m.type not in (6, 18, 26, 27):
                 mode = ((autopilot_for(m.autopilot) or PX4).mode_name(m.custom_mode), bool(m.base_mode & 128))
                 if mode != last_mode:
