@@ -503,7 +503,12 @@ class LineExtractor:
 
 def _percentiles(img: np.ndarray) -> tuple[int, int, int]:
     """1st, 50th and 99th percentiles of a uint8 image (from a 2x2-subsampled histogram)."""
-    hist = cv2.calcHist([np.ascontiguousarray(img[::2, ::2])], [0], None, [256], [0, 256]).ravel()
+    h, w = img.shape
+    if h % 2 == 0 and w % 2 == 0:  # the nearest-neighbour halving is img[::2, ::2], at half the cost of the copy
+        sub = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_NEAREST)
+    else:
+        sub = np.ascontiguousarray(img[::2, ::2])
+    hist = cv2.calcHist([sub], [0], None, [256], [0, 256]).ravel()
     hist = hist.cumsum(dtype=np.float64)
     p1, p50, p99 = np.searchsorted(hist, np.array([0.01, 0.5, 0.99]) * hist[-1])
     return int(p1), int(p50), int(p99)

@@ -1,6 +1,7 @@
 """The extractor's fast paths against the previous formulas, kept here as the references: the batched
 refinement (``LineExtractor._refine``: all seeds' profiles in one set of array operations) gives the same
-lines as the one-line-at-a-time refinement, to rounding, and the frame's percentiles are numpy's."""
+lines as the one-line-at-a-time refinement, to rounding, the frame's percentiles are numpy's, and U and the h_i
+are formed with ``np.cross``'s bits."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from offboard.camera import CameraConfig
+from offboard.features import cross3, orient_normal, q2, q2_normalized
 from offboard.geometry import euler_to_rot
 from offboard.vision import DetectedLine, ExtractorConfig, LineExtractor, _percentiles
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
@@ -241,3 +243,22 @@ def test_percentiles_match_numpy():
         hist = np.bincount(img[::2, ::2].ravel(), minlength=256).cumsum()
         ref = np.searchsorted(hist, np.array([0.01, 0.5, 0.99]) * hist[-1])
         assert _percentiles(img) == tuple(int(x) for x in ref)
+
+
+def test_features_cross_products_have_np_cross_bits():
+    """q2 (Section III-B) and orient_normal with the list cross product: the same bits as with ``np.cross``."""
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        a, b = rng.normal(size=(2, 3)) * 10.0 ** rng.uniform(-6, 6, (2, 1))
+        assert np.array_equal(np.array(cross3(a.tolist(), b.tolist())), np.cross(a, b))
+        h = rng.normal(size=(int(rng.integers(2, 6)), 3))
+        h /= np.linalg.norm(h, axis=1)[:, None]
+        ref = rng.normal(size=3)
+        terms = np.array([np.cross(h[i], h[j]) for i in range(len(h)) for j in range(i + 1, len(h))])
+        signs = np.where(terms @ ref >= 0.0, 1.0, -1.0)
+        assert np.array_equal(q2(h, ref), signs @ terms)
+        v = signs @ terms
+        assert np.array_equal(q2_normalized(h, ref), v / float(np.linalg.norm(v)))
+        U, ray = h[1] / np.linalg.norm(h[1]), rng.normal(size=3)
+        n = h[0] / np.linalg.norm(h[0])
+        assert np.array_equal(orient_normal(h[0], U, ray), n if n @ np.cross(U, ray) >= 0.0 else -n)
