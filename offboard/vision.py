@@ -43,13 +43,14 @@ on rendered frames, video files and live cameras (anything that yields uint8 gra
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .camera import CameraConfig
-from .features import FeaturesLost, LineFeatures, WorldLine, orient_normal, q2_normalized
+from .features import FeaturesLost, LineFeatures, WorldLine, cross3, orient_normal, q2_normalized
 
 
 @dataclass(frozen=True)
@@ -358,7 +359,8 @@ class LineExtractor:
                 lo, hi = max(lo, min(ta, tb)), min(hi, max(ta, tb))
             inside = inside and hi > lo
             geom.append((na, nb, *p0, *d, lo, hi, True) if inside else (na, nb, *p0, *d, 0.0, 1.0, False))
-        na, nb, px, py, dx, dy, lo, hi, valid = (np.array(col) for col in zip(*geom, strict=True))
+        na, nb, px, py, dx, dy, lo, hi, inside = np.array(geom).T
+        valid = inside != 0.0
         px, py, dx, dy = px[:, None], py[:, None], dx[:, None], dy[:, None]
         lam = _linspace(lo, hi, 3 * cfg.profiles)
         u, v = self.camera.normalized_to_pixel(px + lam * dx, py + lam * dy)
@@ -391,9 +393,10 @@ class LineExtractor:
         lines = np.nonzero(valid)[0].tolist()
         if not lines:
             return out
-        px, py, nrm = px[lines], py[lines], nrm[lines]
+        if len(lines) < len(seeds):
+            px, py, nrm = px[lines], py[lines], nrm[lines]
         n_lines, P = len(lines), cfg.profiles
-        J_l = [int(np.ceil(seeds[i][1])) + 3 for i in lines]
+        J_l = [math.ceil(seeds[i][1]) + 3 for i in lines]
         J = max(J_l)
         step = 1.0 / cam.fx  # ~one pixel in ideal normalised units near the centre
         s = np.arange(-J, J + 1) * step
@@ -439,7 +442,8 @@ class LineExtractor:
         ok3 &= strength3 > 0.35 * _masked_median(strength3, ok3, n_ok)[:, None]
         cen, good = _stripe_centroid(prof, ia + 1, ib + 1, pol, first, last)
         ok = (ok & good).reshape(n_lines, P)
-        alive &= ok.sum(axis=1) >= cfg.min_points
+        n_kept = ok.sum(axis=1)
+        alive &= n_kept >= cfg.min_points
         mid = ((cen - J) * step).reshape(n_lines, P)  # offset from the seed line, ideal normalised units
         rays = np.empty((n_lines, P, 3))
         rays[:, :, 0] = px + mid * nrm[:, 0:1]
@@ -448,19 +452,18 @@ class LineExtractor:
         rays /= np.sqrt(np.einsum("lpi,lpi->lp", rays, rays))[:, :, None]
         # the plane through the optical centre fitted to each line's rays, with outlier rejection (a line
         # whose kept rays stop changing stays as it is: the same rays give the same fit)
-        keep = ok
+        keep, count = ok, n_kept
         for _ in range(3):
-            count = keep.sum(axis=1)
             alive &= count >= cfg.min_points
             normal = np.linalg.eigh(np.matmul((rays * keep[:, :, None]).transpose(0, 2, 1), rays))[1][:, :, 0]
             res_px = np.matmul(rays, normal[:, :, None])[:, :, 0] * cam.fx
             res_abs = np.abs(res_px)
             sigma = 1.4826 * _masked_median(res_abs, keep, count)
             new = ok & (res_abs < np.maximum(cfg.fit_tol_px, 3.0 * sigma)[:, None])
-            if np.array_equal(new, keep):
+            if (new == keep).all():
                 break
             keep = new
-        count = np.count_nonzero(keep, axis=1)
+            count = keep.sum(axis=1)
         coverage = count / float(P)
         rms = np.sqrt(np.sum((res_px * keep) ** 2, axis=1) / np.maximum(count, 1))
         conf = np.minimum(coverage, 1.0) / (1.0 + (rms / 0.5) ** 2)
@@ -481,13 +484,14 @@ class LineExtractor:
         cfg = self.config
         if len(lines) < 2:
             return lines
-        tol = np.sin(np.radians(cfg.parallel_deg))
+        tol, sin_merge = np.sin(np.radians(cfg.parallel_deg)), np.sin(np.radians(cfg.merge_deg))
+        normals = [ln.n.tolist() for ln in lines]
         best, best_score = lines[:0], -np.inf
         for i in range(len(lines)):
             for j in range(i + 1, len(lines)):
-                d = _cross(lines[i].n, lines[j].n)
+                d = np.array(cross3(normals[i], normals[j]))
                 nd = float(np.linalg.norm(d))
-                if nd < np.sin(np.radians(cfg.merge_deg)):
+                if nd < sin_merge:
                     continue
                 d /= nd
                 members = [ln for ln in lines if abs(float(ln.n @ d)) < tol]
@@ -527,10 +531,6 @@ def _masked_median(x: np.ndarray, mask: np.ndarray, n: np.ndarray) -> np.ndarray
     s = np.sort(np.where(mask, x, np.inf), axis=1)
     rows = np.arange(x.shape[0])
     return 0.5 * (s[rows, (n - 1) // 2] + s[rows, n // 2]).astype(np.float64)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _stripe_centroid(prof: np.ndarray, a: np.ndarray, b: np.ndarray, pol: int | np.ndarray, first: np.ndarray,
