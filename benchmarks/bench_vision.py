@@ -11,7 +11,10 @@ measure what is out of view; the acceptance rate is printed). Errors are the ang
 extracted and the exact h_i and U (``offboard.features.exact_features``), for four cases: noise and
 distortion off/on. Timing: frame -> features (``LineExtractor.extract``) on one thread, cold (every
 frame detected from scratch) and tracking (a smooth trajectory), at 640x480 and 1280x720; renderer
-time per frame.
+time per frame. "tracking, render between" extracts each frame right after rendering the next one, as in
+the closed loop, where the sim's render and the app's other work run between two extractions: the
+extractor then starts with the caches full of other data, and its CPU time per frame is larger than back
+to back.
 """
 
 from __future__ import annotations
@@ -118,6 +121,20 @@ def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repe
     return np.array(wall) * 1e3, np.array(cpu) * 1e3, np.array(r_times) * 1e3, np.array(r_cpu) * 1e3
 
 
+def timing_between_renders(cam: CameraConfig, stripes: StripeConfig, poses) -> np.ndarray:
+    """This thread's CPU time (ms) of ``extract`` per tracked frame when each extraction follows a render."""
+    ren = Renderer(cam, stripes, 0)
+    ex = LineExtractor(cam, ExtractorConfig(expected_lines=len(LINES), polarity=stripes.polarity))
+    frame, cpu = ren.render(*poses[0], LINES, frame=0), []
+    for k in range(1, len(poses)):
+        nxt = ren.render(*poses[k], LINES, frame=k)
+        c0 = time.thread_time()
+        ex.extract(frame, (k - 1) / cam.rate_hz)
+        cpu.append(time.thread_time() - c0)
+        frame = nxt
+    return np.array(cpu) * 1e3
+
+
 def trajectory(n: int, rng: np.random.Generator):
     """A smooth 30 Hz trajectory inside the region (for tracking timings)."""
     t = np.arange(n) / 30.0
@@ -169,11 +186,13 @@ def main() -> None:
         poses, _ = sample_poses(cam, 200, np.random.default_rng(7))
         cold_w, cold_c, rend, rend_c = timing(cam, st, poses, tracking=False)
         track_w, track_c, _, _ = timing(cam, st, trajectory(300, np.random.default_rng(8)), tracking=True)
+        track_r = timing_between_renders(cam, st, trajectory(300, np.random.default_rng(8)))
         rows = (
             ("frame->features cold, wall", cold_w),
             ("frame->features cold, cpu", cold_c),
             ("frame->features tracking, wall", track_w),
             ("frame->features tracking, cpu", track_c),
+            ("tracking, render between, cpu", track_r),
             ("renderer, wall", rend),
             ("renderer, cpu", rend_c),
         )
