@@ -43,6 +43,7 @@ Pure computation, no I/O, no clock.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -218,10 +219,13 @@ class Renderer:
         self._cyn = ((self._cv - self._ccy) / cam.fy).astype(np.float32)
         # the canvas corners: the canvas rays fill the convex cone of the corner rays, over which dz (linear)
         # and, once dz > 0 at the corners, the angle from the nadir (quasi-convex) are extreme at a corner
-        bu = np.array([0.0, cw - 1.0, 0.0, cw - 1.0])
-        bv = np.array([0.0, 0.0, ch - 1.0, ch - 1.0])
-        self._border_x = (bu - self._ccx) / cam.fx
-        self._border_y = (bv - self._ccy) / cam.fy
+        self._corners = [
+            (float((bu - self._ccx) / cam.fx), float((bv - self._ccy) / cam.fy))
+            for bu, bv in ((0.0, 0.0), (cw - 1.0, 0.0), (0.0, ch - 1.0), (cw - 1.0, ch - 1.0))
+        ]
+        # canvas pixel (u, v, 1) -> normalised ray (x, y, 1)
+        self._kinv = np.array([[1.0 / cam.fx, 0.0, -self._ccx / cam.fx], [0.0, 1.0 / cam.fy, -self._ccy / cam.fy],
+                               [0.0, 0.0, 1.0]])  # fmt: skip
         return "homography"
 
     def _make_motion_kernel(self) -> np.ndarray | None:
@@ -275,12 +279,15 @@ class Renderer:
         return self._sensor(img, frame)
 
     def _all_ground(self, r: np.ndarray, height: float) -> bool:
-        """Does every ray of the canvas (its corners) or image (its border) hit the ground within range? (dz is
-        linear in the ideal coordinates, and the angle from the nadir is largest on the border.)"""
-        bx, by = self._border_x, self._border_y
-        bz = bx * r[2, 0] + by * r[2, 1] + r[2, 2]
-        bn2 = bx * bx + by * by + 1.0
-        return bool(np.all(bz > 1e-6) and np.all(height**2 * bn2 < (self.stripes.max_range_m * bz) ** 2))
+        """Does every ray of the canvas (its corners) hit the ground within range? (dz is linear in the ideal
+        coordinates, and the angle from the nadir is largest on the border.) In Python floats: four rays."""
+        r20, r21, r22 = r[2].tolist()
+        h2, max_range = float(height) ** 2, self.stripes.max_range_m
+        for bx, by in self._corners:
+            bz = bx * r20 + by * r21 + r22
+            if not (bz > 1e-6 and h2 * (bx * bx + by * by + 1.0) < (max_range * bz) ** 2):
+                return False
+        return True
 
     def _canvas_form(self, f: np.ndarray) -> np.ndarray:
         """The linear form ``f[0] u + f[1] v + f[2]`` at every canvas pixel, float32 (rows v, columns u)."""
@@ -289,48 +296,51 @@ class Renderer:
 
     def _shade_homography(self, c: np.ndarray, r: np.ndarray, height: float, lines: list[WorldLine]) -> np.ndarray:
         """The undistorted canvas: texture by a homography of the tile, stripes by their edge lines, sky."""
-        st, cam = self.stripes, self.camera
+        st = self.stripes
         f32 = np.float32
         cw, ch = self._cw, self._ch
-        kinv = np.array([[1.0 / cam.fx, 0.0, -self._ccx / cam.fx], [0.0, 1.0 / cam.fy, -self._ccy / cam.fy],
-                         [0.0, 0.0, 1.0]])  # fmt: skip
-        q = r @ kinv  # rows: the world ray (x, y, z) as linear forms of the canvas pixel (u, v, 1)
+        # the 3 x 3 algebra of the frame in Python floats (numpy's per-call cost dwarfs nine multiplications)
+        q = (r @ self._kinv).tolist()  # rows: the world ray (x, y, z) as linear forms of the canvas pixel (u, v, 1)
+        qx, qy, qz = q
+        cx, cy, height = float(c[0]), float(c[1]), float(height)
         texel, n = st.texture_scale_m, _TEXTURE_SIZE
-        ox, oy = float(np.mod(c[0] / texel, n)), float(np.mod(c[1] / texel, n))
-        m = np.empty((3, 3))
-        m[0] = (height / texel) * q[0] + ox * q[2]  # texel coordinates (projective) of the ground point
-        m[1] = (height / texel) * q[1] + oy * q[2]
-        m[2] = q[2]
-        centre = m @ np.array([(cw - 1) / 2.0, (ch - 1) / 2.0, 1.0])
-        if centre[2] > 1e-9:  # whole periods (the texture is periodic): the centre to the middle of the 2x2 tile
-            m[0] += n * np.round((n - centre[0] / centre[2]) / n) * q[2]
-            m[1] += n * np.round((n - centre[1] / centre[2]) / n) * q[2]
-        m /= np.abs(m).max()
+        ox, oy = cx / texel % n, cy / texel % n
+        s = height / texel
+        m0 = [s * a + ox * b for a, b in zip(qx, qz, strict=True)]  # texel coordinates (projective) of the ground point
+        m1 = [s * a + oy * b for a, b in zip(qy, qz, strict=True)]
+        uc, vc = (cw - 1) / 2.0, (ch - 1) / 2.0
+        xc, yc, wc = (f[0] * uc + f[1] * vc + f[2] for f in (m0, m1, qz))
+        if wc > 1e-9:  # whole periods (the texture is periodic): the centre to the middle of the 2x2 tile
+            kx, ky = n * round((n - xc / wc) / n), n * round((n - yc / wc) / n)
+            m0 = [a + kx * b for a, b in zip(m0, qz, strict=True)]
+            m1 = [a + ky * b for a, b in zip(m1, qz, strict=True)]
+        scale = max(abs(a) for a in (*m0, *m1, *qz))
+        m0, m1, m2 = ([a / scale for a in f] for f in (m0, m1, qz))
         # d(texel x, y)/du at the canvas centre (times its w): if a canvas row runs mostly along the texel
         # y axis, warp the transposed tile with x and y swapped (the same samples, read along memory rows)
-        xc, yc, wc = m @ np.array([(cw - 1) / 2.0, (ch - 1) / 2.0, 1.0])
-        along_y = abs(wc * m[1, 0] - yc * m[2, 0]) > abs(wc * m[0, 0] - xc * m[2, 0])
-        tex, mt = (self._tex_dn_t, m[[1, 0, 2]]) if along_y else (self._tex_dn, m)
-        img = cv2.warpPerspective(tex, mt, (cw, ch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        xc, yc, wc = (f[0] * uc + f[1] * vc + f[2] for f in (m0, m1, m2))
+        along_y = abs(wc * m1[0] - yc * m2[0]) > abs(wc * m0[0] - xc * m2[0])
+        tex, mt = (self._tex_dn_t, [m1, m0, m2]) if along_y else (self._tex_dn, [m0, m1, m2])
+        img = cv2.warpPerspective(tex, np.array(mt), (cw, ch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                   borderMode=_texture_border(mt, cw, ch, tex.shape[0]))  # fmt: skip
 
         half = st.width_m / 2.0
-        edges: list[tuple[np.ndarray, np.ndarray]] = []  # (fa, fb) of every stripe
+        edges: list[tuple[list[float], list[float]]] = []  # (fa, fb) of every stripe
         windows: list[_Window | None] = []
         for line in lines:
-            u = np.asarray(line.direction, dtype=float)
-            u = u / np.linalg.norm(u[:2])
-            ex, ey = -u[1], u[0]  # in-ground unit normal of the line
-            off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
-            e = ex * q[0] + ey * q[1]
+            dx, dy = float(line.direction[0]), float(line.direction[1])
+            norm = math.hypot(dx, dy)
+            ex, ey = -dy / norm, dx / norm  # in-ground unit normal of the line
+            off = ex * (float(line.point[0]) - cx) + ey * (float(line.point[1]) - cy)
             # (s + half) dz and (half - s) dz, linear in the canvas pixel; dz > 0 on the ground, so their
             # zero lines are the stripe's edges and, normalised, the signed pixel distances to them
-            fa = height * e + (half - off) * q[2]
-            fb = -height * e + (half + off) * q[2]
-            na, nb = float(np.hypot(fa[0], fa[1])), float(np.hypot(fb[0], fb[1]))
+            e = [ex * a + ey * b for a, b in zip(qx, qy, strict=True)]
+            fa = [height * a + (half - off) * b for a, b in zip(e, qz, strict=True)]
+            fb = [-height * a + (half + off) * b for a, b in zip(e, qz, strict=True)]
+            na, nb = math.hypot(fa[0], fa[1]), math.hypot(fb[0], fb[1])
             if na < 1e-15 or nb < 1e-15:
                 continue  # an edge at infinity (the camera's optical centre on the edge's vertical plane ...)
-            edges.append((fa / na, fb / nb))
+            edges.append(([a / na for a in fa], [b / nb for b in fb]))
             windows.append(_stripe_window(*edges[-1], cw, ch))
         level = f32(st.stripe_level)
         if any(w is None for w in windows):  # a stripe without a narrow band (near the vanishing point)
@@ -497,7 +507,7 @@ class Renderer:
         return self._noise
 
 
-def _texture_border(m: np.ndarray, width: int, height: int, size: int) -> int:
+def _texture_border(m: np.ndarray | list[list[float]], width: int, height: int, size: int) -> int:
     """The border mode for warping the (periodic) ``size`` x ``size`` texture by ``m`` (canvas pixel ->
     texel, projective) onto a ``width`` x ``height`` canvas: ``cv2.BORDER_REPLICATE`` when every bilinear
     sample lies inside the texture, where it gives the pixels of ``cv2.BORDER_WRAP`` (to float rounding) in
@@ -505,13 +515,15 @@ def _texture_border(m: np.ndarray, width: int, height: int, size: int) -> int:
     else ``cv2.BORDER_WRAP``. With ``w > 0`` at the four corners (so on the whole canvas) the canvas maps
     onto the convex quadrilateral of its corners' images, and checking those suffices (one texel of margin
     for the interpolation's rounding)."""
-    corners = m @ np.array([[0.0, width - 1.0, 0.0, width - 1.0], [0.0, 0.0, height - 1.0, height - 1.0], [1.0] * 4])
-    w = corners[2]
-    if np.all(w > 0.0):
-        xy = corners[:2] / w
-        if np.all(xy >= 1.0) and np.all(xy <= size - 2.0):
-            return cv2.BORDER_REPLICATE
-    return cv2.BORDER_WRAP
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(m, dtype=float).tolist()
+    for u, v in ((0.0, 0.0), (width - 1.0, 0.0), (0.0, height - 1.0), (width - 1.0, height - 1.0)):
+        w = m20 * u + m21 * v + m22
+        if not w > 0.0:
+            return cv2.BORDER_WRAP
+        x, y = (m00 * u + m01 * v + m02) / w, (m10 * u + m11 * v + m12) / w
+        if not (1.0 <= x <= size - 2.0 and 1.0 <= y <= size - 2.0):
+            return cv2.BORDER_WRAP
+    return cv2.BORDER_REPLICATE
 
 
 @dataclass(frozen=True)
@@ -543,10 +555,16 @@ class _Window:
         (the overlap of the pixel's unit box across the edges with the stripe; 0 outside the stripe)."""
         along, across = (0, 1) if self.by_rows else (1, 0)
         f32 = np.float32
-        k = np.arange(self.span, dtype=f32)
+        k = _arange(self.span, f32)
         i0, j = self.starts.astype(float), self.rows.astype(float)
-        a = (fa[along] * i0 + fa[across] * j + fa[2]).astype(f32)[:, None] + f32(fa[along]) * k
-        b = (fb[along] * i0 + fb[across] * j + fb[2]).astype(f32)[:, None] + f32(fb[along]) * k
+
+        def form(f: np.ndarray) -> np.ndarray:  # (f[along] i0 + f[across] j + f[2]) in float64, then + f[along] k
+            t = f[along] * i0
+            t += f[across] * j
+            t += f[2]
+            return np.add(t.astype(f32)[:, None], f32(f[along]) * k)
+
+        a, b = form(fa), form(fb)
         np.minimum(a, f32(0.5), out=a)
         np.minimum(b, f32(0.5), out=b)
         a += b
@@ -571,20 +589,47 @@ def _stripe_window(fa: np.ndarray, fb: np.ndarray, width: int, height: int) -> _
         ka, la, kb, lb, n_along, n_across = fa[1], fa[0], fb[1], fb[0], height, width
     if ka * kb >= 0.0:
         return None
-    j = np.arange(n_across, dtype=np.float64)
-    edge_a = (-0.5 - la * j - fa[2]) / ka  # a > -1/2 on one side of it ...
-    edge_b = (-0.5 - lb * j - fb[2]) / kb  # ... b > -1/2 on the other (the coverage is 0 unless both)
+    j = _arange(n_across, np.float64)
+
+    def edge(l: float, f2: float, k: float) -> np.ndarray:  # (-1/2 - l j - f2) / k, in place
+        e = l * j
+        np.subtract(-0.5, e, out=e)
+        e -= f2
+        e /= k
+        return e
+
+    edge_a = edge(la, fa[2], ka)  # a > -1/2 on one side of it ...
+    edge_b = edge(lb, fb[2], kb)  # ... b > -1/2 on the other (the coverage is 0 unless both)
     lo, hi = (edge_a, edge_b) if ka > 0.0 else (edge_b, edge_a)
-    lo = np.maximum(np.ceil(np.clip(lo, -1.0, n_along)), 0.0)
-    hi = np.minimum(np.floor(np.clip(hi, -1.0, n_along)), n_along - 1.0)
+    # the first and last pixel of each row's run, clipped to the row (ceil and floor commute with the
+    # clip at the whole numbers -1 and n_along)
+    np.ceil(lo, out=lo)
+    np.maximum(lo, 0.0, out=lo)
+    np.minimum(lo, n_along, out=lo)
+    np.floor(hi, out=hi)
+    np.maximum(hi, -1.0, out=hi)
+    np.minimum(hi, n_along - 1.0, out=hi)
     ok = hi >= lo
-    if not ok.any():
+    if ok.all():  # the stripe crosses the canvas: every row has a run
+        rows = _arange(n_across, np.intp)
+    elif ok.any():
+        rows, lo, hi = np.nonzero(ok)[0], lo[ok], hi[ok]
+    else:
         return _Window(by_rows, np.zeros(0, np.intp), np.zeros(0, np.intp), 1)
-    lo, hi = lo[ok].astype(np.intp), hi[ok].astype(np.intp)
-    span = int((hi - lo).max()) + 1
+    hi -= lo
+    span = int(hi.max()) + 1
     if span > max(8, n_along // 3):
         return None
-    return _Window(by_rows, np.nonzero(ok)[0], np.minimum(lo, n_along - span), span)
+    np.minimum(lo, n_along - span, out=lo)
+    return _Window(by_rows, rows, lo.astype(np.intp), span)
+
+
+@functools.cache
+def _arange(n: int, dtype: type) -> np.ndarray:
+    """``np.arange(n, dtype=dtype)``, shared and read-only (the stripe windows' row and run indices)."""
+    a = np.arange(n, dtype=dtype)
+    a.flags.writeable = False
+    return a
 
 
 def render(

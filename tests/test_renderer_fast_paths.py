@@ -1,5 +1,6 @@
 """The renderer's fast paths against their references: the texture warp's border mode, the stripe
-windows' coverage, the fused exposure / noise / quantisation."""
+windows' coverage, the fused exposure / noise / quantisation, and whole homography-path frames against the
+model written plainly."""
 
 from __future__ import annotations
 
@@ -128,3 +129,80 @@ def test_exposure_noise_and_quantisation_in_one_pass(gain):
     assert np.count_nonzero(out == 0) > 100 and (gain == 0.0 or np.count_nonzero(out == 255) > 100)
     d = np.abs(out - ref)
     assert d.max() <= 1.0 and np.count_nonzero(d) < 1e-3 * d.size  # float32 rounding at the half-DN ties
+
+
+def _reference_frame(ren: Renderer, pos: np.ndarray, rot: np.ndarray, lines: list[WorldLine], frame: int) -> np.ndarray:
+    """The homography path's frame written plainly, the renderer's model without its fast paths: the texture by
+    one warp of the tile with ``BORDER_WRAP`` (numpy 3 x 3 algebra), every stripe's coverage and the sky on the
+    whole canvas in float64, the remap to the sensor, the optics, then gain, noise and rounding in float64."""
+    cam, st = ren.camera, ren.stripes
+    c, r = cam.camera_pose(pos, rot)
+    height = st.ground_z - c[2]
+    cw, ch = ren._cw, ren._ch
+    q = r @ np.linalg.inv(np.array([[cam.fx, 0.0, ren._ccx], [0.0, cam.fy, ren._ccy], [0.0, 0.0, 1.0]]))
+    texel = st.texture_scale_m
+    m = np.array([height / texel * q[0] + c[0] / texel * q[2], height / texel * q[1] + c[1] / texel * q[2], q[2]])
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    img = cv2.warpPerspective(ren._tex_dn, m, (cw, ch), flags=flags, borderMode=cv2.BORDER_WRAP).astype(float)
+    v, u = np.mgrid[0:ch, 0:cw].astype(float)
+    cover = np.zeros_like(img)
+    for line in lines:
+        d = line.direction / np.linalg.norm(line.direction[:2])
+        ex, ey = -d[1], d[0]
+        off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
+        e = ex * q[0] + ey * q[1]
+        fa = height * e + (st.width_m / 2 - off) * q[2]
+        fb = -height * e + (st.width_m / 2 + off) * q[2]
+        fa, fb = fa / np.hypot(fa[0], fa[1]), fb / np.hypot(fb[0], fb[1])
+        cover = np.maximum(cover, _reference_coverage(fa, fb, cw, ch))
+    img += cover * (st.stripe_level - img)
+    dz = q[2, 0] * u + q[2, 1] * v + q[2, 2]
+    n2 = ((u - ren._ccx) / cam.fx) ** 2 + ((v - ren._ccy) / cam.fy) ** 2 + 1.0
+    img[(dz <= 1e-6) | (height**2 * n2 >= (st.max_range_m * dz) ** 2)] = st.sky_level
+    img = img.astype(np.float32)
+    if ren._map is not None:
+        img = cv2.remap(img, *ren._map, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if st.psf_sigma_px > 0.0:
+        k = 2 * int(np.ceil(3.0 * st.psf_sigma_px)) + 1
+        img = cv2.GaussianBlur(img, (k, k), st.psf_sigma_px)
+    rng = np.random.default_rng(np.random.SeedSequence([ren.seed, frame]))
+    gain = st.brightness_gain
+    if st.brightness_jitter > 0.0:
+        gain *= max(0.0, 1.0 + st.brightness_jitter * rng.standard_normal())
+    out = gain * img.astype(float)
+    if st.noise_sigma > 0.0:
+        h, w = cam.shape
+        oy, ox = rng.integers(0, h), rng.integers(0, w)
+        bank_rng = np.random.default_rng(np.random.SeedSequence([ren.seed, 0x401CE]))
+        bank = bank_rng.standard_normal((2 * h, 2 * w), np.float32)
+        out += st.noise_sigma * bank[oy : oy + h, ox : ox + w].astype(float)
+    return np.clip(np.rint(out), 0.0, 255.0)
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_homography_frames_equal_the_plain_model(distorted):
+    # the flight scenarios' camera and stripes (configs/paper_ideal_pixels.toml), poses along a descent over the
+    # lines, a steep one with a horizon, and a third stripe crossing the others
+    cam = CameraConfig(width=640, height=480, fx=320.0, **({"k1": -0.12, "k2": 0.02} if distorted else {}))
+    st = StripeConfig(width_m=0.10, noise_sigma=2.0, brightness_jitter=0.02, method="homography")
+    lines = [*parallel_lines(2, 2.0), WorldLine(np.array([3.0, 0.0, 0.0]), np.array([0.4, 1.0, 0.0]))]
+    ren = Renderer(cam, st, seed=3)
+    poses = [
+        (
+            np.array([5.0 - 0.8 * k, 2.5 - 0.5 * k, -4.0 + 0.4 * k]),
+            euler_to_rot(0.1 * np.sin(k), 0.08 * np.cos(k), 0.3 * k),
+        )
+        for k in range(6)
+    ]
+    poses.append((np.array([0.0, 0.3, -2.0]), euler_to_rot(0.05, np.radians(75.0), 0.2)))
+    differ = total = 0
+    for k, (pos, rot) in enumerate(poses):
+        img = ren.render(pos, rot, lines, frame=100 + k).astype(float)
+        ref = _reference_frame(ren, pos, rot, lines, 100 + k)
+        assert np.abs(img - ref).max() <= 1.0
+        differ += np.count_nonzero(img != ref)
+        total += img.size
+    assert differ <= 2e-4 * total  # float32 against float64 at the half-DN ties
+    # and the comparison sees a wrong frame: another frame's noise
+    wrong = ren.render(*poses[0], lines, frame=99).astype(float)
+    assert np.count_nonzero(wrong != _reference_frame(ren, *poses[0], lines, 100)) > 0.1 * wrong.size
