@@ -44,6 +44,7 @@ Pure computation, no I/O, no clock.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -326,7 +327,6 @@ class Renderer:
 
         half = st.width_m / 2.0
         edges: list[tuple[list[float], list[float]]] = []  # (fa, fb) of every stripe
-        windows: list[_Window | None] = []
         for line in lines:
             dx, dy = float(line.direction[0]), float(line.direction[1])
             norm = math.hypot(dx, dy)
@@ -341,9 +341,13 @@ class Renderer:
             if na < 1e-15 or nb < 1e-15:
                 continue  # an edge at infinity (the camera's optical centre on the edge's vertical plane ...)
             edges.append(([a / na for a in fa], [b / nb for b in fb]))
-            windows.append(_stripe_window(*edges[-1], cw, ch))
         level = f32(st.stripe_level)
-        if any(w is None for w in windows):  # a stripe without a narrow band (near the vanishing point)
+        runs = _Runs.of(edges, cw, ch)
+        windows = [] if runs is not None else [_stripe_window(*edge, cw, ch) for edge in edges]
+        if runs is not None:  # the usual frame: stripes side by side across the canvas, all at once
+            runs.blend(img, edges, level)
+        elif any(w is None for w in windows):
+            # a stripe without a narrow band (near the vanishing point)
             cover = None
             for fa, fb in edges:
                 ca, cb = self._canvas_form(fa), self._canvas_form(fb)
@@ -532,22 +536,19 @@ class _Window:
     columns), the ``span`` pixels from ``starts`` on. Where a stripe's coverage can be > 0 lies inside."""
 
     by_rows: bool
-    rows: np.ndarray  # intp
-    starts: np.ndarray  # intp
+    rows: np.ndarray  # intp, ascending
+    starts: np.ndarray  # intp, monotonic (the run's first pixel moves steadily along a straight band)
     span: int
 
     def view(self, img: np.ndarray) -> np.ndarray:
         """A writeable view ``(row, start, k)`` of ``img``'s windows: ``view[rows, starts]`` are the pixels."""
-        lines = img if self.by_rows else img.T
-        s0, s1 = lines.strides
-        shape = (lines.shape[0], lines.shape[1] - self.span + 1, self.span)
-        return np.lib.stride_tricks.as_strided(lines, shape, (s0, s1, s1), writeable=True)
+        return _run_view(img, self.by_rows, self.span)
 
     def box(self) -> tuple[int, int, int, int]:
         """The canvas rectangle ``(u0, u1, v0, v1)`` (inclusive) holding the window's pixels."""
-        r0, r1 = int(self.rows[0]), int(self.rows[-1])  # rows ascend
-        s0, s1 = int(self.starts.min()), int(self.starts.max()) + self.span - 1
-        return (s0, s1, r0, r1) if self.by_rows else (r0, r1, s0, s1)
+        r0, r1 = int(self.rows[0]), int(self.rows[-1])
+        s0, s1 = sorted((int(self.starts[0]), int(self.starts[-1])))  # monotonic: the extremes are at the ends
+        return (s0, s1 + self.span - 1, r0, r1) if self.by_rows else (r0, r1, s0, s1 + self.span - 1)
 
     def coverage(self, fa: np.ndarray, fb: np.ndarray) -> np.ndarray:
         """A stripe's coverage ``max(0, min(a, 1/2) + min(b, 1/2))`` at the window's pixels (float32,
@@ -555,21 +556,107 @@ class _Window:
         (the overlap of the pixel's unit box across the edges with the stripe; 0 outside the stripe)."""
         along, across = (0, 1) if self.by_rows else (1, 0)
         f32 = np.float32
-        k = _arange(self.span, f32)
-        i0, j = self.starts.astype(float), self.rows.astype(float)
-
-        def form(f: np.ndarray) -> np.ndarray:  # (f[along] i0 + f[across] j + f[2]) in float64, then + f[along] k
-            t = f[along] * i0
-            t += f[across] * j
-            t += f[2]
-            return np.add(t.astype(f32)[:, None], f32(f[along]) * k)
-
-        a, b = form(fa), form(fb)
-        np.minimum(a, f32(0.5), out=a)
-        np.minimum(b, f32(0.5), out=b)
-        a += b
+        # a and b stacked: (f[along] i0 + f[across] j + f[2]) at each run's first pixel in float64, then
+        # + f[along] k along the run in float32
+        at_start = np.multiply.outer((fa[along], fb[along]), self.starts.astype(float))
+        at_start += np.multiply.outer((fa[across], fb[across]), self.rows.astype(float))
+        at_start += ((fa[2],), (fb[2],))
+        step = np.multiply.outer(np.array((fa[along], fb[along]), f32), _arange(self.span, f32))
+        ab = at_start.astype(f32)[:, :, None] + step[:, None, :]
+        np.minimum(ab, f32(0.5), out=ab)
+        a = ab[0]
+        a += ab[1]
         np.maximum(a, f32(0.0), out=a)
         return a
+
+
+def _run_view(img: np.ndarray, by_rows: bool, span: int) -> np.ndarray:
+    """A writeable view ``(row, start, k)`` of the C-contiguous ``img``: the runs of ``span`` pixels along its
+    rows (``by_rows``) or columns."""
+    (h, w), (s0, s1) = img.shape, img.strides
+    if not by_rows:
+        h, w, s0, s1 = w, h, s1, s0
+    return np.ndarray((h, w - span + 1, span), img.dtype, buffer=img, strides=(s0, s1, s1))
+
+
+@dataclass(frozen=True)
+class _Runs:
+    """Every stripe's window at once (see :class:`_Window`), when all run along the same canvas axis, each
+    with a run in every row (or column) and no two windows' boxes meeting: the usual frame, stripes side by
+    side across the image. ``starts[s, j]``: the first of the ``span`` pixels of stripe ``s`` in row ``j``.
+    The same windows as :func:`_stripe_window` but for one span, the widest: per frame a fixed number of
+    numpy passes instead of that number per stripe."""
+
+    by_rows: bool
+    starts: np.ndarray  # intp, (stripes, rows)
+    span: int
+
+    @staticmethod
+    def of(edges: list[tuple[list[float], list[float]]], width: int, height: int) -> _Runs | None:
+        """The runs of the stripes with the normalised edge forms ``edges`` (see :func:`_stripe_window`), or
+        None when they do not qualify."""
+        if not edges:
+            return None
+        by_rows = {abs(fa[0]) + abs(fb[0]) >= abs(fa[1]) + abs(fb[1]) for fa, fb in edges}
+        if len(by_rows) != 1:
+            return None
+        along, across = (0, 1) if (by_rows := by_rows.pop()) else (1, 0)
+        n_along, n_across = (width, height) if by_rows else (height, width)
+        if any(fa[along] * fb[along] >= 0.0 for fa, fb in edges):
+            return None
+        # the low ends (-1/2 - l j - f[2]) / k of every stripe, then the high ends (as _stripe_window)
+        low = [(fa, fb) if fa[along] > 0.0 else (fb, fa) for fa, fb in edges]
+        forms = [lo for lo, _ in low] + [hi for _, hi in low]
+        ends = np.multiply.outer([f[across] for f in forms], _arange(n_across, np.float64))
+        np.subtract(-0.5, ends, out=ends)
+        ends -= np.array([f[2] for f in forms])[:, None]
+        ends /= np.array([f[along] for f in forms])[:, None]
+        count = len(edges)
+        lo, hi = ends[:count], ends[count:]
+        np.ceil(lo, out=lo)
+        np.floor(hi, out=hi)
+        np.maximum(ends, np.repeat([0.0, -1.0], count)[:, None], out=ends)
+        np.minimum(ends, np.repeat([n_along, n_along - 1.0], count)[:, None], out=ends)
+        if not (hi >= lo).all():
+            return None  # a stripe leaves the canvas sideways: its own window
+        hi -= lo
+        spans = hi.max(axis=1)
+        span = int(spans.max()) + 1
+        if span > max(8, n_along // 3):
+            return None
+        np.minimum(lo, n_along - span, out=lo)
+        starts = lo.astype(np.intp)
+        # the runs' first pixels move monotonically along a stripe: its window's extent is at the ends
+        first = np.minimum(starts[:, 0], starts[:, -1]).tolist()
+        last = (np.maximum(starts[:, 0], starts[:, -1]) + (span - 1)).tolist()
+        order = sorted(range(count), key=first.__getitem__)
+        if any(first[b] <= last[a] for a, b in itertools.pairwise(order)):
+            return None  # stripes share pixels: the largest coverage, window by window
+        return _Runs(by_rows, starts, span)
+
+    def blend(self, img: np.ndarray, edges: list[tuple[list[float], list[float]]], level: np.float32) -> None:
+        """Blend the stripes into ``img`` (in place) by their coverage, computed as :meth:`_Window.coverage`."""
+        along, across = (0, 1) if self.by_rows else (1, 0)
+        f32 = np.float32
+        n_across = self.starts.shape[1]
+        # [a, b] x stripe x row: the forms at each run's first pixel in float64, then along the run in float32
+        k_along = np.array([[fa[along] for fa, _ in edges], [fb[along] for _, fb in edges]])
+        k_across = np.array([[fa[across] for fa, _ in edges], [fb[across] for _, fb in edges]])
+        k_const = np.array([[fa[2] for fa, _ in edges], [fb[2] for _, fb in edges]])
+        at_start = k_along[:, :, None] * self.starts.astype(float)
+        at_start += k_across[:, :, None] * _arange(n_across, np.float64)
+        at_start += k_const[:, :, None]
+        step = np.multiply.outer(k_along.astype(f32), _arange(self.span, f32))
+        ab = at_start.astype(f32)[:, :, :, None] + step[:, :, None, :]
+        np.minimum(ab, f32(0.5), out=ab)
+        cov = ab[0]
+        cov += ab[1]
+        np.maximum(cov, f32(0.0), out=cov)
+        view = _run_view(img, self.by_rows, self.span)
+        rows = _arange(n_across, np.intp)
+        val = view[rows, self.starts]
+        val += cov * (level - val)
+        view[rows, self.starts] = val
 
 
 def _boxes_meet(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
@@ -589,26 +676,20 @@ def _stripe_window(fa: np.ndarray, fb: np.ndarray, width: int, height: int) -> _
         ka, la, kb, lb, n_along, n_across = fa[1], fa[0], fb[1], fb[0], height, width
     if ka * kb >= 0.0:
         return None
-    j = _arange(n_across, np.float64)
-
-    def edge(l: float, f2: float, k: float) -> np.ndarray:  # (-1/2 - l j - f2) / k, in place
-        e = l * j
-        np.subtract(-0.5, e, out=e)
-        e -= f2
-        e /= k
-        return e
-
-    edge_a = edge(la, fa[2], ka)  # a > -1/2 on one side of it ...
-    edge_b = edge(lb, fb[2], kb)  # ... b > -1/2 on the other (the coverage is 0 unless both)
-    lo, hi = (edge_a, edge_b) if ka > 0.0 else (edge_b, edge_a)
+    # where a = -1/2 and where b = -1/2 along each row, (-1/2 - l j - f[2]) / k: a > -1/2 on one side of the
+    # first, b > -1/2 on the other side of the second (the coverage is 0 unless both); stacked, the low end first
+    low, high = ((la, fa[2], ka), (lb, fb[2], kb)) if ka > 0.0 else ((lb, fb[2], kb), (la, fa[2], ka))
+    ends = np.multiply.outer((low[0], high[0]), _arange(n_across, np.float64))
+    np.subtract(-0.5, ends, out=ends)
+    ends -= ((low[1],), (high[1],))
+    ends /= ((low[2],), (high[2],))
     # the first and last pixel of each row's run, clipped to the row (ceil and floor commute with the
     # clip at the whole numbers -1 and n_along)
+    lo, hi = ends
     np.ceil(lo, out=lo)
-    np.maximum(lo, 0.0, out=lo)
-    np.minimum(lo, n_along, out=lo)
     np.floor(hi, out=hi)
-    np.maximum(hi, -1.0, out=hi)
-    np.minimum(hi, n_along - 1.0, out=hi)
+    np.maximum(ends, ((0.0,), (-1.0,)), out=ends)
+    np.minimum(ends, ((n_along,), (n_along - 1.0,)), out=ends)
     ok = hi >= lo
     if ok.all():  # the stripe crosses the canvas: every row has a run
         rows = _arange(n_across, np.intp)

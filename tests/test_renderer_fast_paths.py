@@ -60,6 +60,35 @@ def test_stripe_windows_hold_the_whole_coverage():
     assert checked > 200
 
 
+def test_stripes_side_by_side_are_blended_at_once():
+    # runs of every stripe at once (rd._Runs) against the float64 coverage of each on the whole canvas
+    rng = np.random.default_rng(5)
+    width, height = 160, 120
+    level = np.float32(200.0)
+    batched = 0
+    for _ in range(400):
+        fa, fb = _edges(rng, width, height)
+        shift = rng.uniform(8.0, 60.0) * np.array([fa[0], fa[1]]) / np.hypot(fa[0], fa[1])  # a neighbour stripe
+        fc, fd = fa.copy(), fb.copy()
+        fc[2] -= fc[:2] @ shift
+        fd[2] -= fd[:2] @ shift
+        edges = [(list(fa), list(fb)), (list(fc), list(fd))]
+        runs = rd._Runs.of(edges, width, height)
+        if runs is None:
+            continue
+        img = rng.uniform(50.0, 100.0, (height, width)).astype(np.float32)
+        cover = np.maximum(_reference_coverage(fa, fb, width, height), _reference_coverage(fc, fd, width, height))
+        ref = img + cover * (float(level) - img)
+        runs.blend(img, edges, level)
+        np.testing.assert_allclose(img, ref, rtol=0.0, atol=2e-3)  # float32 against float64, DN
+        batched += 1
+    assert batched > 30  # the others leave the canvas sideways or meet
+    # stripes sharing pixels are left to the windows (the largest coverage where they overlap)
+    first, second = ([1.0, 0.0, -40.0], [-1.0, 0.0, 50.0]), ([1.0, 0.0, -45.0], [-1.0, 0.0, 55.0])  # u 40-50, 45-55
+    assert rd._Runs.of([first], width, height) is not None
+    assert rd._Runs.of([first, second], width, height) is None
+
+
 def test_overlapping_stripes_take_the_largest_coverage():
     # a stripe crossing two others: the frame equals the frame blended over the full canvas
     cam = CameraConfig(width=320, height=240, fx=160.0)
@@ -179,13 +208,15 @@ def _reference_frame(ren: Renderer, pos: np.ndarray, rot: np.ndarray, lines: lis
     return np.clip(np.rint(out), 0.0, 255.0)
 
 
-@pytest.mark.parametrize("distorted", [False, True])
-def test_homography_frames_equal_the_plain_model(distorted):
+@pytest.mark.parametrize(("distorted", "crossing"), [(False, False), (False, True), (True, True)])
+def test_homography_frames_equal_the_plain_model(distorted, crossing):
     # the flight scenarios' camera and stripes (configs/paper_ideal_pixels.toml), poses along a descent over the
-    # lines, a steep one with a horizon, and a third stripe crossing the others
+    # lines and a steep one with a horizon; the two lines (drawn all at once) and a third crossing them
     cam = CameraConfig(width=640, height=480, fx=320.0, **({"k1": -0.12, "k2": 0.02} if distorted else {}))
     st = StripeConfig(width_m=0.10, noise_sigma=2.0, brightness_jitter=0.02, method="homography")
-    lines = [*parallel_lines(2, 2.0), WorldLine(np.array([3.0, 0.0, 0.0]), np.array([0.4, 1.0, 0.0]))]
+    lines = parallel_lines(2, 2.0)
+    if crossing:
+        lines.append(WorldLine(np.array([3.0, 0.0, 0.0]), np.array([0.4, 1.0, 0.0])))
     ren = Renderer(cam, st, seed=3)
     poses = [
         (
