@@ -635,7 +635,9 @@ class _Runs:
         return _Runs(by_rows, starts, span)
 
     def blend(self, img: np.ndarray, edges: list[tuple[list[float], list[float]]], level: np.float32) -> None:
-        """Blend the stripes into ``img`` (in place) by their coverage, computed as :meth:`_Window.coverage`."""
+        """Blend the stripes into ``img`` (in place) by their coverage, computed as :meth:`_Window.coverage`
+        but (stripe, k, row): numpy's inner loops then run along the hundreds of rows rather than along the
+        few pixels of a run (the runs' pixels are read and written in memory order, (stripe, row, k))."""
         along, across = (0, 1) if self.by_rows else (1, 0)
         f32 = np.float32
         n_across = self.starts.shape[1]
@@ -647,7 +649,7 @@ class _Runs:
         at_start += k_across[:, :, None] * _arange(n_across, np.float64)
         at_start += k_const[:, :, None]
         step = np.multiply.outer(k_along.astype(f32), _arange(self.span, f32))
-        ab = at_start.astype(f32)[:, :, :, None] + step[:, :, None, :]
+        ab = at_start.astype(f32)[:, :, None, :] + step[:, :, :, None]
         np.minimum(ab, f32(0.5), out=ab)
         cov = ab[0]
         cov += ab[1]
@@ -655,7 +657,7 @@ class _Runs:
         view = _run_view(img, self.by_rows, self.span)
         rows = _arange(n_across, np.intp)
         val = view[rows, self.starts]
-        val += cov * (level - val)
+        val += cov.transpose(0, 2, 1).copy() * (level - val)
         view[rows, self.starts] = val
 
 
