@@ -615,8 +615,10 @@ class _Runs:
         lo, hi = ends[:count], ends[count:]
         np.ceil(lo, out=lo)
         np.floor(hi, out=hi)
-        np.maximum(ends, np.repeat([0.0, -1.0], count)[:, None], out=ends)
-        np.minimum(ends, np.repeat([n_along, n_along - 1.0], count)[:, None], out=ends)
+        np.maximum(lo, 0.0, out=lo)
+        np.minimum(lo, n_along, out=lo)
+        np.maximum(hi, -1.0, out=hi)
+        np.minimum(hi, n_along - 1.0, out=hi)
         if not (hi >= lo).all():
             return None  # a stripe leaves the canvas sideways: its own window
         hi -= lo
