@@ -44,7 +44,6 @@ Pure computation, no I/O, no clock.
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -581,11 +580,12 @@ def _run_view(img: np.ndarray, by_rows: bool, span: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Runs:
-    """Every stripe's window at once (see :class:`_Window`), when all run along the same canvas axis, each
-    with a run in every row (or column) and no two windows' boxes meeting: the usual frame, stripes side by
-    side across the image. ``starts[s, j]``: the first of the ``span`` pixels of stripe ``s`` in row ``j``.
-    The same windows as :func:`_stripe_window` but for one span, the widest: per frame a fixed number of
-    numpy passes instead of that number per stripe."""
+    """Every stripe's window at once (see :class:`_Window`), when all run along the same canvas axis and no
+    two share a pixel: the usual frame, stripes side by side across the image. ``starts[s, j]``: the first of
+    the ``span`` pixels of stripe ``s`` in row (or column) ``j``. The windows of :func:`_stripe_window` but
+    for one span, the widest, and with a run in every row (of zero coverage where the stripe has no pixel,
+    e.g. where it leaves the canvas sideways): per frame a fixed number of numpy passes instead of that
+    number per stripe."""
 
     by_rows: bool
     starts: np.ndarray  # intp, (stripes, rows)
@@ -619,20 +619,13 @@ class _Runs:
         np.minimum(lo, n_along, out=lo)
         np.maximum(hi, -1.0, out=hi)
         np.minimum(hi, n_along - 1.0, out=hi)
-        if not (hi >= lo).all():
-            return None  # a stripe leaves the canvas sideways: its own window
         hi -= lo
-        spans = hi.max(axis=1)
-        span = int(spans.max()) + 1
-        if span > max(8, n_along // 3):
-            return None
+        span = int(hi.max()) + 1
+        if not 1 <= span <= max(8, n_along // 3):
+            return None  # nothing in the canvas, or a stripe without a narrow band
         np.minimum(lo, n_along - span, out=lo)
         starts = lo.astype(np.intp)
-        # the runs' first pixels move monotonically along a stripe: its window's extent is at the ends
-        first = np.minimum(starts[:, 0], starts[:, -1]).tolist()
-        last = (np.maximum(starts[:, 0], starts[:, -1]) + (span - 1)).tolist()
-        order = sorted(range(count), key=first.__getitem__)
-        if any(first[b] <= last[a] for a, b in itertools.pairwise(order)):
+        if count > 1 and (np.diff(np.sort(starts, axis=0), axis=0) < span).any():
             return None  # stripes share pixels: the largest coverage, window by window
         return _Runs(by_rows, starts, span)
 

@@ -82,7 +82,7 @@ def test_stripes_side_by_side_are_blended_at_once():
         runs.blend(img, edges, level)
         np.testing.assert_allclose(img, ref, rtol=0.0, atol=2e-3)  # float32 against float64, DN
         batched += 1
-    assert batched > 30  # the others leave the canvas sideways or meet
+    assert batched > 150  # the others share pixels, run along different axes or have no narrow band
     # stripes sharing pixels are left to the windows (the largest coverage where they overlap)
     first, second = ([1.0, 0.0, -40.0], [-1.0, 0.0, 50.0]), ([1.0, 0.0, -45.0], [-1.0, 0.0, 55.0])  # u 40-50, 45-55
     assert rd._Runs.of([first], width, height) is not None
