@@ -16,14 +16,15 @@ of samples), then quantisation to uint8.
 
 Two implementations of that model, selected by ``StripeConfig.method``:
 
-- ``"homography"`` (fast, ~1.3 ms CPU per 640x480 frame on one core, ~3 ms with lens distortion):
+- ``"homography"`` (fast, ~1 ms CPU per 640x480 frame on one core, ~2.5 ms with lens distortion):
   everything drawn lies in the ground plane, so through a pinhole the ground is a homography of the
   image. The frame is first drawn on an *ideal* (undistorted) pinhole canvas with the camera's ``fx, fy``,
   large enough to hold every pixel's undistorted position: the texture by one ``cv2.warpPerspective`` of
   the periodic tile (``BORDER_REPLICATE`` when the canvas maps inside the 2x2 tile, else ``BORDER_WRAP``);
   each stripe edge projects to a straight line, so the signed pixel distance to it is affine in the
   canvas pixel and the anti-aliased coverage (the same 1-D box filter of one pixel across the edge) is
-  computed exactly, only in a window of pixels along the stripe (a run of pixels per row or column);
+  computed exactly, only in a window of pixels along the stripe (a run of pixels per row or column; the
+  runs of stripes side by side, the usual frame, all at once);
   sky / beyond-range pixels from the ray directions (a linear and a quadratic form of the canvas pixel).
   Lens distortion is then one precomputed ``cv2.remap`` from the canvas to the sensor (identity without
   distortion: the canvas is the image). Blur, brightness, noise and quantisation follow as below
