@@ -16,14 +16,15 @@ of samples), then quantisation to uint8.
 
 Two implementations of that model, selected by ``StripeConfig.method``:
 
-- ``"homography"`` (fast, ~1.3 ms CPU per 640x480 frame on one core, ~3 ms with lens distortion):
+- ``"homography"`` (fast, ~1 ms CPU per 640x480 frame on one core, ~2.5 ms with lens distortion):
   everything drawn lies in the ground plane, so through a pinhole the ground is a homography of the
   image. The frame is first drawn on an *ideal* (undistorted) pinhole canvas with the camera's ``fx, fy``,
   large enough to hold every pixel's undistorted position: the texture by one ``cv2.warpPerspective`` of
   the periodic tile (``BORDER_REPLICATE`` when the canvas maps inside the 2x2 tile, else ``BORDER_WRAP``);
   each stripe edge projects to a straight line, so the signed pixel distance to it is affine in the
   canvas pixel and the anti-aliased coverage (the same 1-D box filter of one pixel across the edge) is
-  computed exactly, only in a window of pixels along the stripe (a run of pixels per row or column);
+  computed exactly, only in a window of pixels along the stripe (a run of pixels per row or column; the
+  runs of stripes side by side, the usual frame, all at once);
   sky / beyond-range pixels from the ray directions (a linear and a quadratic form of the canvas pixel).
   Lens distortion is then one precomputed ``cv2.remap`` from the canvas to the sensor (identity without
   distortion: the canvas is the image). Blur, brightness, noise and quantisation follow as below
@@ -43,6 +44,7 @@ Pure computation, no I/O, no clock.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -218,10 +220,13 @@ class Renderer:
         self._cyn = ((self._cv - self._ccy) / cam.fy).astype(np.float32)
         # the canvas corners: the canvas rays fill the convex cone of the corner rays, over which dz (linear)
         # and, once dz > 0 at the corners, the angle from the nadir (quasi-convex) are extreme at a corner
-        bu = np.array([0.0, cw - 1.0, 0.0, cw - 1.0])
-        bv = np.array([0.0, 0.0, ch - 1.0, ch - 1.0])
-        self._border_x = (bu - self._ccx) / cam.fx
-        self._border_y = (bv - self._ccy) / cam.fy
+        self._corners = [
+            (float((bu - self._ccx) / cam.fx), float((bv - self._ccy) / cam.fy))
+            for bu, bv in ((0.0, 0.0), (cw - 1.0, 0.0), (0.0, ch - 1.0), (cw - 1.0, ch - 1.0))
+        ]
+        # canvas pixel (u, v, 1) -> normalised ray (x, y, 1)
+        self._kinv = np.array([[1.0 / cam.fx, 0.0, -self._ccx / cam.fx], [0.0, 1.0 / cam.fy, -self._ccy / cam.fy],
+                               [0.0, 0.0, 1.0]])  # fmt: skip
         return "homography"
 
     def _make_motion_kernel(self) -> np.ndarray | None:
@@ -275,12 +280,15 @@ class Renderer:
         return self._sensor(img, frame)
 
     def _all_ground(self, r: np.ndarray, height: float) -> bool:
-        """Does every ray of the canvas (its corners) or image (its border) hit the ground within range? (dz is
-        linear in the ideal coordinates, and the angle from the nadir is largest on the border.)"""
-        bx, by = self._border_x, self._border_y
-        bz = bx * r[2, 0] + by * r[2, 1] + r[2, 2]
-        bn2 = bx * bx + by * by + 1.0
-        return bool(np.all(bz > 1e-6) and np.all(height**2 * bn2 < (self.stripes.max_range_m * bz) ** 2))
+        """Does every ray of the canvas (its corners) hit the ground within range? (dz is linear in the ideal
+        coordinates, and the angle from the nadir is largest on the border.) In Python floats: four rays."""
+        r20, r21, r22 = r[2].tolist()
+        h2, max_range = float(height) ** 2, self.stripes.max_range_m
+        for bx, by in self._corners:
+            bz = bx * r20 + by * r21 + r22
+            if not (bz > 1e-6 and h2 * (bx * bx + by * by + 1.0) < (max_range * bz) ** 2):
+                return False
+        return True
 
     def _canvas_form(self, f: np.ndarray) -> np.ndarray:
         """The linear form ``f[0] u + f[1] v + f[2]`` at every canvas pixel, float32 (rows v, columns u)."""
@@ -289,51 +297,57 @@ class Renderer:
 
     def _shade_homography(self, c: np.ndarray, r: np.ndarray, height: float, lines: list[WorldLine]) -> np.ndarray:
         """The undistorted canvas: texture by a homography of the tile, stripes by their edge lines, sky."""
-        st, cam = self.stripes, self.camera
+        st = self.stripes
         f32 = np.float32
         cw, ch = self._cw, self._ch
-        kinv = np.array([[1.0 / cam.fx, 0.0, -self._ccx / cam.fx], [0.0, 1.0 / cam.fy, -self._ccy / cam.fy],
-                         [0.0, 0.0, 1.0]])  # fmt: skip
-        q = r @ kinv  # rows: the world ray (x, y, z) as linear forms of the canvas pixel (u, v, 1)
+        # the 3 x 3 algebra of the frame in Python floats (numpy's per-call cost dwarfs nine multiplications)
+        q = (r @ self._kinv).tolist()  # rows: the world ray (x, y, z) as linear forms of the canvas pixel (u, v, 1)
+        qx, qy, qz = q
+        cx, cy, height = float(c[0]), float(c[1]), float(height)
         texel, n = st.texture_scale_m, _TEXTURE_SIZE
-        ox, oy = float(np.mod(c[0] / texel, n)), float(np.mod(c[1] / texel, n))
-        m = np.empty((3, 3))
-        m[0] = (height / texel) * q[0] + ox * q[2]  # texel coordinates (projective) of the ground point
-        m[1] = (height / texel) * q[1] + oy * q[2]
-        m[2] = q[2]
-        centre = m @ np.array([(cw - 1) / 2.0, (ch - 1) / 2.0, 1.0])
-        if centre[2] > 1e-9:  # whole periods (the texture is periodic): the centre to the middle of the 2x2 tile
-            m[0] += n * np.round((n - centre[0] / centre[2]) / n) * q[2]
-            m[1] += n * np.round((n - centre[1] / centre[2]) / n) * q[2]
-        m /= np.abs(m).max()
+        ox, oy = cx / texel % n, cy / texel % n
+        s = height / texel
+        m0 = [s * a + ox * b for a, b in zip(qx, qz, strict=True)]  # texel coordinates (projective) of the ground point
+        m1 = [s * a + oy * b for a, b in zip(qy, qz, strict=True)]
+        uc, vc = (cw - 1) / 2.0, (ch - 1) / 2.0
+        xc, yc, wc = (f[0] * uc + f[1] * vc + f[2] for f in (m0, m1, qz))
+        if wc > 1e-9:  # whole periods (the texture is periodic): the centre to the middle of the 2x2 tile
+            kx, ky = n * round((n - xc / wc) / n), n * round((n - yc / wc) / n)
+            m0 = [a + kx * b for a, b in zip(m0, qz, strict=True)]
+            m1 = [a + ky * b for a, b in zip(m1, qz, strict=True)]
+        scale = max(abs(a) for a in (*m0, *m1, *qz))
+        m0, m1, m2 = ([a / scale for a in f] for f in (m0, m1, qz))
         # d(texel x, y)/du at the canvas centre (times its w): if a canvas row runs mostly along the texel
         # y axis, warp the transposed tile with x and y swapped (the same samples, read along memory rows)
-        xc, yc, wc = m @ np.array([(cw - 1) / 2.0, (ch - 1) / 2.0, 1.0])
-        along_y = abs(wc * m[1, 0] - yc * m[2, 0]) > abs(wc * m[0, 0] - xc * m[2, 0])
-        tex, mt = (self._tex_dn_t, m[[1, 0, 2]]) if along_y else (self._tex_dn, m)
-        img = cv2.warpPerspective(tex, mt, (cw, ch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        xc, yc, wc = (f[0] * uc + f[1] * vc + f[2] for f in (m0, m1, m2))
+        along_y = abs(wc * m1[0] - yc * m2[0]) > abs(wc * m0[0] - xc * m2[0])
+        tex, mt = (self._tex_dn_t, [m1, m0, m2]) if along_y else (self._tex_dn, [m0, m1, m2])
+        img = cv2.warpPerspective(tex, np.array(mt), (cw, ch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                   borderMode=_texture_border(mt, cw, ch, tex.shape[0]))  # fmt: skip
 
         half = st.width_m / 2.0
-        edges: list[tuple[np.ndarray, np.ndarray]] = []  # (fa, fb) of every stripe
-        windows: list[_Window | None] = []
+        edges: list[tuple[list[float], list[float]]] = []  # (fa, fb) of every stripe
         for line in lines:
-            u = np.asarray(line.direction, dtype=float)
-            u = u / np.linalg.norm(u[:2])
-            ex, ey = -u[1], u[0]  # in-ground unit normal of the line
-            off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
-            e = ex * q[0] + ey * q[1]
+            dx, dy = float(line.direction[0]), float(line.direction[1])
+            norm = math.hypot(dx, dy)
+            ex, ey = -dy / norm, dx / norm  # in-ground unit normal of the line
+            off = ex * (float(line.point[0]) - cx) + ey * (float(line.point[1]) - cy)
             # (s + half) dz and (half - s) dz, linear in the canvas pixel; dz > 0 on the ground, so their
             # zero lines are the stripe's edges and, normalised, the signed pixel distances to them
-            fa = height * e + (half - off) * q[2]
-            fb = -height * e + (half + off) * q[2]
-            na, nb = float(np.hypot(fa[0], fa[1])), float(np.hypot(fb[0], fb[1]))
+            e = [ex * a + ey * b for a, b in zip(qx, qy, strict=True)]
+            fa = [height * a + (half - off) * b for a, b in zip(e, qz, strict=True)]
+            fb = [-height * a + (half + off) * b for a, b in zip(e, qz, strict=True)]
+            na, nb = math.hypot(fa[0], fa[1]), math.hypot(fb[0], fb[1])
             if na < 1e-15 or nb < 1e-15:
                 continue  # an edge at infinity (the camera's optical centre on the edge's vertical plane ...)
-            edges.append((fa / na, fb / nb))
-            windows.append(_stripe_window(*edges[-1], cw, ch))
+            edges.append(([a / na for a in fa], [b / nb for b in fb]))
         level = f32(st.stripe_level)
-        if any(w is None for w in windows):  # a stripe without a narrow band (near the vanishing point)
+        runs = _Runs.of(edges, cw, ch)
+        windows = [] if runs is not None else [_stripe_window(*edge, cw, ch) for edge in edges]
+        if runs is not None:  # the usual frame: stripes side by side across the canvas, all at once
+            runs.blend(img, edges, level)
+        elif any(w is None for w in windows):
+            # a stripe without a narrow band (near the vanishing point)
             cover = None
             for fa, fb in edges:
                 ca, cb = self._canvas_form(fa), self._canvas_form(fb)
@@ -497,7 +511,7 @@ class Renderer:
         return self._noise
 
 
-def _texture_border(m: np.ndarray, width: int, height: int, size: int) -> int:
+def _texture_border(m: np.ndarray | list[list[float]], width: int, height: int, size: int) -> int:
     """The border mode for warping the (periodic) ``size`` x ``size`` texture by ``m`` (canvas pixel ->
     texel, projective) onto a ``width`` x ``height`` canvas: ``cv2.BORDER_REPLICATE`` when every bilinear
     sample lies inside the texture, where it gives the pixels of ``cv2.BORDER_WRAP`` (to float rounding) in
@@ -505,13 +519,15 @@ def _texture_border(m: np.ndarray, width: int, height: int, size: int) -> int:
     else ``cv2.BORDER_WRAP``. With ``w > 0`` at the four corners (so on the whole canvas) the canvas maps
     onto the convex quadrilateral of its corners' images, and checking those suffices (one texel of margin
     for the interpolation's rounding)."""
-    corners = m @ np.array([[0.0, width - 1.0, 0.0, width - 1.0], [0.0, 0.0, height - 1.0, height - 1.0], [1.0] * 4])
-    w = corners[2]
-    if np.all(w > 0.0):
-        xy = corners[:2] / w
-        if np.all(xy >= 1.0) and np.all(xy <= size - 2.0):
-            return cv2.BORDER_REPLICATE
-    return cv2.BORDER_WRAP
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(m, dtype=float).tolist()
+    for u, v in ((0.0, 0.0), (width - 1.0, 0.0), (0.0, height - 1.0), (width - 1.0, height - 1.0)):
+        w = m20 * u + m21 * v + m22
+        if not w > 0.0:
+            return cv2.BORDER_WRAP
+        x, y = (m00 * u + m01 * v + m02) / w, (m10 * u + m11 * v + m12) / w
+        if not (1.0 <= x <= size - 2.0 and 1.0 <= y <= size - 2.0):
+            return cv2.BORDER_WRAP
+    return cv2.BORDER_REPLICATE
 
 
 @dataclass(frozen=True)
@@ -520,22 +536,19 @@ class _Window:
     columns), the ``span`` pixels from ``starts`` on. Where a stripe's coverage can be > 0 lies inside."""
 
     by_rows: bool
-    rows: np.ndarray  # intp
-    starts: np.ndarray  # intp
+    rows: np.ndarray  # intp, ascending
+    starts: np.ndarray  # intp, monotonic (the run's first pixel moves steadily along a straight band)
     span: int
 
     def view(self, img: np.ndarray) -> np.ndarray:
         """A writeable view ``(row, start, k)`` of ``img``'s windows: ``view[rows, starts]`` are the pixels."""
-        lines = img if self.by_rows else img.T
-        s0, s1 = lines.strides
-        shape = (lines.shape[0], lines.shape[1] - self.span + 1, self.span)
-        return np.lib.stride_tricks.as_strided(lines, shape, (s0, s1, s1), writeable=True)
+        return _run_view(img, self.by_rows, self.span)
 
     def box(self) -> tuple[int, int, int, int]:
         """The canvas rectangle ``(u0, u1, v0, v1)`` (inclusive) holding the window's pixels."""
-        r0, r1 = int(self.rows[0]), int(self.rows[-1])  # rows ascend
-        s0, s1 = int(self.starts.min()), int(self.starts.max()) + self.span - 1
-        return (s0, s1, r0, r1) if self.by_rows else (r0, r1, s0, s1)
+        r0, r1 = int(self.rows[0]), int(self.rows[-1])
+        s0, s1 = sorted((int(self.starts[0]), int(self.starts[-1])))  # monotonic: the extremes are at the ends
+        return (s0, s1 + self.span - 1, r0, r1) if self.by_rows else (r0, r1, s0, s1 + self.span - 1)
 
     def coverage(self, fa: np.ndarray, fb: np.ndarray) -> np.ndarray:
         """A stripe's coverage ``max(0, min(a, 1/2) + min(b, 1/2))`` at the window's pixels (float32,
@@ -543,15 +556,105 @@ class _Window:
         (the overlap of the pixel's unit box across the edges with the stripe; 0 outside the stripe)."""
         along, across = (0, 1) if self.by_rows else (1, 0)
         f32 = np.float32
-        k = np.arange(self.span, dtype=f32)
-        i0, j = self.starts.astype(float), self.rows.astype(float)
-        a = (fa[along] * i0 + fa[across] * j + fa[2]).astype(f32)[:, None] + f32(fa[along]) * k
-        b = (fb[along] * i0 + fb[across] * j + fb[2]).astype(f32)[:, None] + f32(fb[along]) * k
-        np.minimum(a, f32(0.5), out=a)
-        np.minimum(b, f32(0.5), out=b)
-        a += b
+        # a and b stacked: (f[along] i0 + f[across] j + f[2]) at each run's first pixel in float64, then
+        # + f[along] k along the run in float32
+        at_start = np.multiply.outer((fa[along], fb[along]), self.starts.astype(float))
+        at_start += np.multiply.outer((fa[across], fb[across]), self.rows.astype(float))
+        at_start += ((fa[2],), (fb[2],))
+        step = np.multiply.outer(np.array((fa[along], fb[along]), f32), _arange(self.span, f32))
+        ab = at_start.astype(f32)[:, :, None] + step[:, None, :]
+        np.minimum(ab, f32(0.5), out=ab)
+        a = ab[0]
+        a += ab[1]
         np.maximum(a, f32(0.0), out=a)
         return a
+
+
+def _run_view(img: np.ndarray, by_rows: bool, span: int) -> np.ndarray:
+    """A writeable view ``(row, start, k)`` of the C-contiguous ``img``: the runs of ``span`` pixels along its
+    rows (``by_rows``) or columns."""
+    (h, w), (s0, s1) = img.shape, img.strides
+    if not by_rows:
+        h, w, s0, s1 = w, h, s1, s0
+    return np.ndarray((h, w - span + 1, span), img.dtype, buffer=img, strides=(s0, s1, s1))
+
+
+@dataclass(frozen=True)
+class _Runs:
+    """Every stripe's window at once (see :class:`_Window`), when all run along the same canvas axis and no
+    two share a pixel: the usual frame, stripes side by side across the image. ``starts[s, j]``: the first of
+    the ``span`` pixels of stripe ``s`` in row (or column) ``j``. The windows of :func:`_stripe_window` but
+    for one span, the widest, and with a run in every row (of zero coverage where the stripe has no pixel,
+    e.g. where it leaves the canvas sideways): per frame a fixed number of numpy passes instead of that
+    number per stripe."""
+
+    by_rows: bool
+    starts: np.ndarray  # intp, (stripes, rows)
+    span: int
+
+    @staticmethod
+    def of(edges: list[tuple[list[float], list[float]]], width: int, height: int) -> _Runs | None:
+        """The runs of the stripes with the normalised edge forms ``edges`` (see :func:`_stripe_window`), or
+        None when they do not qualify."""
+        if not edges:
+            return None
+        by_rows = {abs(fa[0]) + abs(fb[0]) >= abs(fa[1]) + abs(fb[1]) for fa, fb in edges}
+        if len(by_rows) != 1:
+            return None
+        along, across = (0, 1) if (by_rows := by_rows.pop()) else (1, 0)
+        n_along, n_across = (width, height) if by_rows else (height, width)
+        if any(fa[along] * fb[along] >= 0.0 for fa, fb in edges):
+            return None
+        # the low ends (-1/2 - l j - f[2]) / k of every stripe, then the high ends (as _stripe_window)
+        low = [(fa, fb) if fa[along] > 0.0 else (fb, fa) for fa, fb in edges]
+        forms = [lo for lo, _ in low] + [hi for _, hi in low]
+        ends = np.multiply.outer([f[across] for f in forms], _arange(n_across, np.float64))
+        np.subtract(-0.5, ends, out=ends)
+        ends -= np.array([f[2] for f in forms])[:, None]
+        ends /= np.array([f[along] for f in forms])[:, None]
+        count = len(edges)
+        lo, hi = ends[:count], ends[count:]
+        np.ceil(lo, out=lo)
+        np.floor(hi, out=hi)
+        np.maximum(lo, 0.0, out=lo)
+        np.minimum(lo, n_along, out=lo)
+        np.maximum(hi, -1.0, out=hi)
+        np.minimum(hi, n_along - 1.0, out=hi)
+        hi -= lo
+        span = int(hi.max()) + 1
+        if not 1 <= span <= max(8, n_along // 3):
+            return None  # nothing in the canvas, or a stripe without a narrow band
+        np.minimum(lo, n_along - span, out=lo)
+        starts = lo.astype(np.intp)
+        if count > 1 and (np.diff(np.sort(starts, axis=0), axis=0) < span).any():
+            return None  # stripes share pixels: the largest coverage, window by window
+        return _Runs(by_rows, starts, span)
+
+    def blend(self, img: np.ndarray, edges: list[tuple[list[float], list[float]]], level: np.float32) -> None:
+        """Blend the stripes into ``img`` (in place) by their coverage, computed as :meth:`_Window.coverage`
+        but (stripe, k, row): numpy's inner loops then run along the hundreds of rows rather than along the
+        few pixels of a run (the runs' pixels are read and written in memory order, (stripe, row, k))."""
+        along, across = (0, 1) if self.by_rows else (1, 0)
+        f32 = np.float32
+        n_across = self.starts.shape[1]
+        # [a, b] x stripe x row: the forms at each run's first pixel in float64, then along the run in float32
+        k_along = np.array([[fa[along] for fa, _ in edges], [fb[along] for _, fb in edges]])
+        k_across = np.array([[fa[across] for fa, _ in edges], [fb[across] for _, fb in edges]])
+        k_const = np.array([[fa[2] for fa, _ in edges], [fb[2] for _, fb in edges]])
+        at_start = k_along[:, :, None] * self.starts.astype(float)
+        at_start += k_across[:, :, None] * _arange(n_across, np.float64)
+        at_start += k_const[:, :, None]
+        step = np.multiply.outer(k_along.astype(f32), _arange(self.span, f32))
+        ab = at_start.astype(f32)[:, :, None, :] + step[:, :, :, None]
+        np.minimum(ab, f32(0.5), out=ab)
+        cov = ab[0]
+        cov += ab[1]
+        np.maximum(cov, f32(0.0), out=cov)
+        view = _run_view(img, self.by_rows, self.span)
+        rows = _arange(n_across, np.intp)
+        val = view[rows, self.starts]
+        val += cov.transpose(0, 2, 1).copy() * (level - val)
+        view[rows, self.starts] = val
 
 
 def _boxes_meet(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
@@ -571,20 +674,41 @@ def _stripe_window(fa: np.ndarray, fb: np.ndarray, width: int, height: int) -> _
         ka, la, kb, lb, n_along, n_across = fa[1], fa[0], fb[1], fb[0], height, width
     if ka * kb >= 0.0:
         return None
-    j = np.arange(n_across, dtype=np.float64)
-    edge_a = (-0.5 - la * j - fa[2]) / ka  # a > -1/2 on one side of it ...
-    edge_b = (-0.5 - lb * j - fb[2]) / kb  # ... b > -1/2 on the other (the coverage is 0 unless both)
-    lo, hi = (edge_a, edge_b) if ka > 0.0 else (edge_b, edge_a)
-    lo = np.maximum(np.ceil(np.clip(lo, -1.0, n_along)), 0.0)
-    hi = np.minimum(np.floor(np.clip(hi, -1.0, n_along)), n_along - 1.0)
+    # where a = -1/2 and where b = -1/2 along each row, (-1/2 - l j - f[2]) / k: a > -1/2 on one side of the
+    # first, b > -1/2 on the other side of the second (the coverage is 0 unless both); stacked, the low end first
+    low, high = ((la, fa[2], ka), (lb, fb[2], kb)) if ka > 0.0 else ((lb, fb[2], kb), (la, fa[2], ka))
+    ends = np.multiply.outer((low[0], high[0]), _arange(n_across, np.float64))
+    np.subtract(-0.5, ends, out=ends)
+    ends -= ((low[1],), (high[1],))
+    ends /= ((low[2],), (high[2],))
+    # the first and last pixel of each row's run, clipped to the row (ceil and floor commute with the
+    # clip at the whole numbers -1 and n_along)
+    lo, hi = ends
+    np.ceil(lo, out=lo)
+    np.floor(hi, out=hi)
+    np.maximum(ends, ((0.0,), (-1.0,)), out=ends)
+    np.minimum(ends, ((n_along,), (n_along - 1.0,)), out=ends)
     ok = hi >= lo
-    if not ok.any():
+    if ok.all():  # the stripe crosses the canvas: every row has a run
+        rows = _arange(n_across, np.intp)
+    elif ok.any():
+        rows, lo, hi = np.nonzero(ok)[0], lo[ok], hi[ok]
+    else:
         return _Window(by_rows, np.zeros(0, np.intp), np.zeros(0, np.intp), 1)
-    lo, hi = lo[ok].astype(np.intp), hi[ok].astype(np.intp)
-    span = int((hi - lo).max()) + 1
+    hi -= lo
+    span = int(hi.max()) + 1
     if span > max(8, n_along // 3):
         return None
-    return _Window(by_rows, np.nonzero(ok)[0], np.minimum(lo, n_along - span), span)
+    np.minimum(lo, n_along - span, out=lo)
+    return _Window(by_rows, rows, lo.astype(np.intp), span)
+
+
+@functools.cache
+def _arange(n: int, dtype: type) -> np.ndarray:
+    """``np.arange(n, dtype=dtype)``, shared and read-only (the stripe windows' row and run indices)."""
+    a = np.arange(n, dtype=dtype)
+    a.flags.writeable = False
+    return a
 
 
 def render(
