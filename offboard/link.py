@@ -426,8 +426,24 @@ class MavLink:
 
     # -- sending ----------------------------------------------------------------------------------
     def send(self, msg: Any) -> None:
-        """Encode ``msg`` (a pymavlink message object) with our sysid/compid and sequence, and send it."""
-        self.mav.send(msg)
+        """Encode ``msg`` (a pymavlink message object) with our sysid/compid and sequence, and send it.
+
+        A message without strings is packed by :func:`_pack` (the bytes ``self.mav.send`` would write, in a
+        third of the time: the 250 Hz setpoint and the lockstep echo go this way); the others, and any message
+        when signing, by pymavlink. Unlike pymavlink's, the fast path leaves ``msg`` as it was (no
+        ``_msgbuf``, ``_header`` of the packet stored on it)."""
+        mav = self.mav
+        packer = _PACKERS.get(type(msg), False)
+        if packer is False:
+            packer = _PACKERS[type(msg)] = _Packer.of(type(msg))
+        if packer is None or mav.signing.sign_outgoing:
+            mav.send(msg)
+            return
+        buf = _pack(packer, msg, mav.seq, mav.srcSystem, mav.srcComponent)
+        self._write_packet(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
 
     def _write_packet(self, buf: bytes) -> None:
         now = time.time()
@@ -621,6 +637,59 @@ def _decode(data: bytes, start: int, end: int) -> Any | None:
     m._crc = crc
     m._header = mavlink.MAVLink_header(msg_id, incompat, compat, mlen, seq, sysid, compid)
     return m
+
+
+class _Packer:
+    """pymavlink's ``pack`` of one message type without strings: its fields in wire order (arrays spread),
+    the struct of its payload, its id and CRC extra."""
+
+    def __init__(self, cls: Any) -> None:
+        self.fields = operator.attrgetter(*cls.ordered_fieldnames)  # (a message type has at least two fields)
+        self.arrays = [(i, n) for i, n in enumerate(cls.array_lengths) if n]
+        self.payload = cls.unpacker.pack
+        self.msg_id = cls.id
+        self.crc_extra = bytes((cls.crc_extra,))
+
+    @classmethod
+    def of(cls, msg_type: type) -> _Packer | None:
+        """The packer of a pymavlink message class, None for one with strings (or not a dialect class)."""
+        if mavlink.mavlink_map.get(getattr(msg_type, "id", None)) is not msg_type:
+            return None
+        fmt = msg_type.unpacker.format
+        if "s" in fmt or "c" in fmt or len(msg_type.ordered_fieldnames) < 2:
+            return None
+        return cls(msg_type)
+
+
+_PACKERS: dict[type, _Packer | None] = {}
+_CRC16 = struct.Struct("<H")
+
+
+def _pack(packer: _Packer, msg: Any, seq: int, sysid: int, compid: int) -> bytes:
+    """The unsigned MAVLink 2 packet of ``msg`` as pymavlink's ``MAVLink.send`` makes it: payload with its
+    trailing zeros cut (at least one byte kept), header, CRC-16/MCRF4XX over header, payload and CRC extra."""
+    values = packer.fields(msg)
+    if packer.arrays:  # each array's first n items in its place, as pymavlink's pack lists them
+        spread: list[Any] = []
+        last = 0
+        for i, n in packer.arrays:
+            spread += values[last:i]
+            spread += values[i][:n]
+            last = i + 1
+        spread += values[last:]
+        values = spread
+    payload = packer.payload(*values)
+    payload = payload.rstrip(b"\x00") or payload[:1]
+    msg_id = packer.msg_id
+    head = _HEADER_V2.pack(0xFD, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16)
+    body = head + payload
+    if _CRC is not None:
+        crc = _CRC(packer.crc_extra, _CRC(body[1:], 0xFFFF))
+    else:
+        x25 = mavlink.x25crc(body[1:])
+        x25.accumulate(packer.crc_extra)
+        crc = x25.crc
+    return body + _CRC16.pack(crc)
 
 
 def _family(host: str) -> int:

@@ -439,3 +439,31 @@ def test_every_message_type_decodes_like_pymavlink():
             assert vars(fast).keys() == vars(slow).keys(), cls.msgname
             for k, v in vars(slow).items():
                 assert same(vars(fast)[k], v), (cls.msgname, k)
+
+
+def test_the_fast_packer_writes_pymavlinks_bytes_for_every_message_type_without_strings():
+    """``MavLink.send`` packs messages without strings itself: for every such type of the dialect, random field
+    values (decoded from random payloads: NaNs, zero tails and arrays included) and a running sequence, the bytes
+    on the wire are the ones pymavlink's ``MAVLink.send`` writes, and the link's counters move as pymavlink's."""
+    rng = np.random.default_rng(5)
+    written: list[bytes] = []
+    link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0, sysid=3, compid=191)
+    link._write_packet = written.append  # the encoder's output, without a socket
+    ref = mavlink.MAVLink(None, srcSystem=3, srcComponent=191)
+    fast = 0
+    for msg_id, cls in sorted(mavlink.mavlink_map.items()):
+        for tail in (0, 5):
+            payload = bytearray(rng.integers(0, 256, cls.unpacker.size, dtype=np.uint8).tobytes())
+            payload[len(payload) - tail :] = bytes(tail)
+            header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, 0, 1, 1, msg_id & 0xFFFF, msg_id >> 16)
+            crc = mavlink.x25crc(header[1:] + payload)
+            crc.accumulate(bytes((cls.crc_extra,)))
+            (msg,) = mavlink.MAVLink(None).parse_buffer(header + payload + struct.pack("<H", crc.crc))
+            expected = bytes(msg.pack(ref))
+            ref.seq = (ref.seq + 1) % 256
+            link.send(msg)
+            assert written[-1] == expected, cls.msgname
+            fast += "s" not in cls.unpacker.format
+    assert fast > 200  # most types take the fast path
+    assert (link.mav.seq, link.mav.total_packets_sent) == (ref.seq, len(written))
+    assert link.mav.total_bytes_sent == sum(map(len, written))
