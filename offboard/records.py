@@ -26,6 +26,7 @@ import csv
 import io
 import json
 import math
+import re
 import shutil
 import struct
 import time
@@ -79,6 +80,14 @@ def new_run_dir(base: str | Path, name: str | None = None) -> Path:
 
 
 _TLOG_STAMP = struct.Struct(">Q")
+# a control.csv row: t, phase, thrust, tau (3), torque (3), setpoint (4), status, position (3), |delta1|
+_CONTROL_ROW = "%.6f,%s," + "%.6g," * 11 + "%s," + "%.4f," * 3 + "%s\r\n"
+_CSV_PLAIN = re.compile(r"[^,\"\r\n]*")
+
+
+def _plain(text: Any) -> bool:
+    """A text field csv.writer writes as it is (no quotes)."""
+    return isinstance(text, str) and _CSV_PLAIN.fullmatch(text) is not None
 
 
 def tlog_record(packet: bytes, t_wall: float, link: int = LINK_IN) -> bytes:
@@ -131,16 +140,19 @@ class RunRecorder:
 
     # -- writers ----------------------------------------------------------------------------------
     def packet(self, direction: str, packet: bytes, t_wall: float) -> None:
-        """The link's recorder callback."""
+        """The link's recorder callback (about seven a lockstep step: :func:`tlog_record` and
+        :meth:`flush_if_due` written out here)."""
         if self.closed:
             return
-        link = LINK_OUT if direction == "out" else LINK_IN
-        self._tlog.write(tlog_record(packet, t_wall, link))
-        if link == LINK_OUT:
+        if direction == "out":
+            link = LINK_OUT
             self.packets_out += 1
         else:
+            link = LINK_IN
             self.packets_in += 1
-        self.flush_if_due()
+        self._tlog.write(_TLOG_STAMP.pack((int(t_wall * 1e6) & ~3) | link) + packet)
+        if time.monotonic() - self._last_flush >= self.flush_interval:
+            self.flush()
 
     __call__ = packet
 
@@ -195,19 +207,16 @@ class RunRecorder:
         sp = (sp + [math.nan] * 4)[:4]
         pos = nan3 if position is None else np.asarray(position, dtype=float).tolist()
         d1 = getattr(getattr(getattr(output, "law", None), "primary", None), "delta1", None)
-        self._control.writerow(
-            (
-                f"{t:.6f}",
-                phase,
-                f"{float(getattr(output, 'thrust', math.nan)):.6g}",
-                *[f"{v:.6g}" for v in tau],
-                *[f"{v:.6g}" for v in torque],
-                *[f"{float(v):.6g}" for v in sp],
-                getattr(output, "status", ""),
-                *[f"{v:.4f}" for v in pos],
-                "" if d1 is None else f"{math.hypot(*np.asarray(d1, dtype=float).tolist()):.6g}",  # |delta1|
+        status = getattr(output, "status", "")
+        numbers = (float(getattr(output, "thrust", math.nan)), *tau, *torque, *map(float, sp))
+        d1_text = "" if d1 is None else f"{math.hypot(*np.asarray(d1, dtype=float).tolist()):.6g}"  # |delta1|
+        if _plain(phase) and _plain(status):
+            # the row csv.writer would write (no field to quote), in one formatting: a row every step
+            self._control_fh.write(_CONTROL_ROW % (t, phase, *numbers, status, *pos, d1_text))
+        else:
+            self._control.writerow(
+                (f"{t:.6f}", phase, *[f"{v:.6g}" for v in numbers], status, *[f"{v:.4f}" for v in pos], d1_text)
             )
-        )
         self.flush_if_due()
 
     def event(self, kind: str, **fields: Any) -> None:

@@ -173,3 +173,47 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path, mode):
     events = (tmp_path / "events.jsonl").read_text().splitlines()
     complete = [json.loads(x) for x in events[:-1]]  # the last line may be cut mid-write
     assert [e["i"] for e in complete] == list(range(len(complete)))
+
+
+def test_control_rows_are_the_rows_csv_writer_writes(tmp_path):
+    """``RunRecorder.control`` formats its row in one go when no field needs quotes: the same bytes as the
+    csv.writer row of the same f-strings (NaN, inf, -0, tiny and huge values, no output, odd texts)."""
+    import csv
+    import io
+    import math
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(3)
+    special = [math.nan, math.inf, -math.inf, -0.0, 0.0, 1e-310, 1e300, 123456.5, -7.25e-7]
+
+    def value():
+        return float(rng.choice(special)) if rng.random() < 0.3 else float(rng.normal() * 10.0 ** rng.integers(-8, 9))
+
+    ref = io.StringIO()
+    writer = csv.writer(ref)
+    with RunRecorder(tmp_path) as rec:
+        for k in range(400):
+            law = SimpleNamespace(primary=SimpleNamespace(delta1=np.array([value(), value(), value()])))
+            status = ["servo", "hold", "a,b", 'say "x"', "", "line\nbreak"][k % 6]
+            output = SimpleNamespace(thrust=value(), tau=np.array([value() for _ in range(3)]),
+                                     torque=np.array([value() for _ in range(3)]), status=status, law=law)
+            if k % 7 == 0:
+                output, status = None, ""
+            sp = [value() for _ in range(4)] if k % 5 else None
+            pos = None if k % 3 == 0 else np.array([value() for _ in range(3)])
+            phase = "servo" if k % 11 else "take,off"
+            t = value()
+            rec.control(t, phase, output, sp, pos)
+            nan3 = (math.nan,) * 3
+            spv = ((list(sp) if sp is not None else []) + [math.nan] * 4)[:4]
+            d1 = None if output is None else output.law.primary.delta1
+            writer.writerow((
+                f"{t:.6f}", phase, f"{float(getattr(output, 'thrust', math.nan)):.6g}",
+                *[f"{v:.6g}" for v in (getattr(output, "tau", nan3))],
+                *[f"{v:.6g}" for v in (getattr(output, "torque", nan3))],
+                *[f"{float(v):.6g}" for v in spv], status,
+                *[f"{v:.4f}" for v in (nan3 if pos is None else pos)],
+                "" if d1 is None else f"{math.hypot(*d1.tolist()):.6g}",
+            ))  # fmt: skip
+    body = (tmp_path / "control.csv").read_bytes().split(b"\r\n", 1)[1]
+    assert body == ref.getvalue().encode()
