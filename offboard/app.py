@@ -770,11 +770,12 @@ class Telemetry:
         self._handlers: dict[str, Callable[[Any], None] | None] = {}  # message type -> _on_<type>
 
     def __call__(self, msg: Any) -> None:
-        if msg.get_srcSystem() != self.target[0]:
+        header = msg._header  # what get_srcSystem() and get_srcComponent() read (five messages a lockstep step)
+        if header.srcSystem != self.target[0]:
             return
-        if self.target[1] != 0 and msg.get_srcComponent() != self.target[1]:
+        if self.target[1] != 0 and header.srcComponent != self.target[1]:
             return
-        kind = msg.get_type()
+        kind = msg._type  # get_type()
         try:
             handler = self._handlers[kind]
         except KeyError:
@@ -840,7 +841,8 @@ class Telemetry:
             self.rejected += 1
             return
         w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        if self._sample(AttitudeSample(t, np.array(q) / n, np.array(w)), w, state=True):  # q is finite: 0.5 < |q| < 1.5
+        q_unit = np.array([x / n for x in q])  # np.array(q) / n, element for element, without a numpy division
+        if self._sample(AttitudeSample(t, q_unit, np.array(w)), w, state=True):  # q is finite: 0.5 < |q| < 1.5
             self.attitude_at = self.listener.time()
 
     def _on_local_position_ned(self, msg: Any) -> None:
@@ -857,7 +859,7 @@ class Telemetry:
         if not 0.5 < n < 1.5:
             self.rejected += 1
             return
-        q = np.array(msg.q, dtype=float) / n
+        q = np.array([float(x) / n for x in msg.q])  # np.array(msg.q, dtype=float) / n
         values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         pos = np.array(values[:3])
         vel = np.array(values[3:6])

@@ -66,3 +66,20 @@ def test_a_millisecond_stamp_is_the_same_float_as_its_instant_in_microseconds():
     imu = [x.t for x in out.samples if isinstance(x, ImuSample)]
     att = [x.t for x in out.samples if isinstance(x, AttitudeSample)]
     assert len(imu) == len(att) == 5 and imu == att
+
+
+def test_the_unit_quaternion_is_numpys_division_bit_for_bit():
+    """The samples' q / |q| is made per element in Python: the very floats of ``np.array(q) / |q|``."""
+    rng = np.random.default_rng(8)
+    out = _Samples()
+    tel = Telemetry((1, 1), out)
+    for _ in range(300):
+        q = (rng.normal(size=4) * rng.uniform(0.3, 0.6)).tolist()
+        tel(_message(mavlink.MAVLink_attitude_quaternion_message(10, *q, 0.1, 0.2, 0.3)))
+        tel(_message(mavlink.MAVLink_odometry_message(10_000, 1, MAV_FRAME_BODY_FRD, 0, 0, 0, q, 0, 0, 0, 0, 0, 0,
+                                                      [math.nan] * 21, [math.nan] * 21, 0, 0, 0)))
+        q32 = np.array(q, dtype=np.float32).astype(float).tolist()
+        n = math.hypot(*q32)
+        for s in out.samples:
+            assert s.q.dtype == np.float64 and s.q.tobytes() == (np.array(q32) / n).tobytes()
+        out.samples.clear()
