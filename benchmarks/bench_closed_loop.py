@@ -243,7 +243,7 @@ def install_timers(estimator: object) -> Timers:
     t.wrap(app.OffboardApp, "_control_step", "control step bookkeeping (app)")
     t.wrap(step.ControlStep, "step", "control law + setpoint (ControlStep.step)")
     t.wrap(link.MavLink, "send", "setpoint encode + send (MavLink.send)")
-    for name in ("packet", "control", "frame", "event"):
+    for name in ("__call__", "packet", "control", "frame", "event"):  # the link calls the recorder: __call__
         t.wrap(records.RunRecorder, name, "records (RunRecorder)")
     t.wrap(app.OffboardApp, "status_line", "status line")
     return t

@@ -644,7 +644,7 @@ class _Packer:
     the struct of its payload, its id and CRC extra."""
 
     def __init__(self, cls: Any) -> None:
-        self.fields = operator.attrgetter(*cls.ordered_fieldnames)  # (a message type has at least two fields)
+        self.fields = operator.attrgetter(*cls.ordered_fieldnames)  # a tuple: two fields or more (``of``)
         self.arrays = [(i, n) for i, n in enumerate(cls.array_lengths) if n]
         self.payload = cls.unpacker.pack
         self.msg_id = cls.id
@@ -652,7 +652,8 @@ class _Packer:
 
     @classmethod
     def of(cls, msg_type: type) -> _Packer | None:
-        """The packer of a pymavlink message class, None for one with strings (or not a dialect class)."""
+        """The packer of a pymavlink message class; None for one with strings or a single field (or not a
+        dialect class): pymavlink packs those."""
         if mavlink.mavlink_map.get(getattr(msg_type, "id", None)) is not msg_type:
             return None
         fmt = msg_type.unpacker.format
