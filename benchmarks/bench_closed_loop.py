@@ -4,6 +4,7 @@
     python benchmarks/bench_closed_loop.py --servo 10 --no-profile
     python benchmarks/bench_closed_loop.py --scenario paper_perturbed_pixels --estimator telemetry
     python benchmarks/bench_closed_loop.py --no-profile --timers          # the app's CPU per 4 ms block
+    python benchmarks/bench_closed_loop.py --no-profile --chain           # a frame's way through the app
     python benchmarks/bench_closed_loop.py --no-profile --speed 1         # real time instead of lockstep
     python benchmarks/bench_closed_loop.py --servo 8 --no-profile --lockstep-lead 1  # sim a block ahead
     python benchmarks/bench_closed_loop.py --servo 8 --no-profile --scenario paper_ideal_pixels_latency
@@ -36,7 +37,10 @@ latency should be quoted from such a run. The app runs on uvloop's event loop wh
 ``offboard fly`` does (``offboard.app.run_event_loop``), except under cProfile (asyncio's own loop: the
 profile sees its select and callbacks). ``--timers`` (with ``--no-profile``) times the app's own work per
 lockstep block with the thread's CPU clock around the named pieces (exclusive: a piece's time excludes the pieces it
-calls), and the event-loop thread's CPU time as a whole (the rest is the event loop itself). ``--speed X``
+calls), and the event-loop thread's CPU time as a whole (the rest is the event loop itself). ``--chain`` (with
+``--no-profile``) stamps each frame's way through the app in wall time (``FrameChain``: socket read, handoff to
+the extraction thread, extraction, wake-up back to the event loop, answer), for the frames a marker waited for;
+with 2 cores the handoff and the wake-up are mostly waits for the GIL and a core. ``--speed X``
 runs the sim in real time x X (the app on its wall-clock control loop) instead of lockstep. ``--lockstep-lead N``
 (0 or 1; default ``offboard fly``'s) lets the sim run N blocks ahead of the app's answers (docs/sim.md, Clock).
 """
@@ -249,6 +253,98 @@ def install_timers(estimator: object) -> Timers:
     return t
 
 
+class FrameChain:
+    """Wall stamps (``time.perf_counter``) of each frame's way through the app, per camera ``seq``: its first
+    and last bytes read (``_CameraProtocol``), the extractor's start and end (worker thread), its features in
+    the event loop (``OffboardApp._frames_in``), the marker that waits for it held (``on_step_marker``) and the
+    first send after its features are in (the setpoint of that marker)."""
+
+    STAGES = (
+        ("frame read (first byte -> last)", "first_byte", "complete"),
+        ("handoff to the worker (-> extractor starts)", "complete", "extract_start"),
+        ("extraction (not the app's)", "extract_start", "extract_end"),
+        ("wake-up back (-> features in the loop)", "extract_end", "in_loop"),
+        ("features in the loop -> setpoint sent", "in_loop", "sent"),
+        ("marker held -> setpoint sent", "held", "sent"),
+    )
+
+    def __init__(self) -> None:
+        self.stamps: dict[int, dict[str, float]] = {}
+        self._reading_since = 0.0  # when the frame being read began to arrive
+        self._waiting: int | None = None  # seq whose features are in, before the send that follows them
+
+    def _stamp(self, seq: int, name: str) -> None:
+        self.stamps.setdefault(seq, {}).setdefault(name, time.perf_counter())
+
+    def install(self) -> None:
+        from offboard import app, link
+
+        chain = self
+        buffer_updated = app._CameraProtocol.buffer_updated
+
+        def timed_buffer_updated(protocol, nbytes):
+            if protocol._frame is None and protocol._pos == 0:  # the first bytes of a frame (its header)
+                chain._reading_since = time.perf_counter()
+            queued = protocol.frames.qsize()
+            buffer_updated(protocol, nbytes)
+            if protocol.frames.qsize() > queued and isinstance(protocol.frames._queue[-1], app.CameraFrame):
+                seq = protocol.frames._queue[-1].seq
+                chain.stamps.setdefault(seq, {})["first_byte"] = chain._reading_since
+                chain._stamp(seq, "complete")
+
+        app._CameraProtocol.buffer_updated = timed_buffer_updated
+        extractor_function = app.extractor_function
+
+        def timed_extractor_function(extractor):
+            extract = extractor_function(extractor)
+
+            def timed(frame):
+                chain._stamp(frame.seq, "extract_start")
+                try:
+                    return extract(frame)
+                finally:
+                    chain._stamp(frame.seq, "extract_end")
+
+            return timed
+
+        app.extractor_function = timed_extractor_function  # pixel_feature_source imports it when called
+        frames_in, on_step_marker = app.OffboardApp._frames_in, app.OffboardApp.on_step_marker
+
+        def timed_frames_in(a, seq, t):
+            if seq is not None:
+                chain._stamp(seq, "in_loop")
+                chain._waiting = seq
+            frames_in(a, seq, t)
+
+        def timed_on_step_marker(a, t):
+            on_step_marker(a, t)
+            if a._marker_waiting and a._triggers:
+                chain._stamp(a._triggers[0][0], "held")
+
+        app.OffboardApp._frames_in = timed_frames_in
+        app.OffboardApp.on_step_marker = timed_on_step_marker
+        send = link.MavLink.send
+
+        def timed_send(lk, msg):
+            send(lk, msg)
+            if chain._waiting is not None:
+                chain._stamp(chain._waiting, "sent")
+                chain._waiting = None
+
+        link.MavLink.send = timed_send
+
+    def report(self) -> dict[str, float]:
+        out = {}
+        print("\n=== the frame chain in the app, per frame (wall ms, frames whose marker waited) ===")
+        for label, a, b in self.STAGES:
+            v = [(d[b] - d[a]) * 1e3 for d in self.stamps.values() if a in d and b in d and "held" in d]
+            if v:
+                print(f"  {label:46s} p50 {np.median(v):6.3f}  p90 {np.percentile(v, 90):6.3f}  mean {np.mean(v):6.3f}"
+                      f"  ({len(v)} frames)")
+                out[f"chain_{a}_to_{b}_ms_p50"] = float(np.median(v))
+        return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="paper_ideal_pixels")
@@ -261,6 +357,7 @@ def main() -> int:
     ap.add_argument("--top", type=int, default=18)
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--timers", action="store_true", help="time the app's pieces per lockstep block (unprofiled)")
+    ap.add_argument("--chain", action="store_true", help="stamp each frame's way through the app (unprofiled)")
     ap.add_argument("--speed", type=float, help="real time x SPEED instead of lockstep")
     ap.add_argument("--lockstep-lead", type=int, choices=(0, 1), default=FLY_LOCKSTEP_LEAD,
                     help=f"blocks the sim runs ahead of the app's answers (default {FLY_LOCKSTEP_LEAD}: offboard fly)")
@@ -280,6 +377,9 @@ def main() -> int:
     prof = None if args.no_profile or args.profile == "sim" else cProfile.Profile()
     estimator = make_estimator(args.estimator, sc)
     timers = install_timers(estimator) if args.timers and prof is None else None
+    chain = FrameChain() if args.chain and prof is None else None
+    if chain is not None:
+        chain.install()
     with sim:
         features = pixel_feature_source(sc, sim.info["ports"]["camera"])
         from offboard.app import run_app, run_event_loop
@@ -339,6 +439,8 @@ def main() -> int:
         print(f"extraction (worker thread): p50 {np.median(ex):.2f} ms, p99 {np.percentile(ex, 99):.2f} ms")
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cpus")
 
+    if chain is not None:
+        figures.update(chain.report())
     if timers is not None and summary.control_steps:
         n = summary.control_steps
         print(f"\n=== app event-loop thread per control step ({n} steps): {cpu / n * 1e3:.3f} ms CPU ===")
