@@ -22,8 +22,8 @@ controller, the estimator (``make_estimator``) and ``offboard.app.run_app``; no 
 Figures:
 
 - RTF: sim seconds of servo per wall second of servo (from the run folder: the servo window of
-  ``control.csv``, the sim and wall stamps of the frames in ``frames.csv``), and over the whole run
-  (take-off included);
+  ``control.csv``, the sim and wall stamps of the frames in ``frames.csv``), and over the whole flight
+  (take-off, servo and landing: the vehicle's first to last end-of-step marker in the tlog);
 - latency frame -> setpoint (the app's ``RunSummary.latency_frame_ms``: from the arrival of a camera
   frame in the app to the ``sendto`` of the first setpoint computed from its features, extraction
   included) and telemetry -> setpoint (``latency_telemetry_ms``);
@@ -112,13 +112,9 @@ def servo_rtf(run_dir: Path) -> tuple[float, float, float]:
     return sim, wall, sim / wall
 
 
-def block_times(run_dir: Path) -> dict[str, float]:
-    """Wall time of the servo's 4 ms lockstep blocks, from the tlog: the interval between the app's receipt of
-    two consecutive end-of-step markers (SYSTEM_TIME from the vehicle; in lockstep the tlog's receive time is
-    the dispatch time), in three kinds: blocks in which a frame was announced (CAMERA_TRIGGER; the sim renders
-    it), the block after each (its marker is dispatched once the frame's features are in) and the others.
-    Mean ms per kind (and the others' median), and the share of the servo's wall time the first two took."""
-    t_servo = [float(r["t"]) for r in _csv(run_dir / "control.csv") if r["phase"] == "servo"]
+def lockstep_markers(run_dir: Path) -> tuple[list[tuple[float, float]], list[float]]:
+    """The vehicle's end-of-step markers (SYSTEM_TIME from the vehicle) as (sim s, the app's receive time; in
+    lockstep the tlog's receive time is the dispatch time), and the CAMERA_TRIGGER stamps (sim s), from the tlog."""
     markers, triggers = [], []
     for t_rx, link, m in read_tlog(run_dir / "flight.tlog"):
         if link == LINK_OUT:
@@ -127,6 +123,25 @@ def block_times(run_dir: Path) -> dict[str, float]:
             markers.append((ms_to_s(m.time_boot_ms), t_rx))
         elif m.get_type() == "CAMERA_TRIGGER":
             triggers.append(m.time_usec * 1e-6)
+    return markers, triggers
+
+
+def run_rtf(markers: list[tuple[float, float]]) -> tuple[float, float, float]:
+    """(sim s, wall s, RTF) of the vehicle's whole run as the app saw it: first to last marker (take-off, servo,
+    landing; not the processes' start-up and shutdown)."""
+    if len(markers) < 2:
+        return float("nan"), float("nan"), float("nan")
+    (ta, wa), (tb, wb) = markers[0], markers[-1]
+    return tb - ta, wb - wa, (tb - ta) / (wb - wa)
+
+
+def block_times(run_dir: Path, markers: list[tuple[float, float]], triggers: list[float]) -> dict[str, float]:
+    """Wall time of the servo's 4 ms lockstep blocks: the interval between the app's receipt of two consecutive
+    end-of-step markers (:func:`lockstep_markers`), in three kinds: blocks in which a frame was announced
+    (CAMERA_TRIGGER; the sim renders it), the block after each (its marker is dispatched once the frame's features
+    are in) and the others. Mean ms per kind (and the others' median), and the share of the servo's wall time the
+    first two took."""
+    t_servo = [float(r["t"]) for r in _csv(run_dir / "control.csv") if r["phase"] == "servo"]
     if not t_servo:
         return {}
     t0, t1 = min(t_servo), max(t_servo)
@@ -399,12 +414,12 @@ def main() -> int:
     print(f"outcome: {summary.outcome} ({summary.reason}); run folder {summary.run_dir}")
     sim_s, servo_wall, rtf = servo_rtf(Path(summary.run_dir)) if summary.run_dir else (np.nan, np.nan, np.nan)
     ex = [float(r["extract_ms"]) for r in _csv(Path(summary.run_dir) / "frames.csv") if r["extract_ms"]]
-    total_sim = summary.servo_time  # (servo only; the whole-run RTF uses the last control stamp)
-    t_last = max(float(r["t"]) for r in _csv(Path(summary.run_dir) / "control.csv"))
+    markers, triggers = lockstep_markers(Path(summary.run_dir)) if summary.run_dir else ([], [])
+    run_sim, run_wall, run_rtf_ = run_rtf(markers)
     lf, lt = summary.latency_frame_ms, summary.latency_telemetry_ms
     figures = {
         "scenario": sc.name, "profiled": not args.no_profile, "servo_sim_s": sim_s, "servo_wall_s": servo_wall,
-        "rtf_servo": rtf, "run_sim_s": t_last, "run_wall_s": wall, "rtf_run": t_last / wall,
+        "rtf_servo": rtf, "run_sim_s": run_sim, "run_wall_s": run_wall, "rtf_run": run_rtf_, "app_wall_s": wall,
         "control_steps": summary.control_steps, "frames": summary.frames, "features_lost": summary.features_lost,
         "frame_triggers": summary.frame_triggers, "frames_not_due": summary.frames_not_due,
         "frames_dropped": summary.frame_triggers - summary.frames - summary.frames_not_due,
@@ -418,14 +433,15 @@ def main() -> int:
     }  # fmt: skip
     print(f"servo: {sim_s:.2f} sim s in {servo_wall:.2f} wall s -> RTF {rtf:.2f}"
           f"{'  (profiled: slower than unprofiled)' if prof else ''}")
-    print(f"whole run (take-off included): {t_last:.2f} sim s in {wall:.2f} wall s -> RTF {t_last / wall:.2f}; "
-          f"servo {total_sim:.2f} s, {summary.control_steps} control steps, {summary.frames} frames "
+    print(f"whole flight (take-off, servo, landing): {run_sim:.2f} sim s in {run_wall:.2f} wall s -> RTF "
+          f"{run_rtf_:.2f} (the app ran {wall:.2f} wall s, start-up and shutdown included); servo "
+          f"{summary.servo_time:.2f} s, {summary.control_steps} control steps, {summary.frames} frames "
           f"({summary.features_lost} without features)")
     print(f"frames: {summary.frame_triggers} announced by the sim, {summary.frames} extracted and used, "
           f"{summary.frames_not_due} not due by the end of the run, "
           f"{summary.frame_triggers - summary.frames - summary.frames_not_due} dropped, "
           f"{summary.frame_wait_timeouts} lockstep waits timed out")
-    blocks = block_times(Path(summary.run_dir)) if summary.run_dir and lockstep else {}
+    blocks = block_times(Path(summary.run_dir), markers, triggers) if summary.run_dir and lockstep else {}
     figures.update(blocks)
     if blocks:
         print(f"servo blocks (ms): with a frame {blocks['frame_block_ms_mean']:.2f}, the one after "
