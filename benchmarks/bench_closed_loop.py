@@ -112,6 +112,15 @@ def servo_rtf(run_dir: Path) -> tuple[float, float, float]:
     return sim, wall, sim / wall
 
 
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) another process has used so far (Linux ``/proc``; NaN elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def lockstep_markers(run_dir: Path) -> tuple[list[tuple[float, float]], list[float]]:
     """The vehicle's end-of-step markers (SYSTEM_TIME from the vehicle) as (sim s, the app's receive time; in
     lockstep the tlog's receive time is the dispatch time), and the CAMERA_TRIGGER stamps (sim s), from the tlog."""
@@ -402,6 +411,7 @@ def main() -> int:
         coro = run_app(settings, controller=_controller(sc), feature_source=features, estimator=estimator)
         t0 = time.perf_counter()
         cpu0 = time.thread_time()
+        app_cpu0, sim_cpu0 = time.process_time(), process_cpu_s(sim.proc.pid)
         if prof is not None:
             prof.enable()
         # as offboard fly runs (uvloop where installed); under cProfile asyncio's own loop, whose select and
@@ -411,6 +421,7 @@ def main() -> int:
             prof.disable()
         cpu = time.thread_time() - cpu0
         wall = time.perf_counter() - t0
+        app_cpu, sim_cpu = time.process_time() - app_cpu0, process_cpu_s(sim.proc.pid) - sim_cpu0
     print(f"outcome: {summary.outcome} ({summary.reason}); run folder {summary.run_dir}")
     sim_s, servo_wall, rtf = servo_rtf(Path(summary.run_dir)) if summary.run_dir else (np.nan, np.nan, np.nan)
     ex = [float(r["extract_ms"]) for r in _csv(Path(summary.run_dir) / "frames.csv") if r["extract_ms"]]
@@ -453,6 +464,14 @@ def main() -> int:
             print(f"latency {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in d.items() if isinstance(v, float)))
     if ex:
         print(f"extraction (worker thread): p50 {np.median(ex):.2f} ms, p99 {np.percentile(ex, 99):.2f} ms")
+    if lockstep and run_sim > 0:
+        # in lockstep the two processes' work per sim second is what the cores must do: a bound on the RTF
+        ncpu = os.cpu_count() or 1
+        per_s = {"app": 1e3 * app_cpu / run_sim, "sim": 1e3 * sim_cpu / run_sim}
+        ceiling = ncpu * 1e3 / (per_s["app"] + per_s["sim"])
+        figures.update(app_cpu_ms_per_sim_s=per_s["app"], sim_cpu_ms_per_sim_s=per_s["sim"], rtf_cpu_bound=ceiling)
+        print(f"CPU per sim second of the flight: app {per_s['app']:.0f} ms (all threads), sim {per_s['sim']:.0f} ms: "
+              f"on {ncpu} cores the RTF cannot exceed {ceiling:.1f}")
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cpus")
 
     if chain is not None:
