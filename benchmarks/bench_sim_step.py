@@ -6,14 +6,18 @@ configs/link.toml (SET_MESSAGE_INTERVAL as the app asks for them: HIGHRES_IMU an
 LOCAL_POSITION_NED and ODOMETRY 50 Hz ...), the other streams at configs/sim.toml's rates.
 
     python benchmarks/bench_sim_step.py [--seconds 3] [--scenario paper_ideal_pixels] [--profile] [--camera]
+                                        [--lockstep-lead 0|1] [--uvloop]
 
 Prints sim seconds per wall second and, per lockstep block (4 ms of sim time by default), the wall time
-(sim + client + loopback) and the CPU time of this process (the sim alone: the client runs elsewhere),
-then a second, timed run with the share of each part per block (physics, sensor models, telemetry
-encode, truth, render, input, marker, datagram send; the rest is the event loop, the lockstep wait and
-the schedule), or with ``--profile`` cProfile's top functions. ``--camera``: the child also reads frames,
-always holding a credit, so frames are rendered at the camera rate (the renderer's share shows). The
-ground truth goes to a port nobody listens on, as in ``offboard fly``; GCS telemetry to a closed port.
+(sim + client + loopback) and the CPU time of this process (the sim alone: the client runs elsewhere; of
+it, the loop's thread), then a second, timed run with the CPU share of each part per block (physics, sensor
+models, telemetry encode, truth, render, input, marker, datagram send; the rest is the event loop, the
+lockstep wait and the schedule; other threads are the renderer's OpenCV workers), or with ``--profile``
+cProfile's top functions. ``--lockstep-lead``: as ``offboard fly``'s (default 1: the sim computes a block
+while the client answers the previous marker). ``--uvloop``: the sim on uvloop's event loop. ``--camera``:
+the child also reads frames, always holding a credit, so frames are rendered at the camera rate (the
+renderer's share shows). The ground truth goes to a port nobody listens on, as in ``offboard fly``; GCS
+telemetry to a closed port.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import cProfile
+import dataclasses
 import multiprocessing as mp
 import os
 import pstats
@@ -127,9 +132,12 @@ def parts(server: SimServer) -> list[tuple[str, object, str]]:
 
 
 def timed(obj: object, name: str, acc: list[float]) -> None:
-    """Replace ``obj.name`` by a wrapper that adds its wall time to ``acc[0]`` and counts calls in ``acc[1]``."""
+    """Replace ``obj.name`` by a wrapper that adds its CPU time to ``acc[0]`` and counts calls in ``acc[1]``.
+
+    CPU time of this thread (the sim's loop), not wall time: a ``sendto`` that wakes the client on the same
+    core can be preempted by it, and wall time would count the client's work as the sim's."""
     fn = getattr(obj, name)
-    clock = time.perf_counter
+    clock = time.thread_time
 
     def wrapper(*a, **kw):
         t = clock()
@@ -144,6 +152,7 @@ def timed(obj: object, name: str, acc: list[float]) -> None:
 
 def measure(a: argparse.Namespace, with_parts: bool, prof: cProfile.Profile | None = None) -> None:
     cfg = load_sim_config(a.scenario)
+    cfg.link = dataclasses.replace(cfg.link, lockstep_lead=a.lockstep_lead)
     ports = Ports(_free_port(), 0, _free_port(), 0, _free_port(), _free_port(socket.SOCK_STREAM) if a.camera else 0)
     source, hz = renderer_frame_source(cfg, cfg.seed) if a.camera else (None, None)
     server = SimServer(cfg, seed=cfg.seed, lockstep=True, ports=ports, frame_source=source, camera_rate_hz=hz,
@@ -153,7 +162,7 @@ def measure(a: argparse.Namespace, with_parts: bool, prof: cProfile.Profile | No
     ctx = mp.get_context("spawn")
     stop = ctx.Event()
 
-    async def go() -> tuple[float, float, float, int]:
+    async def go() -> tuple[float, float, float, float, int]:
         await server.start()
         for msg_id, rate in load_app_settings("link").mission.streams:  # as the app's SET_MESSAGE_INTERVAL
             server._set_interval(server.api, msg_id, 1e6 / rate if rate > 0 else -1)
@@ -170,26 +179,33 @@ def measure(a: argparse.Namespace, with_parts: bool, prof: cProfile.Profile | No
             await asyncio.sleep(0.02)
         for v in acc.values():
             v[:] = [0.0, 0]
-        w0, c0, s0 = time.perf_counter(), time.process_time(), server.steps_taken
+        w0, c0, l0, s0 = time.perf_counter(), time.process_time(), time.thread_time(), server.steps_taken
         if prof:
             prof.enable()
         await asyncio.sleep(a.seconds)
         if prof:
             prof.disable()
         wall, cpu, steps = time.perf_counter() - w0, time.process_time() - c0, server.steps_taken - s0
+        loop_cpu = time.thread_time() - l0
         print(f"vehicle mode at the end: {server.vehicle.mode.name}, z {server.vehicle.state.position[2]:.2f} m")
         stop.set()
         server.stop()
         await asyncio.wait_for(run, 5.0)
         await server.close()
         child.join(5.0)
-        return steps * cfg.sim_vehicle.dt, wall, cpu, steps // cfg.steps_per_lockstep
+        return steps * cfg.sim_vehicle.dt, wall, cpu, loop_cpu, steps // cfg.steps_per_lockstep
 
-    sim_s, wall, cpu, blocks = asyncio.run(go())
+    if a.uvloop:
+        import uvloop
+
+        sim_s, wall, cpu, loop_cpu, blocks = uvloop.run(go())
+    else:
+        sim_s, wall, cpu, loop_cpu, blocks = asyncio.run(go())
     if not with_parts:
         print(f"{a.scenario}{' (camera)' if a.camera else ''}: {sim_s:.2f} sim s in {wall:.2f} wall s -> "
               f"{sim_s / wall:.1f}x real time; {blocks} lockstep blocks, {wall / blocks * 1e3:.3f} ms wall "
-              f"(sim + client + loopback) and {cpu / blocks * 1e3:.3f} ms CPU of the sim per block"
+              f"(sim + client + loopback) and {cpu / blocks * 1e3:.3f} ms CPU of the sim per block "
+              f"({loop_cpu / blocks * 1e3:.3f} ms in the loop's thread)"
               f"{' (profiled)' if prof else ''}")  # fmt: skip
         return
     print(f"per block, timed run ({blocks} blocks, {wall / blocks * 1e3:.3f} ms wall and {cpu / blocks * 1e3:.3f} "
@@ -198,7 +214,8 @@ def measure(a: argparse.Namespace, with_parts: bool, prof: cProfile.Profile | No
     for label, (secs, calls) in acc.items():
         total += secs
         print(f"  {label:46s} {secs / blocks * 1e3:7.4f} ms  ({calls / blocks:5.2f} calls)")
-    print(f"  {'rest (event loop, lockstep wait, schedule)':46s} {(cpu - total) / blocks * 1e3:7.4f} ms of CPU")
+    print(f"  {'rest (event loop, lockstep wait, schedule)':46s} {(loop_cpu - total) / blocks * 1e3:7.4f} ms")
+    print(f"  {'other threads (the renderer OpenCV workers)':46s} {(cpu - loop_cpu) / blocks * 1e3:7.4f} ms")
 
 
 def main() -> None:
@@ -208,6 +225,8 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--camera", action="store_true")
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--lockstep-lead", type=int, choices=(0, 1), default=1, help="as offboard fly's (default 1)")
+    ap.add_argument("--uvloop", action="store_true", help="run the sim on uvloop's event loop (as the app runs)")
     a = ap.parse_args()
     prof = cProfile.Profile() if a.profile else None
     measure(a, with_parts=False, prof=prof)
