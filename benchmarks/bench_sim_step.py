@@ -6,7 +6,7 @@ configs/link.toml (SET_MESSAGE_INTERVAL as the app asks for them: HIGHRES_IMU an
 LOCAL_POSITION_NED and ODOMETRY 50 Hz ...), the other streams at configs/sim.toml's rates.
 
     python benchmarks/bench_sim_step.py [--seconds 3] [--scenario paper_ideal_pixels] [--profile] [--camera]
-                                        [--lockstep-lead 0|1] [--uvloop]
+                                        [--lockstep-lead 0|1] [--uvloop] [--no-parts]
 
 Prints sim seconds per wall second and, per lockstep block (4 ms of sim time by default), the wall time
 (sim + client + loopback) and the CPU time of this process (the sim alone: the client runs elsewhere; of
@@ -227,12 +227,13 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--lockstep-lead", type=int, choices=(0, 1), default=1, help="as offboard fly's (default 1)")
     ap.add_argument("--uvloop", action="store_true", help="run the sim on uvloop's event loop (as the app runs)")
+    ap.add_argument("--no-parts", action="store_true", help="the first run only (A/B loops)")
     a = ap.parse_args()
     prof = cProfile.Profile() if a.profile else None
     measure(a, with_parts=False, prof=prof)
     if prof:
         pstats.Stats(prof).sort_stats("tottime").print_stats(a.top)
-    else:
+    elif not a.no_parts:
         measure(a, with_parts=True)
 
 
