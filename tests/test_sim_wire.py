@@ -6,10 +6,12 @@ import itertools
 import math
 import os
 
+import numpy as np
 import pytest
 from sim_harness import SimProcess
 
-from sim_bridge.wire import Decoder, Packer, crc_mcrf4xx
+from sim_bridge.mavlink_sim import _P
+from sim_bridge.wire import Decoder, Packer, crc_hqx_mcrf4xx, crc_mcrf4xx
 
 os.environ.setdefault("MAVLINK20", "1")
 mavlink = pytest.importorskip("pymavlink.dialects.v20.common")
@@ -46,6 +48,42 @@ def test_crc_is_mavlinks_x25():
     data = bytes(range(256)) * 3
     for n in (0, 1, 7, 64, 700):
         assert crc_mcrf4xx(data[:n]) == x25crc_slow(data[:n]).crc
+        assert crc_hqx_mcrf4xx(data[:n]) == x25crc_slow(data[:n]).crc  # the fallback without fastcrc
+
+
+def _random_args(cls, rng):
+    """Random ``encode`` arguments of a message class (float and integer fields, as the sim's messages have):
+    each integer field's full range, floats as float32 values of any magnitude, and zeros, so payloads get
+    truncated trailing zeros too."""
+
+    def one(kind):
+        if rng.random() < 0.2:
+            return 0
+        if kind == "float":
+            return float(np.float32(rng.normal(0.0, 10.0 ** rng.integers(-3, 6))))
+        bits = int(kind.removesuffix("_t").removeprefix("u").removeprefix("int"))
+        return int.from_bytes(rng.bytes(bits // 8), "little", signed=not kind.startswith("u"))
+
+    out = []
+    for name, kind in zip(cls.fieldnames, cls.fieldtypes, strict=True):
+        n = cls.array_lengths[cls.ordered_fieldnames.index(name)]
+        out.append([one(kind) for _ in range(n)] if n else one(kind))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(_P))
+def test_packer_gives_pymavlinks_bytes_on_random_values(name):
+    """Every message the sim packs, 300 random argument sets, random link ids and sequence numbers."""
+    rng = np.random.default_rng(sum(name.encode()))
+    packer = _P[name]
+    cls = getattr(mavlink, f"MAVLink_{name.lower()}_message")
+    for _ in range(300):
+        sysid, compid, seq = (int(v) for v in rng.integers(0, 256, 3))
+        ours, ref = mavlink.MAVLink(None, sysid, compid), mavlink.MAVLink(None, sysid, compid)
+        ours.seq = ref.seq = seq
+        args = _random_args(cls, rng)
+        assert packer.pack(ours, *args) == getattr(ref, f"{name.lower()}_encode")(*args).pack(ref), args
+        assert ours.seq == (seq + 1) % 256
 
 
 def test_decoder_matches_pymavlinks_parser_and_refuses_bad_packets():
