@@ -123,6 +123,7 @@ _P = {
     )
 }  # fmt: skip
 _STREAM_BY_ID = {v: k for k, v in STREAMS.items()}
+_UNKNOWN = object()  # SimServer.handle: a message type not looked up yet
 
 
 class _StateSample(NamedTuple):
@@ -396,6 +397,7 @@ class SimServer:
         self._state_step = -1  # _state()'s cache: the step it was computed at
         self._state_cache: _StateSample | None = None
         self._announced = self._vehicle_status()  # (mode, armed, failsafe) the last heartbeat told
+        self._handlers: dict[str, Callable[[Link, Any], None] | None] = {}  # handle(): message type -> _on_*
         self._stopping = False
         self.steps_taken = 0
         self.wall_started = 0.0
@@ -836,9 +838,11 @@ class SimServer:
             if name == "HEARTBEAT":
                 link.last_heartbeat_wall = time.monotonic()
 
-    def _vehicle_status(self) -> tuple[int, bool, bool]:
+    def _vehicle_status(self) -> tuple[Mode, bool, bool]:
+        """What a HEARTBEAT tells (custom mode, base mode, system status), compared every step: the mode itself
+        (one custom mode each), not its custom mode, whose lookup hashes the enum in Python."""
         v = self.vehicle
-        return v.mode.custom_mode, v.armed, v.failsafe
+        return v.mode, v.armed, v.failsafe
 
     def _heartbeat_on_change(self) -> None:
         """A HEARTBEAT on every link (whose HEARTBEAT stream is on) as soon as the mode, the armed state or
@@ -883,7 +887,9 @@ class SimServer:
     # -- input ---------------------------------------------------------------------------------
     def handle(self, link: Link, msg: Any) -> None:
         kind = msg.get_type()
-        handler: Callable[[Link, Any], None] | None = getattr(self, f"_on_{kind.lower()}", None)
+        handler = self._handlers.get(kind, _UNKNOWN)
+        if handler is _UNKNOWN:  # looked up once per message type (a setpoint arrives every block)
+            handler = self._handlers[kind] = getattr(self, f"_on_{kind.lower()}", None)
         if handler is not None:
             handler(link, msg)
             if self._vehicle_status() != self._announced:  # a command changed the mode or arming
