@@ -162,7 +162,7 @@ def measure(a: argparse.Namespace, with_parts: bool, prof: cProfile.Profile | No
     ctx = mp.get_context("spawn")
     stop = ctx.Event()
 
-    async def go() -> tuple[float, float, float, float, int]:
+    async def go() -> tuple[float, float, float, float, float, int]:
         await server.start()
         for msg_id, rate in load_app_settings("link").mission.streams:  # as the app's SET_MESSAGE_INTERVAL
             server._set_interval(server.api, msg_id, 1e6 / rate if rate > 0 else -1)
@@ -180,32 +180,33 @@ def measure(a: argparse.Namespace, with_parts: bool, prof: cProfile.Profile | No
         for v in acc.values():
             v[:] = [0.0, 0]
         w0, c0, l0, s0 = time.perf_counter(), time.process_time(), time.thread_time(), server.steps_taken
+        k0 = os.times().system
         if prof:
             prof.enable()
         await asyncio.sleep(a.seconds)
         if prof:
             prof.disable()
         wall, cpu, steps = time.perf_counter() - w0, time.process_time() - c0, server.steps_taken - s0
-        loop_cpu = time.thread_time() - l0
+        loop_cpu, kernel = time.thread_time() - l0, os.times().system - k0
         print(f"vehicle mode at the end: {server.vehicle.mode.name}, z {server.vehicle.state.position[2]:.2f} m")
         stop.set()
         server.stop()
         await asyncio.wait_for(run, 5.0)
         await server.close()
         child.join(5.0)
-        return steps * cfg.sim_vehicle.dt, wall, cpu, loop_cpu, steps // cfg.steps_per_lockstep
+        return steps * cfg.sim_vehicle.dt, wall, cpu, loop_cpu, kernel, steps // cfg.steps_per_lockstep
 
     if a.uvloop:
         import uvloop
 
-        sim_s, wall, cpu, loop_cpu, blocks = uvloop.run(go())
+        sim_s, wall, cpu, loop_cpu, kernel, blocks = uvloop.run(go())
     else:
-        sim_s, wall, cpu, loop_cpu, blocks = asyncio.run(go())
+        sim_s, wall, cpu, loop_cpu, kernel, blocks = asyncio.run(go())
     if not with_parts:
         print(f"{a.scenario}{' (camera)' if a.camera else ''}: {sim_s:.2f} sim s in {wall:.2f} wall s -> "
               f"{sim_s / wall:.1f}x real time; {blocks} lockstep blocks, {wall / blocks * 1e3:.3f} ms wall "
               f"(sim + client + loopback) and {cpu / blocks * 1e3:.3f} ms CPU of the sim per block "
-              f"({loop_cpu / blocks * 1e3:.3f} ms in the loop's thread)"
+              f"({loop_cpu / blocks * 1e3:.3f} ms in the loop's thread, {kernel / blocks * 1e3:.3f} ms in the kernel)"
               f"{' (profiled)' if prof else ''}")  # fmt: skip
         return
     print(f"per block, timed run ({blocks} blocks, {wall / blocks * 1e3:.3f} ms wall and {cpu / blocks * 1e3:.3f} "
