@@ -123,6 +123,7 @@ _P = {
     )
 }  # fmt: skip
 _STREAM_BY_ID = {v: k for k, v in STREAMS.items()}
+_UNKNOWN = object()  # SimServer.handle: a message type not looked up yet
 
 
 class _StateSample(NamedTuple):
@@ -378,6 +379,9 @@ class SimServer:
         self._free_pacer = RealTimePacer(1.0)  # lockstep's run-on (real time) after a timeout
         self._release = asyncio.Event()
         self._release_waiter: asyncio.Future[bool] | None = None  # the lockstep wait's (cheap) future
+        self._wait_until = math.inf  # loop time at which the wait in progress times out
+        self._timer: asyncio.TimerHandle | None = None  # _wait_timer, armed at _timer_at (inf: none)
+        self._timer_at = math.inf
         self._next_publish = -math.inf  # no stream, truth or camera tick is due before this sim time
         self.frame_source = frame_source
         self.camera: CameraServer | None = None
@@ -396,6 +400,7 @@ class SimServer:
         self._state_step = -1  # _state()'s cache: the step it was computed at
         self._state_cache: _StateSample | None = None
         self._announced = self._vehicle_status()  # (mode, armed, failsafe) the last heartbeat told
+        self._handlers: dict[str, Callable[[Link, Any], None] | None] = {}  # handle(): message type -> _on_*
         self._stopping = False
         self.steps_taken = 0
         self.wall_started = 0.0
@@ -428,6 +433,8 @@ class SimServer:
 
     async def close(self) -> None:
         self._stopping = True
+        if self._timer is not None:
+            self._timer.cancel()
         for link in (*self.links, self.truth):
             if link.transport is not None:
                 link.transport.close()
@@ -465,18 +472,35 @@ class SimServer:
         """Until the release event is set (True) or ``timeout`` wall seconds pass (False).
 
         What ``asyncio.wait_for(event.wait(), timeout)`` does, without a task and a timeout context per
-        lockstep block (one future and one timer handle)."""
+        lockstep block: one future per wait, and one timer that outlives the waits (a timer per block,
+        armed and cancelled, cost as much as the rest of the wait; see :meth:`_wait_timer`)."""
         if self._release.is_set():
             return True
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[bool] = loop.create_future()
         self._release_waiter = fut
-        timer = loop.call_later(timeout, _resolve, fut, False)
+        self._wait_until = until = loop.time() + timeout
+        if self._timer_at > until:  # no timer, or a later one: this wait's deadline comes first
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer_at, self._timer = until, loop.call_at(until, self._wait_timer)
         try:
             return await fut
         finally:
-            timer.cancel()
             self._release_waiter = None
+
+    def _wait_timer(self) -> None:
+        """The wait timer fired at ``_timer_at``: it times out the wait in progress if that is its deadline, else
+        (it was armed for an earlier wait, since ended) it is armed again for this wait's deadline."""
+        fired_at, self._timer_at, self._timer = self._timer_at, math.inf, None
+        fut = self._release_waiter
+        if fut is None:
+            return
+        if fired_at >= self._wait_until:
+            _resolve(fut, False)
+        else:
+            loop = asyncio.get_running_loop()
+            self._timer_at, self._timer = self._wait_until, loop.call_at(self._wait_until, self._wait_timer)
 
     # -- time ------------------------------------------------------------------------------------
     @property
@@ -836,9 +860,11 @@ class SimServer:
             if name == "HEARTBEAT":
                 link.last_heartbeat_wall = time.monotonic()
 
-    def _vehicle_status(self) -> tuple[int, bool, bool]:
+    def _vehicle_status(self) -> tuple[Mode, bool, bool]:
+        """What a HEARTBEAT tells (custom mode, base mode, system status), compared every step: the mode itself
+        (one custom mode each), not its custom mode, whose lookup hashes the enum in Python."""
         v = self.vehicle
-        return v.mode.custom_mode, v.armed, v.failsafe
+        return v.mode, v.armed, v.failsafe
 
     def _heartbeat_on_change(self) -> None:
         """A HEARTBEAT on every link (whose HEARTBEAT stream is on) as soon as the mode, the armed state or
@@ -883,7 +909,9 @@ class SimServer:
     # -- input ---------------------------------------------------------------------------------
     def handle(self, link: Link, msg: Any) -> None:
         kind = msg.get_type()
-        handler: Callable[[Link, Any], None] | None = getattr(self, f"_on_{kind.lower()}", None)
+        handler = self._handlers.get(kind, _UNKNOWN)
+        if handler is _UNKNOWN:  # looked up once per message type (a setpoint arrives every block)
+            handler = self._handlers[kind] = getattr(self, f"_on_{kind.lower()}", None)
         if handler is not None:
             handler(link, msg)
             if self._vehicle_status() != self._announced:  # a command changed the mode or arming
