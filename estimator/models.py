@@ -222,22 +222,22 @@ def predict_step(q, v, b_g, b_a, gyro, accel, dt: float, gravity: float) -> tupl
     m20, m21, m22 = mdt * m20, mdt * m21, mdt * m22
     ux, uy, uz = dt * ux, dt * uy, dt * uz
     fb = _EYE12.copy()
-    fb[0:6] = [
-        [de + eb * xx, eb * xy - ea * hz, eb * xz + ea * hy, 0.0, 0.0, 0.0,
-         mdt * (dj + jb * xx), mdt * (jb * xy - ja * hz), mdt * (jb * xz + ja * hy), 0.0, 0.0, 0.0],
-        [eb * xy + ea * hz, de + eb * yy, eb * yz - ea * hx, 0.0, 0.0, 0.0,
-         mdt * (jb * xy + ja * hz), mdt * (dj + jb * yy), mdt * (jb * yz - ja * hx), 0.0, 0.0, 0.0],
-        [eb * xz - ea * hy, eb * yz + ea * hx, de + eb * zz, 0.0, 0.0, 0.0,
-         mdt * (jb * xz - ja * hy), mdt * (jb * yz + ja * hx), mdt * (dj + jb * zz), 0.0, 0.0, 0.0],
-        [r02 * uy - r01 * uz, r00 * uz - r02 * ux, r01 * ux - r00 * uy, 1.0, 0.0, 0.0,
-         r00 * d00 + r01 * d10 + r02 * d20, r00 * d01 + r01 * d11 + r02 * d21, r00 * d02 + r01 * d12 + r02 * d22,
-         r00 * m00 + r01 * m10 + r02 * m20, r00 * m01 + r01 * m11 + r02 * m21, r00 * m02 + r01 * m12 + r02 * m22],
-        [r12 * uy - r11 * uz, r10 * uz - r12 * ux, r11 * ux - r10 * uy, 0.0, 1.0, 0.0,
-         r10 * d00 + r11 * d10 + r12 * d20, r10 * d01 + r11 * d11 + r12 * d21, r10 * d02 + r11 * d12 + r12 * d22,
-         r10 * m00 + r11 * m10 + r12 * m20, r10 * m01 + r11 * m11 + r12 * m21, r10 * m02 + r11 * m12 + r12 * m22],
-        [r22 * uy - r21 * uz, r20 * uz - r22 * ux, r21 * ux - r20 * uy, 0.0, 0.0, 1.0,
-         r20 * d00 + r21 * d10 + r22 * d20, r20 * d01 + r21 * d11 + r22 * d21, r20 * d02 + r21 * d12 + r22 * d22,
-         r20 * m00 + r21 * m10 + r22 * m20, r20 * m01 + r21 * m11 + r22 * m21, r20 * m02 + r21 * m12 + r22 * m22],
+    fb.reshape(N_ERR * N_ERR)[0:72] = [  # rows 0-5, through a flat view: cheaper than a nested list
+        de + eb * xx, eb * xy - ea * hz, eb * xz + ea * hy, 0.0, 0.0, 0.0,
+            mdt * (dj + jb * xx), mdt * (jb * xy - ja * hz), mdt * (jb * xz + ja * hy), 0.0, 0.0, 0.0,
+        eb * xy + ea * hz, de + eb * yy, eb * yz - ea * hx, 0.0, 0.0, 0.0,
+            mdt * (jb * xy + ja * hz), mdt * (dj + jb * yy), mdt * (jb * yz - ja * hx), 0.0, 0.0, 0.0,
+        eb * xz - ea * hy, eb * yz + ea * hx, de + eb * zz, 0.0, 0.0, 0.0,
+            mdt * (jb * xz - ja * hy), mdt * (jb * yz + ja * hx), mdt * (dj + jb * zz), 0.0, 0.0, 0.0,
+        r02 * uy - r01 * uz, r00 * uz - r02 * ux, r01 * ux - r00 * uy, 1.0, 0.0, 0.0,
+            r00 * d00 + r01 * d10 + r02 * d20, r00 * d01 + r01 * d11 + r02 * d21, r00 * d02 + r01 * d12 + r02 * d22,
+            r00 * m00 + r01 * m10 + r02 * m20, r00 * m01 + r01 * m11 + r02 * m21, r00 * m02 + r01 * m12 + r02 * m22,
+        r12 * uy - r11 * uz, r10 * uz - r12 * ux, r11 * ux - r10 * uy, 0.0, 1.0, 0.0,
+            r10 * d00 + r11 * d10 + r12 * d20, r10 * d01 + r11 * d11 + r12 * d21, r10 * d02 + r11 * d12 + r12 * d22,
+            r10 * m00 + r11 * m10 + r12 * m20, r10 * m01 + r11 * m11 + r12 * m21, r10 * m02 + r11 * m12 + r12 * m22,
+        r22 * uy - r21 * uz, r20 * uz - r22 * ux, r21 * ux - r20 * uy, 0.0, 0.0, 1.0,
+            r20 * d00 + r21 * d10 + r22 * d20, r20 * d01 + r21 * d11 + r22 * d21, r20 * d02 + r21 * d12 + r22 * d22,
+            r20 * m00 + r21 * m10 + r22 * m20, r20 * m01 + r21 * m11 + r22 * m21, r20 * m02 + r21 * m12 + r22 * m22,
     ]  # fmt: skip
     # q * Exp(phi); the quaternion of Exp(phi) is (cos|h|, sin|h| h / |h|)
     return _times_unit(q, ch, a * hx, a * hy, a * hz), v_next, fb
