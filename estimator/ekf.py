@@ -1,8 +1,11 @@
 """Error-state (multiplicative) EKF for attitude, NED velocity, gyro bias and accelerometer bias.
 
 The nonlinear parts - nominal propagation, innovations, Jacobians - are :mod:`estimator.models`; what is left
-for the 12-dimensional error state (kept at zero between steps) is a *linear* Kalman step, which filterpy's
-``KalmanFilter`` does: ``predict(F, Q)`` (``P <- F P F^T + Q``) and the Joseph-form ``update(y, R, H)``. The
+for the 12-dimensional error state (kept at zero between steps) is a *linear* Kalman step, filterpy's
+``KalmanFilter``: the Joseph-form ``update(y, R, H)``, and ``predict(F, Q)``'s ``P <- F P F^T + Q`` - written
+out as filterpy's own expression (the same bits, tested), as its bookkeeping for the zero error state (``F x``,
+the prior copies) costs more than the product, and with the replays the filter predicts about three times
+per IMU sample. The
 gate's NIS comes first, from :func:`estimator.models.innovation_nis` (closed-form ``S^-1``). After each update
 the error estimate is injected into the nominal state and ``P <- G P G^T``. The nominal state is kept as
 tuples of floats (the hot path is scalar Python; numpy only for the 12x12 products).
@@ -263,15 +266,17 @@ class ErrorStateEkf:
 
     # -- propagation --------------------------------------------------------------------------------
     def _predict(self, dt: float, gyro: tuple, accel: tuple, gap: bool) -> None:
+        """The nominal step and ``P <- F P F^T + Q``: filterpy's ``KalmanFilter.predict`` of the zero error state,
+        written as its own expression (``_alpha_sq`` 1) so as to skip its bookkeeping - ``F x`` of the zero ``x``
+        and the copies to ``x_prior`` / ``P_prior`` cost more than the product; the same bits (tested)."""
         if dt <= 0.0:
             return
         self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt,
                                                self.cfg.gravity)  # fmt: skip
         q_mat = self._q_cache.get((dt, gap))
-        kf = self.kf
-        kf.P = self._P
-        kf.predict(F=f_mat, Q=q_mat if q_mat is not None else self._process_noise(dt, gap))  # x stays 0
-        self._P = kf.P
+        if q_mat is None:
+            q_mat = self._process_noise(dt, gap)
+        self._P = np.dot(np.dot(f_mat, self._P), f_mat.T) + q_mat
 
     def _process_noise(self, dt: float, gap: bool) -> np.ndarray:
         """``Q`` of a ``dt`` interval (diagonal; cached, the IMU's intervals repeat)."""
@@ -672,7 +677,7 @@ class ErrorStateEkf:
         t_now = last.t if t_now is None else float(t_now)
         q, v, p = self._extrapolate(t_now)
         rotation, v_body, j = output_terms(q, v)
-        cov = j @ p @ j.T
+        cov = np.dot(np.dot(j, p), j.T)
         cov += self._omega_noise()
         bg = self._bg
         g = self._last_gyro if last.gyro is not None else _ZERO3

@@ -6,6 +6,7 @@ import hashlib
 
 import numpy as np
 import pytest
+from filterpy.kalman import KalmanFilter
 
 from estimator.config import EstimatorConfig
 from estimator.ekf import ErrorStateEkf, StateEstimate
@@ -14,6 +15,7 @@ from estimator.models import (
     inverse_3x3,
     output_jacobian,
     output_terms,
+    predict_step,
     quat_to_rot_fast,
     reset_jacobian_attitude,
     skew,
@@ -50,16 +52,38 @@ def test_output_terms_are_the_rotation_body_velocity_and_output_jacobian():
 
 
 def _counting(ekf: ErrorStateEkf) -> list[int]:
-    """Count filterpy predicts (one per propagated interval)."""
+    """Count covariance predicts (one per propagated interval)."""
     calls = [0]
-    predict = ekf.kf.predict
+    predict = ekf._predict
 
-    def counted(**kw):
-        calls[0] += 1
-        predict(**kw)
+    def counted(dt, *args):
+        calls[0] += dt > 0.0
+        predict(dt, *args)
 
-    ekf.kf.predict = counted
+    ekf._predict = counted
     return calls
+
+
+def test_the_covariance_predict_is_filterpys_bit_for_bit():
+    """``_predict`` writes ``P <- F P F^T + Q`` itself instead of calling filterpy's ``KalmanFilter.predict`` (its
+    prior bookkeeping costs more than the product): the same bits, on whole and split steps, with and without
+    the gap noise."""
+    ekf = _started()
+    ekf.push_attitude(5.5 * DT, Q_MEAS)
+    for k in range(4, 8):
+        _imu(ekf, k)
+    ekf.estimate()  # every step run
+    for dt, gap in ((DT, False), (0.3 * DT, False), (DT, True)):
+        q, v, bg, ba, p = ekf._q, ekf._v, ekf._bg, ekf._ba, ekf._P
+        gyro, accel = (0.3, -0.2, 0.1), (0.5, -0.4, -G)
+        f_mat = predict_step(q, v, bg, ba, gyro, accel, dt, G)[2]
+        kf = KalmanFilter(dim_x=12, dim_z=3)
+        kf.x, kf.P = np.zeros(12), p
+        kf.predict(F=f_mat, Q=ekf._process_noise(dt, gap))
+        ekf._predict(dt, gyro, accel, gap)
+        np.testing.assert_array_equal(ekf._P, kf.P)
+        assert ekf._P is not p and not np.array_equal(ekf._P, p)
+        np.testing.assert_array_equal(kf.x, np.zeros(12))  # the error state stays zero
 
 
 def _imu(ekf: ErrorStateEkf, k: int) -> None:
