@@ -127,7 +127,7 @@ class _Step:
     """IMU sample closing the interval ``(t_prev, t]`` (readings as float tuples), the measurements inside it,
     and the state at ``t``."""
 
-    __slots__ = ("P", "accel", "ba", "bg", "gyro", "mean", "meas", "q", "t", "v", "virtual")
+    __slots__ = ("P", "accel", "ba", "bg", "gyro", "meas", "q", "t", "v", "virtual", "whole")
 
     def __init__(self, t: float, gyro: tuple | None, accel: tuple | None, virtual: bool) -> None:
         self.t = t
@@ -135,7 +135,7 @@ class _Step:
         self.accel = accel
         self.virtual = virtual
         self.meas: list[_Meas] = []
-        self.mean: tuple | None = None  # (gyro, accel) averaged over the step, once known
+        self.whole: tuple | None = None  # (span, gyro and accel averaged over the step, Q), once known
         self.q = self.v = self.bg = self.ba = self.P = None
 
 
@@ -155,6 +155,7 @@ class ErrorStateEkf:
 
     def __init__(self, config: EstimatorConfig | None = None, *, record_nis: bool = False) -> None:
         self.cfg = cfg = config or EstimatorConfig()
+        self._gravity = cfg.gravity
         self.counters: Counter[str] = Counter()
         self.record_nis = record_nis
         self.nis: dict[str, list[float]] = {k: [] for k in _SOURCES}
@@ -287,73 +288,76 @@ class ErrorStateEkf:
         self._valid = len(steps) - 1
 
     # -- propagation --------------------------------------------------------------------------------
-    def _predict(self, dt: float, gyro: tuple, accel: tuple, gap: bool) -> None:
-        """The nominal step and ``P <- F P F^T + Q``: filterpy's ``KalmanFilter.predict`` of the zero error state,
-        written as its own expression (``_alpha_sq`` 1) so as to skip its bookkeeping - ``F x`` of the zero ``x``
-        and the copies to ``x_prior`` / ``P_prior`` cost more than the product; the same bits (tested)."""
-        if dt <= 0.0:
-            return
-        self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt,
-                                               self.cfg.gravity)  # fmt: skip
-        q_mat = self._q_cache.get((dt, gap))
-        if q_mat is None:
-            q_mat = self._process_noise(dt, gap)
+    def _predict(self, dt: float, gyro: tuple, accel: tuple, q_mat: np.ndarray) -> None:
+        """The nominal step over ``dt > 0`` and ``P <- F P F^T + Q``: filterpy's ``KalmanFilter.predict`` of the zero
+        error state, written as its own expression (``_alpha_sq`` 1) so as to skip its bookkeeping - ``F x`` of the
+        zero ``x`` and the copies to ``x_prior`` / ``P_prior`` cost more than the product; the same bits (tested)."""
+        self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt, self._gravity)
         self._P = np.dot(np.dot(f_mat, self._P), f_mat.T) + q_mat
 
     def _process_noise(self, dt: float, gap: bool) -> np.ndarray:
         """``Q`` of a ``dt`` interval (diagonal; cached, the IMU's intervals repeat)."""
-        q_diag = self._q_density * dt
-        if gap:
-            q_diag = q_diag + self._gap_density * dt
-        if len(self._q_cache) > 64:
-            self._q_cache.clear()
-        q_mat = self._q_cache[(dt, gap)] = np.diag(q_diag)
+        q_mat = self._q_cache.get((dt, gap))
+        if q_mat is None:
+            q_diag = self._q_density * dt
+            if gap:
+                q_diag = q_diag + self._gap_density * dt
+            if len(self._q_cache) > 64:
+                self._q_cache.clear()
+            q_mat = self._q_cache[(dt, gap)] = np.diag(q_diag)
         return q_mat
+
+    def _whole(self, prev: _Step, step: _Step) -> tuple:
+        """``step``'s run in one piece - its span, the mean of its two IMU samples, its ``Q`` - as ``_predict``'s
+        arguments, kept on the step: every replay re-runs the step with them."""
+        g1, a1 = step.gyro, step.accel
+        g0 = prev.gyro if prev.gyro is not None else g1
+        a0 = prev.accel if prev.accel is not None else a1
+        span = step.t - prev.t
+        gap = step.virtual or prev.virtual or span > self.cfg.imu_gap
+        step.whole = (span, _lerp(g0, g1, 0.5), _lerp(a0, a1, 0.5), self._process_noise(span, gap))
+        return step.whole
 
     def _run_step(self, prev: _Step, step: _Step, first: int = 0) -> None:
         """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order - from
         measurement ``first`` on, with the state loaded being the one right after measurement ``first - 1``.
         Inside the step the IMU readings are the linear interpolation of its two samples, so a sub-interval
         uses their value at its midpoint."""
+        meas = step.meas
+        if not meas:  # most runs: the whole step with the mean of its two samples, the state stored as its snapshot
+            self._predict(*(step.whole or self._whole(prev, step)))
+            self._store(step)
+            return
         t0, t1 = prev.t, step.t
         g1, a1 = step.gyro, step.accel
         g0 = prev.gyro if prev.gyro is not None else g1
         a0 = prev.accel if prev.accel is not None else a1
         span = t1 - t0
         gap = step.virtual or prev.virtual or span > self.cfg.imu_gap
-        meas = step.meas
         tc = meas[first - 1].t if first else t0
         for i in range(first, len(meas)):
             m = meas[i]
             if m.t > tc:
                 if tc == t0 and m.t == t1:
-                    mean = step.mean or self._mean(step, g0, g1, a0, a1)
-                    self._predict(span, mean[0], mean[1], gap)
+                    self._predict(*(step.whole or self._whole(prev, step)))
                 else:
                     mid = (0.5 * (tc + m.t) - t0) / span
-                    self._predict(m.t - tc, _lerp(g0, g1, mid), _lerp(a0, a1, mid), gap)
+                    dt = m.t - tc
+                    self._predict(dt, _lerp(g0, g1, mid), _lerp(a0, a1, mid), self._process_noise(dt, gap))
                 tc = m.t
             self._fuse(m)
             m.post = (self._q, self._v, self._bg, self._ba, self._P)
-        if tc == t0:  # no measurement inside: the whole step with the mean of its two samples
-            mean = step.mean or self._mean(step, g0, g1, a0, a1)
-            self._predict(span, mean[0], mean[1], gap)
-        elif t1 > tc:
+        if t1 > tc:
             mid = (0.5 * (tc + t1) - t0) / span
-            self._predict(t1 - tc, _lerp(g0, g1, mid), _lerp(a0, a1, mid), gap)
+            dt = t1 - tc
+            self._predict(dt, _lerp(g0, g1, mid), _lerp(a0, a1, mid), self._process_noise(dt, gap))
         self._close(step)
 
     def _close(self, step: _Step) -> None:
-        """End of ``step``'s run: symmetrise P if a measurement was fused, store the state as its snapshot."""
-        if step.meas:  # F P F^T and the Joseph update keep P symmetric to rounding; symmetrised once per update step
-            p = self._P
-            self._P = 0.5 * (p + p.T)
+        """End of the run of ``step`` with measurements: symmetrise P, store the state as the step's snapshot."""
+        p = self._P  # F P F^T and the Joseph update keep P symmetric to rounding; symmetrised once per update step
+        self._P = 0.5 * (p + p.T)
         self._store(step)
-
-    @staticmethod
-    def _mean(step: _Step, g0: tuple, g1: tuple, a0: tuple, a1: tuple) -> tuple:
-        step.mean = (_lerp(g0, g1, 0.5), _lerp(a0, a1, 0.5))
-        return step.mean
 
     def _append_step(self, step: _Step) -> None:
         """Close the newest step with ``step``: take the pending measurements inside it and run it - at once if

@@ -83,9 +83,9 @@ def _counting(ekf: ErrorStateEkf) -> list[int]:
     calls = [0]
     predict = ekf._predict
 
-    def counted(dt, *args):
-        calls[0] += dt > 0.0
-        predict(dt, *args)
+    def counted(*args):
+        calls[0] += 1
+        predict(*args)
 
     ekf._predict = counted
     return calls
@@ -107,7 +107,7 @@ def test_the_covariance_predict_is_filterpys_bit_for_bit():
         kf = KalmanFilter(dim_x=12, dim_z=3)
         kf.x, kf.P = np.zeros(12), p
         kf.predict(F=f_mat, Q=ekf._process_noise(dt, gap))
-        ekf._predict(dt, gyro, accel, gap)
+        ekf._predict(dt, gyro, accel, ekf._process_noise(dt, gap))
         np.testing.assert_array_equal(ekf._P, kf.P)
         assert ekf._P is not p and not np.array_equal(ekf._P, p)
         np.testing.assert_array_equal(kf.x, np.zeros(12))  # the error state stays zero
