@@ -14,7 +14,8 @@ Speed (single thread, BLAS threads off): median wall time of
   delayed measurements at their own time), amortised; the sensor simulation is not timed.
 - ``fly stream``: CPU time (``time.thread_time``, this thread only) of ``EkfTelemetryEstimator.handle`` and
   ``estimate`` on the stream the app gets in ``offboard fly`` (built-in sim, lockstep, "model" sensors), per
-  second of sim time: see :func:`fly_stream`.
+  second of sim time: see :func:`fly_stream`; and the filter's work on that stream (step runs, covariance
+  predicts, measurement updates per second), counted in an untimed pass.
 
 Accuracy: RMS errors of the estimate vs truth over a representative perturbed flight
 (``estimator.evaluation.representative_flight``) against the raw measurements, and the filter's consistency
@@ -186,6 +187,9 @@ def bench_fly_stream(rounds: int = 5, duration: float = 8.0) -> dict[str, float]
         best = min(best, time.thread_time() - t0)
     n_imu = sum(isinstance(c, ImuSample) for c in calls)
     c = est.ekf.counters
+    work = _work_counts(calls)
+    rejected = sum(v for k, v in c.items() if k.endswith("_rejected"))
+    fused = c["attitude"] + c["velocity"] + c["velocity_body"]
     rates = {k.__name__: sum(isinstance(x, k) for x in calls) / duration
              for k in (ImuSample, AttitudeSample, PositionSample, OdometrySample)}  # fmt: skip
     return {
@@ -194,10 +198,33 @@ def bench_fly_stream(rounds: int = 5, duration: float = 8.0) -> dict[str, float]
         "ms_per_s": best / duration * 1e3,
         "us_per_imu": best / n_imu * 1e6,
         "replays_per_s": c["replays"] / duration,
-        "rejected": sum(v for k, v in c.items() if k.endswith("_rejected")),
-        "fused": c["attitude"] + c["velocity"] + c["velocity_body"],
+        **{f"{k}_per_s": v / duration for k, v in work.items()},
+        "refusions_per_s": (work["updates"] - rejected - fused) / duration,
+        "rejected": rejected,
+        "fused": fused,
         **{f"late_{k}": v for k, v in late.items()},
     }
+
+
+def _work_counts(calls: list) -> dict[str, int]:
+    """What the filter does on the stream (an untimed pass with its methods wrapped): step runs (new steps and
+    re-runs after delayed measurements), covariance predicts, measurement updates (re-fusions included)."""
+    est = EkfTelemetryEstimator(EstimatorConfig(gravity=PAPER_VEHICLE.gravity))
+    counts = {"step_runs": 0, "predicts": 0, "updates": 0}
+    for key, name in (("step_runs", "_run_step"), ("predicts", "_predict"), ("updates", "_fuse")):
+        method = getattr(est.ekf, name)
+
+        def counted(*args, _method=method, _key=key):
+            counts[_key] += 1
+            return _method(*args)
+
+        setattr(est.ekf, name, counted)
+    for c in calls:
+        if c is None:
+            est.estimate()
+        else:
+            est.handle(c)
+    return counts
 
 
 def bench_accuracy(runs: int, duration: float = 6.0) -> None:
@@ -315,6 +342,9 @@ def main() -> None:
           f" {1e3 * fly['late_attitude']:.0f} / {1e3 * fly['late_velocity']:.0f} /"
           f" {1e3 * fly['late_odometry']:.0f} ms behind the newest IMU sample on arrival,"
           f" {fly['replays_per_s']:.0f} delayed/s; {fly['rejected']} of {fly['fused']} gated)")  # fmt: skip
+    print(f"  fly stream, the filter's work per second: {fly['step_runs_per_s']:.0f} step runs"
+          f" ({fly['predicts_per_s']:.0f} covariance predicts), {fly['updates_per_s']:.0f} updates"
+          f" ({fly['refusions_per_s']:.0f} of them re-fusions in replays)")  # fmt: skip
     bench_accuracy(10 if args.quick else 50)
     bench_accel_bias_ablation(5 if args.quick else 10)
     if args.paper:
