@@ -726,7 +726,7 @@ def _output_covariance(q: tuple, v: tuple, p: np.ndarray, omega_noise: np.ndarra
     """:attr:`StateEstimate.covariance`: ``J P J^T`` (:func:`estimator.models.output_terms`) plus the gyro's white
     noise on ``Omega``, symmetrised."""
     j = output_terms(q, v)[2]
-    cov = np.dot(np.dot(j, p), j.T)
+    cov = j @ p @ j.T
     cov += omega_noise
     return 0.5 * (cov + cov.T)
 

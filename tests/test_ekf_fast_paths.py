@@ -70,7 +70,8 @@ def test_the_estimates_covariance_read_later_is_the_one_of_its_time():
     np.testing.assert_array_equal(e_lazy.covariance, cov)
     assert e_lazy.covariance is e_lazy.covariance  # computed once
     r_ref, v_ref, j = output_terms(eager._q, eager._v)  # the estimate's terms as it computed them before
-    ref = j @ p_then @ j.T + eager._omega_noise()
+    ref = j @ p_then @ j.T
+    ref += eager._omega_noise()
     np.testing.assert_array_equal(cov, 0.5 * (ref + ref.T))
     rotation, v_body = rotation_and_body_velocity(eager._q, eager._v)
     np.testing.assert_array_equal(rotation, r_ref)
