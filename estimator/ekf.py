@@ -140,12 +140,6 @@ class _Step:
 
 
 _SOURCES = ("attitude", "velocity", "velocity_body")
-_DEGRADED = {  # StateEstimate.degraded by (attitude, velocity, omega) degraded, in this order
-    (a, v, o): tuple(name for name, on in (("attitude", a), ("velocity", v), ("omega", o)) if on)
-    for a in (False, True)
-    for v in (False, True)
-    for o in (False, True)
-}
 _KIND_ORDER = {k: i for i, k in enumerate(_SOURCES)}
 
 
@@ -662,12 +656,17 @@ class ErrorStateEkf:
         return self._degraded(self.missing(t_now), self.P if p is None else p)
 
     def _degraded(self, miss: tuple[str, ...], p: np.ndarray) -> tuple[str, ...]:
-        a0, a1, a2, v0, v1, v2 = p.diagonal()[0:6].tolist()
-        cfg = self.cfg
-        imu = "imu" in miss
-        attitude = imu or "attitude" in miss or math.sqrt(max(a0, a1, a2, 0.0)) > cfg.max_attitude_sigma
-        velocity = imu or "velocity" in miss or math.sqrt(max(v0, v1, v2, 0.0)) > cfg.max_velocity_sigma
-        return _DEGRADED[attitude, velocity, imu]
+        out = []
+        diag = p.diagonal().tolist()
+        att_sigma = math.sqrt(max(max(diag[0:3]), 0.0))
+        vel_sigma = math.sqrt(max(max(diag[3:6]), 0.0))
+        if "imu" in miss or "attitude" in miss or att_sigma > self.cfg.max_attitude_sigma:
+            out.append("attitude")
+        if "imu" in miss or "velocity" in miss or vel_sigma > self.cfg.max_velocity_sigma:
+            out.append("velocity")
+        if "imu" in miss:
+            out.append("omega")
+        return tuple(out)
 
     def extrapolate(self, t_now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q, v_ned, P)`` (P: full 12x12) at ``t_now``, extrapolated from the newest step with the held IMU

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import math
 
 import numpy as np
 import pytest
@@ -78,39 +77,6 @@ def test_the_estimates_covariance_read_later_is_the_one_of_its_time():
     np.testing.assert_array_equal(rotation, r_ref)
     assert v_body == v_ref
     np.testing.assert_array_equal(e_eager.rotation, r_ref)
-
-
-def _degraded_reference(cfg: EstimatorConfig, miss: tuple[str, ...], p: np.ndarray) -> tuple[str, ...]:
-    """``StateEstimate.degraded`` as it was computed before the table lookup."""
-    out = []
-    diag = p.diagonal().tolist()
-    att_sigma = math.sqrt(max(max(diag[0:3]), 0.0))
-    vel_sigma = math.sqrt(max(max(diag[3:6]), 0.0))
-    if "imu" in miss or "attitude" in miss or att_sigma > cfg.max_attitude_sigma:
-        out.append("attitude")
-    if "imu" in miss or "velocity" in miss or vel_sigma > cfg.max_velocity_sigma:
-        out.append("velocity")
-    if "imu" in miss:
-        out.append("omega")
-    return tuple(out)
-
-
-def test_degraded_is_the_reference_for_every_missing_source_and_sigma():
-    ekf = _started()
-    cfg = ekf.cfg
-    rng = np.random.default_rng(5)
-    sources = ("imu", "attitude", "velocity", "clock")
-    seen = set()
-    for _ in range(400):
-        miss = tuple(s for s in sources if rng.random() < 0.3)
-        d = np.concatenate((rng.choice([0.3, 0.9, 1.1, 3.0], 3) * cfg.max_attitude_sigma**2,
-                            rng.choice([0.3, 0.9, 1.1, 3.0], 3) * cfg.max_velocity_sigma**2, np.ones(6)))  # fmt: skip
-        d[rng.integers(0, 6)] = rng.choice([-1e-3, math.nan, d[0]])
-        p = np.diag(d)
-        out = ekf._degraded(miss, p)
-        assert out == _degraded_reference(cfg, miss, p)
-        seen.add(out)
-    assert len(seen) >= 5
 
 
 def _counting(ekf: ErrorStateEkf) -> list[int]:
