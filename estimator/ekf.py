@@ -41,7 +41,6 @@ import bisect
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from functools import partial
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -57,7 +56,6 @@ from estimator.models import (
     quat_times_exp_floats,
     quat_to_rot_fast,
     reset_covariance,
-    rotation_and_body_velocity,
     velocity_body_terms,
 )
 
@@ -67,40 +65,20 @@ _SOURCE_REORDER = 3  # consecutive older stamps from one source before its newes
 _FROZEN_SIGMA = 1e-6  # 1-sigma of b_a when estimate_accel_bias is off: b_a stays ~0, P stays positive definite
 
 
-class _OnFirstRead:
-    """A dataclass field that may be given as a function of no arguments (``functools.partial``): it is called when
-    the field is first read, and its result kept. :meth:`ErrorStateEkf.estimate` gives ``covariance`` so - the
-    controller does not read it, and ``J P J^T`` is ~40 % of an estimate's cost."""
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, obj, objtype=None):
-        if obj is None:
-            raise AttributeError(self.name)  # no class-level default: the field stays a required one
-        value = obj.__dict__[self.name]
-        if callable(value):
-            value = obj.__dict__[self.name] = value()
-        return value
-
-    def __set__(self, obj, value) -> None:
-        obj.__dict__[self.name] = value
-
-
 @dataclass(frozen=True)
 class StateEstimate:
     """What the controller consumes (Remark 3.1): ``R`` (body -> NED), ``V`` (body FRD), ``Omega`` (body).
 
     ``covariance`` is 9x9 over ``(dtheta, dV, dOmega)``: ``dtheta`` the body-frame attitude error
-    (``R_true = R Exp(dtheta)``), then body velocity and body rate errors (computed when first read). ``degraded``
-    lists the states (``attitude``, ``velocity``, ``omega``) not backed by their sensors; ``missing`` lists the
-    sources (``imu``, ``attitude``, ``velocity``, ``clock``) behind that."""
+    (``R_true = R Exp(dtheta)``), then body velocity and body rate errors. ``degraded`` lists the states
+    (``attitude``, ``velocity``, ``omega``) not backed by their sensors; ``missing`` lists the sources
+    (``imu``, ``attitude``, ``velocity``, ``clock``) behind that."""
 
     t: float
     rotation: np.ndarray
     velocity: np.ndarray
     omega: np.ndarray
-    covariance: np.ndarray = _OnFirstRead()  # type: ignore[assignment]
+    covariance: np.ndarray
     degraded: tuple[str, ...] = ()
     missing: tuple[str, ...] = ()
     quaternion: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
@@ -702,7 +680,9 @@ class ErrorStateEkf:
         last = self._steps[-1]
         t_now = last.t if t_now is None else float(t_now)
         q, v, p = self._extrapolate(t_now)
-        rotation, v_body = rotation_and_body_velocity(q, v)
+        rotation, v_body, j = output_terms(q, v)
+        cov = j @ p @ j.T
+        cov += self._omega_noise()
         bg = self._bg
         g = self._last_gyro if last.gyro is not None else _ZERO3
         miss = self.missing(t_now)
@@ -711,7 +691,7 @@ class ErrorStateEkf:
             rotation=rotation,
             velocity=np.array(v_body),
             omega=np.array((g[0] - bg[0], g[1] - bg[1], g[2] - bg[2])),
-            covariance=partial(_output_covariance, q, v, p, self._omega_noise()),  # P arrays are never written to
+            covariance=0.5 * (cov + cov.T),
             degraded=self._degraded(miss, p),
             missing=miss,
             quaternion=np.array(q),
@@ -720,15 +700,6 @@ class ErrorStateEkf:
             accel_bias=np.array(self._ba),
             position=position,
         )
-
-
-def _output_covariance(q: tuple, v: tuple, p: np.ndarray, omega_noise: np.ndarray) -> np.ndarray:
-    """:attr:`StateEstimate.covariance`: ``J P J^T`` (:func:`estimator.models.output_terms`) plus the gyro's white
-    noise on ``Omega``, symmetrised."""
-    j = output_terms(q, v)[2]
-    cov = j @ p @ j.T
-    cov += omega_noise
-    return 0.5 * (cov + cov.T)
 
 
 def _lerp(a: tuple, b: tuple, u: float) -> tuple[float, float, float]:

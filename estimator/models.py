@@ -398,13 +398,6 @@ def output_jacobian(r: np.ndarray, v_ned: np.ndarray) -> np.ndarray:
 _OUTPUT_J_CONSTANT = output_jacobian(_I3, np.zeros(3))  # its rows but dV_body's (dtheta, dv) block
 
 
-def rotation_and_body_velocity(q, v) -> tuple[np.ndarray, tuple[float, float, float]]:
-    """``(R, R^T v)``: the first two of :func:`output_terms` (the filter's estimate; ``J`` only when its covariance
-    is read)."""
-    (r00, r01, r02, r10, r11, r12, r20, r21, r22), v_body = _rotation_and_body_velocity(q, v)
-    return np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]]), v_body
-
-
 def output_terms(q, v) -> tuple[np.ndarray, tuple[float, float, float], np.ndarray]:
     """``(R, R^T v, J)``: :func:`quat_to_rot_fast`, :func:`velocity_body_predict` and :func:`output_jacobian` from
     the nominal ``q`` and ``v`` (float sequences) in one pass, for the filter's estimate (equal to them, tests)."""
@@ -434,7 +427,6 @@ __all__ = [
     "reset_jacobian",
     "reset_jacobian_attitude",
     "right_jacobian",
-    "rotation_and_body_velocity",
     "so3_exp",
     "so3_log",
     "state_error",

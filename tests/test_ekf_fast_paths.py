@@ -18,7 +18,6 @@ from estimator.models import (
     predict_step,
     quat_to_rot_fast,
     reset_jacobian_attitude,
-    rotation_and_body_velocity,
     skew,
     velocity_body_predict,
 )
@@ -50,33 +49,6 @@ def test_output_terms_are_the_rotation_body_velocity_and_output_jacobian():
     np.testing.assert_array_equal(rotation, r)
     np.testing.assert_allclose(v_body, velocity_body_predict(r, v), rtol=0, atol=1e-15)
     np.testing.assert_allclose(j, output_jacobian(r, v), rtol=0, atol=1e-15)
-
-
-def test_the_estimates_covariance_read_later_is_the_one_of_its_time():
-    """``StateEstimate.covariance`` is computed when first read (the controller does not read it), from the state
-    of the estimate's time: read after the filter has moved on (new steps, a delayed update replayed), it is the
-    covariance read at once, bit for bit - and ``J P J^T`` plus the gyro noise, symmetrised."""
-    eager, lazy = _started(), _started()
-    for ekf in (eager, lazy):
-        ekf.push_attitude(3.5 * DT, Q_MEAS)
-    e_eager, e_lazy = eager.estimate(), lazy.estimate()
-    cov = e_eager.covariance
-    p_then = lazy.P.copy()
-    for k in range(4, 8):
-        _imu(lazy, k)
-    lazy.push_velocity_ned(2.5 * DT, V_MEAS)
-    lazy.estimate()
-    assert not np.array_equal(lazy.P, p_then)
-    np.testing.assert_array_equal(e_lazy.covariance, cov)
-    assert e_lazy.covariance is e_lazy.covariance  # computed once
-    r_ref, v_ref, j = output_terms(eager._q, eager._v)  # the estimate's terms as it computed them before
-    ref = j @ p_then @ j.T
-    ref += eager._omega_noise()
-    np.testing.assert_array_equal(cov, 0.5 * (ref + ref.T))
-    rotation, v_body = rotation_and_body_velocity(eager._q, eager._v)
-    np.testing.assert_array_equal(rotation, r_ref)
-    assert v_body == v_ref
-    np.testing.assert_array_equal(e_eager.rotation, r_ref)
 
 
 def _counting(ekf: ErrorStateEkf) -> list[int]:
