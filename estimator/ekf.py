@@ -249,9 +249,9 @@ class ErrorStateEkf:
         self._sync()
         return self._P
 
-    # Snapshots (and an estimate's deferred covariance) hold references, not copies: the nominal state is
-    # immutable tuples, every operation rebinds P to a new array, and the only in-place write (the reset
-    # G P G^T in _fuse) is to the array filterpy's update has just made. The exact-replay test guards this.
+    # Snapshots hold references, not copies: the nominal state is immutable tuples, every operation rebinds P to
+    # a new array, and the only in-place write (the reset G P G^T in _fuse) is to the array filterpy's update has
+    # just made. The exact-replay test guards this.
     def _store(self, s: _Step) -> None:
         s.q, s.v, s.bg, s.ba, s.P = self._q, self._v, self._bg, self._ba, self._P
 
