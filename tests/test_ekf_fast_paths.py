@@ -2,19 +2,26 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
 
 from estimator.config import EstimatorConfig
-from estimator.ekf import ErrorStateEkf
+from estimator.ekf import ErrorStateEkf, StateEstimate
+from estimator.evaluation import PAPER_VEHICLE, representative_flight, run_filter
 from estimator.models import (
     inverse_3x3,
     output_jacobian,
     output_terms,
+    predict_step,
     quat_to_rot_fast,
     reset_jacobian_attitude,
     skew,
     velocity_body_predict,
 )
+from sim_bridge.sensors import SensorConfig, SensorSuite
 
 G = 9.81
 DT = 0.004
@@ -45,16 +52,38 @@ def test_output_terms_are_the_rotation_body_velocity_and_output_jacobian():
 
 
 def _counting(ekf: ErrorStateEkf) -> list[int]:
-    """Count filterpy predicts (one per propagated interval)."""
+    """Count covariance predicts (one per propagated interval)."""
     calls = [0]
-    predict = ekf.kf.predict
+    predict = ekf._predict
 
-    def counted(**kw):
+    def counted(*args):
         calls[0] += 1
-        predict(**kw)
+        predict(*args)
 
-    ekf.kf.predict = counted
+    ekf._predict = counted
     return calls
+
+
+def test_the_covariance_predict_is_filterpys_bit_for_bit():
+    """``_predict`` writes ``P <- F P F^T + Q`` itself instead of calling filterpy's ``KalmanFilter.predict`` (its
+    prior bookkeeping costs more than the product): the same bits, on whole and split steps, with and without
+    the gap noise."""
+    ekf = _started()
+    ekf.push_attitude(5.5 * DT, Q_MEAS)
+    for k in range(4, 8):
+        _imu(ekf, k)
+    ekf.estimate()  # every step run
+    for dt, gap in ((DT, False), (0.3 * DT, False), (DT, True)):
+        q, v, bg, ba, p = ekf._q, ekf._v, ekf._bg, ekf._ba, ekf._P
+        gyro, accel = (0.3, -0.2, 0.1), (0.5, -0.4, -G)
+        f_mat = predict_step(q, v, bg, ba, gyro, accel, dt, G)[2]
+        kf = KalmanFilter(dim_x=12, dim_z=3)
+        kf.x, kf.P = np.zeros(12), p
+        kf.predict(F=f_mat, Q=ekf._process_noise(dt, gap))
+        ekf._predict(dt, gyro, accel, ekf._process_noise(dt, gap))
+        np.testing.assert_array_equal(ekf._P, kf.P)
+        assert ekf._P is not p and not np.array_equal(ekf._P, p)
+        np.testing.assert_array_equal(kf.x, np.zeros(12))  # the error state stays zero
 
 
 def _imu(ekf: ErrorStateEkf, k: int) -> None:
@@ -118,3 +147,77 @@ def test_a_new_step_without_measurements_runs_when_the_state_is_next_needed():
     np.testing.assert_array_equal(lazy.q, eager.q)
     np.testing.assert_array_equal(lazy.v, eager.v)
     np.testing.assert_array_equal(lazy.P, eager.P)
+
+
+# -- the whole filter, pinned bit for bit -----------------------------------------------------------------
+# SHA-256 digests of every output of the filter on two streams, recorded from the filter at 7ff14f0 (before the
+# replay and estimate() fast paths that came after it): a single changed bit of any estimate changes them. The
+# floats depend on numpy's BLAS kernels, so the digests are only checked with the numpy they were recorded
+# with (on another platform, re-record them with `_stream_digest()` / `_run_filter_digest()` at 7ff14f0).
+RECORDED_NUMPY = "2.4.6"
+STREAM_DIGEST = "1a93ffeefc394c31132325bea13c9800a9ba539d0aed8552637213ad59826491"
+RUN_FILTER_DIGESTS = (
+    "5325fd07868b0be7152b29940954a493e57b98e1a48cc19ba29cd6393b61bd55",
+    "2dd8c941ba112ffc0e53bdde0d027285fcdb0b40f72f0fd15756f67df54fc91d",
+)
+pinned = pytest.mark.skipif(np.__version__ != RECORDED_NUMPY, reason="digests recorded with numpy " + RECORDED_NUMPY)
+
+
+_ARRAYS = ("rotation", "velocity", "omega", "covariance", "quaternion", "velocity_ned", "gyro_bias", "accel_bias")
+
+
+def _hash_estimate(h, e: StateEstimate) -> None:
+    for name in _ARRAYS:
+        h.update(np.ascontiguousarray(getattr(e, name), dtype=float).tobytes())
+    h.update(repr((e.t, e.degraded, e.missing)).encode())
+
+
+def _stream_digest() -> str:
+    """As ``offboard fly`` feeds the filter: 1 kHz physics, the default sensors (250 Hz IMU; 50 Hz attitude and
+    velocity, 10 and 30 ms late, stamped between IMU samples) and an ``estimate()`` every 4 ms, as 250 Hz
+    control does; the attitude repeated by every 4 ms block (duplicates), a body velocity at the start."""
+    flight = representative_flight(3.0, rate=1000.0)
+    suite = SensorSuite(SensorConfig(), np.random.default_rng(3))
+    ekf = ErrorStateEkf(EstimatorConfig(gravity=PAPER_VEHICLE.gravity))
+    ekf.initialize(0.0, flight.quaternion[0], flight.velocity_ned[0])
+    h = hashlib.sha256()
+    att = None
+    for i in range(1, len(flight.t)):
+        t = float(flight.t[i])
+        for s in suite.step(t, flight.quaternion[i], flight.omega[i], flight.velocity_ned[i], flight.specific_force[i]):
+            if s.kind == "imu":
+                ekf.push_imu(s.t, s.gyro, s.accel)
+            elif s.kind == "attitude":
+                att = s
+                ekf.push_attitude(s.t, s.quaternion)
+            elif t < 0.5:
+                ekf.push_velocity_body(s.t, quat_to_rot_fast(flight.quaternion[i]).T @ s.velocity_ned)
+            else:
+                ekf.push_velocity_ned(s.t, s.velocity_ned)
+        if i % 4 == 0:
+            if att is not None:
+                ekf.push_attitude(att.t, att.quaternion)  # a repeat: dropped
+            _hash_estimate(h, ekf.estimate(t))
+    h.update(ekf.P.tobytes())
+    h.update(repr(sorted(ekf.counters.items())).encode())
+    return h.hexdigest()
+
+
+def _run_filter_digest(seed: int) -> str:
+    """The Monte-Carlo run of the accuracy figures (estimate and extrapolate at every truth sample)."""
+    r = run_filter(representative_flight(2.0), seed=seed)
+    h = hashlib.sha256()
+    for a in (r.err, r.nees, r.sigma, r.omega_err, r.p_min_eig, r.p_asym, r.nis["attitude"], r.nis["velocity"]):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr((r.degraded, r.missing, sorted(r.counters.items()))).encode())
+    return h.hexdigest()
+
+
+@pinned
+def test_the_fly_stream_gives_the_recorded_estimates_bit_for_bit():
+    assert _stream_digest() == STREAM_DIGEST
+
+
+@pinned
+def test_monte_carlo_runs_give_the_recorded_results_bit_for_bit():
+    assert tuple(_run_filter_digest(s) for s in (0, 1)) == RUN_FILTER_DIGESTS
