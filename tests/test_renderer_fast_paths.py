@@ -15,6 +15,18 @@ from sim_bridge import renderer as rd
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 
+def _reference_edge_forms(line, c: np.ndarray, q: np.ndarray, height: float, width_m: float):
+    """A stripe's two edges as linear forms over homogeneous pixels (``q = R K^-1``, camera at ``c``), normalised
+    so that their value is a signed distance in pixels: the renderer's model written plainly."""
+    d = line.direction / np.linalg.norm(line.direction[:2])
+    ex, ey = -d[1], d[0]
+    off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
+    e = ex * q[0] + ey * q[1]
+    fa = height * e + (width_m / 2 - off) * q[2]
+    fb = -height * e + (width_m / 2 + off) * q[2]
+    return fa / np.hypot(fa[0], fa[1]), fb / np.hypot(fb[0], fb[1])
+
+
 def _reference_coverage(fa: np.ndarray, fb: np.ndarray, width: int, height: int) -> np.ndarray:
     """``max(0, min(a, 1/2) + min(b, 1/2))`` at every canvas pixel, in float64."""
     v, u = np.mgrid[0:height, 0:width].astype(float)
@@ -104,14 +116,8 @@ def test_overlapping_stripes_take_the_largest_coverage():
     height = st.ground_z - c[2]
     cover = np.zeros(cam.shape)
     for line in lines:
-        u = line.direction / np.linalg.norm(line.direction[:2])
-        ex, ey = -u[1], u[0]
-        off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
-        e = ex * q[0] + ey * q[1]
-        fa = height * e + (st.width_m / 2 - off) * q[2]
-        fb = -height * e + (st.width_m / 2 + off) * q[2]
-        fa, fb = fa / np.hypot(fa[0], fa[1]), fb / np.hypot(fb[0], fb[1])
-        cover = np.maximum(cover, _reference_coverage(fa, fb, cam.width, cam.height))
+        cover = np.maximum(cover, _reference_coverage(*_reference_edge_forms(line, c, q, height, st.width_m),
+                                                      cam.width, cam.height))
     ref = np.rint(st.ground_level + cover * (st.stripe_level - st.ground_level))
     assert np.count_nonzero(cover > 0.0) > 3000
     assert np.abs(img - ref).max() <= 1.0 and np.count_nonzero(img != ref) < 1e-3 * img.size
@@ -176,14 +182,7 @@ def _reference_frame(ren: Renderer, pos: np.ndarray, rot: np.ndarray, lines: lis
     v, u = np.mgrid[0:ch, 0:cw].astype(float)
     cover = np.zeros_like(img)
     for line in lines:
-        d = line.direction / np.linalg.norm(line.direction[:2])
-        ex, ey = -d[1], d[0]
-        off = ex * (line.point[0] - c[0]) + ey * (line.point[1] - c[1])
-        e = ex * q[0] + ey * q[1]
-        fa = height * e + (st.width_m / 2 - off) * q[2]
-        fb = -height * e + (st.width_m / 2 + off) * q[2]
-        fa, fb = fa / np.hypot(fa[0], fa[1]), fb / np.hypot(fb[0], fb[1])
-        cover = np.maximum(cover, _reference_coverage(fa, fb, cw, ch))
+        cover = np.maximum(cover, _reference_coverage(*_reference_edge_forms(line, c, q, height, st.width_m), cw, ch))
     img += cover * (st.stripe_level - img)
     dz = q[2, 0] * u + q[2, 1] * v + q[2, 2]
     n2 = ((u - ren._ccx) / cam.fx) ** 2 + ((v - ren._ccy) / cam.fy) ** 2 + 1.0

@@ -30,6 +30,13 @@ def _message(msg, sysid=1, compid=1):
     return mavlink.MAVLink(None).decode(bytearray(msg.pack(mav)))
 
 
+def _attitude_and_odometry(tel: Telemetry, q: list[float]) -> None:
+    """``q`` (not normalised) through the parser in an ATTITUDE_QUATERNION and an ODOMETRY."""
+    tel(_message(mavlink.MAVLink_attitude_quaternion_message(10, *q, 0.1, 0.2, 0.3)))
+    tel(_message(mavlink.MAVLink_odometry_message(10_000, 1, MAV_FRAME_BODY_FRD, 0, 0, 0, q, 0, 0, 0, 0, 0, 0,
+                                                  [math.nan] * 21, [math.nan] * 21, 0, 0, 0)))
+
+
 def test_quaternions_are_normalised_like_numpy_and_implausible_ones_rejected():
     """|q| by math.hypot on the message's floats: q / |q| as with np.linalg.norm, to rounding."""
     rng = np.random.default_rng(3)
@@ -37,9 +44,7 @@ def test_quaternions_are_normalised_like_numpy_and_implausible_ones_rejected():
     tel = Telemetry((1, 1), out)
     for _ in range(100):
         q = (rng.normal(size=4) * rng.uniform(0.2, 0.7)).tolist()
-        tel(_message(mavlink.MAVLink_attitude_quaternion_message(10, *q, 0.1, 0.2, 0.3)))
-        tel(_message(mavlink.MAVLink_odometry_message(10_000, 1, MAV_FRAME_BODY_FRD, 0, 0, 0, q, 0, 0, 0, 0, 0, 0,
-                                                      [math.nan] * 21, [math.nan] * 21, 0, 0, 0)))
+        _attitude_and_odometry(tel, q)
         q32 = np.array(q, dtype=np.float32).astype(float)  # what the wire carries
         n = float(np.linalg.norm(q32))
         kinds = (AttitudeSample, OdometrySample) if 0.5 < n < 1.5 else ()
@@ -75,9 +80,7 @@ def test_the_unit_quaternion_is_numpys_division_bit_for_bit():
     tel = Telemetry((1, 1), out)
     for _ in range(300):
         q = (rng.normal(size=4) * rng.uniform(0.3, 0.6)).tolist()
-        tel(_message(mavlink.MAVLink_attitude_quaternion_message(10, *q, 0.1, 0.2, 0.3)))
-        tel(_message(mavlink.MAVLink_odometry_message(10_000, 1, MAV_FRAME_BODY_FRD, 0, 0, 0, q, 0, 0, 0, 0, 0, 0,
-                                                      [math.nan] * 21, [math.nan] * 21, 0, 0, 0)))
+        _attitude_and_odometry(tel, q)
         q32 = np.array(q, dtype=np.float32).astype(float).tolist()
         n = math.hypot(*q32)
         for s in out.samples:
