@@ -43,6 +43,7 @@ the extraction thread, extraction, wake-up back to the event loop, answer), for 
 with 2 cores the handoff and the wake-up are mostly waits for the GIL and a core. ``--speed X``
 runs the sim in real time x X (the app on its wall-clock control loop) instead of lockstep. ``--lockstep-lead N``
 (0 or 1; default ``offboard fly``'s) lets the sim run N blocks ahead of the app's answers (docs/sim.md, Clock).
+``--cpus shared`` leaves the two processes to the scheduler instead of pinning them apart as ``offboard fly`` does.
 """
 
 from __future__ import annotations
@@ -383,6 +384,8 @@ def main() -> int:
     ap.add_argument("--timers", action="store_true", help="time the app's pieces per lockstep block (unprofiled)")
     ap.add_argument("--chain", action="store_true", help="stamp each frame's way through the app (unprofiled)")
     ap.add_argument("--speed", type=float, help="real time x SPEED instead of lockstep")
+    ap.add_argument("--cpus", choices=("apart", "shared"), default="apart",
+                    help="lockstep: sim and app pinned to separate CPUs, as offboard fly (default), or not")
     ap.add_argument("--lockstep-lead", type=int, choices=(0, 1), default=FLY_LOCKSTEP_LEAD,
                     help=f"blocks the sim runs ahead of the app's answers (default {FLY_LOCKSTEP_LEAD}: offboard fly)")
     args = ap.parse_args()
@@ -394,7 +397,8 @@ def main() -> int:
     sim = ProfiledSimulator(str(sc.path), lockstep=lockstep, speed=args.speed or 1.0,
                             sensors="model" if args.estimator == "ekf" else "ideal",
                             api_port=port, gcs_port=free_udp_port(), truth_port=free_udp_port(),
-                            log_path=tmp / "sim.log", lockstep_lead=args.lockstep_lead)
+                            log_path=tmp / "sim.log", lockstep_lead=args.lockstep_lead,
+                            cpus_apart=lockstep and args.cpus == "apart")
     sim.profile_path = None if args.no_profile or args.profile == "app" else tmp / "sim.prof"
     settings = app_settings(sc, f"udpin:{HOST}:{port}", args.mode, "lockstep" if lockstep else "wall", args.servo,
                             tmp, status=False)
@@ -405,6 +409,7 @@ def main() -> int:
     if chain is not None:
         chain.install()
     with sim:
+        pinned = sim.cpus_before is not None
         features = pixel_feature_source(sc, sim.info["ports"]["camera"])
         from offboard.app import run_app, run_event_loop
 
@@ -435,7 +440,7 @@ def main() -> int:
         "frame_triggers": summary.frame_triggers, "frames_not_due": summary.frames_not_due,
         "frames_dropped": summary.frame_triggers - summary.frames - summary.frames_not_due,
         "frame_wait_timeouts": summary.frame_wait_timeouts, "lockstep": lockstep, "speed": args.speed,
-        "lockstep_lead": args.lockstep_lead if lockstep else None,
+        "lockstep_lead": args.lockstep_lead if lockstep else None, "cpus_pinned_apart": pinned,
         "app_thread_cpu_ms_per_step": cpu / summary.control_steps * 1e3 if summary.control_steps else None,
         "latency_frame_ms": lf, "latency_telemetry_ms": lt,
         "extract_ms_p50": float(np.median(ex)) if ex else None,
@@ -471,7 +476,7 @@ def main() -> int:
         ceiling = ncpu * 1e3 / (per_s["app"] + per_s["sim"])
         figures.update(app_cpu_ms_per_sim_s=per_s["app"], sim_cpu_ms_per_sim_s=per_s["sim"], rtf_cpu_bound=ceiling)
         print(f"CPU per sim second of the flight: app {per_s['app']:.0f} ms (all threads), sim {per_s['sim']:.0f} ms: "
-              f"on {ncpu} cores the RTF cannot exceed {ceiling:.1f}")
+              f"on {ncpu} cores the RTF cannot exceed {ceiling:.1f} ({'pinned apart' if pinned else 'CPUs shared'})")
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cpus")
 
     if chain is not None:

@@ -106,7 +106,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     return fly(args.scenario, mode=args.mode, estimator=args.estimator, lockstep=args.speed is None,
                speed=args.speed or 1.0, duration=args.duration, records=Path(args.out), api_port=args.api_port,
-               status=not args.quiet, lockstep_lead=args.lockstep_lead)
+               status=not args.quiet, lockstep_lead=args.lockstep_lead, cpus=args.cpus)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -158,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep-lead", type=int, choices=(0, 1), default=FLY_LOCKSTEP_LEAD,
                    help="lockstep: blocks the sim runs ahead of the app's answers, 1 = sim and app in parallel, "
                         "setpoints act one 4 ms block later (default: %(default)s; docs/sim.md, Clock)")
+    p.add_argument("--cpus", choices=("apart", "shared"), default="apart",
+                   help="lockstep: the sim and the app pinned to separate CPUs (Linux, 2 or more), or scheduled as the "
+                        "system likes (default: %(default)s)")
     p.add_argument("--duration", type=float, default=None, help="servo seconds (default: [app] servo_duration)")
     p.add_argument("--out", default="runs", help="where run folders are created (default: %(default)s)")
     p.add_argument("--api-port", type=int, default=None,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import select
 import socket
 import subprocess
@@ -65,6 +66,44 @@ def stop_simulator(proc: subprocess.Popen[str] | None, wait: float = 10.0) -> No
             proc.wait()
 
 
+def split_cpus(cpus: set[int]) -> tuple[set[int], set[int]] | None:
+    """CPUs for the simulator and for the app, apart: the sim the lowest-numbered one, the app the others; None
+    with fewer than two."""
+    if len(cpus) < 2:
+        return None
+    first, *rest = sorted(cpus)
+    return {first}, set(rest)
+
+
+def pin_apart(sim_pid: int) -> set[int] | None:
+    """Pin every thread of the process ``sim_pid`` and the calling thread (the app's event loop, and the threads it
+    starts later: the extractor's) to separate CPUs (:func:`split_cpus` of the caller's). In lockstep the two
+    processes hand each 4 ms block to each other; kept apart, each keeps its caches and neither is migrated, which
+    takes about a tenth off the CPU both spend per sim second (docs/sim.md). Returns the caller's CPUs before, to
+    hand back to :func:`unpin`; None (nothing changed) off Linux, with one CPU, or where the system refuses."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    own = os.sched_getaffinity(0)
+    split = split_cpus(own)
+    if split is None:
+        return None
+    sim_cpus, app_cpus = split
+    try:
+        for tid in os.listdir(f"/proc/{sim_pid}/task"):
+            os.sched_setaffinity(int(tid), sim_cpus)
+        os.sched_setaffinity(0, app_cpus)
+    except OSError:  # the sim gone, or a sandbox that forbids it: run unpinned
+        os.sched_setaffinity(0, own)
+        return None
+    return own
+
+
+def unpin(before: set[int] | None) -> None:
+    """Give the calling thread back the CPUs :func:`pin_apart` took from it."""
+    if before is not None:
+        os.sched_setaffinity(0, before)
+
+
 @dataclass
 class SimulatorProcess:
     """The built-in X4 (``python -m sim_bridge``) as a child process; its stderr goes to ``log_path``."""
@@ -80,8 +119,10 @@ class SimulatorProcess:
     log_path: Path | None = None
     lockstep_timeout: float | None = None  # wall s the lockstep sim waits for a setpoint (None: its config's)
     lockstep_lead: int | None = None  # 0 or 1 (None: its config's [sim_link] lockstep_lead)
+    cpus_apart: bool = False  # while it runs: the sim and the calling thread on separate CPUs (pin_apart)
     proc: subprocess.Popen[str] | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    cpus_before: set[int] | None = None  # the calling thread's CPUs while pinned apart (None: not pinned)
 
     def command(self, python: tuple[str, ...] = ()) -> list[str]:
         """The child's command line; ``python`` adds interpreter options (e.g. ``-m cProfile -o FILE``)."""
@@ -102,9 +143,12 @@ class SimulatorProcess:
             self.stop()
             where = f" (see {self.log_path})" if self.log_path else ""
             raise RuntimeError(f"the simulator did not start{where}")
+        self.cpus_before = pin_apart(self.proc.pid) if self.cpus_apart else None
         return self.info
 
     def stop(self) -> None:
+        unpin(self.cpus_before)
+        self.cpus_before = None
         stop_simulator(self.proc)
         err = getattr(self, "_err", None)
         if err not in (None, subprocess.DEVNULL):
@@ -214,8 +258,10 @@ def _finish(summary: Any, sc: Scenario) -> int:
 
 def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep: bool = True, speed: float = 1.0,
         duration: float | None = None, records: Path = Path("runs"), api_port: int | None = None,
-        status: bool = True, lockstep_lead: int = FLY_LOCKSTEP_LEAD) -> int:
-    """Start the built-in simulator, fly ``scenario`` from its camera, write the run folder and figures."""
+        status: bool = True, lockstep_lead: int = FLY_LOCKSTEP_LEAD, cpus: str = "apart") -> int:
+    """Start the built-in simulator, fly ``scenario`` from its camera, write the run folder and figures. ``cpus``
+    ``"apart"``: in lockstep, the sim and the app on separate CPUs (:func:`pin_apart`); ``"shared"``: as the system
+    schedules them."""
     from .app import run_app, run_event_loop
 
     sc = load_scenario(scenario)
@@ -226,14 +272,17 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
     port = free_udp_port() if api_port == 0 else (api_port or 14540)
     sim = SimulatorProcess(str(sc.path), lockstep=lockstep, speed=speed,
                            sensors="model" if estimator == "ekf" else "ideal", api_port=port,
-                           log_path=records / f"sim-{sc.name}.log", lockstep_lead=lockstep_lead)
+                           log_path=records / f"sim-{sc.name}.log", lockstep_lead=lockstep_lead,
+                           cpus_apart=lockstep and cpus == "apart")
     settings = app_settings(sc, f"udpin:{HOST}:{port}", mode, "lockstep" if lockstep else "wall", duration, records,
                             status=status)
     print(f"offboard fly: {sc.name} ({sc.description}); {mode} setpoints, estimator {estimator}, "
           f"{'lockstep' if lockstep else f'real time x{speed}'}")
     with sim:
+        pinned = "" if sim.cpus_before is None else \
+            f"; sim on CPU {sorted(os.sched_getaffinity(sim.proc.pid))}, app on CPU {sorted(os.sched_getaffinity(0))}"
         print(f"simulator up: API link on udp {port}, GCS on udp {sim.gcs_port}, "
-              f"camera on tcp {sim.info['ports']['camera']}")
+              f"camera on tcp {sim.info['ports']['camera']}{pinned}")
         summary = run_event_loop(run_app(settings, controller=_controller(sc),
                                       feature_source=pixel_feature_source(sc, sim.info["ports"]["camera"]),
                                       estimator=make_estimator(estimator, sc)))

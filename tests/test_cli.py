@@ -43,6 +43,7 @@ def test_region_prints_the_68_estimate(tmp_path):
         (["simulate"], "--scenario"),
         (["simulate", "--scenario", "paper_ideal", "--duration", "x"], "invalid float value"),
         (["fly", "--lockstep-lead", "2"], "--lockstep-lead: invalid choice: 2"),
+        (["fly", "--cpus", "all"], "--cpus: invalid choice: 'all'"),
     ],
 )
 def test_errors_name_the_bad_option(args, message):
@@ -51,9 +52,8 @@ def test_errors_name_the_bad_option(args, message):
     assert message in res.stderr
 
 
-@pytest.mark.parametrize(("argv", "lead"), [([], 1), (["--lockstep-lead", "0"], 0), (["--lockstep-lead", "1"], 1)])
-def test_fly_hands_its_lockstep_lead_to_the_simulator(monkeypatch, tmp_path, argv, lead):
-    """`offboard fly --lockstep-lead N` (default offboard.fly.FLY_LOCKSTEP_LEAD) starts the sim with that lead."""
+def _simulator_kwargs(monkeypatch, tmp_path, argv) -> dict:
+    """What `offboard fly ARGV` asks of offboard.fly.SimulatorProcess (no process is started)."""
     import offboard.fly as fly_module
     from offboard.cli import main
 
@@ -70,4 +70,19 @@ def test_fly_hands_its_lockstep_lead_to_the_simulator(monkeypatch, tmp_path, arg
     monkeypatch.setattr(fly_module, "SimulatorProcess", Simulator)
     with pytest.raises(Started):
         main(["fly", *argv, "--api-port", "0", "--out", str(tmp_path), "--quiet"])
+    return seen
+
+
+@pytest.mark.parametrize(("argv", "lead"), [([], 1), (["--lockstep-lead", "0"], 0), (["--lockstep-lead", "1"], 1)])
+def test_fly_hands_its_lockstep_lead_to_the_simulator(monkeypatch, tmp_path, argv, lead):
+    """`offboard fly --lockstep-lead N` (default offboard.fly.FLY_LOCKSTEP_LEAD) starts the sim with that lead."""
+    seen = _simulator_kwargs(monkeypatch, tmp_path, argv)
     assert seen["lockstep_lead"] == lead and seen["lockstep"] is True
+
+
+@pytest.mark.parametrize(("argv", "apart"), [([], True), (["--cpus", "shared"], False), (["--cpus", "apart"], True),
+                                             (["--speed", "2"], False)])
+def test_fly_pins_sim_and_app_apart_in_lockstep_unless_told_not_to(monkeypatch, tmp_path, argv, apart):
+    """`offboard fly` pins the lockstep sim and the app to separate CPUs by default; `--cpus shared` and real time
+    (`--speed`) leave them to the scheduler."""
+    assert _simulator_kwargs(monkeypatch, tmp_path, argv)["cpus_apart"] is apart
