@@ -140,8 +140,7 @@ class RunRecorder:
 
     # -- writers ----------------------------------------------------------------------------------
     def packet(self, direction: str, packet: bytes, t_wall: float) -> None:
-        """The link's recorder callback (about seven a lockstep step: :func:`tlog_record` and
-        :meth:`flush_if_due` written out here)."""
+        """The link's recorder callback."""
         if self.closed:
             return
         if direction == "out":
@@ -150,9 +149,8 @@ class RunRecorder:
         else:
             link = LINK_IN
             self.packets_in += 1
-        self._tlog.write(_TLOG_STAMP.pack((int(t_wall * 1e6) & ~3) | link) + packet)
-        if time.monotonic() - self._last_flush >= self.flush_interval:
-            self.flush()
+        self._tlog.write(tlog_record(packet, t_wall, link))
+        self.flush_if_due()
 
     __call__ = packet
 
