@@ -14,6 +14,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from offboard.app import ms_to_s
 from offboard.config import Fields
 from offboard.features import exact_features
 from offboard.flightplots import plot_run
@@ -130,10 +131,11 @@ def test_report_of_a_real_app_flight(tmp_path_factory):
     assert rep["setpoints"]["rate_hz"] == pytest.approx(summary.control_rate_hz, rel=0.1)
     assert rep["servo_duration_s"] == pytest.approx(2.5, abs=0.1)
     assert rep["link"]["latency_state_to_setpoint"]["p50_ms"] < 20.0 and rep["failsafe_events"] == []
-    # the steady-state lateral offset, recomputed from pymavlink's own reading of the tlog
+    # the steady-state lateral offset, recomputed from pymavlink's own reading of the tlog (stamps in seconds as
+    # the report's window has them: ms * 1e-3 is one ulp off ms_to_s for some, which moves a sample on its edge)
     t0, t1 = rep["servo"]["steady_state"]["window_s"]
     ys = [m.y for _, link, m in read_tlog(folder / "flight.tlog")
-          if link == 0 and m.get_type() == "LOCAL_POSITION_NED" and t0 <= m.time_boot_ms * 1e-3 <= t1]  # fmt: skip
+          if link == 0 and m.get_type() == "LOCAL_POSITION_NED" and t0 <= ms_to_s(m.time_boot_ms) <= t1]  # fmt: skip
     assert rep["servo"]["steady_state"]["lateral"]["mean"] == pytest.approx(np.mean(ys), rel=1e-6)
     assert rep["servo"]["delta1_final"] < rep["servo"]["delta1_initial"]
 
