@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import projector
+from .geometry import cross, projector
 
 
 @dataclass(frozen=True)
@@ -122,8 +122,8 @@ def q2(h: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
 
     Each ``h_i x h_j`` is parallel to U, so the sign rule only stops terms from cancelling.
     """
-    rows = h.tolist()
-    terms = [cross3(a, b) for i, a in enumerate(rows) for b in rows[i + 1:]]
+    n = h.shape[0]
+    terms = [cross(h[i], h[j]) for i in range(n) for j in range(i + 1, n)]
     if not terms:
         raise ValueError("q2 needs at least two lines")
     terms = np.array(terms)
@@ -144,10 +144,5 @@ def q2_normalized(h: np.ndarray, reference: np.ndarray) -> np.ndarray:
 def orient_normal(normal: np.ndarray, U: np.ndarray, ray: np.ndarray) -> np.ndarray:
     """Give an image-line normal the sign of ``h = U x P / |U x P|``, using a ray through the line."""
     n = normal / np.linalg.norm(normal)
-    return n if n @ np.array(cross3(U.tolist(), ray.tolist())) >= 0.0 else -n
+    return n if n @ cross(U, ray) >= 0.0 else -n
 
-
-def cross3(a: list[float], b: list[float]) -> list[float]:
-    """``a x b`` of two 3-vectors as lists of floats: the same operations as ``np.cross`` (so the same
-    bits) without its ~15 us of per-call overhead (the extractor forms U and every h_i of each frame)."""
-    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]

@@ -50,7 +50,8 @@ import cv2
 import numpy as np
 
 from .camera import CameraConfig
-from .features import FeaturesLost, LineFeatures, WorldLine, cross3, orient_normal, q2_normalized
+from .features import FeaturesLost, LineFeatures, WorldLine, orient_normal, q2_normalized
+from .geometry import cross
 
 
 @dataclass(frozen=True)
@@ -485,11 +486,10 @@ class LineExtractor:
         if len(lines) < 2:
             return lines
         tol, sin_merge = np.sin(np.radians(cfg.parallel_deg)), np.sin(np.radians(cfg.merge_deg))
-        normals = [ln.n.tolist() for ln in lines]
         best, best_score = lines[:0], -np.inf
         for i in range(len(lines)):
             for j in range(i + 1, len(lines)):
-                d = np.array(cross3(normals[i], normals[j]))
+                d = cross(lines[i].n, lines[j].n)
                 nd = float(np.linalg.norm(d))
                 if nd < sin_merge:
                     continue

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from offboard.camera import CameraConfig
-from offboard.features import cross3, orient_normal, q2, q2_normalized
-from offboard.geometry import euler_to_rot
+from offboard.features import orient_normal, q2, q2_normalized
+from offboard.geometry import cross, euler_to_rot
 from offboard.vision import DetectedLine, ExtractorConfig, LineExtractor, _percentiles
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
@@ -246,11 +246,12 @@ def test_percentiles_match_numpy():
 
 
 def test_features_cross_products_have_np_cross_bits():
-    """q2 (Section III-B) and orient_normal with the list cross product: the same bits as with ``np.cross``."""
+    """q2 (Section III-B) and orient_normal with geometry.cross: the same bits as with ``np.cross``."""
     rng = np.random.default_rng(5)
     for _ in range(300):
         a, b = rng.normal(size=(2, 3)) * 10.0 ** rng.uniform(-6, 6, (2, 1))
-        assert np.array_equal(np.array(cross3(a.tolist(), b.tolist())), np.cross(a, b))
+        assert np.array_equal(cross(a, b), np.cross(a, b))
+        assert np.array_equal(cross(a.tolist(), b.tolist()), np.cross(a, b))
         h = rng.normal(size=(int(rng.integers(2, 6)), 3))
         h /= np.linalg.norm(h, axis=1)[:, None]
         ref = rng.normal(size=3)
