@@ -719,6 +719,15 @@ def ms_to_s(time_boot_ms: int) -> float:
     return time_boot_ms * 1000 * 1e-6
 
 
+def _unit_quaternion(q: Any) -> np.ndarray | None:
+    """``q / |q|`` of a message's four floats (the very floats of ``np.array(q) / |q|``, element for element: a
+    numpy norm and division cost ~20x more on 4 floats); None unless 0.5 < |q| < 1.5 (NaN included)."""
+    n = math.hypot(*q)
+    if not 0.5 < n < 1.5:
+        return None
+    return np.array([float(x) / n for x in q])
+
+
 class TelemetryListener:
     """What :class:`Telemetry` hands on, and the clock it stamps arrivals with: a small explicit interface
     (``OffboardApp`` acts on it; ``offboard.replay`` feeds the estimator and keeps the parameters). Every
@@ -835,13 +844,11 @@ class Telemetry:
 
     def _on_attitude_quaternion(self, msg: Any) -> None:
         t = ms_to_s(msg.time_boot_ms)
-        q = [msg.q1, msg.q2, msg.q3, msg.q4]
-        n = math.hypot(*q)  # |q| (np.linalg.norm costs ~20x more on 4 floats)
-        if not 0.5 < n < 1.5:
+        q_unit = _unit_quaternion((msg.q1, msg.q2, msg.q3, msg.q4))
+        if q_unit is None:
             self.rejected += 1
             return
         w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        q_unit = np.array([x / n for x in q])  # np.array(q) / n, element for element, without a numpy division
         if self._sample(AttitudeSample(t, q_unit, np.array(w)), w, state=True):  # q is finite: 0.5 < |q| < 1.5
             self.attitude_at = self.listener.time()
 
@@ -855,11 +862,10 @@ class Telemetry:
 
     def _on_odometry(self, msg: Any) -> None:
         t = msg.time_usec * 1e-6
-        n = math.hypot(*msg.q)
-        if not 0.5 < n < 1.5:
+        q = _unit_quaternion(msg.q)
+        if q is None:
             self.rejected += 1
             return
-        q = np.array([float(x) / n for x in msg.q])  # np.array(msg.q, dtype=float) / n
         values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         pos = np.array(values[:3])
         vel = np.array(values[3:6])
@@ -1267,8 +1273,7 @@ class OffboardApp:
             self.recorder.frame(feats, seq=seq, extract_ms=extract_ms)
 
     def _features_due(self, t: float) -> None:
-        """Lockstep: the queued feature results due by vehicle time ``t`` (frames up to ``t - frame_latency``;
-        all of them if inf)."""
+        """Lockstep: the queued feature results due by vehicle time ``t`` (frames up to ``t - frame_latency``)."""
         q = self._feature_queue
         latency = self.settings.frame_latency
         while q and q[0][0].t + latency <= t + 1e-9:
