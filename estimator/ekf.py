@@ -285,16 +285,28 @@ class ErrorStateEkf:
             q_mat = self._q_cache[(dt, gap)] = np.diag(q_diag)
         return q_mat
 
-    def _whole(self, prev: _Step, step: _Step) -> tuple:
-        """``step``'s run in one piece - its span, the mean of its two IMU samples, its ``Q`` - as ``_predict``'s
-        arguments, kept on the step: every replay re-runs the step with them."""
+    def _interval(self, prev: _Step, step: _Step) -> tuple:
+        """``(t0, g0, g1, a0, a1, span, gap)`` of the step after ``prev``: its start, the IMU samples at its two ends
+        (the later one at both before the first), its length and whether it takes the gap process noise."""
         g1, a1 = step.gyro, step.accel
         g0 = prev.gyro if prev.gyro is not None else g1
         a0 = prev.accel if prev.accel is not None else a1
         span = step.t - prev.t
-        gap = step.virtual or prev.virtual or span > self.cfg.imu_gap
+        return prev.t, g0, g1, a0, a1, span, step.virtual or prev.virtual or span > self.cfg.imu_gap
+
+    def _whole(self, prev: _Step, step: _Step) -> tuple:
+        """``step``'s run in one piece - its span, the mean of its two IMU samples, its ``Q`` - as ``_predict``'s
+        arguments, kept on the step: every replay re-runs the step with them."""
+        _, g0, g1, a0, a1, span, gap = self._interval(prev, step)
         step.whole = (span, _lerp(g0, g1, 0.5), _lerp(a0, a1, 0.5), self._process_noise(span, gap))
         return step.whole
+
+    def _predict_part(self, ta: float, tb: float, interval: tuple) -> None:
+        """Predict over ``(ta, tb]`` inside a step (:meth:`_interval`) with the IMU readings at its midpoint."""
+        t0, g0, g1, a0, a1, span, gap = interval
+        mid = (0.5 * (ta + tb) - t0) / span
+        dt = tb - ta
+        self._predict(dt, _lerp(g0, g1, mid), _lerp(a0, a1, mid), self._process_noise(dt, gap))
 
     def _run_step(self, prev: _Step, step: _Step, first: int = 0) -> None:
         """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order - from
@@ -307,11 +319,7 @@ class ErrorStateEkf:
             self._store(step)
             return
         t0, t1 = prev.t, step.t
-        g1, a1 = step.gyro, step.accel
-        g0 = prev.gyro if prev.gyro is not None else g1
-        a0 = prev.accel if prev.accel is not None else a1
-        span = t1 - t0
-        gap = step.virtual or prev.virtual or span > self.cfg.imu_gap
+        interval = self._interval(prev, step)
         tc = meas[first - 1].t if first else t0
         for i in range(first, len(meas)):
             m = meas[i]
@@ -319,16 +327,12 @@ class ErrorStateEkf:
                 if tc == t0 and m.t == t1:
                     self._predict(*(step.whole or self._whole(prev, step)))
                 else:
-                    mid = (0.5 * (tc + m.t) - t0) / span
-                    dt = m.t - tc
-                    self._predict(dt, _lerp(g0, g1, mid), _lerp(a0, a1, mid), self._process_noise(dt, gap))
+                    self._predict_part(tc, m.t, interval)
                 tc = m.t
             self._fuse(m)
             m.post = (self._q, self._v, self._bg, self._ba, self._P)
         if t1 > tc:
-            mid = (0.5 * (tc + t1) - t0) / span
-            dt = t1 - tc
-            self._predict(dt, _lerp(g0, g1, mid), _lerp(a0, a1, mid), self._process_noise(dt, gap))
+            self._predict_part(tc, t1, interval)
         self._close(step)
 
     def _close(self, step: _Step) -> None:
