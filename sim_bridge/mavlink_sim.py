@@ -379,9 +379,6 @@ class SimServer:
         self._free_pacer = RealTimePacer(1.0)  # lockstep's run-on (real time) after a timeout
         self._release = asyncio.Event()
         self._release_waiter: asyncio.Future[bool] | None = None  # the lockstep wait's (cheap) future
-        self._wait_until = math.inf  # loop time at which the wait in progress times out
-        self._timer: asyncio.TimerHandle | None = None  # _wait_timer, armed at _timer_at (inf: none)
-        self._timer_at = math.inf
         self._next_publish = -math.inf  # no stream, truth or camera tick is due before this sim time
         self.frame_source = frame_source
         self.camera: CameraServer | None = None
@@ -433,8 +430,6 @@ class SimServer:
 
     async def close(self) -> None:
         self._stopping = True
-        if self._timer is not None:
-            self._timer.cancel()
         for link in (*self.links, self.truth):
             if link.transport is not None:
                 link.transport.close()
@@ -472,35 +467,18 @@ class SimServer:
         """Until the release event is set (True) or ``timeout`` wall seconds pass (False).
 
         What ``asyncio.wait_for(event.wait(), timeout)`` does, without a task and a timeout context per
-        lockstep block: one future per wait, and one timer that outlives the waits (a timer per block,
-        armed and cancelled, cost as much as the rest of the wait; see :meth:`_wait_timer`)."""
+        lockstep block (one future and one timer handle)."""
         if self._release.is_set():
             return True
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[bool] = loop.create_future()
         self._release_waiter = fut
-        self._wait_until = until = loop.time() + timeout
-        if self._timer_at > until:  # no timer, or a later one: this wait's deadline comes first
-            if self._timer is not None:
-                self._timer.cancel()
-            self._timer_at, self._timer = until, loop.call_at(until, self._wait_timer)
+        timer = loop.call_later(timeout, _resolve, fut, False)
         try:
             return await fut
         finally:
+            timer.cancel()
             self._release_waiter = None
-
-    def _wait_timer(self) -> None:
-        """The wait timer fired at ``_timer_at``: it times out the wait in progress if that is its deadline, else
-        (it was armed for an earlier wait, since ended) it is armed again for this wait's deadline."""
-        fired_at, self._timer_at, self._timer = self._timer_at, math.inf, None
-        fut = self._release_waiter
-        if fut is None:
-            return
-        if fired_at >= self._wait_until:
-            _resolve(fut, False)
-        else:
-            loop = asyncio.get_running_loop()
-            self._timer_at, self._timer = self._wait_until, loop.call_at(self._wait_until, self._wait_timer)
 
     # -- time ------------------------------------------------------------------------------------
     @property

@@ -608,38 +608,3 @@ def test_a_sim_that_cannot_start_is_stopped_and_its_error_shown():
     with pytest.raises(RuntimeError, match="the simulator did not start"):
         sim.start(timeout=20.0)
     assert sim.proc is not None and sim.proc.poll() is not None
-
-
-def test_lockstep_wait_times_out_at_its_own_deadline_with_one_timer_for_many_waits():
-    """SimServer._wait_release keeps one timer across the waits of many blocks: each wait still ends at its
-    own deadline (not earlier, not at an older wait's), and a release ends it at once."""
-    from sim_bridge.mavlink_sim import Ports, SimServer
-    from sim_bridge.simconfig import load_sim_config
-
-    server = SimServer(load_sim_config(None), lockstep=True, ports=Ports(1, 0, 2, 0, 3, 0))
-
-    async def go() -> None:
-        loop = asyncio.get_running_loop()
-        for _ in range(50):  # released waits: the timer armed by the first is kept
-            server._release.clear()
-            loop.call_soon(server._signal_release)
-            assert await server._wait_release(0.2)
-        timers = [h for h in loop._scheduled if not h.cancelled()]
-        assert len(timers) == 1
-        await asyncio.sleep(0.1)  # the kept timer (armed ~0.2 s after the first wait) fires during this wait:
-        server._release.clear()
-        t0 = time.monotonic()
-        assert not await server._wait_release(0.3)  # re-armed at this wait's deadline
-        assert 0.3 <= time.monotonic() - t0 < 0.45
-        t0 = time.monotonic()
-        assert not await server._wait_release(0.05)  # a nearer deadline than the timer's
-        assert 0.05 <= time.monotonic() - t0 < 0.2
-        server._release.clear()
-        loop.call_later(0.05, server._signal_release)
-        t0 = time.monotonic()
-        assert await server._wait_release(0.3)
-        assert time.monotonic() - t0 < 0.2
-        await server.close()
-        assert not [h for h in loop._scheduled if not h.cancelled()]
-
-    asyncio.run(go())
