@@ -40,6 +40,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from .mavlink2 import crc_mcrf4xx, msg_id_bytes, packet
+
 log = logging.getLogger(__name__)
 
 MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -594,7 +596,6 @@ class _Layout:
 
 
 _LAYOUTS: dict[int, _Layout | None] = {}
-_CRC = getattr(mavlink, "mcrf4xx", None)
 _HEADER_V2 = struct.Struct("<BBBBBBBHB")
 
 
@@ -612,13 +613,7 @@ def _decode(data: bytes, start: int, end: int) -> Any | None:
     if layout is None:
         return None
     crc = buf[-2] | buf[-1] << 8
-    if _CRC is not None:  # pymavlink's own choice: fastcrc's CRC-16/MCRF4XX when installed
-        check = _CRC(layout.crc_extra, _CRC(buf[1:-2], 0xFFFF))
-    else:
-        x25 = mavlink.x25crc(buf[1:-2])
-        x25.accumulate(layout.crc_extra)
-        check = x25.crc
-    if check != crc:
+    if crc_mcrf4xx(buf[1:-2] + layout.crc_extra) != crc:
         return None
     if mlen >= layout.size:
         t = layout.unpack_from(buf, 10)
@@ -647,7 +642,7 @@ class _Packer:
         self.fields = operator.attrgetter(*cls.ordered_fieldnames)  # a tuple: two fields or more (``of``)
         self.arrays = [(i, n) for i, n in enumerate(cls.array_lengths) if n]
         self.payload = cls.unpacker.pack
-        self.msg_id = cls.id
+        self.msg_id = msg_id_bytes(cls.id)
         self.crc_extra = bytes((cls.crc_extra,))
 
     @classmethod
@@ -663,12 +658,10 @@ class _Packer:
 
 
 _PACKERS: dict[type, _Packer | None] = {}
-_CRC16 = struct.Struct("<H")
 
 
 def _pack(packer: _Packer, msg: Any, seq: int, sysid: int, compid: int) -> bytes:
-    """The unsigned MAVLink 2 packet of ``msg`` as pymavlink's ``MAVLink.send`` makes it: payload with its
-    trailing zeros cut (at least one byte kept), header, CRC-16/MCRF4XX over header, payload and CRC extra."""
+    """The unsigned MAVLink 2 packet of ``msg`` as pymavlink's ``MAVLink.send`` makes it (:func:`packet`)."""
     values = packer.fields(msg)
     if packer.arrays:  # each array's first n items in its place, as pymavlink's pack lists them
         spread: list[Any] = []
@@ -679,18 +672,7 @@ def _pack(packer: _Packer, msg: Any, seq: int, sysid: int, compid: int) -> bytes
             last = i + 1
         spread += values[last:]
         values = spread
-    payload = packer.payload(*values)
-    payload = payload.rstrip(b"\x00") or payload[:1]
-    msg_id = packer.msg_id
-    head = _HEADER_V2.pack(0xFD, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16)
-    body = head + payload
-    if _CRC is not None:
-        crc = _CRC(packer.crc_extra, _CRC(body[1:], 0xFFFF))
-    else:
-        x25 = mavlink.x25crc(body[1:])
-        x25.accumulate(packer.crc_extra)
-        crc = x25.crc
-    return body + _CRC16.pack(crc)
+    return packet(packer.payload(*values), seq, sysid, compid, packer.msg_id, packer.crc_extra)
 
 
 def _family(host: str) -> int:

@@ -1,11 +1,8 @@
 """MAVLink 2 framing for the sim's hot paths, byte for byte what pymavlink's ``encode(...).pack(mav)`` gives.
 
-pymavlink builds a message object per packet and computes the CRC in pure Python (~10 us for a 60-byte
-packet unless the optional ``fastcrc`` is installed); at the API link's rates that was most of the sim's
-telemetry cost. :class:`Packer` packs a message type straight from the ``encode`` arguments with a
-precompiled ``struct``, and :func:`crc_mcrf4xx` computes MAVLink's CRC-16/MCRF4XX with ``fastcrc`` where it
-is installed (as pymavlink does; 0.1 us for a packet), else with ``binascii.crc_hqx`` (the same CRC
-polynomial unreflected: reflect the input bytes and the result; 0.35 us).
+pymavlink builds a message object per packet; at the API link's rates that was most of the sim's telemetry
+cost. :class:`Packer` packs a message type straight from the ``encode`` arguments with a precompiled ``struct``
+into the packet :func:`offboard.mavlink2.packet` frames (the framing and CRC the app's link uses too).
 :class:`Decoder` is the inverse for the setpoints that arrive every lockstep block. Unsigned MAVLink 2
 only (the sim never signs); sequence numbers and counters are those of the link's ``pymavlink.MAVLink``,
 so packets from here and from pymavlink interleave on one link.
@@ -13,31 +10,12 @@ so packets from here and from pymavlink interleave on one link.
 
 from __future__ import annotations
 
-import binascii
 import inspect
 import operator
 import struct
 from typing import Any
 
-try:
-    from fastcrc.crc16 import mcrf4xx as _fast_crc  # pymavlink's optional C CRC
-except ImportError:  # pragma: no cover - fastcrc is optional
-    _fast_crc = None
-
-_REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-_CRC = struct.Struct("<H")
-_HEAD = struct.Struct("<6B")  # len, incompat flags, compat flags, seq, sysid, compid
-STX2 = 0xFD
-_STX2 = bytes((STX2,))
-
-
-def crc_hqx_mcrf4xx(data: bytes) -> int:
-    """MAVLink's X.25 CRC (CRC-16/MCRF4XX: poly 0x1021 reflected, init 0xFFFF) of ``data``, by ``binascii``."""
-    c = binascii.crc_hqx(data.translate(_REV8), 0xFFFF)
-    return _REV8[c & 0xFF] << 8 | _REV8[c >> 8]
-
-
-crc_mcrf4xx = crc_hqx_mcrf4xx if _fast_crc is None else _fast_crc
+from offboard.mavlink2 import CRC16, STX2, crc_mcrf4xx, msg_id_bytes, packet
 
 
 def _wire_plan(cls: Any) -> list[tuple[int, int]]:
@@ -61,7 +39,7 @@ class Packer:
         self._plain = all(k == 0 for _, k in self._plan)
         # the wire order of a message without array fields, picked from the arguments in C
         self._wire_order = operator.itemgetter(*(i for i, _ in self._plan)) if self._plain else None
-        self._msg_id_bytes = struct.pack("<I", self.msg_id)[:3]  # 24-bit little-endian
+        self._msg_id_bytes = msg_id_bytes(self.msg_id)
 
     def pack(self, mav: Any, *args: Any) -> bytes:
         if len(args) < self._n_args:
@@ -75,15 +53,12 @@ class Packer:
                     values.extend(args[i])
                 else:
                     values.append(args[i])
-        payload = self._struct.pack(*values).rstrip(b"\0") or b"\0"  # MAVLink 2 trailing-zero truncation
         seq = mav.seq
         mav.seq = (seq + 1) % 256
-        # the header after STX, then the msgid; the CRC covers them and the payload
-        body = _HEAD.pack(len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent) + self._msg_id_bytes + payload
-        packet = _STX2 + body + _CRC.pack(crc_mcrf4xx(body + self._extra))
+        buf = packet(self._struct.pack(*values), seq, mav.srcSystem, mav.srcComponent, self._msg_id_bytes, self._extra)
         mav.total_packets_sent += 1
-        mav.total_bytes_sent += len(packet)
-        return packet
+        mav.total_bytes_sent += len(buf)
+        return buf
 
 
 class Decoder:
@@ -105,7 +80,7 @@ class Decoder:
         plen = buf[1]
         if len(buf) != 12 + plen or (buf[7] | buf[8] << 8 | buf[9] << 16) != self.msg_id:
             return None
-        crc = _CRC.unpack_from(buf, 10 + plen)[0]
+        crc = CRC16.unpack_from(buf, 10 + plen)[0]
         if crc_mcrf4xx(buf[1 : 10 + plen] + self._extra) != crc:
             return None
         size = self._struct.size

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from sim_harness import SimProcess
 
+from offboard.mavlink2 import crc_hqx_mcrf4xx, crc_mcrf4xx
 from sim_bridge.mavlink_sim import _P
-from sim_bridge.wire import Decoder, Packer, crc_hqx_mcrf4xx, crc_mcrf4xx
+from sim_bridge.wire import Decoder, Packer
 
 os.environ.setdefault("MAVLINK20", "1")
 mavlink = pytest.importorskip("pymavlink.dialects.v20.common")
