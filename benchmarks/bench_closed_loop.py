@@ -14,10 +14,10 @@ frame is a serial render -> stream -> extract chain that the sim and the app bot
 latency (``[camera] exposure_latency_s``, 20 ms in paper_ideal_pixels_latency) the frame is extracted while
 the flight goes on (the sim still renders it in the block of its exposure).
 
-What it runs is ``offboard fly`` (offboard/fly.py) piece by piece: the built-in simulator as a child
+What it runs is ``offboard fly`` (offboard/cli/fly.py) piece by piece: the built-in simulator as a child
 process in lockstep (``SimulatorProcess``), the app's settings (``app_settings``, clock "lockstep"),
 features from the sim's camera stream through the extractor (``pixel_feature_source``), the IBVS
-controller, the estimator (``make_estimator``) and ``offboard.app.run_app``; no figures or report.
+controller, the estimator (``make_estimator``) and ``offboard.app.app.run_app``; no figures or report.
 
 Figures:
 
@@ -34,7 +34,7 @@ Figures:
 
 ``--no-profile`` runs without cProfile (profiling slows both processes down by 1.3-2x); RTF and
 latency should be quoted from such a run. The app runs on uvloop's event loop where it is installed, as
-``offboard fly`` does (``offboard.app.run_event_loop``), except under cProfile (asyncio's own loop: the
+``offboard fly`` does (``offboard.app.app.run_event_loop``), except under cProfile (asyncio's own loop: the
 profile sees its select and callbacks). ``--timers`` (with ``--no-profile``) times the app's own work per
 lockstep block with the thread's CPU clock around the named pieces (exclusive: a piece's time excludes the pieces it
 calls), and the event-loop thread's CPU time as a whole (the rest is the event loop itself). ``--chain`` (with
@@ -67,8 +67,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from offboard.app import ms_to_s  # noqa: E402
-from offboard.fly import (  # noqa: E402
+from offboard.app.app import ms_to_s  # noqa: E402
+from offboard.cli.fly import (  # noqa: E402
     FLY_LOCKSTEP_LEAD,
     HOST,
     SimulatorProcess,
@@ -78,8 +78,8 @@ from offboard.fly import (  # noqa: E402
     make_estimator,
     pixel_feature_source,
 )
-from offboard.records import LINK_OUT, read_tlog  # noqa: E402
-from offboard.scenario import load_scenario  # noqa: E402
+from offboard.core.scenario import load_scenario  # noqa: E402
+from offboard.records.writer import LINK_OUT, read_tlog  # noqa: E402
 
 
 class ProfiledSimulator(SimulatorProcess):
@@ -217,14 +217,14 @@ SIM_NEEDLES = {
 }
 APP_NEEDLES = {
     "event loop select (idle)": ("selectors.py", "select"),
-    "link _feed (parse + dispatch)": ("offboard/link.py", "_feed"),
+    "link _feed (parse + dispatch)": ("offboard/app/link.py", "_feed"),
     "  pymavlink parse_buffer": ("ardupilotmega.py", "parse_buffer"),
     "  EKF _run_step (per sample)": ("estimator/ekf.py", "_run_step"),
-    "control step (offboard/step.py)": ("offboard/step.py", "step"),
-    "  IbvsController.update": ("offboard/control.py", "update"),
-    "link send (encode + sendto)": ("offboard/link.py", "send"),
+    "control step (offboard/core/step.py)": ("offboard/core/step.py", "step"),
+    "  IbvsController.update": ("offboard/core/control.py", "update"),
+    "link send (encode + sendto)": ("offboard/app/link.py", "send"),
     "  socket sendto": ("~", "<method 'sendto' of '_socket.socket' objects>"),
-    "records (Recorder.packet)": ("offboard/records.py", "packet"),
+    "records (Recorder.packet)": ("offboard/records/writer.py", "packet"),
 }
 
 
@@ -261,7 +261,9 @@ class Timers:
 
 
 def install_timers(estimator: object) -> Timers:
-    from offboard import app, link, records, step
+    from offboard.app.app import app, link
+    from offboard.core import step
+    from offboard.records.writer import writer as records
 
     t = Timers()
     t.wrap(link.MavLink, "_feed", "parse + dispatch (link._feed, Telemetry)")
@@ -302,7 +304,7 @@ class FrameChain:
         self.stamps.setdefault(seq, {}).setdefault(name, time.perf_counter())
 
     def install(self) -> None:
-        from offboard import app, link
+        from offboard.app.app import app, link
 
         chain = self
         buffer_updated = app._CameraProtocol.buffer_updated
@@ -411,7 +413,7 @@ def main() -> int:
     with sim:
         pinned = sim.cpus_before is not None
         features = pixel_feature_source(sc, sim.info["ports"]["camera"])
-        from offboard.app import run_app, run_event_loop
+        from offboard.app.app import run_app, run_event_loop
 
         coro = run_app(settings, controller=_controller(sc), feature_source=features, estimator=estimator)
         t0 = time.perf_counter()

@@ -18,7 +18,7 @@ Speed (single thread, BLAS threads off): median wall time of
   predicts, measurement updates per second), counted in an untimed pass.
 
 Accuracy: RMS errors of the estimate vs truth over a representative perturbed flight
-(``estimator.evaluation.representative_flight``) against the raw measurements, and the filter's consistency
+(``sim_bridge.harness.evaluation.representative_flight``) against the raw measurements, and the filter's consistency
 (average NEES / NIS against their two-sided 95 % chi-square bounds).
 """
 
@@ -39,11 +39,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from estimator.config import EstimatorConfig, chi2_ppf  # noqa: E402
 from estimator.ekf import ErrorStateEkf  # noqa: E402
-from estimator.evaluation import PAPER_VEHICLE, NeesRecorder, representative_flight, run_filter  # noqa: E402
 from estimator.telemetry import EkfTelemetryEstimator  # noqa: E402
-from offboard.app import AttitudeSample, ImuSample, OdometrySample, PositionSample  # noqa: E402
-from offboard.config import load_toml  # noqa: E402
-from offboard.geometry import quat_to_rot  # noqa: E402
+from offboard.app.app import AttitudeSample, ImuSample, OdometrySample, PositionSample  # noqa: E402
+from offboard.core.config import load_toml  # noqa: E402
+from offboard.core.geometry import quat_to_rot  # noqa: E402
+from sim_bridge.harness.evaluation import PAPER_VEHICLE, NeesRecorder, representative_flight, run_filter  # noqa: E402
 from sim_bridge.sensors import SensorConfig, SensorSuite  # noqa: E402
 from sim_bridge.simconfig import load_sim_config  # noqa: E402
 
@@ -279,10 +279,10 @@ def bench_accel_bias_ablation(runs: int = 10, duration: float = 6.0) -> None:
 def bench_paper_scenario(runs: int, duration: float) -> None:
     """Monte-Carlo consistency on the project's paper_perturbed scenario itself: IBVS controller, 250 Hz control,
     1 kHz plant, the EKF (fed by the sensor models) *in the loop*; a different sensor seed per run."""
-    from estimator.source import EkfStateSource
-    from offboard.config import Fields
-    from offboard.scenario import load_scenario
-    from sim_bridge.inprocess import run_scenario
+    from offboard.core.config import Fields
+    from offboard.core.scenario import load_scenario
+    from sim_bridge.harness.ekf_source import EkfStateSource
+    from sim_bridge.harness.inprocess import run_scenario
     from sim_bridge.sensors import SensorConfig
 
     sc = load_scenario("paper_perturbed").with_sensing(estimator="ekf")

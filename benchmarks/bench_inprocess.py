@@ -15,10 +15,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runs without `pip install -e .` too
 
-from offboard.control import control_law
-from offboard.features import exact_features
-from offboard.scenario import load_scenario
-from sim_bridge.inprocess import run_scenario
+from offboard.core.control import control_law
+from offboard.core.features import exact_features
+from offboard.core.scenario import load_scenario
+from sim_bridge.harness.inprocess import run_scenario
 from sim_bridge.plant import X4Plant
 
 

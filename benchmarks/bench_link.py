@@ -5,7 +5,7 @@
 The vehicle is the tests' scripted PX4-like vehicle (tests/scripted_vehicle.py) in a *separate
 process*, so the app has its event loop and core to itself, as it would beside a real autopilot. The
 app flies the whole mission (streams, OFFBOARD, arm, take-off to the paper's start pose, servo, land)
-with the real IBVS controller (offboard.control, paper_ideal gains) fed with exact line features
+with the real IBVS controller (offboard.core.control, paper_ideal gains) fed with exact line features
 computed from the app's own telemetry at 30 Hz.
 
 Figures:
@@ -37,10 +37,10 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("MAVLINK20", "1")
 
-from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp, run_event_loop  # noqa: E402
-from offboard.features import exact_features  # noqa: E402
-from offboard.mission import MissionConfig  # noqa: E402
-from offboard.setpoints import SetpointConfig  # noqa: E402
+from offboard.app.app import AppSettings, FrameResult, LinkSettings, OffboardApp, run_event_loop  # noqa: E402
+from offboard.core.features import exact_features  # noqa: E402
+from offboard.core.mission import MissionConfig  # noqa: E402
+from offboard.core.setpoints import SetpointConfig  # noqa: E402
 
 VEHICLE = textwrap.dedent(
     """
@@ -84,8 +84,8 @@ class FakeController:
 def make_controller(kind: str):
     if kind == "fake":
         return FakeController(), None
-    from offboard.control import IbvsController
-    from offboard.scenario import load_scenario
+    from offboard.core.control import IbvsController
+    from offboard.core.scenario import load_scenario
 
     sc = load_scenario("paper_ideal")
     return IbvsController(sc.gains, sc.control_target(), sc.model()), sc.lines
@@ -93,7 +93,7 @@ def make_controller(kind: str):
 
 async def telemetry_features(app: OffboardApp, lines, rate: float = 30.0):
     """Exact features from the app's own telemetry (position + attitude), stamped with vehicle time."""
-    from offboard.geometry import quat_to_rot  # noqa: F401  (kept for clarity of what is used)
+    from offboard.core.geometry import quat_to_rot  # noqa: F401  (kept for clarity of what is used)
 
     while True:
         await asyncio.sleep(1.0 / rate)

@@ -8,7 +8,7 @@
 Accuracy: random poses with the camera 1-6 m above two stripes 2 m apart (y = -1, +1, along world x),
 tilt <= 25 deg, yaw <= 30 deg, kept when both lines are visible over >= 150 px (the extractor cannot
 measure what is out of view; the acceptance rate is printed). Errors are the angles between the
-extracted and the exact h_i and U (``offboard.features.exact_features``), for four cases: noise and
+extracted and the exact h_i and U (``offboard.core.features.exact_features``), for four cases: noise and
 distortion off/on. Timing: frame -> features (``LineExtractor.extract``) on one thread, cold (every
 frame detected from scratch) and tracking (a smooth trajectory), at 640x480 and 1280x720; renderer
 time per frame. "tracking, render between" extracts each frame right after rendering the next one, as in
@@ -30,10 +30,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runs without `pip install -e .` too
 
-from offboard.camera import CameraConfig
-from offboard.features import FeaturesLost, WorldLine, exact_features
-from offboard.geometry import euler_to_rot
-from offboard.vision import ExtractorConfig, LineExtractor
+from offboard.core.camera import CameraConfig
+from offboard.core.features import FeaturesLost, WorldLine, exact_features
+from offboard.core.geometry import euler_to_rot
+from offboard.core.vision import ExtractorConfig, LineExtractor
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 LINES = parallel_lines(2, 2.0)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from offboard.config import Fields
+from offboard.core.config import Fields
 
 
 def _gammainc_lower_regularized(a: float, x: float) -> float:

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from offboard.geometry import so3_exp, so3_log
+from offboard.core.geometry import so3_exp, so3_log
 
 N_ERR = 12
 E3 = np.array([0.0, 0.0, 1.0])
@@ -38,7 +38,7 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def exp_so3(phi: np.ndarray) -> np.ndarray:
-    """``Exp(phi)`` (Rodrigues), inlined for speed; equal to ``offboard.geometry.so3_exp``."""
+    """``Exp(phi)`` (Rodrigues), inlined for speed; equal to ``offboard.core.geometry.so3_exp``."""
     x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
     th2 = x * x + y * y + z * z
     if th2 < 1e-16:

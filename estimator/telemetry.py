@@ -1,6 +1,6 @@
 """``EkfTelemetryEstimator``: the EKF behind the offboard app's estimator interface (``handle`` / ``estimate``).
 
-``offboard.app`` hands every decoded telemetry sample to ``estimator.handle(sample)`` and asks
+``offboard.app.app`` hands every decoded telemetry sample to ``estimator.handle(sample)`` and asks
 ``estimator.estimate()`` at each control step. Samples are recognised by their fields (duck typing, so this
 module does not depend on the app's classes):
 
@@ -87,7 +87,7 @@ class EkfTelemetryEstimator:
 
     def estimate(self) -> StateEstimate | None:
         """The estimate at the newest accepted sample time (None before the first attitude sample). Same
-        first four fields as ``offboard.app.VehicleState`` / ``offboard.control.StateInput``, plus
+        first four fields as ``offboard.app.app.VehicleState`` / ``offboard.core.control.StateInput``, plus
         ``position`` (passed through from the telemetry), ``covariance``, ``degraded`` and ``missing``."""
         if not self.ekf.initialized:
             return None

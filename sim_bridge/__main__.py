@@ -22,7 +22,7 @@ import logging
 import signal
 import sys
 
-from offboard.config import ConfigError
+from offboard.core.config import ConfigError
 
 
 def build_parser(prog: str = "python -m sim_bridge") -> argparse.ArgumentParser:

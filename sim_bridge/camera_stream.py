@@ -35,8 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard.frame_wire import GRAY8, HEADER, MAGIC, RGB8, VERSION
-from sim_bridge.plant import PlantState
+from offboard.core.frame_wire import GRAY8, HEADER, MAGIC, RGB8, VERSION
+from offboard.core.vehicle import PlantState
 
 FrameSource = Callable[[PlantState, float], np.ndarray]
 

@@ -142,7 +142,7 @@ class _StateSample(NamedTuple):
 
 
 def _rot(q: list[float]) -> tuple[float, ...]:
-    """R(q / |q|), body -> NED, row-major (offboard.geometry.quat_to_rot in floats)."""
+    """R(q / |q|), body -> NED, row-major (offboard.core.geometry.quat_to_rot in floats)."""
     w, x, y, z = q
     s = 2.0 / (w * w + x * x + y * y + z * z)
     return (

@@ -1,11 +1,11 @@
 """A downward camera's view of painted stripes on a textured ground (grayscale, uint8).
 
-Each pixel's ray (through the lens distortion of :class:`offboard.camera.CameraConfig`) is cast onto the
+Each pixel's ray (through the lens distortion of :class:`offboard.core.camera.CameraConfig`) is cast onto the
 ground plane ``z = ground_z`` (NED, so the ground is below a camera at ``z < ground_z``). Rays that do
 not reach the ground in front of the camera (above the horizon, beyond ``max_range_m``) see the sky;
 points behind the camera are never drawn, which is the near-plane clipping of the infinite lines.
 
-A stripe is the set of ground points within ``width_m / 2`` of a target line (``offboard.features.
+A stripe is the set of ground points within ``width_m / 2`` of a target line (``offboard.core.features.
 WorldLine``, which must lie in the ground plane and be horizontal). Stripe edges are anti-aliased with a
 signed-distance box filter (the lateral ground distance divided by its pixel gradient), so edges sit at
 the right sub-pixel place. The ground carries a world-fixed, periodic band-limited noise texture (it
@@ -53,9 +53,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from offboard.camera import CameraConfig
-from offboard.config import Fields
-from offboard.features import WorldLine
+from offboard.core.camera import CameraConfig
+from offboard.core.config import Fields
+from offboard.core.features import WorldLine
 
 _TEXTURE_SIZE = 512
 _FOOTPRINT_DECIMATION = 4
@@ -726,7 +726,7 @@ def render(
 
 def frame_source(renderer: Renderer, lines: list[WorldLine]) -> Callable[[Any, float], np.ndarray]:
     """A ``frame_source(state, t)`` for ``sim_bridge.camera_stream``: renders the body pose of any state with
-    ``position`` and ``rotation`` (e.g. ``sim_bridge.plant.PlantState``); the noise is seeded from ``t``."""
+    ``position`` and ``rotation`` (e.g. ``offboard.core.vehicle.PlantState``); the noise is seeded from ``t``."""
     lines = list(lines)
 
     def source(state: Any, t: float) -> np.ndarray:

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard.config import Fields
-from offboard.geometry import quat_multiply, rotvec_to_quat
+from offboard.core.config import Fields
+from offboard.core.geometry import quat_multiply, rotvec_to_quat
 
 _DEG = math.pi / 180.0
 _G0 = 9.80665

@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from offboard.config import ConfigError, Fields, load_toml, resolve_config
-from offboard.geometry import euler_to_quat
-from sim_bridge.plant import Perturbations, PlantState, VehicleParams
+from offboard.core.config import ConfigError, Fields, load_toml, resolve_config
+from offboard.core.geometry import euler_to_quat
+from offboard.core.vehicle import Perturbations, PlantState, VehicleParams
 from sim_bridge.vehicle import FAILSAFE_PARAMS, PARAM_SPECS, SimVehicleConfig, read_param_overrides
 
 # Message names the sim can stream, and their MAVLink ids.
@@ -157,7 +157,7 @@ def config_from_data(data: Mapping[str, Any], source: str = "<data>") -> SimConf
         eul = np.radians(f.vector("attitude_euler_deg", 3, [0.0, 0.0, sim_vehicle.initial_yaw_deg]))
         omega = f.vector("omega", 3, [0.0, 0.0, 0.0])
         q = euler_to_quat(float(eul[0]), float(eul[1]), float(eul[2]))
-        # velocity is the plant's body-frame V, as offboard.scenario reads it
+        # velocity is the plant's body-frame V, as offboard.core.scenario reads it
         initial = PlantState(pos, vel, q, omega, 0.0)
     seed = 0
     sim = data.get("sim")
@@ -177,14 +177,14 @@ def renderer_frame_source(cfg: SimConfig, seed: int) -> tuple[Any, float] | None
     if not isinstance(data.get("camera"), Mapping) or not isinstance(data.get("target"), Mapping):
         return None
     try:
-        from offboard.camera import CameraConfig
+        from offboard.core.camera import CameraConfig
         from sim_bridge.renderer import Renderer, StripeConfig, frame_source, parallel_lines
     except ImportError:
         return None
     where = f"{cfg.source}: "
     camera = CameraConfig.from_fields(Fields(data["camera"], "camera", where))
     stripes = StripeConfig.from_fields(Fields(data.get("stripes", {}), "stripes", where))
-    # [target] belongs to the scenario (offboard.scenario validates it); only its line geometry is read here.
+    # [target] belongs to the scenario (offboard.core.scenario validates it); only its line geometry is read here.
     t = Fields(data["target"], "target", where)
     lines = parallel_lines(
         t.int("count", 2, ge=1),

@@ -48,9 +48,10 @@ from enum import IntEnum
 
 import numpy as np
 
-from offboard.config import ConfigError, Fields
-from offboard.geometry import euler_to_quat, quat_conjugate, quat_multiply, rot_to_quat
-from sim_bridge.plant import E3, Perturbations, PlantState, VehicleParams, X4Plant
+from offboard.core.config import ConfigError, Fields
+from offboard.core.geometry import euler_to_quat, quat_conjugate, quat_multiply, rot_to_quat
+from offboard.core.vehicle import Perturbations, PlantState, VehicleParams
+from sim_bridge.plant import E3, X4Plant
 
 # -- PX4 custom modes (px4_custom_mode.h) ---------------------------------------------------------
 

@@ -2,7 +2,7 @@
 
 pymavlink builds a message object per packet; at the API link's rates that was most of the sim's telemetry
 cost. :class:`Packer` packs a message type straight from the ``encode`` arguments with a precompiled ``struct``
-into the packet :func:`offboard.mavlink2.packet` frames (the framing and CRC the app's link uses too).
+into the packet :func:`offboard.core.mavlink2.packet` frames (the framing and CRC the app's link uses too).
 :class:`Decoder` is the inverse for the setpoints that arrive every lockstep block. Unsigned MAVLink 2
 only (the sim never signs); sequence numbers and counters are those of the link's ``pymavlink.MAVLink``,
 so packets from here and from pymavlink interleave on one link.
@@ -15,7 +15,7 @@ import operator
 import struct
 from typing import Any
 
-from offboard.mavlink2 import CRC16, STX2, crc_mcrf4xx, msg_id_bytes, packet
+from offboard.core.mavlink2 import CRC16, STX2, crc_mcrf4xx, msg_id_bytes, packet
 
 
 def _wire_plan(cls: Any) -> list[tuple[int, int]]:

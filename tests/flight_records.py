@@ -15,15 +15,15 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from offboard.app import AppSettings, LinkSettings, OffboardApp, run_app
-from offboard.config import Fields
-from offboard.control import IbvsController
-from offboard.features import exact_features
-from offboard.geometry import quat_to_rot
-from offboard.mission import MissionConfig
-from offboard.replay import controller_from_config, estimator_from_config
-from offboard.scenario import Target, load_scenario
-from offboard.setpoints import SetpointConfig
+from offboard.analysis.replay import controller_from_config, estimator_from_config
+from offboard.app.app import AppSettings, LinkSettings, OffboardApp, run_app
+from offboard.core.config import Fields
+from offboard.core.control import IbvsController
+from offboard.core.features import exact_features
+from offboard.core.geometry import quat_to_rot
+from offboard.core.mission import MissionConfig
+from offboard.core.scenario import Target, load_scenario
+from offboard.core.setpoints import SetpointConfig
 from tests.scripted_vehicle import Script, ScriptedVehicle
 
 START = (1.0, 0.5, 0.0)

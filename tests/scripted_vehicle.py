@@ -33,8 +33,9 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.geometry import euler_to_quat, quat_to_rot
-from sim_bridge.plant import PlantState, VehicleParams, X4Plant
+from offboard.core.geometry import euler_to_quat, quat_to_rot
+from offboard.core.vehicle import PlantState, VehicleParams
+from sim_bridge.plant import X4Plant
 
 E3 = np.array([0.0, 0.0, 1.0])
 OFFBOARD = (6, 0)

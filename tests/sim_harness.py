@@ -19,7 +19,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.fly import launch_simulator, stop_simulator
+from offboard.cli.fly import launch_simulator, stop_simulator
 
 REPO = Path(__file__).resolve().parent.parent
 HOST = "127.0.0.1"

@@ -13,9 +13,9 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp
-from offboard.features import FeaturesLost
-from offboard.mission import MissionConfig
+from offboard.app.app import AppSettings, FrameResult, LinkSettings, OffboardApp
+from offboard.core.features import FeaturesLost
+from offboard.core.mission import MissionConfig
 
 HOST = "127.0.0.1"
 
@@ -255,7 +255,7 @@ def test_with_a_frame_latency_markers_go_on_until_the_features_are_due_then_wait
 
 
 def test_frame_latency_is_the_scenarios_camera_exposure_latency_and_a_bad_one_is_named():
-    from offboard.config import ConfigError, load_toml, resolve_config
+    from offboard.core.config import ConfigError, load_toml, resolve_config
 
     merged = {**load_toml(resolve_config("paper_ideal_pixels")), **load_toml(resolve_config("link"))}
     assert AppSettings.from_config(merged).frame_latency == 0.0

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from offboard.app import run_app
-from offboard.fly import (
+from offboard.app.app import run_app
+from offboard.cli.fly import (
     HOST,
     SimulatorProcess,
     _controller,
@@ -21,8 +21,8 @@ from offboard.fly import (
     make_estimator,
     pixel_feature_source,
 )
-from offboard.records import LINK_OUT, read_tlog
-from offboard.scenario import load_scenario
+from offboard.core.scenario import load_scenario
+from offboard.records.writer import LINK_OUT, read_tlog
 
 SERVO = 2.0  # s of sim time
 

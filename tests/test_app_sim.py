@@ -1,7 +1,7 @@
 """The offboard app against the built-in simulator (``python -m sim_bridge``) as a separate process,
 over UDP loopback: the paper's scenario flown through MAVLink with the real IBVS controller, in
 ``rates`` mode (exact features computed from the app's own telemetry, ``--sensors ideal``: the true
-pose) and ``torque`` mode from pixels (the sim's camera stream through offboard.vision), and the app
+pose) and ``torque`` mode from pixels (the sim's camera stream through offboard.core.vision), and the app
 killed and restarted mid-flight.
 """
 
@@ -26,13 +26,13 @@ os.environ.setdefault("MAVLINK20", "1")
 
 pytest.importorskip("sim_bridge.mavlink_sim")
 
-from offboard.app import AppSettings, FrameResult, LinkSettings, OffboardApp
-from offboard.autopilots import px4_mode
-from offboard.control import IbvsController
-from offboard.mission import MissionConfig
-from offboard.records import LINK_OUT, read_tlog
-from offboard.scenario import load_scenario
-from offboard.setpoints import SetpointConfig
+from offboard.app.app import AppSettings, FrameResult, LinkSettings, OffboardApp
+from offboard.core.autopilots import px4_mode
+from offboard.core.control import IbvsController
+from offboard.core.mission import MissionConfig
+from offboard.core.scenario import load_scenario
+from offboard.core.setpoints import SetpointConfig
+from offboard.records.writer import LINK_OUT, read_tlog
 from tests.flight_records import vehicle_clock_features
 from tests.sim_harness import SimProcess
 
@@ -81,10 +81,10 @@ def positions(tlog: Path) -> np.ndarray:
 
 def pixel_features(sc, camera_port: int):
     """Frames from the sim's camera stream through the real extractor, in a worker thread."""
-    from offboard.app import camera_stream_frames, extract_in_thread, extractor_function
-    from offboard.camera import CameraConfig
-    from offboard.config import Fields
-    from offboard.vision import ExtractorConfig, LineExtractor
+    from offboard.app.app import camera_stream_frames, extract_in_thread, extractor_function
+    from offboard.core.camera import CameraConfig
+    from offboard.core.config import Fields
+    from offboard.core.vision import ExtractorConfig, LineExtractor
     from sim_bridge.renderer import StripeConfig
 
     cam = CameraConfig.from_fields(Fields(sc.raw.get("camera", {}), "camera"))
@@ -166,9 +166,9 @@ APP_CHILD = textwrap.dedent(
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(message)s")
     from pathlib import Path
     from tests.test_app_sim import app_settings, exact_features_on_vehicle_clock
-    from offboard.app import OffboardApp
-    from offboard.control import IbvsController
-    from offboard.scenario import load_scenario
+    from offboard.app.app import OffboardApp
+    from offboard.core.control import IbvsController
+    from offboard.core.scenario import load_scenario
 
     async def main():
         sc = load_scenario("paper_ideal")

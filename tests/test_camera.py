@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from offboard.camera import CameraConfig, default_mount_rotation
-from offboard.config import ConfigError, Fields, load_toml
-from offboard.geometry import euler_to_rot
+from offboard.core.camera import CameraConfig, default_mount_rotation
+from offboard.core.config import ConfigError, Fields, load_toml
+from offboard.core.geometry import euler_to_rot
 
 DIST = {"k1": -0.12, "k2": 0.02, "p1": 0.0005, "p2": -0.0003, "k3": 0.001}
 

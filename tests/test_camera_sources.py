@@ -6,15 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from offboard import frame_wire
-from offboard.app import camera_stream_frames, extract_in_thread, extractor_function
-from offboard.camera import CameraConfig
-from offboard.camera_sources import videocapture_frames
-from offboard.config import ConfigError, Fields
-from offboard.features import LineFeatures, exact_features
-from offboard.geometry import euler_to_rot
-from offboard.scenario import load_scenario
-from offboard.vision import ExtractorConfig, LineExtractor
+from offboard.app.app import camera_stream_frames, extract_in_thread, extractor_function
+from offboard.app.camera_sources import videocapture_frames
+from offboard.core import frame_wire
+from offboard.core.camera import CameraConfig
+from offboard.core.config import ConfigError, Fields
+from offboard.core.features import LineFeatures, exact_features
+from offboard.core.geometry import euler_to_rot
+from offboard.core.scenario import load_scenario
+from offboard.core.vision import ExtractorConfig, LineExtractor
 from sim_bridge.renderer import Renderer, StripeConfig
 
 FPS = 30.0
@@ -96,8 +96,8 @@ def test_missing_file_and_live_source_without_clock_are_refused(tmp_path):
 
 
 def test_the_sim_camera_stream_reader_takes_frames_and_names_a_bad_header():
-    """offboard.app.camera_stream_frames against a loopback TCP server writing the frame header of
-    offboard.frame_wire (the one sim_bridge.camera_stream writes): two good frames, then a bad magic."""
+    """offboard.app.app.camera_stream_frames against a loopback TCP server writing the frame header of
+    offboard.core.frame_wire (the one sim_bridge.camera_stream writes): two good frames, then a bad magic."""
     image = np.arange(12, dtype=np.uint8).reshape(3, 4)
 
     def header(seq: int, magic: bytes = frame_wire.MAGIC) -> bytes:

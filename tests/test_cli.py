@@ -9,7 +9,7 @@ REQUIRED = ["t", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "delta
 
 
 def offboard(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "offboard.cli", *args], capture_output=True, text=True, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "offboard.cli.main", *args], capture_output=True, text=True, cwd=cwd,
                           timeout=300)
 
 
@@ -53,9 +53,9 @@ def test_errors_name_the_bad_option(args, message):
 
 
 def _simulator_kwargs(monkeypatch, tmp_path, argv) -> dict:
-    """What `offboard fly ARGV` asks of offboard.fly.SimulatorProcess (no process is started)."""
-    import offboard.fly as fly_module
-    from offboard.cli import main
+    """What `offboard fly ARGV` asks of offboard.cli.fly.SimulatorProcess (no process is started)."""
+    import offboard.cli.fly as fly_module
+    from offboard.cli.main import main
 
     seen = {}
 
@@ -75,7 +75,7 @@ def _simulator_kwargs(monkeypatch, tmp_path, argv) -> dict:
 
 @pytest.mark.parametrize(("argv", "lead"), [([], 1), (["--lockstep-lead", "0"], 0), (["--lockstep-lead", "1"], 1)])
 def test_fly_hands_its_lockstep_lead_to_the_simulator(monkeypatch, tmp_path, argv, lead):
-    """`offboard fly --lockstep-lead N` (default offboard.fly.FLY_LOCKSTEP_LEAD) starts the sim with that lead."""
+    """`offboard fly --lockstep-lead N` (default offboard.cli.fly.FLY_LOCKSTEP_LEAD) starts the sim with that lead."""
     seen = _simulator_kwargs(monkeypatch, tmp_path, argv)
     assert seen["lockstep_lead"] == lead and seen["lockstep"] is True
 

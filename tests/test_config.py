@@ -1,7 +1,7 @@
 import pytest
 
-from offboard.config import ConfigError, load_toml, resolve_config
-from offboard.scenario import load_scenario
+from offboard.core.config import ConfigError, load_toml, resolve_config
+from offboard.core.scenario import load_scenario
 
 
 def write(tmp_path, name, text):

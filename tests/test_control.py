@@ -3,8 +3,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from offboard.config import ConfigError, Fields
-from offboard.control import (
+from offboard.core.config import ConfigError, Fields
+from offboard.core.control import (
     THRUST_AXIS,
     Gains,
     IbvsController,
@@ -15,9 +15,9 @@ from offboard.control import (
     thrust_force_rate,
     torque_from_tau,
 )
-from offboard.features import FeaturesLost, exact_features
-from offboard.geometry import cross, euler_to_rot
-from offboard.scenario import load_scenario
+from offboard.core.features import FeaturesLost, exact_features
+from offboard.core.geometry import cross, euler_to_rot
+from offboard.core.scenario import load_scenario
 from sim_bridge.plant import X4Plant
 
 PAPER_GAINS = {"k1": 0.4, "k2": 6.0, "k3": 3.5, "k4": 2.0, "l2": 1.0, "l3": 1.0, "l4": 1.0, "c1": 1.0, "c2": 1.0,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from trajectories import closed_loop_inputs, initial_vector, integrate, smooth_inputs
 
-from offboard.control import (
+from offboard.core.control import (
     THRUST_AXIS,
     YAW_REFERENCE,
     primary_errors,
@@ -20,9 +20,9 @@ from offboard.control import (
     thrust_force,
     thrust_force_rate,
 )
-from offboard.features import binormalized, interaction_q, plucker
-from offboard.geometry import cross, projector, skew
-from offboard.scenario import load_scenario
+from offboard.core.features import binormalized, interaction_q, plucker
+from offboard.core.geometry import cross, projector, skew
+from offboard.core.scenario import load_scenario
 from sim_bridge.plant import X4Plant
 
 DT = 1e-3

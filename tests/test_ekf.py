@@ -11,7 +11,6 @@ from scipy.stats import chi2
 
 from estimator.config import EstimatorConfig, chi2_ppf
 from estimator.ekf import ErrorStateEkf
-from estimator.evaluation import PAPER_PERTURBATIONS, PAPER_VEHICLE, representative_flight, run_filter
 from estimator.models import (
     H_ATTITUDE,
     H_VELOCITY_NED,
@@ -31,9 +30,10 @@ from estimator.models import (
     velocity_body_predict,
     velocity_body_terms,
 )
-from offboard.config import ConfigError, Fields
-from offboard.geometry import quat_to_rot, so3_exp
-from sim_bridge.plant import PlantState
+from offboard.core.config import ConfigError, Fields
+from offboard.core.geometry import quat_to_rot, so3_exp
+from offboard.core.vehicle import PlantState
+from sim_bridge.harness.evaluation import PAPER_PERTURBATIONS, PAPER_VEHICLE, representative_flight, run_filter
 from sim_bridge.sensors import AttitudeSample, ImuSample, SensorConfig, VelocitySample
 
 G = PAPER_VEHICLE.gravity
@@ -531,7 +531,7 @@ def _drive(source, flight, n=None):
 
 @pytest.mark.parametrize("with_vehicle", [True, False])
 def test_ekf_state_source_tracks_truth(flight, with_vehicle):
-    from estimator.source import EkfStateSource
+    from sim_bridge.harness.ekf_source import EkfStateSource
 
     kw = {"vehicle": PAPER_VEHICLE, "drag": PAPER_PERTURBATIONS.drag} if with_vehicle else {}
     src = EkfStateSource(SensorConfig(), EstimatorConfig(gravity=G), seed=3, **kw)
@@ -550,7 +550,7 @@ def test_ekf_state_source_tracks_truth(flight, with_vehicle):
 
 
 def test_ekf_state_source_is_deterministic_and_checks_gravity(flight):
-    from estimator.source import EkfStateSource
+    from sim_bridge.harness.ekf_source import EkfStateSource
 
     a = _drive(EkfStateSource(seed=4, estimator_config=EstimatorConfig(gravity=G), vehicle=PAPER_VEHICLE), flight, 300)
     b = _drive(EkfStateSource(seed=4, estimator_config=EstimatorConfig(gravity=G), vehicle=PAPER_VEHICLE), flight, 300)
@@ -564,7 +564,7 @@ def test_ekf_state_source_is_deterministic_and_checks_gravity(flight):
 def test_ekf_state_source_at_1khz_calls(imu_rate):
     """Called at 1 kHz: with a 1 kHz IMU every call is a step; with a 250 Hz IMU the estimate between IMU
     samples is extrapolated from the newest step (and still accurate, and not flagged)."""
-    from estimator.source import EkfStateSource
+    from sim_bridge.harness.ekf_source import EkfStateSource
 
     fl = representative_flight(duration=2.0, rate=1000.0)
     src = EkfStateSource(SensorConfig(imu_rate=imu_rate), EstimatorConfig(gravity=G), seed=5, vehicle=PAPER_VEHICLE,
@@ -580,7 +580,7 @@ def test_ekf_state_source_at_1khz_calls(imu_rate):
 
 
 def _q(r):
-    from offboard.geometry import rot_to_quat
+    from offboard.core.geometry import rot_to_quat
 
     return rot_to_quat(r)
 
@@ -599,7 +599,7 @@ def test_state_estimate_covariance_is_the_output_covariance(flight):
 def test_configs_sensors_toml_loads_and_documents_the_defaults():
     from pathlib import Path
 
-    from offboard.config import load_toml
+    from offboard.core.config import load_toml
 
     data = load_toml(Path(__file__).resolve().parent.parent / "configs" / "sensors.toml")
     sc = SensorConfig.from_fields(Fields(data["sensors"], "sensors"))
@@ -617,8 +617,8 @@ def test_configs_sensors_toml_loads_and_documents_the_defaults():
 
 def test_closed_loop_with_the_ekf_in_the_loop_flies_like_truth_in_the_loop():
     """The controller fed by EkfStateSource (sensors -> EKF) flies the perturbed flight as it does on truth."""
-    from estimator.evaluation import _velocity_command, closed_loop_flight
-    from estimator.source import EkfStateSource
+    from sim_bridge.harness.ekf_source import EkfStateSource
+    from sim_bridge.harness.evaluation import _velocity_command, closed_loop_flight
 
     src = EkfStateSource(SensorConfig(), EstimatorConfig(gravity=G), seed=2, vehicle=PAPER_VEHICLE,
                          drag=PAPER_PERTURBATIONS.drag)  # fmt: skip
@@ -663,7 +663,7 @@ def test_forward_time_jumps_do_not_stall_or_wreck_the_filter(flight):
     assert _recovered(r, 3.1) < 4.5
 
 
-# -- the app's estimator interface: telemetry samples as offboard.app decodes them (duck-typed) -----------
+# -- the app's estimator interface: telemetry samples as offboard.app.app decodes them (duck-typed) -----------
 
 
 @dataclass(frozen=True)
@@ -767,10 +767,10 @@ def test_mc_consistency_on_the_paper_perturbed_scenario_with_the_ekf_in_the_loop
     surge) with sensors + EKF in the loop, each with its own sensor seed: average NEES and NIS inside their
     two-sided 95 % bounds. Short runs (1.2 s) to keep the suite fast; `benchmarks/bench_ekf.py --paper 50`
     runs 4 s."""
-    from estimator.evaluation import NeesRecorder
-    from estimator.source import EkfStateSource
-    from offboard.scenario import load_scenario
-    from sim_bridge.inprocess import run_scenario
+    from offboard.core.scenario import load_scenario
+    from sim_bridge.harness.ekf_source import EkfStateSource
+    from sim_bridge.harness.evaluation import NeesRecorder
+    from sim_bridge.harness.inprocess import run_scenario
 
     sc = load_scenario("paper_perturbed").with_sensing(estimator="ekf")
     sensors = SensorConfig.from_fields(Fields(sc.raw.get("sensors", {}), "sensors"))

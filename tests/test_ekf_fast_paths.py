@@ -10,7 +10,6 @@ from filterpy.kalman import KalmanFilter
 
 from estimator.config import EstimatorConfig
 from estimator.ekf import ErrorStateEkf, StateEstimate
-from estimator.evaluation import PAPER_VEHICLE, representative_flight, run_filter
 from estimator.models import (
     inverse_3x3,
     output_jacobian,
@@ -21,6 +20,7 @@ from estimator.models import (
     skew,
     velocity_body_predict,
 )
+from sim_bridge.harness.evaluation import PAPER_VEHICLE, representative_flight, run_filter
 from sim_bridge.sensors import SensorConfig, SensorSuite
 
 G = 9.81

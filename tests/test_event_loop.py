@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from offboard.app import run_event_loop
+from offboard.app.app import run_event_loop
 
 
 async def _loop_module() -> str:

@@ -5,8 +5,8 @@ from dataclasses import dataclass
 
 import pytest
 
-from offboard.app import extract_in_thread
-from offboard.features import FeaturesLost
+from offboard.app.app import extract_in_thread
+from offboard.core.features import FeaturesLost
 
 
 @dataclass

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from offboard.features import (
+from offboard.core.features import (
     WorldLine,
     binormalized,
     delta1,
@@ -12,8 +12,8 @@ from offboard.features import (
     q2_normalized,
     q_star,
 )
-from offboard.geometry import euler_to_rot
-from offboard.scenario import load_scenario
+from offboard.core.geometry import euler_to_rot
+from offboard.core.scenario import load_scenario
 
 
 @pytest.fixture(scope="module")

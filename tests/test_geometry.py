@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from offboard import geometry as g
+from offboard.core import geometry as g
 
 RNG = np.random.default_rng(7)
 

@@ -1,4 +1,4 @@
-"""offboard.link over real loopback sockets (UDP, TCP) and a pseudo-terminal, with real pymavlink bytes."""
+"""offboard.app.link over real loopback sockets (UDP, TCP) and a pseudo-terminal, with real pymavlink bytes."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.link import Endpoint, LinkError, MavLink, message_id, message_name, parse_endpoint, result_name
+from offboard.app.link import Endpoint, LinkError, MavLink, message_id, message_name, parse_endpoint, result_name
 
 
 def run(coro, timeout=10.0):

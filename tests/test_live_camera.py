@@ -20,10 +20,10 @@ import cv2
 import numpy as np
 import pytest
 
-from offboard.fly import HOST, SimulatorProcess, free_udp_port
-from offboard.scenario import load_scenario
+from offboard.cli.fly import HOST, SimulatorProcess, free_udp_port
+from offboard.core.scenario import load_scenario
 from sim_bridge.camera_stream import read_frame
-from sim_bridge.inprocess import run_scenario
+from sim_bridge.harness.inprocess import run_scenario
 
 SERVO = 12.0
 
@@ -107,7 +107,7 @@ def test_run_flies_from_a_live_mjpeg_camera_stamped_by_timesync(tmp_path):
     out = tmp_path / "runs"
     with sim, MjpegRelay(sim.info["ports"]["camera"]) as relay:
         res = subprocess.run(
-            [sys.executable, "-m", "offboard.cli", "run", "--connect", f"udpin:{HOST}:{port}",
+            [sys.executable, "-m", "offboard.cli.main", "run", "--connect", f"udpin:{HOST}:{port}",
              "--camera", relay.url, "--scenario", "paper_ideal_pixels", "--duration", str(SERVO), "--out", str(out)],
             capture_output=True, text=True, timeout=240,
         )  # fmt: skip

@@ -466,7 +466,7 @@ def test_cli_refuses_bad_arguments(capsys):
 
 
 def test_lockstep_lead_is_validated(tmp_path):
-    from offboard.config import ConfigError
+    from offboard.core.config import ConfigError
     from sim_bridge.simconfig import load_sim_config
 
     assert load_sim_config().link.lockstep_lead == 0
@@ -498,7 +498,7 @@ def test_lockstep_heartbeat_keepalive_in_wall_time_when_the_app_is_slow():
 def test_attitude_and_normalised_actuator_setpoints_over_mavlink():
     """SET_ATTITUDE_TARGET type_mask 7 (attitude + thrust) and SET_ACTUATOR_CONTROL_TARGET group 0, in
     lockstep from the paper's airborne start (armed, Hold at 4 m)."""
-    from offboard.geometry import euler_to_quat
+    from offboard.core.geometry import euler_to_quat
 
     with SimProcess("--lockstep", "--lockstep-timeout", "10", "--scenario", "paper_ideal") as sim:
         c = sim.api
@@ -598,9 +598,9 @@ def test_lockstep_lead_1_runs_a_block_ahead_and_handles_input_at_the_boundary():
 
 
 def test_a_sim_that_cannot_start_is_stopped_and_its_error_shown():
-    """The shared launcher (offboard.fly.launch_simulator): the sim exits at once on a bad option; the harness
+    """The shared launcher (offboard.cli.fly.launch_simulator): the sim exits at once on a bad option; the harness
     says so with the sim's own error, and offboard fly's launcher points at its log."""
-    from offboard.fly import SimulatorProcess
+    from offboard.cli.fly import SimulatorProcess
 
     with pytest.raises(RuntimeError, match=r"sim did not start(.|\n)*no_such_scenario"):
         SimProcess("--scenario", "no_such_scenario").start(timeout=20.0)

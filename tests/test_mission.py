@@ -14,10 +14,10 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from offboard.app import AppSettings, LinkSettings, run_app
-from offboard.autopilots import ARDUPILOT, PX4, Autopilot, px4_custom_mode, px4_mode
-from offboard.features import FeaturesLost, LineFeatures
-from offboard.mission import (
+from offboard.app.app import AppSettings, LinkSettings, run_app
+from offboard.core.autopilots import ARDUPILOT, PX4, Autopilot, px4_custom_mode, px4_mode
+from offboard.core.features import FeaturesLost, LineFeatures
+from offboard.core.mission import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_NAV_TAKEOFF,
@@ -29,8 +29,8 @@ from offboard.mission import (
     Phase,
     VehicleView,
 )
-from offboard.records import LINK_OUT, read_tlog
-from offboard.setpoints import SetpointConfig
+from offboard.core.setpoints import SetpointConfig
+from offboard.records.writer import LINK_OUT, read_tlog
 from tests.scripted_vehicle import LAND, LOITER, OFFBOARD, POSCTL, Script, ScriptedVehicle
 
 # -- pure state machine ------------------------------------------------------------------------------
@@ -500,8 +500,8 @@ def test_vehicle_taking_over_is_not_fought(tmp_path):
 def test_link_toml_loads_and_unknown_or_bad_fields_are_named():
     import copy
 
-    from offboard.app import load_app_settings
-    from offboard.config import ConfigError, load_toml, resolve_config
+    from offboard.app.app import load_app_settings
+    from offboard.core.config import ConfigError, load_toml, resolve_config
 
     s = load_app_settings("link")
     assert s.link.connect == "udpin:127.0.0.1:14540" and s.link.compid == 191
@@ -523,7 +523,7 @@ def test_link_toml_loads_and_unknown_or_bad_fields_are_named():
 
 
 def test_settings_take_vehicle_and_start_pose_from_a_scenario():
-    from offboard.config import load_toml, resolve_config
+    from offboard.core.config import load_toml, resolve_config
 
     merged = {**load_toml(resolve_config("paper_ideal")), **load_toml(resolve_config("link"))}
     merged["vehicle"] = {**merged["vehicle"], "mass": 0.9}
@@ -537,7 +537,7 @@ def test_settings_take_vehicle_and_start_pose_from_a_scenario():
 
 
 def test_status_line_and_meters():
-    from offboard.status import LatencyMeter, RateMeter, StatusLine
+    from offboard.app.status import LatencyMeter, RateMeter, StatusLine
 
     line = StatusLine("servo", "OFFBOARD", True, 0.1234, 0.5, 2, 30.0, 250.0, 0.8, 12.5).format()
     for part in ("servo", "OFFBOARD", "ARMED", "|d1|=0.123", "vx=+0.50", "lines=2", "fps=30.0", "ctl=250.0Hz"):
@@ -554,7 +554,7 @@ def test_status_line_and_meters():
 
 
 def test_wakeup_is_level_triggered_and_cancellable():
-    from offboard.app import Wakeup
+    from offboard.app.app import Wakeup
 
     async def main():
         w = Wakeup()

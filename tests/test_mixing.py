@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from offboard.mixing import X4Mixer, mixing_matrix, rotor_positions
+from offboard.core.mixing import X4Mixer, mixing_matrix, rotor_positions
 
 D, KAPPA = 0.25, 0.01
 

@@ -1,11 +1,11 @@
-"""`offboard fly` in lockstep pins the simulator and the app to separate CPUs (offboard.fly.pin_apart), on the
+"""`offboard fly` in lockstep pins the simulator and the app to separate CPUs (offboard.cli.fly.pin_apart), on the
 real simulator process, and gives the app's thread its CPUs back when the sim stops."""
 
 import os
 
 import pytest
 
-from offboard.fly import SimulatorProcess, free_udp_port, split_cpus
+from offboard.cli.fly import SimulatorProcess, free_udp_port, split_cpus
 
 pinnable = pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
                               reason="needs Linux CPU affinity and at least two CPUs")

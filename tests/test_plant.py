@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
 
-from offboard.config import ConfigError, Fields
-from offboard.geometry import quat_to_rot
-from sim_bridge.plant import Perturbations, PlantState, VehicleParams, X4Plant, drag_force, torque_surge
+from offboard.core.config import ConfigError, Fields
+from offboard.core.geometry import quat_to_rot
+from offboard.core.vehicle import Perturbations, PlantState, VehicleParams, drag_force, torque_surge
+from sim_bridge.plant import X4Plant
 
 PAPER = {"mass": 0.6, "inertia_diag": [0.4, 0.4, 0.6], "gravity": 10.0, "arm": 0.25, "kappa": 0.01}
 

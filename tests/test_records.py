@@ -18,8 +18,8 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.features import FeaturesLost, LineFeatures
-from offboard.records import LINK_IN, LINK_OUT, RunRecorder, new_run_dir, read_tlog, tlog_record
+from offboard.core.features import FeaturesLost, LineFeatures
+from offboard.records.writer import LINK_IN, LINK_OUT, RunRecorder, new_run_dir, read_tlog, tlog_record
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -125,7 +125,7 @@ CHILD = textwrap.dedent(
     import asyncio, os, sys, time
     os.environ["MAVLINK20"] = "1"
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
-    from offboard.records import RunRecorder
+    from offboard.records.writer import RunRecorder
 
     async def main(folder, burst):
         rec = RunRecorder(folder, flush_interval=0.5)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from offboard.camera import CameraConfig
-from offboard.config import ConfigError, Fields, load_toml
-from offboard.features import WorldLine
-from offboard.geometry import euler_to_rot
+from offboard.core.camera import CameraConfig
+from offboard.core.config import ConfigError, Fields, load_toml
+from offboard.core.features import WorldLine
+from offboard.core.geometry import euler_to_rot
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 LINES = parallel_lines(2, 2.0)
@@ -155,7 +155,7 @@ def test_lines_off_the_ground_are_refused():
 
 
 def test_frame_source_for_the_camera_stream():
-    from sim_bridge.plant import PlantState
+    from offboard.core.vehicle import PlantState
     from sim_bridge.renderer import frame_source
 
     cam = CameraConfig()

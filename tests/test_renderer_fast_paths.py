@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from offboard.camera import CameraConfig
-from offboard.features import WorldLine
-from offboard.geometry import euler_to_rot
+from offboard.core.camera import CameraConfig
+from offboard.core.features import WorldLine
+from offboard.core.geometry import euler_to_rot
 from sim_bridge import renderer as rd
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 

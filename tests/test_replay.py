@@ -1,4 +1,4 @@
-"""offboard.replay on a real app run (tests/flight_records.py: the app flies a whole mission against the
+"""offboard.analysis.replay on a real app run (tests/flight_records.py: the app flies a whole mission against the
 scripted vehicle on UDP loopback, wall clock, real IBVS controller) and on a bare tlog."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import shutil
 import numpy as np
 import pytest
 
-from offboard.config import ConfigError
-from offboard.replay import load_run, parse_assignment, replay, write_replay
+from offboard.analysis.replay import load_run, parse_assignment, replay, write_replay
+from offboard.core.config import ConfigError
 from tests.flight_records import app_run
 
 
@@ -87,7 +87,7 @@ def test_the_recorded_features_matter(flight, tmp_path):
 
 
 def test_settings_set_in_code_after_the_config_are_replayed_as_flown(flight, tmp_path):
-    """A caller may change the settings after reading the config (offboard.fly sets the output mode): the
+    """A caller may change the settings after reading the config (offboard.cli.fly sets the output mode): the
     record's ``flown.settings`` is what flew, and wins over the config tables for those fields."""
     folder = tmp_path / "run"
     shutil.copytree(flight[0], folder, ignore=shutil.ignore_patterns("replay"))
@@ -163,7 +163,7 @@ def test_bad_overrides_name_the_field(run):
 def test_cli_replay_report_plot(flight, tmp_path, capsys):
     import argparse
 
-    from offboard.analysis_cli import add_subcommands
+    from offboard.cli.analysis import add_subcommands
 
     parser = argparse.ArgumentParser(prog="offboard")
     add_subcommands(parser.add_subparsers(dest="command", required=True))
@@ -232,7 +232,7 @@ def test_an_app_flight_with_the_ekf_in_the_loop_is_reproduced_with_the_ekf(tmp_p
 
 
 def test_a_lockstep_flight_against_the_built_in_sim_is_reproduced(tmp_path_factory, tmp_path, capsys):
-    from offboard.analysis_cli import main
+    from offboard.cli.analysis import main
     from tests.flight_records import sim_run
 
     folder, summary = sim_run(tmp_path_factory.mktemp("sim"))
@@ -241,7 +241,7 @@ def test_a_lockstep_flight_against_the_built_in_sim_is_reproduced(tmp_path_facto
     # the app recorded the controller it was given (class and parameters) and its estimator: every setpoint is
     # reproduced from the record alone
     flown = run.config["flown"]
-    assert flown["controller"]["class"] == "offboard.control.IbvsController" and flown["scenario"] is None
+    assert flown["controller"]["class"] == "offboard.core.control.IbvsController" and flown["scenario"] is None
     assert flown["estimator"]["kind"] == "telemetry"
     res = replay(run)
     servo = [s for s in res.steps if s.phase == "servo"]

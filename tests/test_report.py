@@ -1,5 +1,5 @@
-"""offboard.report and offboard.flightplots: on a run folder written by RunRecorder from a scripted flight
-whose answers are known in closed form, and on a real app flight (tests/flight_records.py)."""
+"""offboard.analysis.report and offboard.analysis.flightplots: on a run folder written by RunRecorder from a
+scripted flight whose answers are known in closed form, and on a real app flight (tests/flight_records.py)."""
 
 from __future__ import annotations
 
@@ -14,14 +14,14 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.app import ms_to_s
-from offboard.config import Fields
-from offboard.features import exact_features
-from offboard.flightplots import plot_run
-from offboard.records import RunRecorder, read_tlog
-from offboard.replay import load_run
-from offboard.report import flight_report, format_report
-from offboard.scenario import Target
+from offboard.analysis.flightplots import plot_run
+from offboard.analysis.replay import load_run
+from offboard.analysis.report import flight_report, format_report
+from offboard.app.app import ms_to_s
+from offboard.core.config import Fields
+from offboard.core.features import exact_features
+from offboard.core.scenario import Target
+from offboard.records.writer import RunRecorder, read_tlog
 from tests.flight_records import CONFIG, app_run
 
 TAU, V_D, T_SERVO, T_END, DT = 1.0, 0.3, 2.0, 10.0, 0.02

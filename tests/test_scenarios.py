@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from offboard.analysis import drag_steady_pitch, drag_steady_speed
-from offboard.scenario import load_scenario
-from sim_bridge.inprocess import run_scenario, summarize
+from offboard.core.scenario import load_scenario
+from offboard.core.steady_state import drag_steady_pitch, drag_steady_speed
+from sim_bridge.harness.inprocess import run_scenario, summarize
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_paper_ideal_limited_converges_inside_the_rotor_limits(limited):
 
 
 def test_drag_analysis_limits():
-    from offboard.control import Gains
+    from offboard.core.control import Gains
 
     g = Gains(0.4, 6, 3.5, 2, 1, 1, 1, 1, 1, 0.01, 5)
     assert drag_steady_speed(0.5, 0.0, g, 0.6) == 0.5

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from offboard.analysis import drag_steady_speed
-from offboard.config import ConfigError
-from offboard.scenario import load_scenario
-from sim_bridge.inprocess import run_scenario, summarize
+from offboard.core.config import ConfigError
+from offboard.core.scenario import load_scenario
+from offboard.core.steady_state import drag_steady_speed
+from sim_bridge.harness.inprocess import run_scenario, summarize
 
 
 def test_paper_perturbed_with_the_ekf_converges():

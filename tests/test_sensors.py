@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from estimator.models import attitude_residual
-from offboard.config import ConfigError, Fields
-from offboard.geometry import euler_to_quat
+from offboard.core.config import ConfigError, Fields
+from offboard.core.geometry import euler_to_quat
 from sim_bridge.sensors import ImuModel, SensorConfig, SensorSuite, noisy_attitude
 
 Q0 = euler_to_quat(0.1, -0.2, 0.7)

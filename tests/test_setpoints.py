@@ -11,7 +11,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.setpoints import (
+from offboard.core.setpoints import (
     RatesSetpoint,
     SetpointConfig,
     SetpointError,
@@ -149,12 +149,12 @@ def test_bad_mode_refused():
 
 
 def test_the_control_step_flags_a_refused_setpoint_and_sends_the_hover_hold_instead():
-    """offboard.step.ControlStep: a servo output that makes no setpoint (NaN thrust) is flagged
+    """offboard.core.step.ControlStep: a servo output that makes no setpoint (NaN thrust) is flagged
     ``setpoint_refused``, says why, and the hover hold's setpoint goes out in its place."""
     from types import SimpleNamespace
 
-    from offboard.app import AppSettings
-    from offboard.step import ControlStep
+    from offboard.app.app import AppSettings
+    from offboard.core.step import ControlStep
 
     class Controller:
         thrust = 5.0

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from offboard.core.vehicle import PlantState
 from sim_bridge.mavlink_sim import _velocity_ned
-from sim_bridge.plant import PlantState
 
 
 def test_float_velocity_ned_is_the_plant_states():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from sim_harness import SimProcess
 
-from offboard.mavlink2 import crc_hqx_mcrf4xx, crc_mcrf4xx
+from offboard.core.mavlink2 import crc_hqx_mcrf4xx, crc_mcrf4xx
 from sim_bridge.mavlink_sim import _P
 from sim_bridge.wire import Decoder, Packer
 

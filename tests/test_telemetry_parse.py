@@ -6,7 +6,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.app import (
+from offboard.app.app import (
     MAV_FRAME_BODY_FRD,
     AttitudeSample,
     ImuSample,

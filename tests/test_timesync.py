@@ -10,9 +10,9 @@ import time
 import pytest
 from sim_harness import SimProcess
 
-from offboard.fly import HOST, SimulatorProcess, free_udp_port
-from offboard.link import MavLink
-from offboard.timesync import TimesyncEstimator, TimesyncResponder, TimesyncSource, VehicleClock
+from offboard.app.link import MavLink
+from offboard.app.timesync import TimesyncEstimator, TimesyncResponder, TimesyncSource, VehicleClock
+from offboard.cli.fly import HOST, SimulatorProcess, free_udp_port
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -244,9 +244,9 @@ def live_video(tmp_path_factory):
 
 
 def test_live_source_without_a_link_stamps_nothing(live_video):
-    from offboard.config import ConfigError
-    from offboard.fly import live_feature_source
-    from offboard.scenario import load_scenario
+    from offboard.cli.fly import live_feature_source
+    from offboard.core.config import ConfigError
+    from offboard.core.scenario import load_scenario
 
     sc = load_scenario("paper_ideal_pixels")
     with pytest.raises(ConfigError, match="camera-latency"):

@@ -1,4 +1,4 @@
-"""offboard.tlog on a tlog written by pymavlink's own logger (a mavutil UDP connection with a logfile,
+"""offboard.records.tlog on a tlog written by pymavlink's own logger (a mavutil UDP connection with a logfile,
 fed real encoded packets over loopback), then truncated and corrupted."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.records import read_tlog
-from offboard.tlog import TlogStats, iter_tlog, read_tlog_file, sequence_gaps
+from offboard.records.tlog import TlogStats, iter_tlog, read_tlog_file, sequence_gaps
+from offboard.records.writer import read_tlog
 
 N_STATES = 60
 

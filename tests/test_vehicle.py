@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from offboard.config import ConfigError, Fields
-from offboard.geometry import euler_to_quat, quat_to_euler
-from sim_bridge.plant import PlantState, VehicleParams, X4Plant
+from offboard.core.config import ConfigError, Fields
+from offboard.core.geometry import euler_to_quat, quat_to_euler
+from offboard.core.vehicle import PlantState, VehicleParams
+from sim_bridge.plant import X4Plant
 from sim_bridge.simconfig import config_from_data, load_sim_config
 from sim_bridge.vehicle import (
     AttitudeThrust,

@@ -6,10 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from offboard.camera import CameraConfig
-from offboard.features import FeaturesLost, LineFeatures, WorldLine, exact_features
-from offboard.geometry import euler_to_rot
-from offboard.vision import ExtractorConfig, LineExtractor, PixelFeatureSource
+from offboard.core.camera import CameraConfig
+from offboard.core.features import FeaturesLost, LineFeatures, WorldLine, exact_features
+from offboard.core.geometry import euler_to_rot
+from offboard.core.vision import ExtractorConfig, LineExtractor
+from sim_bridge.harness.pixel_source import PixelFeatureSource
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 LINES = parallel_lines(2, 2.0)  # y = -1 and y = +1, along world x, on the ground z = 0
@@ -283,7 +284,7 @@ def test_pixel_feature_source_refuses_a_target_off_the_ground():
 
 def test_tilted_mount_gives_body_frame_features():
     # camera pitched 20 deg toward the nose and rolled 5 deg: the features are still body-frame h_i, U
-    from offboard.config import Fields
+    from offboard.core.config import Fields
 
     cam = CameraConfig.from_fields(Fields({"mount_rpy_deg": [5.0, 20.0, 0.0], "k1": -0.05}, "camera"))
     pos, R = np.array([0.0, 0.3, -3.0]), euler_to_rot(0.05, -0.3, 0.2)

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from offboard.camera import CameraConfig
-from offboard.features import orient_normal, q2, q2_normalized
-from offboard.geometry import cross, euler_to_rot
-from offboard.vision import DetectedLine, ExtractorConfig, LineExtractor, _percentiles
+from offboard.core.camera import CameraConfig
+from offboard.core.features import orient_normal, q2, q2_normalized
+from offboard.core.geometry import cross, euler_to_rot
+from offboard.core.vision import DetectedLine, ExtractorConfig, LineExtractor, _percentiles
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 LINES = parallel_lines(2, 2.0)

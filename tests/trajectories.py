@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard.control import ControlTarget, ModelParams, control_law, torque_from_tau
-from offboard.features import exact_features
-from offboard.geometry import quat_to_rot
-from offboard.scenario import Scenario
+from offboard.core.control import ControlTarget, ModelParams, control_law, torque_from_tau
+from offboard.core.features import exact_features
+from offboard.core.geometry import quat_to_rot
+from offboard.core.scenario import Scenario
 from sim_bridge.plant import X4Plant
 
 

@@ -1,0 +1,1 @@
+"""Analysis of flight records: replay, report and figures."""

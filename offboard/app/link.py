@@ -1,0 +1,703 @@
+"""An asyncio MAVLink 2 link: connection strings, encode/parse, heartbeat, recording.
+
+Connection strings follow mavutil / MAVProxy:
+
+- ``udpin:HOST:PORT`` (also ``udp:HOST:PORT``): bind and listen; replies go to the last sender, as
+  mavutil does (PX4 SITL's offboard port 14540 is used this way by MAVSDK);
+- ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral local port and read the replies there;
+- ``tcp:HOST:PORT``: connect as a client; ``tcpin:HOST:PORT``: accept one client at a time;
+- a serial device: ``/dev/ttyUSB0``, ``/dev/ttyUSB0,57600`` (MAVProxy), ``/dev/ttyUSB0:57600`` or
+  ``serial:/dev/ttyUSB0:57600``; raw 8N1 through termios, no pyserial needed.
+
+Encoding and parsing are pymavlink's (``pymavlink.dialects.v20.ardupilotmega``, a superset of
+``common``), MAVLink 2 on the way out. Bytes that do not parse (bad magic, bad CRC, truncated
+datagrams) are counted in :class:`LinkStats` and skipped; nothing received can raise out of the link.
+
+Every packet, in and out, is handed to an optional recorder ``recorder(direction, packet, t_wall)``
+with ``direction`` ``"in"`` or ``"out"`` and ``t_wall`` the Unix time in seconds (the I/O edge is the
+one place where the wall clock is used).
+
+With ``loopback_only`` (the default) the link refuses any host that is not a loopback address.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import logging
+import operator
+import os
+import socket
+import struct
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.core.mavlink2 import crc_mcrf4xx, msg_id_bytes, packet
+
+log = logging.getLogger(__name__)
+
+MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+DEFAULT_BAUD = 57600
+
+Recorder = Callable[[str, bytes, float], None]
+Listener = Callable[[Any], None]
+
+
+class LinkError(ValueError):
+    """A connection string that cannot be used; the message names it."""
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    kind: str  # "udpin", "udpout", "tcp", "tcpin" or "serial"
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = DEFAULT_BAUD
+
+    def __str__(self) -> str:
+        if self.kind == "serial":
+            return f"{self.device},{self.baud}"
+        return f"{self.kind}:{self.host}:{self.port}"
+
+
+_NET_KINDS = {"udpin": "udpin", "udp": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpin": "tcpin"}
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def parse_endpoint(url: str, *, loopback_only: bool = True, default_baud: int = DEFAULT_BAUD) -> Endpoint:
+    """Parse a mavutil/MAVProxy connection string (see the module docstring)."""
+    text = url.strip()
+    if not text:
+        raise LinkError("connection string is empty")
+    head, sep, rest = text.partition(":")
+    if sep and head.lower() in _NET_KINDS:
+        kind = _NET_KINDS[head.lower()]
+        host, sep2, port_text = rest.rpartition(":")
+        if not sep2 or not host:
+            raise LinkError(f"connection string {url!r}: expected {head}:HOST:PORT")
+        if host.startswith("[") and host.endswith("]"):
+            host = host[1:-1]
+        try:
+            port = int(port_text)
+        except ValueError:
+            raise LinkError(f"connection string {url!r}: port {port_text!r} is not a number") from None
+        if not 0 <= port <= 65535 or (port == 0 and kind in ("udpout", "tcp")):
+            raise LinkError(f"connection string {url!r}: port {port} out of range")
+        if loopback_only and not is_loopback(host):
+            raise LinkError(f"connection string {url!r}: host {host!r} is not a loopback address (loopback_only)")
+        return Endpoint(kind, host=host, port=port)
+    if head.lower() == "serial" and sep:
+        text = rest
+    elif not text.startswith("/") and not text.upper().startswith("COM"):
+        raise LinkError(
+            f"connection string {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+            "tcpin:HOST:PORT or a serial device path"
+        )
+    device, baud = text, default_baud
+    for separator in (",", ":"):
+        if separator in text:
+            device, _, baud_text = text.rpartition(separator)
+            try:
+                baud = int(baud_text)
+            except ValueError:
+                raise LinkError(f"connection string {url!r}: baud {baud_text!r} is not a number") from None
+            break
+    if baud not in _baud_constants():
+        raise LinkError(f"connection string {url!r}: unsupported baud rate {baud}")
+    return Endpoint("serial", device=device, baud=baud)
+
+
+def _baud_constants() -> dict[int, int]:
+    try:
+        import termios
+    except ImportError:  # pragma: no cover - not on POSIX
+        return {}
+    out = {}
+    for name in dir(termios):
+        if name.startswith("B") and name[1:].isdigit():
+            out[int(name[1:])] = getattr(termios, name)
+    return out
+
+
+@dataclass
+class LinkStats:
+    rx_packets: int = 0
+    tx_packets: int = 0
+    rx_bytes: int = 0
+    tx_bytes: int = 0
+    bad_packets: int = 0  # runs of unparseable bytes / packets failing CRC
+    bad_bytes: int = 0
+    rx_seq_lost: int = 0  # packets missing according to the senders' sequence numbers
+    tx_errors: int = 0  # sends that the OS refused (peer gone, buffer full ...)
+    by_type: dict[str, int] = field(default_factory=dict)
+
+
+class _Wire:
+    """The ``file`` pymavlink's MAVLink object writes into: forwards each packet to the link."""
+
+    def __init__(self, link: MavLink) -> None:
+        self._link = link
+
+    def write(self, buf: bytes) -> None:
+        self._link._write_packet(bytes(buf))
+
+
+class MavLink:
+    """A MAVLink 2 endpoint on an asyncio loop.
+
+    ``link.mav`` is a pymavlink ``MAVLink`` object: ``link.mav.command_long_send(...)`` and friends, or
+    ``link.send(msg)`` for a message built elsewhere, encode and send at once (no queue: the packet is
+    on the wire, or in the kernel's socket buffer, when the call returns).
+    Received messages go to every listener (``add_listener``), synchronously, in arrival order, and to the
+    recorder as they are dispatched. :meth:`hold` stops the dispatch after the current message (later ones
+    are parsed, counted and buffered), :meth:`resume` dispatches the buffered ones in order until a listener
+    holds again: a lockstep app holds an end-of-step marker without seeing what came after it.
+    """
+
+    def __init__(
+        self,
+        url: str | Endpoint,
+        *,
+        sysid: int = 1,
+        compid: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+        recorder: Recorder | None = None,
+        heartbeat_hz: float = 1.0,
+        loopback_only: bool = True,
+    ) -> None:
+        self.endpoint = url if isinstance(url, Endpoint) else parse_endpoint(url, loopback_only=loopback_only)
+        self.sysid, self.compid = sysid, compid
+        self.recorder = recorder
+        self.heartbeat_hz = heartbeat_hz
+        self.stats = LinkStats()
+        self.mav = mavlink.MAVLink(_Wire(self), srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._listeners: list[Listener] = []
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self._transport: asyncio.BaseTransport | None = None
+        self._peer: tuple[str, int] | None = None  # where UDP packets go
+        self._tasks: list[asyncio.Task[None]] = []
+        self._serial_fd: int | None = None
+        self._server: asyncio.AbstractServer | None = None
+        self._closed = False
+        self._held = False
+        self._dispatching = False
+        self._buffered: deque[Any] = deque()  # received while held, not yet dispatched
+        self.connected = asyncio.Event()
+
+    # -- lifecycle --------------------------------------------------------------------------------
+    async def open(self) -> MavLink:
+        loop = asyncio.get_running_loop()
+        ep = self.endpoint
+        if ep.kind == "udpin":
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _UdpProtocol(self), local_addr=(ep.host, ep.port), family=_family(ep.host)
+            )
+            self._transport = transport
+        elif ep.kind == "udpout":
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _UdpProtocol(self),
+                remote_addr=None,
+                local_addr=(_any_local(ep.host), 0),
+                family=_family(ep.host),
+            )
+            self._transport = transport
+            self._peer = (ep.host, ep.port)
+            self.connected.set()
+        elif ep.kind == "tcp":
+            self._tasks.append(asyncio.create_task(self._tcp_client(), name="link-tcp"))
+        elif ep.kind == "tcpin":
+            self._server = await loop.create_server(lambda: _StreamProtocol(self), ep.host, ep.port)
+        elif ep.kind == "serial":
+            self._open_serial(ep)
+        else:  # pragma: no cover - parse_endpoint refuses it
+            raise LinkError(f"unknown link kind {ep.kind}")
+        if self.heartbeat_hz > 0:
+            self._tasks.append(asyncio.create_task(self._heartbeat_loop(), name="link-heartbeat"))
+        return self
+
+    async def close(self) -> None:
+        self._closed = True
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self._tasks.clear()
+        if self._server is not None:
+            self._server.close()
+            with contextlib.suppress(Exception):
+                await self._server.wait_closed()
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._serial_fd is not None:
+            asyncio.get_running_loop().remove_reader(self._serial_fd)
+            os.close(self._serial_fd)
+            self._serial_fd = None
+
+    async def __aenter__(self) -> MavLink:
+        return await self.open()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """The bound (host, port) of a UDP/TCP-server link (for ``udpin:127.0.0.1:0``)."""
+        if self._transport is not None:
+            return self._transport.get_extra_info("sockname")[:2]
+        if self._server is not None and self._server.sockets:
+            return self._server.sockets[0].getsockname()[:2]
+        return None
+
+    # -- receiving --------------------------------------------------------------------------------
+    def add_listener(self, fn: Listener) -> None:
+        self._listeners.append(fn)
+
+    def remove_listener(self, fn: Listener) -> None:
+        with contextlib.suppress(ValueError):
+            self._listeners.remove(fn)
+
+    async def recv_match(
+        self,
+        type: str | set[str] | None = None,
+        *,
+        timeout: float = 1.0,
+        condition: Callable[[Any], bool] | None = None,
+    ) -> Any | None:
+        """The next message of ``type`` (and matching ``condition``) within ``timeout`` s, else None."""
+        types = {type} if isinstance(type, str) else type
+        fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+
+        def listener(msg: Any) -> None:
+            if fut.done() or (types is not None and msg.get_type() not in types):
+                return
+            if condition is None or condition(msg):
+                fut.set_result(msg)
+
+        self.add_listener(listener)
+        try:
+            return await asyncio.wait_for(fut, timeout)
+        except asyncio.TimeoutError:
+            return None
+        finally:
+            self.remove_listener(listener)
+
+    def _feed(self, data: bytes, addr: tuple[str, int] | None = None) -> None:
+        """Bytes from the transport: parse, count, record, dispatch. Never raises."""
+        if addr is not None and self.endpoint.kind == "udpin":
+            if self._peer != addr:
+                self._peer = addr
+                self.connected.set()
+        self.stats.rx_bytes += len(data)
+        good = self._datagram(data) if addr is not None else None
+        if good:  # whole packets of known types (the usual datagram): all good
+            for msg in good:
+                self._count_rx(msg, msg.get_type())
+        else:
+            good = self._parse(data, udp=addr is not None)
+        if self._held or self._buffered:
+            self._buffered.extend(good)
+        else:
+            self._dispatch(good)
+
+    def _parse(self, data: bytes, udp: bool) -> list[Any]:
+        """The good messages in ``data`` through pymavlink's robust parser; counts them and the bad bytes."""
+        try:
+            msgs = self._parser.parse_buffer(data) or []
+        except Exception as exc:  # robust parsing should not raise; never let a packet kill the link
+            log.debug("parser raised %r; resetting the parser", exc)
+            msgs = []
+            self._reset_parser()
+            self.stats.bad_packets += 1
+            self.stats.bad_bytes += len(data)
+        if udp and self._parser.buf_len() > 0:
+            # MAVLink over UDP never splits a packet across datagrams: a leftover is a truncated packet.
+            self.stats.bad_packets += 1
+            self.stats.bad_bytes += self._parser.buf_len()
+            self._reset_parser()
+        good = []
+        for msg in msgs:
+            name = msg.get_type()
+            if name == "BAD_DATA":
+                self.stats.bad_packets += 1
+                self.stats.bad_bytes += len(msg.data)
+                continue
+            if name.startswith("UNKNOWN_"):
+                self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
+            self._count_rx(msg, name)
+            good.append(msg)
+        return good
+
+    def _dispatch(self, msgs: Any) -> None:
+        """Record and hand on each of ``msgs`` (an iterable of good messages); the rest are buffered if a
+        listener holds the link."""
+        now = time.time()
+        recorder = self.recorder
+        listeners = tuple(self._listeners)  # as when the datagram arrived
+        it = iter(msgs)
+        self._dispatching = True
+        try:
+            for msg in it:
+                if recorder is not None:
+                    try:
+                        recorder("in", bytes(msg.get_msgbuf()), now)
+                    except Exception:  # a full disk must not stop the flight
+                        log.exception("recorder failed")
+                for fn in listeners:
+                    try:
+                        fn(msg)
+                    except Exception:
+                        log.exception("link listener %r failed on %s", fn, msg.get_type())
+                if self._held:
+                    self._buffered.extendleft(reversed(list(it)))
+                    return
+        finally:
+            self._dispatching = False
+
+    def hold(self) -> None:
+        """Stop dispatching after the message being dispatched (see the class docstring)."""
+        self._held = True
+
+    def resume(self) -> None:
+        """Dispatch what was buffered while held, in order, until a listener holds again."""
+        self._held = False
+        if self._dispatching:  # called from a listener: the dispatch under way goes on by itself
+            return
+        if self._buffered:  # one dispatch for all of them: it buffers the rest again if a listener holds
+            msgs = list(self._buffered)
+            self._buffered.clear()
+            self._dispatch(msgs)
+
+    def _datagram(self, data: bytes) -> list[Any] | None:
+        """The messages of a datagram of whole, unsigned MAVLink 2 packets of known types (what a MAVLink 2
+        sender puts in one), decoded without pymavlink's byte-by-byte parser (:func:`_decode`: the same
+        message objects); None for anything else (another framing, a signature, an unknown message, a bad
+        CRC, a cut packet): the robust parser then reads the datagram."""
+        out = []
+        i, n = 0, len(data)
+        while i < n:
+            if data[i] != 0xFD or n - i < 12 or data[i + 2] != 0:  # magic, header + CRC, incompat flags
+                return None
+            end = i + 12 + data[i + 1]
+            if end > n:
+                return None
+            msg = _decode(data, i, end)
+            if msg is None:
+                return None
+            out.append(msg)
+            i = end
+        return out
+
+    def _count_rx(self, msg: Any, name: str) -> None:
+        st = self.stats
+        st.rx_packets += 1
+        st.by_type[name] = st.by_type.get(name, 0) + 1
+        header = msg._header  # what get_srcSystem(), get_srcComponent() and get_seq() read
+        key = (header.srcSystem, header.srcComponent)
+        seq = header.seq
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (seq - last - 1) % 256
+            if gap < 128:  # larger "gaps" are reorders/duplicates or a restarted sender
+                st.rx_seq_lost += gap
+        self._last_seq[key] = seq
+
+    def _reset_parser(self) -> None:
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+
+    # -- sending ----------------------------------------------------------------------------------
+    def send(self, msg: Any) -> None:
+        """Encode ``msg`` (a pymavlink message object) with our sysid/compid and sequence, and send it.
+
+        A message without strings is packed by :func:`_pack` (the bytes ``self.mav.send`` would write, in a
+        third of the time: the 250 Hz setpoint and the lockstep echo go this way); the others, and any message
+        when signing, by pymavlink. Unlike pymavlink's, the fast path leaves ``msg`` as it was (no
+        ``_msgbuf``, ``_header`` of the packet stored on it)."""
+        mav = self.mav
+        packer = _PACKERS.get(type(msg), False)
+        if packer is False:
+            packer = _PACKERS[type(msg)] = _Packer.of(type(msg))
+        if packer is None or mav.signing.sign_outgoing:
+            mav.send(msg)
+            return
+        buf = _pack(packer, msg, mav.seq, mav.srcSystem, mav.srcComponent)
+        self._write_packet(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+
+    def _write_packet(self, buf: bytes) -> None:
+        now = time.time()
+        sent = False
+        try:
+            if self._serial_fd is not None:
+                os.write(self._serial_fd, buf)
+                sent = True
+            elif self._transport is None or self._transport.is_closing():
+                pass
+            elif self.endpoint.kind in ("udpin", "udpout"):
+                if self._peer is not None:
+                    self._transport.sendto(buf, self._peer)  # type: ignore[attr-defined]
+                    sent = True
+            else:
+                self._transport.write(buf)  # type: ignore[attr-defined]
+                sent = True
+        except OSError as exc:
+            log.debug("send failed: %r", exc)
+            self.stats.tx_errors += 1
+            return
+        if not sent:  # no peer yet (udpin before the first packet) or not connected
+            self.stats.tx_errors += 1
+            return
+        self.stats.tx_packets += 1
+        self.stats.tx_bytes += len(buf)
+        if self.recorder is not None:
+            try:
+                self.recorder("out", buf, now)
+            except Exception:
+                log.exception("recorder failed")
+
+    def send_heartbeat(self) -> None:
+        self.mav.heartbeat_send(
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+        )
+
+    async def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.heartbeat_hz
+        loop = asyncio.get_running_loop()
+        next_t = loop.time()
+        while True:
+            self.send_heartbeat()
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - loop.time()))
+
+    # -- transports -------------------------------------------------------------------------------
+    async def _tcp_client(self) -> None:
+        loop = asyncio.get_running_loop()
+        ep = self.endpoint
+        while not self._closed:
+            try:
+                _transport, protocol = await loop.create_connection(lambda: _StreamProtocol(self), ep.host, ep.port)
+            except OSError as exc:
+                log.debug("tcp connect to %s failed: %r; retrying", ep, exc)
+                await asyncio.sleep(0.5)
+                continue
+            await protocol.lost
+            self._transport = None
+            self.connected.clear()
+            if not self._closed:
+                await asyncio.sleep(0.2)
+
+    def _open_serial(self, ep: Endpoint) -> None:
+        import termios
+        import tty
+
+        fd = os.open(ep.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            if os.isatty(fd):
+                tty.setraw(fd)
+                attrs = termios.tcgetattr(fd)
+                speed = _baud_constants()[ep.baud]
+                attrs[4] = attrs[5] = speed  # ispeed, ospeed
+                attrs[2] |= termios.CLOCAL | termios.CREAD
+                termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        except Exception:
+            os.close(fd)
+            raise
+        self._serial_fd = fd
+        asyncio.get_running_loop().add_reader(fd, self._serial_readable)
+        self.connected.set()
+
+    def _serial_readable(self) -> None:
+        assert self._serial_fd is not None
+        try:
+            data = os.read(self._serial_fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            log.warning("serial read failed: %r", exc)
+            return
+        if data:
+            self._feed(data)
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: MavLink) -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.link._feed(data, addr[:2])
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable: the peer is not up yet
+        log.debug("udp error: %r", exc)
+
+
+class _StreamProtocol(asyncio.Protocol):
+    def __init__(self, link: MavLink) -> None:
+        self.link = link
+        self.lost: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self.link._transport is not None and self.link.endpoint.kind == "tcpin":
+            self.link._transport.close()  # one client at a time: the newest wins
+        self.link._transport = transport
+        self.link.connected.set()
+
+    def data_received(self, data: bytes) -> None:
+        self.link._feed(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.lost.done():
+            self.lost.set_result(None)
+
+
+class _Layout:
+    """How pymavlink's ``decode`` turns a message type's wire payload into its constructor's arguments."""
+
+    def __init__(self, cls: Any) -> None:
+        self.cls = cls
+        self.crc_extra = bytes((cls.crc_extra,))
+        self.unpack = cls.unpacker.unpack
+        self.unpack_from = cls.unpacker.unpack_from
+        self.size = cls.unpacker.size
+        lengths = cls.lengths
+        self.plain = sum(lengths) == len(lengths)  # no arrays: arguments are the wire fields reordered
+        # per argument: (first wire item, count); count 1 for scalars and strings
+        self.items = [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
+        first = [i for i, _ in self.items]
+        # the arguments of a plain layout in one call (itemgetter of one index returns the item, not a tuple)
+        self.arguments = operator.itemgetter(*first) if len(first) > 1 else lambda t: (t[first[0]],)
+        self.strings = "s" in cls.unpacker.format
+
+
+_LAYOUTS: dict[int, _Layout | None] = {}
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+
+
+def _decode(data: bytes, start: int, end: int) -> Any | None:
+    """pymavlink's ``MAVLink.decode`` for one unsigned MAVLink 2 packet ``data[start:end]`` of a known type,
+    with the layout of each type worked out once: the same message object (fields, header, buffer); None if
+    the type is unknown or the CRC does not match."""
+    buf = bytearray(data[start:end])
+    _magic, mlen, incompat, compat, seq, sysid, compid, id_low, id_high = _HEADER_V2.unpack_from(buf)
+    msg_id = id_low | id_high << 16
+    layout = _LAYOUTS.get(msg_id, False)
+    if layout is False:
+        cls = mavlink.mavlink_map.get(msg_id)
+        layout = _LAYOUTS[msg_id] = _Layout(cls) if cls is not None else None
+    if layout is None:
+        return None
+    crc = buf[-2] | buf[-1] << 8
+    if crc_mcrf4xx(buf[1:-2] + layout.crc_extra) != crc:
+        return None
+    if mlen >= layout.size:
+        t = layout.unpack_from(buf, 10)
+    else:  # MAVLink 2 drops trailing zeros
+        t = layout.unpack(buf[10:-2] + bytes(layout.size - mlen))
+    if layout.plain:
+        args = layout.arguments(t)
+    else:
+        args = [t[i] if n == 1 or isinstance(t[i], bytes) else list(t[i : i + n]) for i, n in layout.items]
+    if layout.strings:
+        args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
+    m = layout.cls(*args)
+    m._signed = False
+    m._msgbuf = buf
+    m._payload = buf[6:-2]
+    m._crc = crc
+    m._header = mavlink.MAVLink_header(msg_id, incompat, compat, mlen, seq, sysid, compid)
+    return m
+
+
+class _Packer:
+    """pymavlink's ``pack`` of one message type without strings: its fields in wire order (arrays spread),
+    the struct of its payload, its id and CRC extra."""
+
+    def __init__(self, cls: Any) -> None:
+        self.fields = operator.attrgetter(*cls.ordered_fieldnames)  # a tuple: two fields or more (``of``)
+        self.arrays = [(i, n) for i, n in enumerate(cls.array_lengths) if n]
+        self.payload = cls.unpacker.pack
+        self.msg_id = msg_id_bytes(cls.id)
+        self.crc_extra = bytes((cls.crc_extra,))
+
+    @classmethod
+    def of(cls, msg_type: type) -> _Packer | None:
+        """The packer of a pymavlink message class; None for one with strings or a single field (or not a
+        dialect class): pymavlink packs those."""
+        if mavlink.mavlink_map.get(getattr(msg_type, "id", None)) is not msg_type:
+            return None
+        fmt = msg_type.unpacker.format
+        if "s" in fmt or "c" in fmt or len(msg_type.ordered_fieldnames) < 2:
+            return None
+        return cls(msg_type)
+
+
+_PACKERS: dict[type, _Packer | None] = {}
+
+
+def _pack(packer: _Packer, msg: Any, seq: int, sysid: int, compid: int) -> bytes:
+    """The unsigned MAVLink 2 packet of ``msg`` as pymavlink's ``MAVLink.send`` makes it (:func:`packet`)."""
+    values = packer.fields(msg)
+    if packer.arrays:  # each array's first n items in its place, as pymavlink's pack lists them
+        spread: list[Any] = []
+        last = 0
+        for i, n in packer.arrays:
+            spread += values[last:i]
+            spread += values[i][:n]
+            last = i + 1
+        spread += values[last:]
+        values = spread
+    return packet(packer.payload(*values), seq, sysid, compid, packer.msg_id, packer.crc_extra)
+
+
+def _family(host: str) -> int:
+    return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
+def _any_local(host: str) -> str:
+    return "::1" if ":" in host else "127.0.0.1" if is_loopback(host) else "0.0.0.0"
+
+
+def message_name(msg_id: int) -> str:
+    """``'HIGHRES_IMU'`` for 105 (for logs and for SET_MESSAGE_INTERVAL configs)."""
+    cls = mavlink.mavlink_map.get(msg_id)
+    return cls.msgname if cls is not None else f"MSG_{msg_id}"
+
+
+def message_id(name: str) -> int:
+    """The numeric id of a message name, e.g. ``message_id('ATTITUDE_QUATERNION') == 31``."""
+    value = getattr(mavlink, f"MAVLINK_MSG_ID_{name.upper()}", None)
+    if value is None:
+        raise LinkError(f"unknown MAVLink message {name!r}")
+    return int(value)
+
+
+def result_name(result: int) -> str:
+    """``'MAV_RESULT_DENIED'`` for 2: how refusals are reported."""
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else f"MAV_RESULT({result})"

@@ -1,0 +1,213 @@
+"""The ``offboard`` command line. Each sub-command is a thin edge over pure code."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from offboard.cli.fly import FLY_LOCKSTEP_LEAD
+from offboard.core.config import ConfigError
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from offboard.analysis.plots import trajectory_figure
+    from offboard.cli.analysis import progress_bar
+    from offboard.core.scenario import load_scenario
+    from offboard.core.steady_state import drag_steady_pitch, drag_steady_speed
+    from sim_bridge.harness.inprocess import LOG_COLUMNS, run_scenario, summarize
+
+    sc = load_scenario(args.scenario)
+    if args.estimator or args.features:
+        sc = sc.with_sensing(estimator=args.estimator, features=args.features)
+    out = Path(args.out or Path("runs") / sc.name)
+    out.mkdir(parents=True, exist_ok=True)
+    wall = time.monotonic()
+    result = run_scenario(sc, duration=args.duration, progress=progress_bar(sc.name))
+    wall = time.monotonic() - wall
+    summary = summarize(result)
+    summary["wall_time_s"] = wall
+    setpoint = None
+    if sc.perturbations.drag is not None:
+        v_pred = drag_steady_speed(sc.setpoint.speed, float(sc.perturbations.drag[0]), sc.gains, sc.vehicle.mass)
+        summary["steady_state_analysis"] = {
+            "predicted_speed": v_pred,
+            "predicted_pitch_rad": drag_steady_pitch(v_pred, float(sc.perturbations.drag[0]), sc.vehicle.mass,
+                                                     sc.vehicle.gravity),
+            "speed_error_relative": summary["steady_state_mean"]["v_forward"] / v_pred - 1.0,
+        }
+        setpoint = {"speed": sc.setpoint.speed, "predicted_speed": v_pred}
+    with open(out / "trajectory.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(LOG_COLUMNS)
+        writer.writerows(np.round(result.log, 9).tolist())
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    columns = {name: result.column(name) for name in LOG_COLUMNS}
+    trajectory_figure(columns, f"{sc.name}: {sc.description}", out / "figure.png", setpoint)
+    _print_summary(summary, out)
+    return 0
+
+
+def _print_summary(s: dict, out: Path) -> None:
+    ss = s["steady_state_mean"]
+    conv = s["convergence_time_s"]
+    print(f"scenario {s['scenario']}: {s['duration_s']:.1f} s simulated in {s['wall_time_s']:.1f} s")
+    print(f"  |delta1|: {s['delta1_initial']:.4f} -> {s['delta1_final']:.2e}; "
+          f"1 % convergence at {'never' if conv is None else f'{conv:.2f} s'}")
+    print(f"  steady state (last third): lateral offset {s['steady_state_lateral_offset_m']:+.4f} m, "
+          f"height error {s['steady_state_height_error_m']:+.4f} m, v_forward {ss['v_forward']:.4f} m/s, "
+          f"roll {np.degrees(ss['roll']):+.3f} deg, pitch {np.degrees(ss['pitch']):+.3f} deg")
+    if "steady_state_analysis" in s:
+        a = s["steady_state_analysis"]
+        print(f"  drag analysis: v = {a['predicted_speed']:.4f} m/s, pitch {np.degrees(a['predicted_pitch_rad']):+.3f} "
+              f"deg (simulated speed {100 * a['speed_error_relative']:+.2f} %)")
+    print(f"  rotor thrusts {s['rotor_thrust_min_N']:.3f} .. {s['rotor_thrust_max_N']:.3f} N "
+          f"(limits {s['rotor_limits']}, within: {s['rotors_within_limits']}); "
+          f"Lyapunov monotone: {s['lyapunov_monotone']}")
+    print(f"  wrote {out / 'trajectory.csv'}, {out / 'summary.json'}, {out / 'figure.png'}")
+
+
+def cmd_region(args: argparse.Namespace) -> int:
+    from offboard.analysis.plots import region_figure
+    from offboard.core.region import h_max_estimate, region_grid
+    from offboard.core.scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    g, t = sc.gains, sc.target
+    half = 0.5 * (t.count - 1) * t.spacing
+    extent = max(8.0, 2.0 * half + 4.0)
+    y = np.linspace(-extent, extent, args.resolution)
+    z = np.linspace(t.center[2] - extent, t.center[2] + 1.0, args.resolution)
+    grid = region_grid(sc.lines, y, z, g.lambda_min, g.lambda_max)
+    points = np.array([[ln.point @ t.across, ln.point[2]] for ln in sc.lines])
+    trajectory = None
+    if args.trajectory:
+        data = np.genfromtxt(args.trajectory, delimiter=",", names=True)
+        trajectory = np.column_stack((data["y"], data["z"]))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    region_figure(grid, points, g.lambda_min, g.lambda_max, out, trajectory)
+    est = h_max_estimate(t.spacing, g.lambda_min)
+    print(f"(68) estimate: h_max = {est:.3f} m for r = {t.spacing} m, lambda_min = {g.lambda_min} 1/m")
+    print(f"grid ({args.resolution}x{args.resolution}): Upsilon reaches {grid.max_height(t.center[2]):.3f} m "
+          "above the target plane")
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from offboard.cli.fly import fly
+
+    return fly(args.scenario, mode=args.mode, estimator=args.estimator, lockstep=args.speed is None,
+               speed=args.speed or 1.0, duration=args.duration, records=Path(args.out), api_port=args.api_port,
+               status=not args.quiet, lockstep_lead=args.lockstep_lead, cpus=args.cpus)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from offboard.cli.fly import run
+
+    return run(args.connect, args.camera, args.scenario, mode=args.mode, estimator=args.estimator,
+               duration=args.duration, records=Path(args.out), link_config=args.config,
+               camera_latency=args.camera_latency)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from sim_bridge.__main__ import main as sim_main
+
+    return int(sim_main(args.sim_args, prog="offboard sim") or 0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="offboard",
+        description="Image-based visual servoing of a multirotor on parallel lines (Mahony & Hamel), over MAVLink.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="fly a scenario in-process (no MAVLink) and write its figures")
+    p.add_argument("--scenario", required=True, help="scenario name in configs/ or a .toml path")
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--out", default=None, help="output folder (default: runs/SCENARIO)")
+    p.add_argument("--estimator", choices=("truth", "ekf"), default=None,
+                   help="state estimate: the truth (plus the scenario's attitude noise) or sensors + EKF")
+    p.add_argument("--features", choices=("exact", "pixels"), default=None,
+                   help="image features: exact geometry or rendered frames + extractor")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("region", help="draw Fig. 6 (the region Upsilon) and print the (68) estimate")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--resolution", type=int, default=161, help="grid points per axis")
+    p.add_argument("--trajectory", default=None, help="trajectory.csv of a run to overlay")
+    p.set_defaults(func=cmd_region)
+
+    p = sub.add_parser("fly", help="the main job: start the built-in simulator and fly a scenario from its camera")
+    p.add_argument("--scenario", default="paper_ideal_pixels", help="a scenario with a [camera] (default: %(default)s)")
+    p.add_argument("--mode", choices=("rates", "torque"), default="rates",
+                   help="setpoints: body rates + thrust (PX4/ArduPilot standard) or torque + thrust (built-in sim)")
+    p.add_argument("--estimator", choices=("ekf", "telemetry"), default="ekf",
+                   help="our EKF on the sim's sensor models, or the vehicle's own estimate")
+    p.add_argument("--speed", type=float, default=None,
+                   help="run the sim in real time times SPEED instead of lockstep")
+    p.add_argument("--lockstep-lead", type=int, choices=(0, 1), default=FLY_LOCKSTEP_LEAD,
+                   help="lockstep: blocks the sim runs ahead of the app's answers, 1 = sim and app in parallel, "
+                        "setpoints act one 4 ms block later (default: %(default)s; docs/sim.md, Clock)")
+    p.add_argument("--cpus", choices=("apart", "shared"), default="apart",
+                   help="lockstep: the sim and the app pinned to separate CPUs (Linux, 2 or more), or scheduled as the "
+                        "system likes (default: %(default)s)")
+    p.add_argument("--duration", type=float, default=None, help="servo seconds (default: [app] servo_duration)")
+    p.add_argument("--out", default="runs", help="where run folders are created (default: %(default)s)")
+    p.add_argument("--api-port", type=int, default=None,
+                   help="UDP port of the offboard API link (default 14540, PX4 SITL's; 0 = any free port)")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.set_defaults(func=cmd_fly)
+
+    p = sub.add_parser("run", help="fly against an autopilot (PX4, ArduPilot, the built-in sim)")
+    p.add_argument("--connect", required=True,
+                   help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device")
+    p.add_argument("--camera", required=True,
+                   help="sim:PORT (the built-in simulator's camera stream), a video file, or a live camera: a device "
+                        "index (0) or a URL (rtsp://...), stamped on the vehicle clock measured with TIMESYNC")
+    p.add_argument("--camera-latency", type=float, default=0.0, metavar="S",
+                   help="live camera: seconds from exposure to frame arrival, subtracted from its stamp (default 0)")
+    p.add_argument("--scenario", default="paper_ideal_pixels", help="target, gains, vehicle and camera")
+    p.add_argument("--config", default="link", help="link/app/failsafe config (default: configs/link.toml)")
+    p.add_argument("--mode", choices=("rates", "torque"), default="rates")
+    p.add_argument("--estimator", choices=("ekf", "telemetry"), default="ekf")
+    p.add_argument("--duration", type=float, default=None, help="servo seconds")
+    p.add_argument("--out", default="runs")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("sim", help="the built-in X4 as a MAVLink vehicle (same arguments as python -m sim_bridge)",
+                       add_help=False)
+    p.add_argument("sim_args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_sim)
+
+    from offboard.cli.analysis import add_subcommands
+
+    add_subcommands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"offboard: config error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("offboard: interrupted", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        print(f"offboard: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

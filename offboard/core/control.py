@@ -1,0 +1,469 @@
+"""The IBVS backstepping controller of Section III (primary task (18)-(46), secondary task (47)-(57)).
+
+Everything here is pure: the control law is :func:`control_law`, a function of the measured image
+features, the state estimate ``(R, V, Omega)`` and the dynamic-extension state ``(T, dT/dt)``;
+:class:`IbvsController` wraps it for sampled use (it owns ``(T, dT/dt)`` and integrates ``T'' = f``
+between calls, using the time stamps it is given).
+
+Corrections to the printed equations are derived in docs/paper-notes.md; the note number is given
+beside the code. The thrust direction is ``F = E3`` (body z, X4), the secondary reference ``F2 = E1``
+(67).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from offboard.core.config import Fields
+from offboard.core.features import FeaturesLost, LineFeatures
+from offboard.core.geometry import cross
+
+E1 = np.array([1.0, 0.0, 0.0])
+E3 = np.array([0.0, 0.0, 1.0])
+THRUST_AXIS = E3  # bold F: the body direction of the thrust, (60)
+YAW_REFERENCE = E1  # bold F2, (67)
+
+
+# -- gains and the Lyapunov conditions -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Gains:
+    k1: float  # kg m/s, (24)
+    k2: float  # 1/m, (27)
+    k3: float  # kg/s, (30)
+    k4: float  # kg/s, (42)
+    l2: float  # 1/s, (27)
+    l3: float  # 1/s, (30)
+    l4: float  # 1/s, (42)
+    c1: float  # 1/s, (53)
+    c2: float  # 1/s, (57)
+    lambda_min: float  # 1/m, (17): lower bound of the eigenvalues of Q on the region
+    lambda_max: float  # 1/m, (17): upper bound
+
+    @classmethod
+    def from_fields(cls, f: Fields) -> Gains:
+        values = {name: f.float(name, gt=0.0) for name in ("k1", "k2", "k3", "k4", "l2", "l3", "l4", "c1", "c2")}
+        lam_min = f.float("lambda_min", gt=0.0)
+        lam_max = f.float("lambda_max", gt=lam_min)
+        f.done()
+        gains = cls(**values, lambda_min=lam_min, lambda_max=lam_max)
+        problem = lemma_3_3_violation(gains)
+        if problem:
+            raise f.section_error(problem)
+        return gains
+
+
+def sigma_block(gains: Gains, lam: float) -> np.ndarray:
+    """The 4x4 block of the corrected Sigma of Lemma 3.3 for one eigenvalue ``lam`` of Q.
+
+    Note 5: summing (26), S3' and (46) gives ``-m dL/dt = X^T Sigma X`` with, for the delta part,
+    ``S11 = k1 Q, S22 = k1 (k2 I - Q), S33 = k3 I, S44 = k4 I, S13 = S23 = S14 = -k1 Q / 2`` and
+    ``S24 = +k1 (k2 I - Q) / 2``; the eta part is ``diag(m l2, m l3, m l4)``. Every block is a
+    polynomial in Q, so Sigma > 0 iff this block is > 0 for every eigenvalue of Q.
+    """
+    k1, k2, k3, k4 = gains.k1, gains.k2, gains.k3, gains.k4
+    a, b = k1 * lam, k1 * (k2 - lam)
+    return np.array(
+        [
+            [a, 0.0, -a / 2, -a / 2],
+            [0.0, b, -a / 2, b / 2],
+            [-a / 2, -a / 2, k3, 0.0],
+            [-a / 2, b / 2, 0.0, k4],
+        ]
+    )
+
+
+def sigma_matrix(gains: Gains, Q: np.ndarray, mass: float) -> np.ndarray:
+    """The full 15x15 Sigma for ``X = (delta1..delta4, eta2..eta4)`` (note 5)."""
+    k1, k2, k3, k4 = gains.k1, gains.k2, gains.k3, gains.k4
+    eye = np.eye(3)
+    b = k1 * (k2 * eye - Q)
+    h = -0.5 * k1 * Q
+    blocks = [
+        [k1 * Q, 0 * eye, h, h],
+        [0 * eye, b, h, 0.5 * b],
+        [h, h, k3 * eye, 0 * eye],
+        [h, 0.5 * b, 0 * eye, k4 * eye],
+    ]
+    s = np.zeros((15, 15))
+    s[:12, :12] = np.block(blocks)
+    s[12:, 12:] = np.diag([mass * gains.l2, mass * gains.l3, mass * gains.l4])
+    return s
+
+
+def lemma_3_3_violation(gains: Gains) -> str | None:
+    """Why the gains fail Lemma 3.3 on ``lambda_min <= lambda(Q) <= lambda_max``, or None.
+
+    The block is affine in ``lam``, and the set of ``lam`` where an affine symmetric matrix is
+    positive definite is an interval, so checking both ends is exact.
+    """
+    if gains.k2 <= gains.lambda_max:
+        return f"k2 = {gains.k2} must exceed lambda_max = {gains.lambda_max} (27)"
+    for lam in (gains.lambda_min, gains.lambda_max):
+        eig = float(np.linalg.eigvalsh(sigma_block(gains, lam)).min())
+        if eig <= 0.0:
+            return (
+                f"Sigma of Lemma 3.3 is not positive definite at lambda(Q) = {lam}: smallest eigenvalue "
+                f"{eig:.4g} with k1={gains.k1}, k2={gains.k2}, k3={gains.k3}, k4={gains.k4} "
+                "(raise k3/k4 or lower k1, see docs/paper-notes.md note 5)"
+            )
+    return None
+
+
+# -- the control law -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControlTarget:
+    """What the task asks for: the goal image and the forward speed.
+
+    With ``ramp_time > 0`` the goal image moves from ``q_start_world`` (the image seen when servoing
+    starts, at ``t0``) to ``q_star_world`` along a C3 smoothstep: a reference governor that keeps
+    delta1, and with it the initial torque demand, small (docs/paper-notes.md, note 8). Once the ramp
+    is over the goal is fixed in the world and Lemma 3.3 applies unchanged.
+    """
+
+    q_star_world: np.ndarray  # q* in the world frame (fixed in the world, Section II)
+    v_d: float  # desired speed along U, m/s (constant: dv_d/dt = 0 in (27))
+    ramp_time: float = 0.0  # s; 0 = the paper's fixed goal
+    q_start_world: np.ndarray | None = None
+    t0: float = 0.0
+
+    def started(self, t0: float, q_start_world: np.ndarray) -> ControlTarget:
+        return replace(self, t0=t0, q_start_world=np.asarray(q_start_world, dtype=float))
+
+    def goal(self, t: float) -> np.ndarray:
+        """q*(t) in the world frame."""
+        if self.ramp_time <= 0.0 or self.q_start_world is None:
+            return self.q_star_world
+        x = min(max((t - self.t0) / self.ramp_time, 0.0), 1.0)
+        s = x**4 * (35.0 - 84.0 * x + 70.0 * x**2 - 20.0 * x**3)
+        return self.q_start_world + s * (self.q_star_world - self.q_start_world)
+
+
+@dataclass(frozen=True)
+class PrimaryErrors:
+    delta1: np.ndarray
+    delta2: np.ndarray
+    delta3: np.ndarray
+    delta4: np.ndarray
+    eta2: float
+    eta3: float
+    eta4: float
+
+    @property
+    def lyapunov(self) -> float:
+        """``L = S_{1,2} + S_3 + S_4``, (25), (32), (45)."""
+        d = (self.delta1, self.delta2, self.delta3, self.delta4)
+        return 0.5 * (sum(float(x @ x) for x in d) + self.eta2**2 + self.eta3**2 + self.eta4**2)
+
+    def stacked(self) -> np.ndarray:
+        """``X = (delta1, ..., delta4, eta2, ..., eta4)`` of Lemma 3.3."""
+        return np.concatenate((self.delta1, self.delta2, self.delta3, self.delta4, [self.eta2, self.eta3, self.eta4]))
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    mass: float
+    gravity: float
+    inertia: np.ndarray
+
+
+# The law is some forty small expressions in 3-vectors per step: it evaluates them on Python floats (lists of
+# three), where numpy's per-call overhead on 3-vectors would be 10-20x the arithmetic; the IEEE double
+# operations are the same. The public functions take and return numpy arrays.
+Vec3 = list[float]
+
+
+def _cross(a: Vec3, b: Vec3) -> Vec3:
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _dot(a: Vec3, b: Vec3) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _transposed_times(r: list[Vec3], x: Vec3) -> Vec3:
+    """``R^T x`` for ``R`` as nested lists (rows)."""
+    return [r[0][i] * x[0] + r[1][i] * x[1] + r[2][i] * x[2] for i in range(3)]
+
+
+def _times(m: list[Vec3], x: Vec3) -> Vec3:
+    """``M x`` for ``M`` as nested lists (rows)."""
+    return [_dot(row, x) for row in m]
+
+
+_F = THRUST_AXIS.tolist()
+_F2 = YAW_REFERENCE.tolist()
+_E3 = E3.tolist()
+
+
+def _thrust_force(thrust: float, r: list[Vec3], p: ModelParams) -> Vec3:
+    mg = p.mass * p.gravity
+    return [-thrust * f + mg * g for f, g in zip(_F, _transposed_times(r, _E3))]  # (5)/(60)
+
+
+def _thrust_force_rate(thrust: float, thrust_rate: float, omega: Vec3) -> Vec3:
+    return [-thrust_rate * f - thrust * w for f, w in zip(_F, _cross(omega, _F))]  # D(F)
+
+
+def thrust_force(thrust: float, rotation: np.ndarray, p: ModelParams) -> np.ndarray:
+    """Eq. (5)/(60): ``F = -T F + m g R^T E3`` (body frame, the model's force, no drag)."""
+    return np.array(_thrust_force(float(thrust), rotation.tolist(), p))
+
+
+def thrust_force_rate(thrust: float, thrust_rate: float, omega: np.ndarray) -> np.ndarray:
+    """``D(F) = dF/dt + Omega x F`` (the world-frame rate of F, in the body frame).
+
+    Gravity is fixed in the world, so only the thrust term moves: ``D(F) = -dT/dt F - T Omega x F``.
+    This gives ``d/dt(F x U) + Omega x (F x U) = D(F) x U`` and ``d/dt(F^T U) = U^T D(F)`` (note 3).
+    """
+    return np.array(_thrust_force_rate(float(thrust), float(thrust_rate), np.asarray(omega, dtype=float).tolist()))
+
+
+def _primary_errors(
+    delta1: Vec3,
+    U: Vec3,
+    r: list[Vec3],
+    velocity: Vec3,
+    omega: Vec3,
+    thrust: float,
+    thrust_rate: float,
+    gains: Gains,
+    target: ControlTarget,
+    p: ModelParams,
+) -> tuple[Vec3, Vec3, Vec3, float, float, float]:
+    """``(delta2, delta3, delta4, eta2, eta3, eta4)`` on floats (see :func:`primary_errors`)."""
+    k1, k2, k3, l2, l3 = gains.k1, gains.k2, gains.k3, gains.l2, gains.l3
+    m = p.mass
+    force = _thrust_force(thrust, r, p)
+    force_rate = _thrust_force_rate(thrust, thrust_rate, omega)
+    c2, c3, c4 = m / k1, m / (k1**2 * k2), m**2 / (k1**2 * k2 * (k1 * k2 + k3))
+    delta2 = [c2 * a - d for a, d in zip(_cross(velocity, U), delta1)]  # (24)
+    delta3 = [c3 * a + d for a, d in zip(_cross(force, U), delta2)]  # (28)
+    delta4 = [c4 * a + d for a, d in zip(_cross(force_rate, U), delta3)]  # (31)
+    eta2 = m * (_dot(U, velocity) - target.v_d)  # (18)
+    eta3 = _dot(force, U) / l2 + eta2  # (29)
+    eta4 = _dot(U, force_rate) / (l2 * (l2 + l3)) + eta3  # (31), corrected l2 factor (note 4)
+    return delta2, delta3, delta4, eta2, eta3, eta4
+
+
+def primary_errors(
+    delta1: np.ndarray,
+    U: np.ndarray,
+    rotation: np.ndarray,
+    velocity: np.ndarray,
+    omega: np.ndarray,
+    thrust: float,
+    thrust_rate: float,
+    gains: Gains,
+    target: ControlTarget,
+    p: ModelParams,
+) -> PrimaryErrors:
+    d2, d3, d4, eta2, eta3, eta4 = _primary_errors(
+        _floats(delta1), _floats(U), rotation.tolist(), _floats(velocity), _floats(omega), float(thrust),
+        float(thrust_rate), gains, target, p,
+    )  # fmt: skip
+    return PrimaryErrors(np.asarray(delta1, dtype=float), np.array(d2), np.array(d3), np.array(d4), eta2, eta3, eta4)
+
+
+def _floats(v: np.ndarray) -> Vec3:
+    return np.asarray(v, dtype=float).tolist()
+
+
+@dataclass(frozen=True)
+class SecondaryErrors:
+    sigma1: np.ndarray  # (48)
+    sigma2: float  # (53)
+    Y: np.ndarray  # (51)
+
+
+_Y = _cross(_F2, _F)  # (51)
+
+
+def _secondary_errors(q2_0: Vec3, omega: Vec3, gains: Gains) -> tuple[Vec3, float]:
+    """``(sigma1, sigma2)`` on floats (see :func:`secondary_errors`)."""
+    sigma1 = [q - f2 for q, f2 in zip(q2_0, _F2)]  # (48)
+    sigma2 = _dot(_F, omega) / gains.c1 + _dot(_Y, sigma1)  # (53)
+    return sigma1, sigma2
+
+
+def secondary_errors(q2_0: np.ndarray, omega: np.ndarray, gains: Gains) -> SecondaryErrors:
+    sigma1, sigma2 = _secondary_errors(_floats(q2_0), _floats(omega), gains)
+    return SecondaryErrors(np.array(sigma1), sigma2, np.array(_Y))
+
+
+@dataclass(frozen=True)
+class LawOutput:
+    tau: np.ndarray  # angular acceleration demand, rad/s^2, (38)
+    f: float  # second derivative of the thrust, N/s^2 (dynamic extension)
+    w1: np.ndarray  # (42)
+    w2: float  # (42)
+    primary: PrimaryErrors
+    secondary: SecondaryErrors
+
+
+def control_law(
+    features: LineFeatures,
+    rotation: np.ndarray,
+    velocity: np.ndarray,
+    omega: np.ndarray,
+    thrust: float,
+    thrust_rate: float,
+    gains: Gains,
+    target: ControlTarget,
+    p: ModelParams,
+) -> LawOutput:
+    """Primary (41)-(42) and secondary (57) inputs ``(tau, f)`` for the current measurements."""
+    if thrust <= 1e-6:
+        raise ValueError(f"thrust T = {thrust} <= 0: the backstepping law needs T > 0 (Section III-A)")
+    k1, k2, k3, k4 = gains.k1, gains.k2, gains.k3, gains.k4
+    l2, l3, l4 = gains.l2, gains.l3, gains.l4
+    m = p.mass
+    thrust, thrust_rate = float(thrust), float(thrust_rate)
+    r = rotation.tolist()
+    V, W = _floats(velocity), _floats(omega)
+    U = _floats(features.U)
+    q_star_body = _transposed_times(r, _floats(target.goal(features.t)))  # q* is fixed in the world (Section II)
+    q = features.h.sum(axis=0).tolist()  # q = sum h_i, (10)
+    delta1 = [a - b for a, b in zip(q_star_body, q)]  # (11)
+    delta2, delta3, delta4, eta2, eta3, eta4 = _primary_errors(
+        delta1, U, r, V, W, thrust, thrust_rate, gains, target, p
+    )
+
+    # (42): intermediary inputs; w2 with the l2 factors of the corrected (31) (note 4)
+    c_w1, k12, k1234 = k1**2 * k2 * (k1 * k2 + k3) / m**3, k1 * k2, k1 * k2 + k3 + k4
+    w1 = [c_w1 * (m * a - k12 * d3 - k1234 * d4) for a, d3, d4 in zip(_cross(W, delta3), delta3, delta4)]
+    w2 = l2 * (l2 + l3) * (l2 * eta2 - l2 * eta3 - (l2 + l3 + l4) * eta4)
+
+    # (39)-(41), corrected (note 3). With D(x) = dx/dt + Omega x x (the world-frame rate, in the body),
+    # (35)-(36) read w1 = D(D(F)) x U - Omega x (D(F) x U) and w2 = U^T D(D(F)), so
+    #   D(D(F)) = U w2 + U x (w1 + Omega x (D(F) x U)) = -(f F + 2 dT Omega x F + T tau x F + T Omega x (Omega x F))
+    d3 = _cross(_thrust_force_rate(thrust, thrust_rate, W), U)  # D3 = d/dt(F x U) + Omega x (F x U)
+    u_cross = _cross(U, [a + b for a, b in zip(w1, _cross(W, d3))])
+    d2_force = [u * w2 + c for u, c in zip(U, u_cross)]
+    omega_f = _cross(W, _F)
+    b = [-d - 2.0 * thrust_rate * a - thrust * c for d, a, c in zip(d2_force, omega_f, _cross(W, omega_f))]
+    # b = f F + T tau x F (66, corrected: (T tau2, -T tau1, f) for F = E3); solve for f and pi_F tau
+    f = _dot(_F, b)
+    tau_perp = [c / thrust for c in _cross(_F, b)]
+
+    # (57): the free component F^T tau drives the secondary task
+    sigma1, sigma2 = _secondary_errors(U, W, gains)
+    c1, c2 = gains.c1, gains.c2
+    f_omega = _dot(_F, W)
+    pi_f_omega = [w - fi * f_omega for w, fi in zip(W, _F)]  # pi_F Omega
+    tau_axial = (
+        c1 * _dot(_Y, _cross(W, sigma1))
+        - c1 * _dot(_Y, _cross(_F2, pi_f_omega))
+        - c1 * (c1 * _dot(_Y, _Y) + c2) * sigma2
+    )
+    tau = np.array([t + tau_axial * fi for t, fi in zip(tau_perp, _F)])
+    primary = PrimaryErrors(np.array(delta1), np.array(delta2), np.array(delta3), np.array(delta4), eta2, eta3, eta4)
+    return LawOutput(tau, f, np.array(w1), w2, primary, SecondaryErrors(np.array(sigma1), sigma2, np.array(_Y)))
+
+
+def torque_from_tau(tau: np.ndarray, omega: np.ndarray, inertia: np.ndarray) -> np.ndarray:
+    """Invert (37): ``Gamma = I tau + Omega x I Omega``."""
+    i, w = inertia.tolist(), _floats(omega)
+    return np.array([a + b for a, b in zip(_times(i, _floats(tau)), _cross(w, _times(i, w)))])
+
+
+# -- sampled controller ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StateInput:
+    """The state estimate the controller needs (Remark 3.1)."""
+
+    t: float
+    rotation: np.ndarray  # R, body -> world
+    velocity: np.ndarray  # V, body, m/s
+    omega: np.ndarray  # Omega, body, rad/s
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    t: float
+    thrust: float  # T to apply now, N
+    thrust_rate: float  # dT/dt, N/s
+    tau: np.ndarray  # angular acceleration demand, rad/s^2
+    torque: np.ndarray  # Gamma, N m, (37) inverted
+    status: str  # "servo", "hold" (features lost: level hover), "init"
+    law: LawOutput | None = None
+
+
+@dataclass
+class HoldGains:
+    """Level-hover fallback when the features are lost: attitude PD and a critically damped thrust."""
+
+    attitude: float = 4.0  # 1/s^2
+    rate: float = 4.0  # 1/s
+    thrust: float = 4.0  # 1/s
+
+
+@dataclass
+class IbvsController:
+    """Sampled use of :func:`control_law`: owns the dynamic extension ``T'' = f``.
+
+    ``update`` integrates ``(T, dT/dt)`` exactly under the previous ``f`` from the previous time stamp
+    to this one, then evaluates the law. Features older than ``feature_timeout`` or a
+    :class:`FeaturesLost` result switch to the level-hover fallback until features come back.
+    """
+
+    gains: Gains
+    target: ControlTarget
+    model: ModelParams
+    feature_timeout: float = 0.5
+    hold: HoldGains = field(default_factory=HoldGains)
+
+    def __post_init__(self) -> None:
+        self.reset(self.model.mass * self.model.gravity)
+
+    def reset(self, thrust: float, thrust_rate: float = 0.0, t: float | None = None) -> None:
+        self.thrust = float(thrust)
+        self.thrust_rate = float(thrust_rate)
+        self._f = 0.0
+        self._t = t
+        self._features: LineFeatures | None = None
+
+    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> ControlOutput:
+        if self._t is not None:
+            dt = state.t - self._t
+            if dt < 0.0:
+                raise ValueError(f"time went backwards: {self._t} -> {state.t}")
+            self.thrust += self.thrust_rate * dt + 0.5 * self._f * dt * dt
+            self.thrust_rate += self._f * dt
+        self._t = state.t
+        if isinstance(features, LineFeatures):
+            self._features = features
+            if self.target.ramp_time > 0.0 and self.target.q_start_world is None:
+                self.target = self.target.started(features.t, state.rotation @ features.h.sum(axis=0))
+        fresh = self._features is not None and state.t - self._features.t <= self.feature_timeout
+        if fresh and self.thrust > 1e-6:
+            law = control_law(
+                self._features, state.rotation, state.velocity, state.omega,
+                self.thrust, self.thrust_rate, self.gains, self.target, self.model,
+            )  # fmt: skip
+            self._f = law.f
+            tau, status = law.tau, "servo"
+        else:
+            law = None
+            tau, self._f = self._hold(state)
+            status = "hold"
+        torque = torque_from_tau(tau, state.omega, self.model.inertia)
+        return ControlOutput(state.t, self.thrust, self.thrust_rate, tau, torque, status, law)
+
+    def _hold(self, state: StateInput) -> tuple[np.ndarray, float]:
+        """Level the airframe and bring T to the hover thrust (no yaw or position control)."""
+        g_body = state.rotation.T @ E3  # world down, in the body
+        tilt = cross(E3, g_body)  # small-angle tilt error: rotate body z back onto the world down
+        tau = self.hold.attitude * tilt - self.hold.rate * state.omega
+        tau[2] = -self.hold.rate * state.omega[2]
+        hover = self.model.mass * self.model.gravity / max(float(g_body[2]), 0.5)
+        k = self.hold.thrust
+        f = -(k**2) * (self.thrust - hover) - 2.0 * k * self.thrust_rate
+        return tau, f

@@ -1,0 +1,158 @@
+"""One control step of the offboard app, pure: the same code makes the app's setpoints and their replay.
+
+:class:`ControlStep` turns (estimate, mission control mode, latest features, telemetry position and
+velocity, hold position, hover throttle, vehicle time) into the controller or hold output, the setpoint
+and its MAVLink message. No I/O, no asyncio, no clock: every input is an argument; the only state is
+what a step must carry to the next one (the take-off/hold law's, whether the controller has been reset
+for this servo phase, the last output, error counters).
+
+- ``mode == "idle"`` or no estimate: the idle setpoint (zero rates / thrust);
+- ``"servo"``: ``controller.update(estimate, features)`` (reset once when servo starts, from the thrust
+  of the last output); if it fails, the hold law this step (the caller decides when to failsafe);
+- ``"takeoff"``: :class:`offboard.core.takeoff.PoseHold` to the mission's start pose;
+- ``"hover"``: :class:`PoseHold` at ``hold_position`` (the telemetry position when None);
+- a setpoint the conversion refuses: the hover hold instead, or no setpoint at all.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from offboard.core.geometry import cross, rot_to_euler
+from offboard.core.setpoints import SetpointError, hold_setpoint, setpoint, setpoint_message
+from offboard.core.takeoff import PoseHold
+
+CONTROLLER_OUTPUT_FIELDS = ("t", "thrust", "tau", "torque")
+
+
+@dataclass
+class StepResult:
+    output: Any  # controller / hold output, or None (idle)
+    setpoint: Any  # RatesSetpoint | TorqueSetpoint | None (refused)
+    message: Any  # the pymavlink message, or None (nothing to send)
+    stamp: float  # vehicle time the message carries, s
+    error: str = ""
+    controller_ran: bool = False  # the controller was asked (servo) ...
+    controller_error: BaseException | None = None  # ... and failed with this
+    setpoint_refused: bool = False  # the output made no valid setpoint (``error`` says why); the hover hold's instead
+
+
+class ControlStep:
+    """The app's control step (see the module docstring). ``settings`` is an ``offboard.app.app.AppSettings``
+    (``setpoints``, ``inertia``, ``hold_gains``, ``mission.start_position``/``start_yaw``, ``link`` targets)."""
+
+    def __init__(self, settings: Any, controller: Any) -> None:
+        self.settings = settings
+        self.controller = controller
+        sp = settings.setpoints
+        self.pose_hold = PoseHold(sp.mass, sp.gravity, settings.inertia, replace(settings.hold_gains, k_rate=1.0))
+        self.k_rate = 1.0 / sp.rate_lead_time  # per axis: the rates setpoint is then exactly w_d
+        self.servo_started = False
+        self.last_output: Any = None
+        self.controller_errors = 0
+        self.setpoint_errors = 0
+
+    def restart_servo(self) -> None:
+        """The next servo step resets the controller (the mission entered SERVO)."""
+        self.servo_started = False
+
+    def step(
+        self,
+        est: Any,
+        mode: str,
+        features: Any,
+        position: np.ndarray | None,
+        velocity_ned: np.ndarray | None,
+        hold_position: np.ndarray | None,
+        hover_thrust: float,
+        vehicle_time: float | None,
+    ) -> StepResult:
+        s = self.settings
+        stamp = vehicle_time if vehicle_time is not None else 0.0
+        out = None
+        err = ""
+        ran, failure = False, None
+        refused = False
+        if mode != "servo":
+            self.servo_started = False
+        try:
+            if est is None or mode == "idle":
+                sp = hold_setpoint(est.t if est is not None else 0.0, s.setpoints)
+            else:
+                if mode == "servo":
+                    ran = True
+                    out, failure = self._servo_output(est, features)
+                    if failure is not None:
+                        err = f"controller failed: {failure!r}"
+                if out is None:  # takeoff/hover, or the controller failed this step
+                    out = self._hold_output(est, mode, position, velocity_ned, hold_position)
+                sp = setpoint(out, est.omega, s.setpoints, hover_thrust)
+        except SetpointError as exc:
+            self.setpoint_errors += 1
+            refused = True
+            err = f"setpoint refused: {exc}"
+            out = sp = None
+            if est is not None:  # the hover hold instead
+                out = self._hold_output(est, "hover", position, velocity_ned, hold_position)
+                with contextlib.suppress(SetpointError):
+                    sp = setpoint(out, est.omega, s.setpoints, hover_thrust)
+            if sp is None:
+                return StepResult(out, None, None, stamp, err, ran, failure, setpoint_refused=refused)
+        if out is not None:
+            self.last_output = out
+        msg = setpoint_message(sp, s.link.target_system, s.link.target_component, stamp)
+        return StepResult(out, sp, msg, stamp, err, ran, failure, setpoint_refused=refused)
+
+    def _servo_output(self, est: Any, features: Any) -> tuple[Any, BaseException | None]:
+        s = self.settings
+        if not self.servo_started:
+            self.servo_started = True
+            reset = getattr(self.controller, "reset", None)
+            if callable(reset):
+                thrust = float(getattr(self.last_output, "thrust", s.setpoints.mass * s.setpoints.gravity))
+                try:
+                    reset(thrust, 0.0, est.t)
+                except TypeError:
+                    reset()
+        try:
+            out = self.controller.update(est, features)
+            for name in CONTROLLER_OUTPUT_FIELDS:
+                getattr(out, name)
+        except Exception as exc:
+            self.controller_errors += 1
+            return None, exc
+        return out, None
+
+    def _hold_output(
+        self,
+        est: Any,
+        mode: str,
+        position: np.ndarray | None,
+        velocity_ned: np.ndarray | None,
+        hold_position: np.ndarray | None,
+    ) -> Any:
+        m = self.settings.mission
+        pos = position if position is not None else est.position
+        if pos is None:
+            pos = np.zeros(3)
+            vel = np.zeros(3)
+        else:
+            vel = velocity_ned if velocity_ned is not None else est.rotation @ est.velocity
+        if mode == "takeoff":
+            target, yaw = np.asarray(m.start_position, dtype=float), m.start_yaw
+        else:
+            target = hold_position if hold_position is not None else pos
+            yaw = rot_to_euler(est.rotation)[2]
+        out = self.pose_hold.update(est.t, pos, vel, est.rotation, est.omega, target, yaw, mode)
+        # PoseHold ran with k_rate = 1: scale to 1 / T_lead per axis so that the rates setpoint is w_d
+        tau = out.tau * self.k_rate
+        inertia = self.settings.inertia
+        torque = inertia @ tau + cross(est.omega, inertia @ est.omega)
+        return replace(out, tau=tau, torque=torque)
+
+
+__all__ = ["ControlStep", "StepResult"]

@@ -1,0 +1,1 @@
+"""Flight records: the run folder's writer and reader, and the tlog format."""
