@@ -25,8 +25,9 @@ import sys
 from offboard.core.config import ConfigError
 
 
-def build_parser(prog: str = "python -m sim_bridge") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+def build_parser(prog: str = "python -m sim_bridge", add_help: bool = True) -> argparse.ArgumentParser:
+    """The sim's options; ``offboard sim`` takes them as a parent parser (``add_help=False``)."""
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0], add_help=add_help)
     p.add_argument("--scenario", default=None, help="scenario name or .toml path, merged over configs/sim.toml")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default 1)")
@@ -70,8 +71,12 @@ def build_parser(prog: str = "python -m sim_bridge") -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m sim_bridge") -> int:
-    """The sim's entry point; ``offboard sim`` can call ``main(argv, prog="offboard sim")``."""
-    args = build_parser(prog).parse_args(argv)
+    """The sim's entry point."""
+    return run(build_parser(prog).parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the sim with parsed options (``python -m sim_bridge`` and ``offboard sim``)."""
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
     from sim_bridge.camera_stream import synthetic_frame_source
     from sim_bridge.mavlink_sim import Ports, SimServer, print_ready, serve

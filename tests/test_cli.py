@@ -9,7 +9,7 @@ REQUIRED = ["t", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "delta
 
 
 def offboard(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "offboard.cli.main", *args], capture_output=True, text=True, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "offboard.cli", *args], capture_output=True, text=True, cwd=cwd,
                           timeout=300)
 
 
@@ -86,3 +86,22 @@ def test_fly_pins_sim_and_app_apart_in_lockstep_unless_told_not_to(monkeypatch, 
     """`offboard fly` pins the lockstep sim and the app to separate CPUs by default; `--cpus shared` and real time
     (`--speed`) leave them to the scheduler."""
     assert _simulator_kwargs(monkeypatch, tmp_path, argv)["cpus_apart"] is apart
+
+
+def test_every_subcommand_answers_help():
+    """Each sub-command the top-level help lists prints its own help (`offboard sim -h` once failed on 3.11)."""
+    listed = offboard("--help").stdout.split("{", 1)[1].split("}", 1)[0].split(",")
+    assert "sim" in listed and "fly" in listed
+    for name in listed:
+        res = offboard(name, "--help")
+        assert res.returncode == 0 and f"usage: offboard {name}" in res.stdout, (name, res.stderr)
+
+
+def test_sim_takes_the_simulators_options():
+    """`offboard sim --speed 1 ...` reaches the simulator's parser: it starts on ephemeral ports and stops."""
+    ports = "api=0,api_local=0,gcs=0,gcs_local=0,truth=0,camera=0"
+    res = offboard("sim", "--speed", "1", "--duration", "0.2", "--camera", "off", "--ports", ports)
+    assert res.returncode == 0, res.stderr
+    assert '"ready": true' in res.stdout and '"speed": 1.0' in res.stdout
+    bad = offboard("sim", "--speed", "0", "--ports", ports)
+    assert bad.returncode == 2 and "--speed must be > 0" in bad.stderr

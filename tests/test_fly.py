@@ -31,7 +31,7 @@ SERVO = 30.0
 
 def fly(tmp_path, scenario, mode):
     res = subprocess.run(
-        [sys.executable, "-m", "offboard.cli.main", "fly", "--scenario", scenario, "--mode", mode,
+        [sys.executable, "-m", "offboard.cli", "fly", "--scenario", scenario, "--mode", mode,
          "--duration", str(SERVO), "--api-port", "0", "--out", str(tmp_path), "--quiet"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
@@ -89,7 +89,7 @@ def test_fly_matches_the_in_process_closed_loop(tmp_path, scenario, mode, pos_to
 def test_fly_in_real_time_holds_the_lines(tmp_path):
     """Speed 1 (wall clock, no lockstep): 20 s of servo from the paper's start pose holds the lines."""
     res = subprocess.run(
-        [sys.executable, "-m", "offboard.cli.main", "fly", "--speed", "1", "--duration", "20", "--api-port", "0",
+        [sys.executable, "-m", "offboard.cli", "fly", "--speed", "1", "--duration", "20", "--api-port", "0",
          "--out", str(tmp_path), "--quiet"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip

@@ -107,7 +107,7 @@ def test_run_flies_from_a_live_mjpeg_camera_stamped_by_timesync(tmp_path):
     out = tmp_path / "runs"
     with sim, MjpegRelay(sim.info["ports"]["camera"]) as relay:
         res = subprocess.run(
-            [sys.executable, "-m", "offboard.cli.main", "run", "--connect", f"udpin:{HOST}:{port}",
+            [sys.executable, "-m", "offboard.cli", "run", "--connect", f"udpin:{HOST}:{port}",
              "--camera", relay.url, "--scenario", "paper_ideal_pixels", "--duration", str(SERVO), "--out", str(out)],
             capture_output=True, text=True, timeout=240,
         )  # fmt: skip

@@ -117,9 +117,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from sim_bridge.__main__ import main as sim_main
+    from sim_bridge.__main__ import run as sim_run
 
-    return int(sim_main(args.sim_args, prog="offboard sim") or 0)
+    return sim_run(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -183,9 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("sim", help="the built-in X4 as a MAVLink vehicle (same arguments as python -m sim_bridge)",
-                       add_help=False)
-    p.add_argument("sim_args", nargs=argparse.REMAINDER)
+    from sim_bridge.__main__ import build_parser as sim_parser
+
+    p = sub.add_parser("sim", parents=[sim_parser(add_help=False)],
+                       help="the built-in X4 as a MAVLink vehicle (same arguments as python -m sim_bridge)")
     p.set_defaults(func=cmd_sim)
 
     from offboard.cli.analysis import add_subcommands
@@ -207,7 +208,3 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"offboard: {exc}", file=sys.stderr)
         return 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())
