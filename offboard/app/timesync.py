@@ -140,10 +140,6 @@ class TimesyncEstimator:
         best = self._best()
         return None if best is None else best.rtt
 
-    @property
-    def min_rtt_ns(self) -> int | None:
-        return min(self._rtts) if self._rtts else None
-
     def vehicle_ns(self, host_ns: int) -> float | None:
         if not self.valid(host_ns):
             return None

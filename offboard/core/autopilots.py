@@ -106,9 +106,6 @@ class Autopilot:
     prestream: bool  # True: stream setpoints before asking for the offboard mode (PX4 requires it)
     outputs: tuple[str, ...]  # the setpoint kinds it takes ("rates", "torque")
 
-    def custom_mode(self, mode: str) -> int:
-        return self.modes[mode]
-
     def is_mode(self, custom_mode: int, mode: str) -> bool:
         return custom_mode == self.modes[mode]
 

@@ -39,7 +39,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
@@ -68,6 +69,7 @@ _RESULT_NAMES = {
     9: "MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME",
 }
 
+
 def result_name(result: int) -> str:
     return _RESULT_NAMES.get(result, f"MAV_RESULT({result})")
 
@@ -88,7 +90,6 @@ class Phase(str, Enum):
     FAILED = "failed"
 
 
-FLYING = (Phase.OFFBOARD, Phase.ARM, Phase.TAKEOFF, Phase.SERVO)
 TERMINAL = (Phase.DONE, Phase.FAILED)
 
 
@@ -148,7 +149,6 @@ class VehicleView:
     telemetry_age: float | None = None  # s since the last attitude sample arrived
     features_age: float | None = None  # s since the last usable features arrived
     vehicle_time: float | None = None  # latest vehicle clock, s
-
 
 
 @dataclass(frozen=True)
@@ -212,6 +212,20 @@ class OffboardMission:
         self._servo_t0: float | None = None
         self.servo_time = 0.0  # vehicle seconds spent in servo
         self.hold_position: np.ndarray | None = None  # where to hold while leaving offboard
+        # The handler of each phase that is not terminal, in the order the phases run.
+        self._handlers: dict[Phase, Callable[[VehicleView], None]] = {
+            Phase.WAIT_VEHICLE: self._step_wait_vehicle,
+            Phase.STREAMS: self._step_streams,
+            Phase.PARAMS: self._step_params,
+            Phase.PRESTREAM: self._step_prestream,
+            Phase.OFFBOARD: self._step_offboard,
+            Phase.ARM: self._step_arm,
+            Phase.TAKEOFF: self._step_takeoff,
+            Phase.SERVO: self._step_servo,
+            Phase.LEAVE: self._step_leave,
+            Phase.LANDING: self._step_landing,
+            Phase.DISARM: self._step_disarm,
+        }
 
     # -- outputs the app reads -----------------------------------------------------------------------
     @property
@@ -299,14 +313,14 @@ class OffboardMission:
             elif not v.armed:
                 self.hold_position = None
         if self._check_global(v):
-            getattr(self, f"_step_{self.phase.value}")(v)
+            self._handlers[self.phase](v)
         return self._actions
 
     def _check_global(self, v: VehicleView) -> bool:
         """Stop requests and failsafes that apply in several phases. False: the phase handler is skipped."""
-        heard = v.heartbeat_age is not None
-        if self.phase != Phase.WAIT_VEHICLE and heard and v.heartbeat_age > self.cfg.heartbeat_timeout:
-            self._finish(Phase.FAILED, "failed", f"vehicle lost: no heartbeat for {v.heartbeat_age:.1f} s", v)
+        silent = v.heartbeat_age
+        if self.phase != Phase.WAIT_VEHICLE and silent is not None and silent > self.cfg.heartbeat_timeout:
+            self._finish(Phase.FAILED, "failed", f"vehicle lost: no heartbeat for {silent:.1f} s", v)
             return False
         if self.phase in (Phase.TAKEOFF, Phase.SERVO) and not self.in_mode(v, "offboard"):
             self._finish(
@@ -446,7 +460,7 @@ class OffboardMission:
             return
         if v.position is None or v.velocity is None or v.vehicle_time is None:
             return
-        if not self._climbed and not self._climb(v):
+        if not self._climbed and not self._climb(v, v.position):
             return
         err = float(np.linalg.norm(np.asarray(v.position) - np.asarray(self.cfg.start_position)))
         speed = float(np.linalg.norm(v.velocity))
@@ -459,7 +473,7 @@ class OffboardMission:
         else:
             self._settled_since = None
 
-    def _climb(self, v: VehicleView) -> bool:
+    def _climb(self, v: VehicleView, position: np.ndarray) -> bool:
         """ArduPilot: MAV_CMD_NAV_TAKEOFF to the start height (relative to home, the local origin) and
         wait until the vehicle is within ``takeoff_tolerance`` of it. True once done (or not needed)."""
         height = -float(self.cfg.start_position[2])
@@ -473,10 +487,10 @@ class OffboardMission:
             self._event(v.now, "refused", f"take-off: {state}")
             self.failsafe(f"take-off refused by the vehicle: {state}")
             return False
-        if -float(v.position[2]) >= height - self.cfg.takeoff_tolerance:
+        if -float(position[2]) >= height - self.cfg.takeoff_tolerance:
             self._pending = None
             self._climbed = True
-            self._event(v.now, "info", f"take-off climb done at {-float(v.position[2]):.2f} m; setpoints from now on")
+            self._event(v.now, "info", f"take-off climb done at {-float(position[2]):.2f} m; setpoints from now on")
             return True
         return False
 
@@ -613,13 +627,3 @@ class OffboardMission:
         else:
             log.info("%s", text)
 
-
-@dataclass
-class MissionTrace:
-    """Convenience for tests and summaries: the transitions as ``(src, dst, reason)``."""
-
-    events: list[Event] = field(default_factory=list)
-
-    @property
-    def transitions(self) -> list[tuple[str, str, str]]:
-        return [(e.src, e.dst, e.text) for e in self.events if e.kind == "transition"]
