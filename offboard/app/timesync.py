@@ -31,9 +31,34 @@ import time
 from collections import deque
 from collections.abc import AsyncIterable, AsyncIterator, Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, Protocol, TypeVar
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+
+class TimesyncLink(Protocol):
+    """What the exchange needs of the app's link (:class:`offboard.app.link.MavLink`). Messages are
+    pymavlink's (``get_type()``, ``tc1``, ``ts1``), and ``mav`` is its encoder (``timesync_encode``)."""
+
+    mav: Any
+
+    def send(self, msg: Any) -> None: ...
+
+    def add_listener(self, fn: Callable[[Any], None]) -> None: ...
+
+    def remove_listener(self, fn: Callable[[Any], None]) -> None: ...
+
+
+class Stamped(Protocol):
+    """A frame with its vehicle-clock time ``t`` (s)."""
+
+    @property
+    def t(self) -> float: ...
+
+
+F = TypeVar("F", bound=Stamped)
 
 
 @dataclass(frozen=True)
@@ -163,7 +188,7 @@ class VehicleClock:
 class TimesyncResponder:
     """Link listener answering TIMESYNC requests (``tc1 == 0``) with our ``host_ns()`` clock."""
 
-    def __init__(self, link: Any, host_ns: Callable[[], int] = time.monotonic_ns) -> None:
+    def __init__(self, link: TimesyncLink, host_ns: Callable[[], int] = time.monotonic_ns) -> None:
         self.link = link
         self.host_ns = host_ns
         self.answered = 0
@@ -174,7 +199,7 @@ class TimesyncResponder:
             self.answered += 1
 
 
-class TimesyncSource:
+class TimesyncSource(Generic[T]):
     """Feature-source wrapper running the TIMESYNC exchange on the app's link while it is iterated.
 
     ``run_app`` calls ``attach_link(link)`` (an :class:`offboard.app.link.MavLink`) before it iterates the
@@ -184,7 +209,7 @@ class TimesyncSource:
 
     def __init__(
         self,
-        inner: AsyncIterable[Any],
+        inner: AsyncIterable[T],
         estimator: TimesyncEstimator,
         *,
         period: float = 1.0,
@@ -198,10 +223,10 @@ class TimesyncSource:
         self.fast_period = fast_period
         self.fast_count = fast_count
         self.host_ns = host_ns
-        self.link: Any = None
+        self.link: TimesyncLink | None = None
         self.sent = 0
 
-    def attach_link(self, link: Any) -> None:
+    def attach_link(self, link: TimesyncLink) -> None:
         self.link = link
         link.add_listener(self._on_message)
 
@@ -209,18 +234,19 @@ class TimesyncSource:
         if msg.get_type() == "TIMESYNC" and msg.tc1 != 0:
             self.estimator.on_reply(int(msg.tc1), int(msg.ts1), self.host_ns())
 
-    async def run_sync(self) -> None:
-        """Send requests until cancelled (faster until ``fast_count`` replies were accepted)."""
+    async def run_sync(self, link: TimesyncLink) -> None:
+        """Send requests on ``link`` until cancelled (faster until ``fast_count`` replies were accepted)."""
         while True:
             ts1 = self.estimator.request(self.host_ns())
-            self.link.send(self.link.mav.timesync_encode(0, ts1))
+            link.send(link.mav.timesync_encode(0, ts1))
             self.sent += 1
             await asyncio.sleep(self.fast_period if self.estimator.accepted < self.fast_count else self.period)
 
-    async def _iterate(self) -> AsyncIterator[Any]:
+    async def _iterate(self) -> AsyncIterator[T]:
+        link = self.link
         task = None
-        if self.link is not None:
-            task = asyncio.create_task(self.run_sync(), name="timesync")
+        if link is not None:
+            task = asyncio.create_task(self.run_sync(link), name="timesync")
         else:
             log.warning("timesync: no link attached; the vehicle clock stays unknown")
         try:
@@ -231,14 +257,14 @@ class TimesyncSource:
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
-            if self.link is not None:
-                self.link.remove_listener(self._on_message)
+            if link is not None:
+                link.remove_listener(self._on_message)
 
-    def __aiter__(self) -> AsyncIterator[Any]:
+    def __aiter__(self) -> AsyncIterator[T]:
         return self._iterate()
 
 
-async def synced_frames(frames: AsyncIterable[Any]) -> AsyncIterator[Any]:
+async def synced_frames(frames: AsyncIterable[F]) -> AsyncIterator[F]:
     """Drop frames stamped before the clock was valid (``t`` not finite: see :func:`frame_clock`)."""
     async for frame in frames:
         if frame.t == frame.t and abs(frame.t) != float("inf"):
