@@ -41,7 +41,7 @@ def test_region_prints_the_68_estimate(tmp_path):
     [
         (["simulate", "--scenario", "nope"], "scenario 'nope' not found"),
         (["simulate"], "--scenario"),
-        (["simulate", "--scenario", "paper_ideal", "--duration", "x"], "invalid float value"),
+        (["simulate", "--scenario", "paper_ideal", "--duration", "x"], "--duration: 'x': must be a finite number > 0"),
         (["fly", "--lockstep-lead", "2"], "--lockstep-lead: invalid choice: 2"),
         (["fly", "--cpus", "all"], "--cpus: invalid choice: 'all'"),
     ],
@@ -105,3 +105,31 @@ def test_sim_takes_the_simulators_options():
     assert '"ready": true' in res.stdout and '"speed": 1.0' in res.stdout
     bad = offboard("sim", "--speed", "0", "--ports", ports)
     assert bad.returncode == 2 and "--speed must be > 0" in bad.stderr
+
+
+RUN = ["run", "--connect", "udpin:127.0.0.1:0", "--camera", "sim:1"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["run", "--connect", "bogus://x", "--camera", "sim:1"], "connection string 'bogus://x'"),
+        (["run", "--connect", "udpin:192.0.2.1:14540", "--camera", "sim:1"], "set loopback_only = false"),
+        (["run", "--connect", "udpin:127.0.0.1:99999", "--camera", "sim:1"], "port 99999 out of range"),
+        (["run", "--connect", "udpin:127.0.0.1:abc", "--camera", "sim:1"], "port 'abc' is not a number"),
+        (["run", "--connect", "udpin:127.0.0.1:0", "--camera", "sim:notaport"], "expected sim:PORT"),
+        (["run", "--connect", "udpin:127.0.0.1:0", "--camera", "no/such/video.mp4"], "no such video file"),
+        ([*RUN, "--config", "nosuch.toml"], "link config 'nosuch.toml' not found"),
+        ([*RUN, "--camera-latency", "-1"], "argument --camera-latency: '-1': must be a finite number >= 0"),
+        (["fly", "--speed", "nan"], "argument --speed: 'nan': must be a finite number > 0"),
+        (["fly", "--speed", "0"], "argument --speed: '0': must be a finite number > 0"),
+        (["fly", "--duration", "-5"], "argument --duration: '-5': must be a finite number > 0"),
+        (["fly", "--api-port", "99999"], "argument --api-port: '99999': must be a port number"),
+        (["fly", "--scenario", "nosuch"], "scenario 'nosuch' not found"),
+    ],
+)
+def test_user_errors_exit_2_with_one_line_and_no_run_folder(tmp_path, args, message):
+    res = offboard(*args, cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert message in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert not (tmp_path / "runs").exists() or not any(p.is_dir() for p in (tmp_path / "runs").iterdir())

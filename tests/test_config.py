@@ -23,6 +23,15 @@ def test_extends_merges_tables(tmp_path):
     assert sc.gains.k4 == 3.0 and sc.gains.k1 == 0.4
 
 
+def test_a_scenario_may_carry_the_simulators_tables(tmp_path):
+    """docs/sim.md: a scenario's [sim_vehicle], [sim_link], [sim_failsafe] and [sim_params] are the sim's; the
+    scenario loader leaves them alone (`offboard fly` once refused them as unknown)."""
+    base = resolve_config("paper_ideal_pixels")
+    tables = "[sim_params]\nMPC_THR_HOVER = 0.5\n[sim_link]\n[sim_failsafe]\n[sim_vehicle]\n"
+    sc = load_scenario(write(tmp_path, "x.toml", f'extends = "{base}"\n{tables}'))
+    assert sc.raw["sim_params"] == {"MPC_THR_HOVER": 0.5}
+
+
 @pytest.mark.parametrize(
     ("patch", "pattern"),
     [

@@ -40,9 +40,14 @@ def is_file(source: int | str) -> bool:
     return isinstance(source, str) and "://" not in source
 
 
-def open_capture(source: int | str) -> cv2.VideoCapture:
+def check_source(source: int | str) -> None:
+    """Refuse a video file that does not exist, before a flight starts."""
     if is_file(source) and not Path(source).is_file():
         raise ConfigError(f"--camera {source!r}: no such video file")
+
+
+def open_capture(source: int | str) -> cv2.VideoCapture:
+    check_source(source)
     cap = cv2.VideoCapture(source)
     if not cap.isOpened():
         raise ConfigError(f"--camera {source!r}: OpenCV cannot open it")

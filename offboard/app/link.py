@@ -101,7 +101,8 @@ def parse_endpoint(url: str, *, loopback_only: bool = True, default_baud: int = 
         if not 0 <= port <= 65535 or (port == 0 and kind in ("udpout", "tcp")):
             raise LinkError(f"connection string {url!r}: port {port} out of range")
         if loopback_only and not is_loopback(host):
-            raise LinkError(f"connection string {url!r}: host {host!r} is not a loopback address (loopback_only)")
+            raise LinkError(f"connection string {url!r}: host {host!r} is not a loopback address; to reach a vehicle "
+                            "on another host set loopback_only = false in the [link] table of the link config")
         return Endpoint(kind, host=host, port=port)
     if head.lower() == "serial" and sep:
         text = rest

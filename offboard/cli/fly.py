@@ -212,8 +212,9 @@ def app_settings(sc: Scenario, connect: str, mode: str, clock: str, duration: fl
                  link_config: str = "link", **overrides: Any):
     """The app's settings: ``configs/link.toml`` ([link], [app], [failsafe]) with the scenario's vehicle."""
     from offboard.app.app import AppSettings
+    from offboard.app.link import parse_endpoint
 
-    link_path = resolve_config(link_config)
+    link_path = resolve_config(link_config, what="link config")
     data = {**load_toml(sc.path), **load_toml(link_path)}
     settings = AppSettings.from_config(data, str(link_path), clock=clock, records_dir=records,
                                        config_sources=(str(sc.path), str(link_path)), **overrides)
@@ -227,6 +228,7 @@ def app_settings(sc: Scenario, connect: str, mode: str, clock: str, duration: fl
         # process being slow (a loaded machine), not a lost link: give the wall-clock watchdog slack. (The
         # features watchdog runs on vehicle time in lockstep: it needs none.)
         mission = dataclasses.replace(mission, telemetry_timeout=max(mission.telemetry_timeout, LOCKSTEP_WATCHDOG_S))
+    parse_endpoint(connect, loopback_only=settings.link.loopback_only)  # refused before a run folder exists
     link = dataclasses.replace(settings.link, connect=connect)
     return dataclasses.replace(settings, setpoints=setpoints, mission=mission, link=link)
 
@@ -299,17 +301,23 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
     (:mod:`offboard.app.timesync`), minus ``camera_latency`` s; frames before the first reply are dropped.
     """
     from offboard.app.app import extract_in_thread, extractor_function, run_app, run_event_loop
-    from offboard.app.camera_sources import is_file, parse_source, videocapture_frames
+    from offboard.app.camera_sources import check_source, is_file, parse_source, videocapture_frames
 
     sc = load_scenario(scenario)
     settings = app_settings(sc, connect, mode, "wall", duration, records, link_config)
     if camera.startswith("sim:"):
-        features = pixel_feature_source(sc, int(camera.split(":", 1)[1]))
-    elif is_file(parse_source(camera)):
-        extractor = _extractor(sc)
-        features = extract_in_thread(videocapture_frames(camera, realtime=True), extractor_function(extractor))
+        port = camera.split(":", 1)[1]
+        if not (port.isdigit() and 0 < int(port) <= 65535):
+            raise ConfigError(f"--camera {camera!r}: expected sim:PORT with a port number 1..65535")
+        features = pixel_feature_source(sc, int(port))
     else:
-        features = live_feature_source(sc, camera, camera_latency)
+        source = parse_source(camera)
+        check_source(source)
+        if is_file(source):
+            extractor = _extractor(sc)
+            features = extract_in_thread(videocapture_frames(camera, realtime=True), extractor_function(extractor))
+        else:
+            features = live_feature_source(sc, camera, camera_latency)
     summary = run_event_loop(run_app(settings, controller=_controller(sc), feature_source=features,
                                   estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)

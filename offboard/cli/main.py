@@ -5,14 +5,44 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from offboard.app.link import LinkError
 from offboard.cli.fly import FLY_LOCKSTEP_LEAD
 from offboard.core.config import ConfigError
+
+
+def _finite(text: str, ok: Callable[[float], bool], what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and ok(value)):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number {what}")
+    return value
+
+
+def positive_seconds(text: str) -> float:
+    """A finite number > 0 (durations, speed factors); argparse's message names the option."""
+    return _finite(text, lambda v: v > 0.0, "> 0")
+
+
+def non_negative_seconds(text: str) -> float:
+    """A finite number >= 0 (latencies)."""
+    return _finite(text, lambda v: v >= 0.0, ">= 0")
+
+
+def udp_port(text: str) -> int:
+    """A port number 0..65535 (0: any free port)."""
+    if not text.isdigit() or int(text) > 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a port number 0..65535")
+    return int(text)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -131,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="fly a scenario in-process (no MAVLink) and write its figures")
     p.add_argument("--scenario", required=True, help="scenario name in configs/ or a .toml path")
-    p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--duration", type=positive_seconds, default=None,
+                   help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", default=None, help="output folder (default: runs/SCENARIO)")
     p.add_argument("--estimator", choices=("truth", "ekf"), default=None,
                    help="state estimate: the truth (plus the scenario's attitude noise) or sensors + EKF")
@@ -152,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="setpoints: body rates + thrust (PX4/ArduPilot standard) or torque + thrust (built-in sim)")
     p.add_argument("--estimator", choices=("ekf", "telemetry"), default="ekf",
                    help="our EKF on the sim's sensor models, or the vehicle's own estimate")
-    p.add_argument("--speed", type=float, default=None,
+    p.add_argument("--speed", type=positive_seconds, default=None,
                    help="run the sim in real time times SPEED instead of lockstep")
     p.add_argument("--lockstep-lead", type=int, choices=(0, 1), default=FLY_LOCKSTEP_LEAD,
                    help="lockstep: blocks the sim runs ahead of the app's answers, 1 = sim and app in parallel, "
@@ -160,9 +191,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpus", choices=("apart", "shared"), default="apart",
                    help="lockstep: the sim and the app pinned to separate CPUs (Linux, 2 or more), or scheduled as the "
                         "system likes (default: %(default)s)")
-    p.add_argument("--duration", type=float, default=None, help="servo seconds (default: [app] servo_duration)")
+    p.add_argument("--duration", type=positive_seconds, default=None,
+                   help="servo seconds (default: [app] servo_duration)")
     p.add_argument("--out", default="runs", help="where run folders are created (default: %(default)s)")
-    p.add_argument("--api-port", type=int, default=None,
+    p.add_argument("--api-port", type=udp_port, default=None,
                    help="UDP port of the offboard API link (default 14540, PX4 SITL's; 0 = any free port)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.set_defaults(func=cmd_fly)
@@ -173,13 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", required=True,
                    help="sim:PORT (the built-in simulator's camera stream), a video file, or a live camera: a device "
                         "index (0) or a URL (rtsp://...), stamped on the vehicle clock measured with TIMESYNC")
-    p.add_argument("--camera-latency", type=float, default=0.0, metavar="S",
+    p.add_argument("--camera-latency", type=non_negative_seconds, default=0.0, metavar="S",
                    help="live camera: seconds from exposure to frame arrival, subtracted from its stamp (default 0)")
     p.add_argument("--scenario", default="paper_ideal_pixels", help="target, gains, vehicle and camera")
     p.add_argument("--config", default="link", help="link/app/failsafe config (default: configs/link.toml)")
     p.add_argument("--mode", choices=("rates", "torque"), default="rates")
     p.add_argument("--estimator", choices=("ekf", "telemetry"), default="ekf")
-    p.add_argument("--duration", type=float, default=None, help="servo seconds")
+    p.add_argument("--duration", type=positive_seconds, default=None, help="servo seconds")
     p.add_argument("--out", default="runs")
     p.set_defaults(func=cmd_run)
 
@@ -201,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as exc:
         print(f"offboard: config error: {exc}", file=sys.stderr)
+        return 2
+    except LinkError as exc:  # a connection string refused before the flight
+        print(f"offboard: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("offboard: interrupted", file=sys.stderr)

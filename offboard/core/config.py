@@ -178,8 +178,9 @@ def config_dirs() -> list[Path]:
     return dirs
 
 
-def resolve_config(name: str | os.PathLike[str]) -> Path:
-    """A path to an existing file, or a scenario name looked up in :func:`config_dirs`."""
+def resolve_config(name: str | os.PathLike[str], what: str = "scenario") -> Path:
+    """A path to an existing file, or a config name looked up in :func:`config_dirs`; ``what`` names it in the
+    error."""
     p = Path(name)
     if p.suffix == ".toml" and p.is_file():
         return p
@@ -188,7 +189,7 @@ def resolve_config(name: str | os.PathLike[str]) -> Path:
         if candidate.is_file():
             return candidate
     known = sorted({c.stem for d in config_dirs() if d.is_dir() for c in d.glob("*.toml")})
-    raise ConfigError(f"scenario {str(name)!r} not found (known: {', '.join(known) or 'none'})")
+    raise ConfigError(f"{what} {str(name)!r} not found (known: {', '.join(known) or 'none'})")
 
 
 def _deep_merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:

@@ -19,7 +19,8 @@ from offboard.core.features import WorldLine, q_star
 from offboard.core.geometry import euler_to_quat, euler_to_rot
 from offboard.core.vehicle import Perturbations, PlantState, VehicleParams
 
-OTHER_TABLES = ("camera", "stripes", "sensors", "estimator", "link", "app", "failsafe", "sim_vehicle", "params")
+OTHER_TABLES = ("camera", "stripes", "sensors", "estimator", "link", "app", "failsafe",
+                "sim_vehicle", "sim_link", "sim_failsafe", "sim_params")
 
 
 @dataclass(frozen=True)
