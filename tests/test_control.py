@@ -78,10 +78,10 @@ def test_solve_of_41_realises_w1_and_w2(sc):
     for _ in range(25):
         W = rng.normal(scale=0.5, size=3)
         T, Td = rng.uniform(4, 8), rng.normal()
-        law, feats, _ = _law_at(sc, rng.uniform([-3, -2, -5], [3, 2, -1]), rng.uniform(-0.3, 0.3, 3),
+        out, feats, _ = _law_at(sc, rng.uniform([-3, -2, -5], [3, 2, -1]), rng.uniform(-0.3, 0.3, 3),
                                 rng.normal(scale=0.5, size=3), W, T, Td)
-        U, bf = feats.U, THRUST_AXIS
-        d2f = -(law.f * bf + 2 * Td * cross(W, bf) + T * cross(law.tau, bf) + T * cross(W, cross(W, bf)))
+        U, bf, law = feats.U, THRUST_AXIS, out.law
+        d2f = -(out.f * bf + 2 * Td * cross(W, bf) + T * cross(out.tau, bf) + T * cross(W, cross(W, bf)))
         w1 = cross(d2f, U) - cross(W, cross(thrust_force_rate(T, Td, W), U))
         w2 = U @ d2f
         assert w2 == pytest.approx(law.w2, rel=1e-9, abs=1e-9)
@@ -105,18 +105,18 @@ def test_torque_from_tau_inverts_37(sc):
 
 def test_law_is_zero_on_the_goal_trajectory(sc):
     """On xi* + t u, level, V = v_d u, T = m g: every error and every input vanishes."""
-    law, _, _ = _law_at(sc, sc.goal_position + np.array([3.0, 0, 0]), (0, 0, 0), [0.5, 0, 0], [0, 0, 0], 6.0, 0.0)
-    assert law.primary.lyapunov < 1e-20
-    np.testing.assert_allclose(law.tau, 0, atol=1e-12)
-    assert abs(law.f) < 1e-12
+    out, _, _ = _law_at(sc, sc.goal_position + np.array([3.0, 0, 0]), (0, 0, 0), [0.5, 0, 0], [0, 0, 0], 6.0, 0.0)
+    assert out.law.primary.lyapunov < 1e-20
+    np.testing.assert_allclose(out.tau, 0, atol=1e-12)
+    assert abs(out.f) < 1e-12
 
 
 def test_secondary_task_turns_the_nose_back_onto_the_lines(sc):
     # yawed right by 0.2 rad relative to the lines: the yaw demand must be negative (turn left)
     v = [0.5 * np.cos(0.2), -0.5 * np.sin(0.2), 0]
-    law, _, _ = _law_at(sc, sc.goal_position, (0, 0, 0.2), v, [0, 0, 0], 6.0, 0)
-    assert law.tau[2] < 0
-    assert law.secondary.sigma2 == pytest.approx(np.sin(0.2))
+    out, _, _ = _law_at(sc, sc.goal_position, (0, 0, 0.2), v, [0, 0, 0], 6.0, 0)
+    assert out.tau[2] < 0
+    assert out.law.secondary.sigma2 == pytest.approx(np.sin(0.2))
 
 
 def test_law_refuses_non_positive_thrust(sc):
@@ -132,7 +132,7 @@ def test_controller_integrates_the_dynamic_extension_exactly(sc):
     c = IbvsController(sc.gains, sc.control_target(), sc.model())
     feats = exact_features(sc.lines, sc.initial.position, np.eye(3), 0.0)
     out0 = c.update(_state(0.0), feats)
-    f0 = out0.law.f
+    f0 = out0.f
     feats1 = exact_features(sc.lines, sc.initial.position, np.eye(3), 0.01)
     out1 = c.update(_state(0.01), feats1)
     assert out1.thrust == pytest.approx(6.0 + 0.5 * f0 * 0.01**2)
@@ -164,7 +164,7 @@ def test_goal_ramp_starts_at_the_first_image_and_ends_at_q_star(sc):
 
 
 def _numpy_law(feats, R, V, W, T, Td, g, target, p):
-    """The law as numpy expressions on 3-vectors (the reference the float evaluation is checked against)."""
+    """The law written out here as one numpy expression per equation, independently of control_law's assembly."""
     F, F2, E3 = THRUST_AXIS, np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
     m, U = p.mass, feats.U
     force = -T * F + m * p.gravity * (R.T @ E3)
@@ -190,18 +190,19 @@ def _numpy_law(feats, R, V, W, T, Td, g, target, p):
     return tau, F @ b, w1, w2, (d1, d2, d3, d4, eta2, eta3, eta4), (sigma1, sigma2, Y)
 
 
-def test_float_evaluation_of_the_law_matches_numpy(sc):
-    """control_law evaluates its 3-vector expressions on Python floats: the same values as numpy's, to rounding."""
+def test_law_matches_the_equations_written_out(sc):
+    """control_law gives, to rounding, the values of (11), (18)-(31), (41)-(42), (48)-(57) written out here."""
     rng = np.random.default_rng(7)
     target, model = sc.control_target(), sc.model()
     for _ in range(200):
         V, W = rng.normal(scale=0.5, size=3), rng.normal(scale=0.5, size=3)
         T, Td = rng.uniform(4, 8), rng.normal()
-        law, feats, r = _law_at(sc, rng.uniform([-3, -2, -5], [3, 2, -1]), rng.uniform(-0.3, 0.3, 3), V, W, T, Td)
+        out, feats, r = _law_at(sc, rng.uniform([-3, -2, -5], [3, 2, -1]), rng.uniform(-0.3, 0.3, 3), V, W, T, Td)
         tau, f, w1, w2, primary, secondary = _numpy_law(feats, r, V, W, T, Td, sc.gains, target, model)
         close = {"rtol": 1e-12, "atol": 1e-12}
-        np.testing.assert_allclose(law.tau, tau, **close)
-        np.testing.assert_allclose([law.f, law.w2], [f, w2], **close)
+        law = out.law
+        np.testing.assert_allclose(out.tau, tau, **close)
+        np.testing.assert_allclose([out.f, law.w2], [f, w2], **close)
         np.testing.assert_allclose(law.w1, w1, **close)
         e = law.primary
         for got, want in zip((e.delta1, e.delta2, e.delta3, e.delta4, e.eta2, e.eta3, e.eta4), primary):
@@ -209,7 +210,6 @@ def test_float_evaluation_of_the_law_matches_numpy(sc):
         s = law.secondary
         for got, want in zip((s.sigma1, s.sigma2, s.Y), secondary):
             np.testing.assert_allclose(got, want, **close)
-        for got in (law.tau, law.w1, e.delta2, s.sigma1):
+        for got in (out.tau, out.torque, law.w1, e.delta2, s.sigma1):
             assert type(got) is np.ndarray and got.dtype == np.float64 and got.shape == (3,)
-        np.testing.assert_allclose(torque_from_tau(tau, W, model.inertia),
-                                   model.inertia @ tau + np.cross(W, model.inertia @ W), **close)
+        np.testing.assert_allclose(out.torque, model.inertia @ tau + np.cross(W, model.inertia @ W), **close)

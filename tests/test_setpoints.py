@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -11,6 +10,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from offboard.core.control import ControllerOutput
 from offboard.core.setpoints import (
     RatesSetpoint,
     SetpointConfig,
@@ -24,14 +24,9 @@ from offboard.core.setpoints import (
 )
 
 
-@dataclass
-class Out:
-    t: float
-    thrust: float
-    tau: np.ndarray
-    torque: np.ndarray
-    thrust_rate: float = 0.0
-    status: str = "ok"
+def output(t: float, thrust: float, tau: np.ndarray, torque: np.ndarray) -> ControllerOutput:
+    """A controller output with what the setpoint conversion reads (the rest zero)."""
+    return ControllerOutput(t, thrust, 0.0, 0.0, tau, torque, "servo")
 
 
 CFG = SetpointConfig(mass=0.6, gravity=10.0, hover_thrust=0.5, rate_lead_time=0.05, max_body_rate=6.0)
@@ -39,7 +34,7 @@ CFG = SetpointConfig(mass=0.6, gravity=10.0, hover_thrust=0.5, rate_lead_time=0.
 
 def test_per_axis_lead_time():
     cfg = SetpointConfig(rate_lead_time=np.array([0.05, 0.05, 0.2]))
-    sp = rates_setpoint(Out(0.0, 6.0, np.array([1.0, 2.0, 3.0]), np.zeros(3)), np.zeros(3), cfg)
+    sp = rates_setpoint(output(0.0, 6.0, np.array([1.0, 2.0, 3.0]), np.zeros(3)), np.zeros(3), cfg)
     np.testing.assert_allclose(sp.rates, [0.05, 0.1, 0.6])
     with pytest.raises(ValueError):
         SetpointConfig(rate_lead_time=np.array([0.05, 0.0, 0.2]))
@@ -47,7 +42,7 @@ def test_per_axis_lead_time():
 
 def test_sim_si_group_passes_newton_metres():
     cfg = SetpointConfig(mode="torque", torque_group=200)
-    sp = torque_setpoint(Out(1.0, 6.5, np.zeros(3), np.array([3.0, -0.2, 0.01])), cfg)
+    sp = torque_setpoint(output(1.0, 6.5, np.zeros(3), np.array([3.0, -0.2, 0.01])), cfg)
     m = _roundtrip(torque_message(sp, 1, 1, stamp=1.004))
     assert m.group_mlx == 200 and m.time_usec == 1_004_000
     np.testing.assert_allclose(m.controls[:4], [3.0, -0.2, 0.01, 6.5], rtol=1e-6)
@@ -56,16 +51,16 @@ def test_sim_si_group_passes_newton_metres():
 
 
 def test_hover_thrust_maps_to_mpc_thr_hover():
-    sp = rates_setpoint(Out(1.0, 6.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG, hover_thrust=0.37)
+    sp = rates_setpoint(output(1.0, 6.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG, hover_thrust=0.37)
     assert sp.thrust == pytest.approx(0.37)
     assert not sp.saturated
-    sp2 = rates_setpoint(Out(1.0, 9.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG, hover_thrust=0.37)
+    sp2 = rates_setpoint(output(1.0, 9.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG, hover_thrust=0.37)
     assert sp2.thrust == pytest.approx(0.37 * 1.5)
 
 
 def test_thrust_clipped_to_unit_interval():
-    hi = rates_setpoint(Out(0.0, 100.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG)
-    lo = rates_setpoint(Out(0.0, -3.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG)
+    hi = rates_setpoint(output(0.0, 100.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG)
+    lo = rates_setpoint(output(0.0, -3.0, np.zeros(3), np.zeros(3)), np.zeros(3), CFG)
     assert hi.thrust == 1.0 and hi.saturated
     assert lo.thrust == 0.0 and lo.saturated
 
@@ -73,14 +68,14 @@ def test_thrust_clipped_to_unit_interval():
 def test_rate_setpoint_is_estimate_plus_tau_times_lead():
     omega = np.array([0.1, -0.2, 0.05])
     tau = np.array([2.0, 4.0, -1.0])
-    sp = rates_setpoint(Out(0.0, 6.0, tau, np.zeros(3)), omega, CFG)
+    sp = rates_setpoint(output(0.0, 6.0, tau, np.zeros(3)), omega, CFG)
     np.testing.assert_allclose(sp.rates, omega + 0.05 * tau)
     # First-order rate loop dOmega/dt = (sp - Omega)/T_lead delivers exactly tau at this instant.
     np.testing.assert_allclose((sp.rates - omega) / CFG.rate_lead_time, tau)
 
 
 def test_rates_clipped_per_axis():
-    sp = rates_setpoint(Out(0.0, 6.0, np.array([1000.0, -1000.0, 0.0]), np.zeros(3)), np.zeros(3), CFG)
+    sp = rates_setpoint(output(0.0, 6.0, np.array([1000.0, -1000.0, 0.0]), np.zeros(3)), np.zeros(3), CFG)
     np.testing.assert_allclose(sp.rates, [6.0, -6.0, 0.0])
     assert sp.saturated
 
@@ -88,9 +83,9 @@ def test_rates_clipped_per_axis():
 @pytest.mark.parametrize(
     "out",
     [
-        Out(0.0, float("nan"), np.zeros(3), np.zeros(3)),
-        Out(0.0, 6.0, np.array([np.inf, 0, 0]), np.zeros(3)),
-        Out(0.0, 6.0, np.zeros(2), np.zeros(3)),
+        output(0.0, float("nan"), np.zeros(3), np.zeros(3)),
+        output(0.0, 6.0, np.array([np.inf, 0, 0]), np.zeros(3)),
+        output(0.0, 6.0, np.zeros(2), np.zeros(3)),
     ],
 )
 def test_non_finite_output_refused(out):
@@ -100,10 +95,10 @@ def test_non_finite_output_refused(out):
 
 def test_torque_mode_normalises_and_clips():
     cfg = SetpointConfig(mode="torque", torque_full_scale=np.array([2.0, 2.0, 0.2]), thrust_full_scale=12.0)
-    sp = torque_setpoint(Out(0.0, 6.0, np.zeros(3), np.array([1.0, -3.0, 0.05])), cfg)
+    sp = torque_setpoint(output(0.0, 6.0, np.zeros(3), np.array([1.0, -3.0, 0.05])), cfg)
     np.testing.assert_allclose(sp.controls, [0.5, -1.0, 0.25, 0.5])
     assert sp.saturated
-    sp2 = setpoint(Out(0.0, 6.0, np.zeros(3), np.array([1.0, -1.0, 0.05])), np.zeros(3), cfg)
+    sp2 = setpoint(output(0.0, 6.0, np.zeros(3), np.array([1.0, -1.0, 0.05])), np.zeros(3), cfg)
     assert not sp2.saturated
 
 
@@ -129,7 +124,7 @@ def test_rates_message_encodes_type_mask_128():
 
 def test_torque_message_group0():
     cfg = SetpointConfig(mode="torque", torque_full_scale=np.array([2.0, 2.0, 0.2]))
-    sp = torque_setpoint(Out(2.5, 6.0, np.zeros(3), np.array([0.2, 0.4, -0.02])), cfg)
+    sp = torque_setpoint(output(2.5, 6.0, np.zeros(3), np.array([0.2, 0.4, -0.02])), cfg)
     m = _roundtrip(torque_message(sp, 1, 1))
     assert m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"
     assert m.group_mlx == 0 and m.time_usec == 2_500_000
@@ -160,7 +155,7 @@ def test_the_control_step_flags_a_refused_setpoint_and_sends_the_hover_hold_inst
         thrust = 5.0
 
         def update(self, est, features):
-            return Out(est.t, self.thrust, np.zeros(3), np.zeros(3))
+            return output(est.t, self.thrust, np.zeros(3), np.zeros(3))
 
     est = SimpleNamespace(t=1.0, rotation=np.eye(3), velocity=np.zeros(3), omega=np.zeros(3), position=np.zeros(3))
     controller = Controller()

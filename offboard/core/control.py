@@ -17,8 +17,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from offboard.core.config import Fields
-from offboard.core.features import FeaturesLost, LineFeatures
-from offboard.core.geometry import cross
+from offboard.core.features import FeaturesLost, LineFeatures, delta1, q1
+from offboard.core.geometry import cross, projector
 
 E1 = np.array([1.0, 0.0, 0.0])
 E3 = np.array([0.0, 0.0, 1.0])
@@ -172,47 +172,9 @@ class ModelParams:
     inertia: np.ndarray
 
 
-# The law is some forty small expressions in 3-vectors per step: it evaluates them on Python floats (lists of
-# three), where numpy's per-call overhead on 3-vectors would be 10-20x the arithmetic; the IEEE double
-# operations are the same. The public functions take and return numpy arrays.
-Vec3 = list[float]
-
-
-def _cross(a: Vec3, b: Vec3) -> Vec3:
-    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-
-
-def _dot(a: Vec3, b: Vec3) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _transposed_times(r: list[Vec3], x: Vec3) -> Vec3:
-    """``R^T x`` for ``R`` as nested lists (rows)."""
-    return [r[0][i] * x[0] + r[1][i] * x[1] + r[2][i] * x[2] for i in range(3)]
-
-
-def _times(m: list[Vec3], x: Vec3) -> Vec3:
-    """``M x`` for ``M`` as nested lists (rows)."""
-    return [_dot(row, x) for row in m]
-
-
-_F = THRUST_AXIS.tolist()
-_F2 = YAW_REFERENCE.tolist()
-_E3 = E3.tolist()
-
-
-def _thrust_force(thrust: float, r: list[Vec3], p: ModelParams) -> Vec3:
-    mg = p.mass * p.gravity
-    return [-thrust * f + mg * g for f, g in zip(_F, _transposed_times(r, _E3))]  # (5)/(60)
-
-
-def _thrust_force_rate(thrust: float, thrust_rate: float, omega: Vec3) -> Vec3:
-    return [-thrust_rate * f - thrust * w for f, w in zip(_F, _cross(omega, _F))]  # D(F)
-
-
 def thrust_force(thrust: float, rotation: np.ndarray, p: ModelParams) -> np.ndarray:
     """Eq. (5)/(60): ``F = -T F + m g R^T E3`` (body frame, the model's force, no drag)."""
-    return np.array(_thrust_force(float(thrust), rotation.tolist(), p))
+    return -thrust * THRUST_AXIS + p.mass * p.gravity * (rotation.T @ E3)
 
 
 def thrust_force_rate(thrust: float, thrust_rate: float, omega: np.ndarray) -> np.ndarray:
@@ -221,34 +183,7 @@ def thrust_force_rate(thrust: float, thrust_rate: float, omega: np.ndarray) -> n
     Gravity is fixed in the world, so only the thrust term moves: ``D(F) = -dT/dt F - T Omega x F``.
     This gives ``d/dt(F x U) + Omega x (F x U) = D(F) x U`` and ``d/dt(F^T U) = U^T D(F)`` (note 3).
     """
-    return np.array(_thrust_force_rate(float(thrust), float(thrust_rate), np.asarray(omega, dtype=float).tolist()))
-
-
-def _primary_errors(
-    delta1: Vec3,
-    U: Vec3,
-    r: list[Vec3],
-    velocity: Vec3,
-    omega: Vec3,
-    thrust: float,
-    thrust_rate: float,
-    gains: Gains,
-    target: ControlTarget,
-    p: ModelParams,
-) -> tuple[Vec3, Vec3, Vec3, float, float, float]:
-    """``(delta2, delta3, delta4, eta2, eta3, eta4)`` on floats (see :func:`primary_errors`)."""
-    k1, k2, k3, l2, l3 = gains.k1, gains.k2, gains.k3, gains.l2, gains.l3
-    m = p.mass
-    force = _thrust_force(thrust, r, p)
-    force_rate = _thrust_force_rate(thrust, thrust_rate, omega)
-    c2, c3, c4 = m / k1, m / (k1**2 * k2), m**2 / (k1**2 * k2 * (k1 * k2 + k3))
-    delta2 = [c2 * a - d for a, d in zip(_cross(velocity, U), delta1)]  # (24)
-    delta3 = [c3 * a + d for a, d in zip(_cross(force, U), delta2)]  # (28)
-    delta4 = [c4 * a + d for a, d in zip(_cross(force_rate, U), delta3)]  # (31)
-    eta2 = m * (_dot(U, velocity) - target.v_d)  # (18)
-    eta3 = _dot(force, U) / l2 + eta2  # (29)
-    eta4 = _dot(U, force_rate) / (l2 * (l2 + l3)) + eta3  # (31), corrected l2 factor (note 4)
-    return delta2, delta3, delta4, eta2, eta3, eta4
+    return -thrust_rate * THRUST_AXIS - thrust * cross(omega, THRUST_AXIS)
 
 
 def primary_errors(
@@ -263,15 +198,18 @@ def primary_errors(
     target: ControlTarget,
     p: ModelParams,
 ) -> PrimaryErrors:
-    d2, d3, d4, eta2, eta3, eta4 = _primary_errors(
-        _floats(delta1), _floats(U), rotation.tolist(), _floats(velocity), _floats(omega), float(thrust),
-        float(thrust_rate), gains, target, p,
-    )  # fmt: skip
-    return PrimaryErrors(np.asarray(delta1, dtype=float), np.array(d2), np.array(d3), np.array(d4), eta2, eta3, eta4)
-
-
-def _floats(v: np.ndarray) -> Vec3:
-    return np.asarray(v, dtype=float).tolist()
+    """The backstepping errors (18), (24), (28)-(31) behind the image error ``delta1`` (11)."""
+    k1, k2, k3, l2, l3 = gains.k1, gains.k2, gains.k3, gains.l2, gains.l3
+    m = p.mass
+    force = thrust_force(thrust, rotation, p)
+    force_rate = thrust_force_rate(thrust, thrust_rate, omega)
+    delta2 = (m / k1) * cross(velocity, U) - delta1  # (24)
+    delta3 = (m / (k1**2 * k2)) * cross(force, U) + delta2  # (28)
+    delta4 = (m**2 / (k1**2 * k2 * (k1 * k2 + k3))) * cross(force_rate, U) + delta3  # (31)
+    eta2 = m * (float(U @ velocity) - target.v_d)  # (18)
+    eta3 = float(force @ U) / l2 + eta2  # (29)
+    eta4 = float(U @ force_rate) / (l2 * (l2 + l3)) + eta3  # (31), corrected l2 factor (note 4)
+    return PrimaryErrors(delta1, delta2, delta3, delta4, eta2, eta3, eta4)
 
 
 @dataclass(frozen=True)
@@ -281,29 +219,45 @@ class SecondaryErrors:
     Y: np.ndarray  # (51)
 
 
-_Y = _cross(_F2, _F)  # (51)
-
-
-def _secondary_errors(q2_0: Vec3, omega: Vec3, gains: Gains) -> tuple[Vec3, float]:
-    """``(sigma1, sigma2)`` on floats (see :func:`secondary_errors`)."""
-    sigma1 = [q - f2 for q, f2 in zip(q2_0, _F2)]  # (48)
-    sigma2 = _dot(_F, omega) / gains.c1 + _dot(_Y, sigma1)  # (53)
-    return sigma1, sigma2
+Y = cross(YAW_REFERENCE, THRUST_AXIS)  # (51)
+PI_F = projector(THRUST_AXIS)  # pi_F, the projection across the thrust axis
 
 
 def secondary_errors(q2_0: np.ndarray, omega: np.ndarray, gains: Gains) -> SecondaryErrors:
-    sigma1, sigma2 = _secondary_errors(_floats(q2_0), _floats(omega), gains)
-    return SecondaryErrors(np.array(sigma1), sigma2, np.array(_Y))
+    """The yaw task's errors (48), (53) for the image direction ``q2^0`` (~ U)."""
+    sigma1 = q2_0 - YAW_REFERENCE  # (48)
+    sigma2 = float(THRUST_AXIS @ omega) / gains.c1 + float(Y @ sigma1)  # (53)
+    return SecondaryErrors(sigma1, sigma2, Y)
 
 
 @dataclass(frozen=True)
-class LawOutput:
-    tau: np.ndarray  # angular acceleration demand, rad/s^2, (38)
-    f: float  # second derivative of the thrust, N/s^2 (dynamic extension)
-    w1: np.ndarray  # (42)
-    w2: float  # (42)
+class LawTerms:
+    """The IBVS law's intermediate terms at one evaluation (records, figures and tests read them)."""
+
     primary: PrimaryErrors
     secondary: SecondaryErrors
+    w1: np.ndarray  # intermediary input, (42)
+    w2: float  # intermediary input, (42)
+
+
+@dataclass(frozen=True)
+class ControllerOutput:
+    """What a control law asks of the vehicle for one step, whichever law ran; the setpoint conversion
+    (``offboard.core.setpoints``) reads ``t``, ``thrust``, ``tau`` and ``torque``.
+
+    The laws: :func:`control_law` (status ``"servo"``), the level hover of :class:`IbvsController` when
+    the features are lost (``"hold"``), and the pose hold of ``offboard.core.takeoff`` (its status is the
+    mission phase it serves, ``"takeoff"`` or ``"hover"``).
+    """
+
+    t: float  # s: the state's time (control_law, given no state time, stamps the features' time)
+    thrust: float  # T, N
+    thrust_rate: float  # dT/dt, N/s, of the dynamic extension; 0 for the pose hold, which sets T directly
+    f: float  # T'' = f, N/s^2: the dynamic extension's input, (41) or the level hover's; 0 for the pose hold
+    tau: np.ndarray  # angular acceleration demand Omega' = tau (38), body, rad/s^2
+    torque: np.ndarray  # Gamma = I tau + Omega x I Omega, (37) inverted, body, N m
+    status: str  # which law: "servo", "hold", "takeoff", "hover"
+    law: LawTerms | None = None  # the IBVS law's errors and intermediary inputs; None for the holds
 
 
 def control_law(
@@ -316,60 +270,50 @@ def control_law(
     gains: Gains,
     target: ControlTarget,
     p: ModelParams,
-) -> LawOutput:
+) -> ControllerOutput:
     """Primary (41)-(42) and secondary (57) inputs ``(tau, f)`` for the current measurements."""
     if thrust <= 1e-6:
         raise ValueError(f"thrust T = {thrust} <= 0: the backstepping law needs T > 0 (Section III-A)")
     k1, k2, k3, k4 = gains.k1, gains.k2, gains.k3, gains.k4
     l2, l3, l4 = gains.l2, gains.l3, gains.l4
-    m = p.mass
-    thrust, thrust_rate = float(thrust), float(thrust_rate)
-    r = rotation.tolist()
-    V, W = _floats(velocity), _floats(omega)
-    U = _floats(features.U)
-    q_star_body = _transposed_times(r, _floats(target.goal(features.t)))  # q* is fixed in the world (Section II)
-    q = features.h.sum(axis=0).tolist()  # q = sum h_i, (10)
-    delta1 = [a - b for a, b in zip(q_star_body, q)]  # (11)
-    delta2, delta3, delta4, eta2, eta3, eta4 = _primary_errors(
-        delta1, U, r, V, W, thrust, thrust_rate, gains, target, p
-    )
+    c1, c2 = gains.c1, gains.c2
+    m, U, W = p.mass, features.U, omega
+    F, F2 = THRUST_AXIS, YAW_REFERENCE
+    q_star_body = rotation.T @ target.goal(features.t)  # q* is fixed in the world (Section II)
+    d1 = delta1(q_star_body, features.h)  # (10)-(11)
+    e = primary_errors(d1, U, rotation, velocity, W, thrust, thrust_rate, gains, target, p)
 
     # (42): intermediary inputs; w2 with the l2 factors of the corrected (31) (note 4)
-    c_w1, k12, k1234 = k1**2 * k2 * (k1 * k2 + k3) / m**3, k1 * k2, k1 * k2 + k3 + k4
-    w1 = [c_w1 * (m * a - k12 * d3 - k1234 * d4) for a, d3, d4 in zip(_cross(W, delta3), delta3, delta4)]
-    w2 = l2 * (l2 + l3) * (l2 * eta2 - l2 * eta3 - (l2 + l3 + l4) * eta4)
+    w1 = (k1**2 * k2 * (k1 * k2 + k3) / m**3) * (
+        m * cross(W, e.delta3) - k1 * k2 * e.delta3 - (k1 * k2 + k3 + k4) * e.delta4
+    )
+    w2 = l2 * (l2 + l3) * (l2 * e.eta2 - l2 * e.eta3 - (l2 + l3 + l4) * e.eta4)
 
     # (39)-(41), corrected (note 3). With D(x) = dx/dt + Omega x x (the world-frame rate, in the body),
-    # (35)-(36) read w1 = D(D(F)) x U - Omega x (D(F) x U) and w2 = U^T D(D(F)), so
-    #   D(D(F)) = U w2 + U x (w1 + Omega x (D(F) x U)) = -(f F + 2 dT Omega x F + T tau x F + T Omega x (Omega x F))
-    d3 = _cross(_thrust_force_rate(thrust, thrust_rate, W), U)  # D3 = d/dt(F x U) + Omega x (F x U)
-    u_cross = _cross(U, [a + b for a, b in zip(w1, _cross(W, d3))])
-    d2_force = [u * w2 + c for u, c in zip(U, u_cross)]
-    omega_f = _cross(W, _F)
-    b = [-d - 2.0 * thrust_rate * a - thrust * c for d, a, c in zip(d2_force, omega_f, _cross(W, omega_f))]
-    # b = f F + T tau x F (66, corrected: (T tau2, -T tau1, f) for F = E3); solve for f and pi_F tau
-    f = _dot(_F, b)
-    tau_perp = [c / thrust for c in _cross(_F, b)]
+    # (35)-(36) read w1 = D(D(F)) x U - Omega x D3 and w2 = U^T D(D(F)), D3 = D(F) x U, so
+    #   D(D(F)) = U w2 + U x (w1 + Omega x D3) = -(f F + 2 dT Omega x F + T tau x F + T Omega x (Omega x F))
+    D3 = cross(thrust_force_rate(thrust, thrust_rate, W), U)  # d/dt(F x U) + Omega x (F x U)
+    omega_f = cross(W, F)
+    b = -(U * w2 + cross(U, w1 + cross(W, D3))) - 2.0 * thrust_rate * omega_f - thrust * cross(W, omega_f)
+    # b = f F + T tau x F, (41); (66), corrected: (T tau2, -T tau1, f) for F = E3. Solve for f and pi_F tau:
+    f = float(F @ b)
+    tau_across = cross(F, b) / thrust
 
     # (57): the free component F^T tau drives the secondary task
-    sigma1, sigma2 = _secondary_errors(U, W, gains)
-    c1, c2 = gains.c1, gains.c2
-    f_omega = _dot(_F, W)
-    pi_f_omega = [w - fi * f_omega for w, fi in zip(W, _F)]  # pi_F Omega
-    tau_axial = (
-        c1 * _dot(_Y, _cross(W, sigma1))
-        - c1 * _dot(_Y, _cross(_F2, pi_f_omega))
-        - c1 * (c1 * _dot(_Y, _Y) + c2) * sigma2
+    s = secondary_errors(U, W, gains)
+    tau_along = (
+        c1 * float(Y @ cross(W, s.sigma1))
+        - c1 * float(Y @ cross(F2, PI_F @ W))
+        - c1 * (c1 * float(Y @ Y) + c2) * s.sigma2
     )
-    tau = np.array([t + tau_axial * fi for t, fi in zip(tau_perp, _F)])
-    primary = PrimaryErrors(np.array(delta1), np.array(delta2), np.array(delta3), np.array(delta4), eta2, eta3, eta4)
-    return LawOutput(tau, f, np.array(w1), w2, primary, SecondaryErrors(np.array(sigma1), sigma2, np.array(_Y)))
+    tau = tau_across + tau_along * F
+    torque = torque_from_tau(tau, W, p.inertia)
+    return ControllerOutput(features.t, thrust, thrust_rate, f, tau, torque, "servo", LawTerms(e, s, w1, w2))
 
 
 def torque_from_tau(tau: np.ndarray, omega: np.ndarray, inertia: np.ndarray) -> np.ndarray:
     """Invert (37): ``Gamma = I tau + Omega x I Omega``."""
-    i, w = inertia.tolist(), _floats(omega)
-    return np.array([a + b for a, b in zip(_times(i, _floats(tau)), _cross(w, _times(i, w)))])
+    return inertia @ tau + cross(omega, inertia @ omega)
 
 
 # -- sampled controller ----------------------------------------------------------------------------
@@ -383,17 +327,6 @@ class StateInput:
     rotation: np.ndarray  # R, body -> world
     velocity: np.ndarray  # V, body, m/s
     omega: np.ndarray  # Omega, body, rad/s
-
-
-@dataclass(frozen=True)
-class ControlOutput:
-    t: float
-    thrust: float  # T to apply now, N
-    thrust_rate: float  # dT/dt, N/s
-    tau: np.ndarray  # angular acceleration demand, rad/s^2
-    torque: np.ndarray  # Gamma, N m, (37) inverted
-    status: str  # "servo", "hold" (features lost: level hover), "init"
-    law: LawOutput | None = None
 
 
 @dataclass
@@ -430,7 +363,7 @@ class IbvsController:
         self._t = t
         self._features: LineFeatures | None = None
 
-    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> ControlOutput:
+    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> ControllerOutput:
         if self._t is not None:
             dt = state.t - self._t
             if dt < 0.0:
@@ -441,21 +374,18 @@ class IbvsController:
         if isinstance(features, LineFeatures):
             self._features = features
             if self.target.ramp_time > 0.0 and self.target.q_start_world is None:
-                self.target = self.target.started(features.t, state.rotation @ features.h.sum(axis=0))
-        fresh = self._features is not None and state.t - self._features.t <= self.feature_timeout
-        if fresh and self.thrust > 1e-6:
-            law = control_law(
-                self._features, state.rotation, state.velocity, state.omega,
+                self.target = self.target.started(features.t, state.rotation @ q1(features.h))
+        seen = self._features
+        if seen is not None and state.t - seen.t <= self.feature_timeout and self.thrust > 1e-6:
+            out = control_law(
+                seen, state.rotation, state.velocity, state.omega,
                 self.thrust, self.thrust_rate, self.gains, self.target, self.model,
             )  # fmt: skip
-            self._f = law.f
-            tau, status = law.tau, "servo"
-        else:
-            law = None
-            tau, self._f = self._hold(state)
-            status = "hold"
+            self._f = out.f
+            return replace(out, t=state.t)
+        tau, self._f = self._hold(state)
         torque = torque_from_tau(tau, state.omega, self.model.inertia)
-        return ControlOutput(state.t, self.thrust, self.thrust_rate, tau, torque, status, law)
+        return ControllerOutput(state.t, self.thrust, self.thrust_rate, self._f, tau, torque, "hold")
 
     def _hold(self, state: StateInput) -> tuple[np.ndarray, float]:
         """Level the airframe and bring T to the hover thrust (no yaw or position control)."""

@@ -58,7 +58,7 @@ def plucker(line: WorldLine, position: np.ndarray, rotation: np.ndarray) -> tupl
     U = rotation.T @ line.direction
     rel = rotation.T @ (line.point - position)  # a point of the line, body frame
     P = rel - (rel @ U) * U  # closest point to the origin
-    return U, np.cross(U, P)
+    return U, cross(U, P)
 
 
 def binormalized(line: WorldLine, position: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -71,20 +71,10 @@ def binormalized(line: WorldLine, position: np.ndarray, rotation: np.ndarray) ->
 
 
 def exact_features(lines: list[WorldLine], position: np.ndarray, rotation: np.ndarray, t: float) -> LineFeatures:
-    """Features of ideal continuous sensing: the true h_i and U (the paper's Section IV-A).
-
-    Vectorised :func:`binormalized` over the lines (this runs inside every RK4 stage of the ideal loop).
-    """
-    points = np.array([ln.point for ln in lines]) - position
-    U_all = np.array([ln.direction for ln in lines]) @ rotation  # rows R^T u_i
-    rel = points @ rotation  # rows R^T (p_i - xi)
-    P = rel - np.einsum("ij,ij->i", rel, U_all)[:, None] * U_all
-    a, b = U_all.T, P.T
-    H = np.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]), axis=1)
-    norms = np.sqrt(np.einsum("ij,ij->i", H, H))
-    if np.any(norms < 1e-12):
-        raise ValueError("the camera centre lies on a line: h is undefined")
-    return LineFeatures(t, H / norms[:, None], U_all[0], np.ones(len(lines)))
+    """Features of ideal continuous sensing: the true h_i and U (the paper's Section IV-A), by
+    :func:`binormalized` for each line (the lines are parallel: U is the first one's)."""
+    seen = [binormalized(line, position, rotation) for line in lines]
+    return LineFeatures(t, np.array([h for _, h, _ in seen]), seen[0][0], np.ones(len(lines)))
 
 
 def q1(h: np.ndarray) -> np.ndarray:
@@ -123,10 +113,9 @@ def q2(h: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
     Each ``h_i x h_j`` is parallel to U, so the sign rule only stops terms from cancelling.
     """
     n = h.shape[0]
-    terms = [cross(h[i], h[j]) for i in range(n) for j in range(i + 1, n)]
-    if not terms:
+    if n < 2:
         raise ValueError("q2 needs at least two lines")
-    terms = np.array(terms)
+    terms = np.array([cross(h[i], h[j]) for i in range(n) for j in range(i + 1, n)])
     ref = terms[np.argmax(np.linalg.norm(terms, axis=1))] if reference is None else reference
     signs = np.where(terms @ ref >= 0.0, 1.0, -1.0)
     return signs @ terms
@@ -145,4 +134,3 @@ def orient_normal(normal: np.ndarray, U: np.ndarray, ray: np.ndarray) -> np.ndar
     """Give an image-line normal the sign of ``h = U x P / |U x P|``, using a ray through the line."""
     n = normal / np.linalg.norm(normal)
     return n if n @ cross(U, ray) >= 0.0 else -n
-

@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -44,18 +44,12 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.core.config import Fields
+from offboard.core.control import ControllerOutput
 
 TYPE_MASK_RATES_THRUST = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE  # 128
 ACTUATOR_GROUP_FLIGHT_CONTROL = 0
 ACTUATOR_GROUP_SIM_SI = 200  # built-in sim only: controls[0:3] torque in N m, controls[3] thrust in N
 IDENTITY_Q = (1.0, 0.0, 0.0, 0.0)
-
-
-class ControllerOutput(Protocol):
-    t: float
-    thrust: float
-    tau: np.ndarray
-    torque: np.ndarray
 
 
 class SetpointError(ValueError):
@@ -118,17 +112,6 @@ def _finite_vec(name: str, v: Any) -> np.ndarray:
     return a
 
 
-def _finite_floats(name: str, v: Any) -> list[float]:
-    """The three entries of a finite 3-vector as Python floats (the setpoint maths is per axis)."""
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,):
-        raise SetpointError(f"{name} must have shape (3,), got {a.shape}")
-    out = a.tolist()
-    if not all(map(math.isfinite, out)):
-        raise SetpointError(f"{name} is not finite: {out}")
-    return out
-
-
 def _finite(name: str, x: Any) -> float:
     try:
         v = float(x)
@@ -155,13 +138,12 @@ def rates_setpoint(
         raise SetpointError(f"hover thrust {hover} is not in (0, 1)")
     t = _finite("t", output.t)
     thrust = _finite("thrust", output.thrust)
-    tau = _finite_floats("tau", output.tau)
-    w = _finite_floats("omega", omega)
-    lim = cfg.max_body_rate
-    raw = [wi + ti * li for wi, ti, li in zip(w, tau, cfg.rate_lead_time.tolist())]
-    rates = [min(max(r, -lim), lim) for r in raw]
+    tau = _finite_vec("tau", output.tau)
+    w = _finite_vec("omega", omega)
+    raw = w + tau * cfg.rate_lead_time
+    rates = np.clip(raw, -cfg.max_body_rate, cfg.max_body_rate)
     thr, thr_sat = normalized_thrust(thrust, hover, cfg.mass, cfg.gravity)
-    return RatesSetpoint(t, np.array(rates), thr, thr_sat or rates != raw)
+    return RatesSetpoint(t, rates, thr, thr_sat or bool(np.any(rates != raw)))
 
 
 def torque_setpoint(output: ControllerOutput, cfg: SetpointConfig) -> TorqueSetpoint:

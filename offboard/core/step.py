@@ -18,21 +18,36 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from offboard.core.geometry import cross, rot_to_euler
-from offboard.core.setpoints import SetpointError, hold_setpoint, setpoint, setpoint_message
+from offboard.core.control import ControllerOutput, torque_from_tau
+from offboard.core.features import FeaturesLost, LineFeatures
+from offboard.core.geometry import rot_to_euler
+from offboard.core.setpoints import (
+    RatesSetpoint,
+    SetpointError,
+    TorqueSetpoint,
+    hold_setpoint,
+    setpoint,
+    setpoint_message,
+)
 from offboard.core.takeoff import PoseHold
 
 CONTROLLER_OUTPUT_FIELDS = ("t", "thrust", "tau", "torque")
 
 
+class Controller(Protocol):
+    """What the step asks of the injected controller (``offboard.core.control.IbvsController``)."""
+
+    def update(self, state: Any, features: LineFeatures | FeaturesLost | None) -> ControllerOutput: ...
+
+
 @dataclass
 class StepResult:
-    output: Any  # controller / hold output, or None (idle)
-    setpoint: Any  # RatesSetpoint | TorqueSetpoint | None (refused)
+    output: ControllerOutput | None  # controller / hold output, or None (idle)
+    setpoint: RatesSetpoint | TorqueSetpoint | None  # None: refused
     message: Any  # the pymavlink message, or None (nothing to send)
     stamp: float  # vehicle time the message carries, s
     error: str = ""
@@ -45,14 +60,14 @@ class ControlStep:
     """The app's control step (see the module docstring). ``settings`` is an ``offboard.app.app.AppSettings``
     (``setpoints``, ``inertia``, ``hold_gains``, ``mission.start_position``/``start_yaw``, ``link`` targets)."""
 
-    def __init__(self, settings: Any, controller: Any) -> None:
+    def __init__(self, settings: Any, controller: Controller) -> None:
         self.settings = settings
         self.controller = controller
         sp = settings.setpoints
         self.pose_hold = PoseHold(sp.mass, sp.gravity, settings.inertia, replace(settings.hold_gains, k_rate=1.0))
         self.k_rate = 1.0 / sp.rate_lead_time  # per axis: the rates setpoint is then exactly w_d
         self.servo_started = False
-        self.last_output: Any = None
+        self.last_output: ControllerOutput | None = None
         self.controller_errors = 0
         self.setpoint_errors = 0
 
@@ -64,7 +79,7 @@ class ControlStep:
         self,
         est: Any,
         mode: str,
-        features: Any,
+        features: LineFeatures | FeaturesLost | None,
         position: np.ndarray | None,
         velocity_ned: np.ndarray | None,
         hold_position: np.ndarray | None,
@@ -73,7 +88,8 @@ class ControlStep:
     ) -> StepResult:
         s = self.settings
         stamp = vehicle_time if vehicle_time is not None else 0.0
-        out = None
+        out: ControllerOutput | None = None
+        sp: RatesSetpoint | TorqueSetpoint | None = None
         err = ""
         ran, failure = False, None
         refused = False
@@ -107,13 +123,16 @@ class ControlStep:
         msg = setpoint_message(sp, s.link.target_system, s.link.target_component, stamp)
         return StepResult(out, sp, msg, stamp, err, ran, failure, setpoint_refused=refused)
 
-    def _servo_output(self, est: Any, features: Any) -> tuple[Any, BaseException | None]:
+    def _servo_output(
+        self, est: Any, features: LineFeatures | FeaturesLost | None
+    ) -> tuple[ControllerOutput | None, BaseException | None]:
         s = self.settings
         if not self.servo_started:
             self.servo_started = True
             reset = getattr(self.controller, "reset", None)
             if callable(reset):
-                thrust = float(getattr(self.last_output, "thrust", s.setpoints.mass * s.setpoints.gravity))
+                last = self.last_output
+                thrust = last.thrust if last is not None else s.setpoints.mass * s.setpoints.gravity
                 try:
                     reset(thrust, 0.0, est.t)
                 except TypeError:
@@ -134,7 +153,7 @@ class ControlStep:
         position: np.ndarray | None,
         velocity_ned: np.ndarray | None,
         hold_position: np.ndarray | None,
-    ) -> Any:
+    ) -> ControllerOutput:
         m = self.settings.mission
         pos = position if position is not None else est.position
         if pos is None:
@@ -150,9 +169,7 @@ class ControlStep:
         out = self.pose_hold.update(est.t, pos, vel, est.rotation, est.omega, target, yaw, mode)
         # PoseHold ran with k_rate = 1: scale to 1 / T_lead per axis so that the rates setpoint is w_d
         tau = out.tau * self.k_rate
-        inertia = self.settings.inertia
-        torque = inertia @ tau + cross(est.omega, inertia @ est.omega)
-        return replace(out, tau=tau, torque=torque)
+        return replace(out, tau=tau, torque=torque_from_tau(tau, est.omega, self.settings.inertia))
 
 
 __all__ = ["ControlStep", "StepResult"]

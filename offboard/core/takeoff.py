@@ -1,8 +1,9 @@
 """Position hold used by the offboard app outside the servo phase (take-off to the start pose, and
 holding while the vehicle switches out of OFFBOARD). Pure: no I/O, no clock.
 
-It produces the same output as the IBVS controller (thrust ``T``, angular acceleration ``tau``,
-torque ``Gamma``), so the same setpoint conversion serves both:
+It produces the IBVS controller's :class:`offboard.core.control.ControllerOutput` (thrust ``T``, angular
+acceleration ``tau``, torque ``Gamma``; it sets ``T`` directly, so ``dT/dt`` and ``f`` are 0), so the same
+setpoint conversion serves both:
 
 - acceleration demand, NED: ``a = kp clip(p* - p, e_max) - kd v``, its norm clipped to ``a_max``;
 - thrust vector: ``m (g e3 - a)`` (thrust acts along ``-R e3``), its tilt from the vertical clipped to
@@ -20,9 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from offboard.core.control import E3, ControllerOutput, torque_from_tau
 from offboard.core.geometry import cross, vee
-
-E3 = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -34,16 +34,6 @@ class HoldGains:
     max_error: float = 2.0  # m (limits the approach speed to ~kp/kd * max_error)
     max_accel: float = 3.0  # m/s^2
     max_tilt: float = 0.4  # rad
-
-
-@dataclass(frozen=True)
-class HoldOutput:
-    t: float
-    thrust: float
-    thrust_rate: float
-    tau: np.ndarray
-    torque: np.ndarray
-    status: str
 
 
 def desired_rotation(thrust_dir: np.ndarray, yaw: float) -> np.ndarray:
@@ -76,7 +66,7 @@ class PoseHold:
         target: np.ndarray,
         yaw: float,
         status: str = "takeoff",
-    ) -> HoldOutput:
+    ) -> ControllerOutput:
         g = self.gains
         err = np.asarray(target, dtype=float) - position
         n = float(np.linalg.norm(err))
@@ -97,5 +87,5 @@ class PoseHold:
         e_r = 0.5 * vee(r_d.T @ rotation - rotation.T @ r_d)
         w_d = -g.k_att * e_r
         tau = g.k_rate * (w_d - omega)
-        torque = self.inertia @ tau + cross(omega, self.inertia @ omega)
-        return HoldOutput(t, max(thrust, 0.0), 0.0, tau, torque, status)
+        torque = torque_from_tau(tau, omega, self.inertia)
+        return ControllerOutput(t, max(thrust, 0.0), 0.0, 0.0, tau, torque, status)
