@@ -56,40 +56,37 @@ class Gains:
         return gains
 
 
-def sigma_block(gains: Gains, lam: float) -> np.ndarray:
-    """The 4x4 block of the corrected Sigma of Lemma 3.3 for one eigenvalue ``lam`` of Q.
+def _sigma_delta(gains: Gains, Q: np.ndarray | float, eye: np.ndarray | float) -> np.ndarray:
+    """The delta part of the corrected Sigma of Lemma 3.3 (note 5), for ``Q`` with ``eye = I``, or for
+    one eigenvalue of Q with ``eye = 1``.
 
-    Note 5: summing (26), S3' and (46) gives ``-m dL/dt = X^T Sigma X`` with, for the delta part,
+    Summing (26), S3' and (46) gives ``-m dL/dt = X^T Sigma X`` with, for the delta part,
     ``S11 = k1 Q, S22 = k1 (k2 I - Q), S33 = k3 I, S44 = k4 I, S13 = S23 = S14 = -k1 Q / 2`` and
-    ``S24 = +k1 (k2 I - Q) / 2``; the eta part is ``diag(m l2, m l3, m l4)``. Every block is a
-    polynomial in Q, so Sigma > 0 iff this block is > 0 for every eigenvalue of Q.
+    ``S24 = +k1 (k2 I - Q) / 2``; the eta part is ``diag(m l2, m l3, m l4)``.
     """
     k1, k2, k3, k4 = gains.k1, gains.k2, gains.k3, gains.k4
-    a, b = k1 * lam, k1 * (k2 - lam)
-    return np.array(
+    s11, s22, zero = k1 * Q, k1 * (k2 * eye - Q), 0.0 * eye
+    s13 = -s11 / 2
+    return np.block(
         [
-            [a, 0.0, -a / 2, -a / 2],
-            [0.0, b, -a / 2, b / 2],
-            [-a / 2, -a / 2, k3, 0.0],
-            [-a / 2, b / 2, 0.0, k4],
+            [s11, zero, s13, s13],
+            [zero, s22, s13, s22 / 2],
+            [s13, s13, k3 * eye, zero],
+            [s13, s22 / 2, zero, k4 * eye],
         ]
     )
 
 
+def sigma_block(gains: Gains, lam: float) -> np.ndarray:
+    """The 4x4 block of Sigma for one eigenvalue ``lam`` of Q: every block of Sigma is a polynomial in
+    Q, so Sigma > 0 iff this block is > 0 for every eigenvalue of Q (note 5)."""
+    return _sigma_delta(gains, lam, 1.0)
+
+
 def sigma_matrix(gains: Gains, Q: np.ndarray, mass: float) -> np.ndarray:
     """The full 15x15 Sigma for ``X = (delta1..delta4, eta2..eta4)`` (note 5)."""
-    k1, k2, k3, k4 = gains.k1, gains.k2, gains.k3, gains.k4
-    eye = np.eye(3)
-    b = k1 * (k2 * eye - Q)
-    h = -0.5 * k1 * Q
-    blocks = [
-        [k1 * Q, 0 * eye, h, h],
-        [0 * eye, b, h, 0.5 * b],
-        [h, h, k3 * eye, 0 * eye],
-        [h, 0.5 * b, 0 * eye, k4 * eye],
-    ]
     s = np.zeros((15, 15))
-    s[:12, :12] = np.block(blocks)
+    s[:12, :12] = _sigma_delta(gains, Q, np.eye(3))
     s[12:, 12:] = np.diag([mass * gains.l2, mass * gains.l3, mass * gains.l4])
     return s
 
