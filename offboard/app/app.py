@@ -1364,7 +1364,7 @@ class OffboardApp:
         if self._frame_trigger is not None:
             self.lat_frame.add(t_sent - self._frame_trigger)
             self._frame_trigger = None
-        if self.recorder is not None:
+        if self.recorder is not None and res.setpoint is not None:  # a message carries its setpoint
             self.recorder.control(res.stamp, mode, res.output, res.setpoint.values(), tel.position)
         return True
 
