@@ -9,6 +9,7 @@ import argparse
 import sys
 import time
 import timeit
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from sim_bridge.harness.inprocess import run_scenario
 from sim_bridge.plant import X4Plant
 
 
-def per_call_us(fn, number: int) -> float:
+def per_call_us(fn: Callable[[], object], number: int) -> float:
     return min(timeit.repeat(fn, number=number, repeat=5)) / number * 1e6
 
 

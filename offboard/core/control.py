@@ -243,8 +243,8 @@ class ControllerOutput:
     (``offboard.core.setpoints``) reads ``t``, ``thrust``, ``tau`` and ``torque``.
 
     The laws: :func:`control_law` (status ``"servo"``), the level hover of :class:`IbvsController` when
-    the features are lost (``"hold"``), and the pose hold of ``offboard.core.takeoff`` (its status is the
-    mission phase it serves, ``"takeoff"`` or ``"hover"``).
+    the features are lost (``"hold"``), and the pose hold of ``offboard.core.takeoff`` (status: the mission
+    phase it serves, ``"takeoff"``, ``"hover"``, or ``"servo"`` when it stands in for a failed controller).
     """
 
     t: float  # s: the state's time (control_law, given no state time, stamps the features' time)
@@ -253,7 +253,7 @@ class ControllerOutput:
     f: float  # T'' = f, N/s^2: the dynamic extension's input, (41) or the level hover's; 0 for the pose hold
     tau: np.ndarray  # angular acceleration demand Omega' = tau (38), body, rad/s^2
     torque: np.ndarray  # Gamma = I tau + Omega x I Omega, (37) inverted, body, N m
-    status: str  # which law: "servo", "hold", "takeoff", "hover"
+    status: str  # which law ran, see above
     law: LawTerms | None = None  # the IBVS law's errors and intermediary inputs; None for the holds
 
 
