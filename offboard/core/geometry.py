@@ -15,7 +15,6 @@ from __future__ import annotations
 import numpy as np
 
 _EPS = 1e-12
-_F8 = np.dtype(np.float64)
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -25,14 +24,7 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a x b`` for 3-vectors (numpy's ``cross`` is ~10x slower on single vectors).
-
-    float64 arrays are multiplied as Python floats (the same IEEE double operations as numpy's scalars,
-    so the same result, in a third of the time); anything else with numpy's own scalar types."""
-    if type(a) is np.ndarray and type(b) is np.ndarray and a.dtype == _F8 and b.dtype == _F8:
-        a0, a1, a2 = a.tolist()
-        b0, b1, b2 = b.tolist()
-        return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    """``a x b`` for two 3-vectors (``np.cross`` is for batches of vectors and costs several times more on one)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
