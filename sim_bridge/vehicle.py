@@ -115,7 +115,9 @@ def mode_from_px4(main: int, sub: int) -> Mode | None:
     if main == MainMode.OFFBOARD:
         return Mode.OFFBOARD
     if main == MainMode.AUTO:
-        return {AutoSubMode.LOITER: Mode.HOLD, AutoSubMode.TAKEOFF: Mode.TAKEOFF, AutoSubMode.LAND: Mode.LAND}.get(sub)
+        auto: dict[int, Mode] = {AutoSubMode.LOITER: Mode.HOLD, AutoSubMode.TAKEOFF: Mode.TAKEOFF,
+                                 AutoSubMode.LAND: Mode.LAND}
+        return auto.get(sub)
     return None
 
 
@@ -360,6 +362,8 @@ class Vehicle:
         self.setpoint: Setpoint | None = None
         self.last_setpoint_t: float | None = None  # sim time of the last offboard setpoint
         self.setpoint_count = 0
+        self.refused_setpoints = 0  # non-finite (offer_setpoint)
+        self.limited_setpoints = 0  # beyond the vehicle's limits, limited to them
         self.arm_time = 0.0
         self.have_taken_off = False
         self.ground_since: float | None = None
@@ -528,10 +532,47 @@ class Vehicle:
         return self._request_mode(Mode.LAND)
 
     def offer_setpoint(self, setpoint: Setpoint) -> None:
-        """An offboard setpoint arrived (at the current sim time)."""
-        self.setpoint = setpoint
+        """An offboard setpoint arrived (at the current sim time). One with a non-finite value is refused
+        (``refused_setpoints``); one beyond what the vehicle can fly is limited to it (``limited_setpoints``), so no
+        input, however absurd, can drive the physics out of range: see :meth:`_within_limits`."""
+        limited = self._within_limits(setpoint)
+        if limited is None:
+            self.refused_setpoints += 1
+            return
+        if limited is not setpoint:
+            self.limited_setpoints += 1
+        self.setpoint = limited
         self.last_setpoint_t = self.t
         self.setpoint_count += 1
+
+    def _within_limits(self, sp: Setpoint) -> Setpoint | None:
+        """``sp`` as the flight controller takes it: body rates within MC_*RATE_MAX, normalised thrust within
+        [0, 1], attitude quaternions normalised, torque and thrust (N, N m) within what four rotors at their
+        limit (else at the vehicle's full thrust each) can give; None if a value is not finite. Returns ``sp``
+        itself when nothing had to change."""
+        values = [v for v in vars(sp).values() if v is not None]
+        if not all(np.all(np.isfinite(v)) for v in values):
+            return None
+        p = self.params
+        rate_max = np.radians([p["MC_ROLLRATE_MAX"], p["MC_PITCHRATE_MAX"], p["MC_YAWRATE_MAX"]])
+        if isinstance(sp, RatesThrust):
+            out: Setpoint = RatesThrust(np.clip(sp.rates, -rate_max, rate_max), min(max(sp.thrust, 0.0), 1.0))
+        elif isinstance(sp, AttitudeThrust):
+            n = float(np.linalg.norm(sp.quaternion))
+            if n < 0.5:
+                return None
+            q = sp.quaternion if abs(n - 1.0) < 1e-9 else sp.quaternion / n
+            out = AttitudeThrust(q, min(max(sp.thrust, 0.0), 1.0),
+                                 np.clip(sp.rates_ff, -rate_max, rate_max))
+        elif isinstance(sp, TorqueThrust):
+            rotor = self.full_thrust_n if self.vp.rotor_thrust_max is None else self.vp.rotor_thrust_max
+            torque_max = np.abs(self.mixer.m[1:]).sum(axis=1) * rotor
+            thrust = min(max(sp.thrust, -4.0 * rotor), 4.0 * rotor)
+            out = TorqueThrust(thrust, np.clip(sp.torque, -torque_max, torque_max))
+        else:
+            return sp
+        unchanged = all(np.array_equal(a, b) for a, b in zip(vars(sp).values(), vars(out).values(), strict=True))
+        return sp if unchanged else out
 
     # -- mode entry -----------------------------------------------------------------------------------
     def _enter_hold(self) -> None:

@@ -268,3 +268,52 @@ def test_sim_toml_loads_and_scenarios_keep_their_vehicle():
     app = {"link": {"connect": "udpin:127.0.0.1:14540"}, "failsafe": {"on_stop": "land"}, "app": {"output": "rates"}}
     both = config_from_data({"vehicle": dict(X4), "sim_link": {"lockstep_timeout": 2.0}, **app})
     assert both.link.lockstep_timeout == 2.0 and both.link.api_port == 14540
+
+
+@pytest.mark.parametrize(
+    "setpoint",
+    [
+        RatesThrust(np.array([1e38, -1e6, 1e6]), 1e30),
+        RatesThrust(np.array([1e6, 1e6, 1e6]), -5.0),
+        AttitudeThrust(np.array([1e30, 0.0, 0.0, 1e30]), 2.0, np.array([1e9, 0.0, 0.0])),
+        TorqueThrust(1e6, np.array([1e6, -1e6, 1e6])),
+        TorqueThrust(-1e30, np.array([0.0, 0.0, -1e38])),
+    ],
+)
+def test_absurd_setpoints_are_limited_and_the_physics_stays_in_range(setpoint):
+    """Inputs a hostile or broken client may send (finite but absurd) are limited to what the vehicle can fly:
+    rates to MC_*RATE_MAX, thrust to [0, 1], torque to what the rotors give; the state stays finite."""
+    v = hovering(limited=isinstance(setpoint, RatesThrust))
+    v.offer_setpoint(RatesThrust(np.zeros(3), 0.5))
+    v.set_mode(MainMode.OFFBOARD, 0)
+    run(v, 2.0, setpoint)
+    assert v.limited_setpoints == round(2.0 / v.config.dt) and v.refused_setpoints == 0
+    assert np.all(np.isfinite(v.state.as_vector()))
+    if isinstance(setpoint, TorqueThrust):  # the wrench stays what four rotors at full thrust give
+        rotor = v.full_thrust_n
+        assert np.all(np.abs(v.torque) <= np.abs(v.mixer.m[1:]).sum(axis=1) * rotor + 1e-9)
+        assert abs(v.thrust) <= 4.0 * rotor + 1e-9
+    else:  # the rate loop follows rates within MC_*RATE_MAX
+        rate_max = np.radians([v.params[f"MC_{a}RATE_MAX"] for a in ("ROLL", "PITCH", "YAW")])
+        assert np.all(np.abs(v.setpoint.rates if isinstance(v.setpoint, RatesThrust) else v.setpoint.rates_ff)
+                      <= rate_max)
+        assert np.all(np.abs(v.state.omega) < 1.5 * rate_max)
+
+
+def test_non_finite_setpoints_are_refused_and_counted():
+    v = hovering()
+    sp = RatesThrust(np.zeros(3), 0.5)
+    v.offer_setpoint(sp)
+    v.offer_setpoint(RatesThrust(np.array([math.nan, 0.0, 0.0]), 0.5))
+    v.offer_setpoint(TorqueThrust(math.inf, np.zeros(3)))
+    v.offer_setpoint(AttitudeThrust(np.zeros(4), 0.5, np.zeros(3)))  # no attitude at all
+    assert v.setpoint is sp and v.refused_setpoints == 3 and v.setpoint_count == 1
+
+
+def test_setpoints_within_the_limits_pass_unchanged():
+    v = hovering()
+    for sp in (RatesThrust(np.array([0.2, -0.1, 0.0]), 0.5), TorqueThrust(6.0, np.array([0.01, 0.0, 0.0])),
+               AttitudeThrust(euler_to_quat(0.1, 0.0, 0.0), 0.4, np.zeros(3))):
+        v.offer_setpoint(sp)
+        assert v.setpoint is sp
+    assert v.limited_setpoints == 0 and v.refused_setpoints == 0
