@@ -64,61 +64,11 @@ class Fields:
         return key in self._table
 
     # -- typed readers ----------------------------------------------------------------------------
-    def float(
-        self,
-        key: str,
-        default: Any = _MISSING,
-        *,
-        gt: float | None = None,
-        ge: float | None = None,
-        lt: float | None = None,
-        le: float | None = None,
-    ) -> float:
-        value = self._get(key, default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.error(key, value, "must be a number")
-        x = float(value)
-        if not math.isfinite(x):
-            raise self.error(key, value, "must be finite")
-        if gt is not None and not x > gt:
-            raise self.error(key, value, f"must be > {gt}")
-        if ge is not None and not x >= ge:
-            raise self.error(key, value, f"must be >= {ge}")
-        if lt is not None and not x < lt:
-            raise self.error(key, value, f"must be < {lt}")
-        if le is not None and not x <= le:
-            raise self.error(key, value, f"must be <= {le}")
-        return x
-
     def optional_float(self, key: str, **bounds: float) -> float | None:
         if key not in self._table:
             self._used.add(key)
             return None
         return self.float(key, **bounds)
-
-    def int(self, key: str, default: Any = _MISSING, *, ge: int | None = None, le: int | None = None) -> int:
-        value = self._get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(key, value, "must be an integer")
-        if ge is not None and value < ge:
-            raise self.error(key, value, f"must be >= {ge}")
-        if le is not None and value > le:
-            raise self.error(key, value, f"must be <= {le}")
-        return value
-
-    def bool(self, key: str, default: Any = _MISSING) -> bool:
-        value = self._get(key, default)
-        if not isinstance(value, bool):
-            raise self.error(key, value, "must be true or false")
-        return value
-
-    def str(self, key: str, default: Any = _MISSING, *, choices: Iterable[str] | None = None) -> str:
-        value = self._get(key, default)
-        if not isinstance(value, str):
-            raise self.error(key, value, "must be a string")
-        if choices is not None and value not in tuple(choices):
-            raise self.error(key, value, f"must be one of {', '.join(choices)}")
-        return value
 
     def vector(self, key: str, size: int, default: Any = _MISSING, *, unit: bool = False) -> np.ndarray:
         value = self._get(key, default)
@@ -165,6 +115,58 @@ class Fields:
 
 
 # -- files ---------------------------------------------------------------------------------------
+
+
+    # The scalar readers last: in the class body below them, float/int/bool/str name these methods.
+    def float(
+        self,
+        key: str,
+        default: Any = _MISSING,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+    ) -> float:
+        value = self._get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(key, value, "must be a number")
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.error(key, value, "must be finite")
+        if gt is not None and not x > gt:
+            raise self.error(key, value, f"must be > {gt}")
+        if ge is not None and not x >= ge:
+            raise self.error(key, value, f"must be >= {ge}")
+        if lt is not None and not x < lt:
+            raise self.error(key, value, f"must be < {lt}")
+        if le is not None and not x <= le:
+            raise self.error(key, value, f"must be <= {le}")
+        return x
+
+    def int(self, key: str, default: Any = _MISSING, *, ge: int | None = None, le: int | None = None) -> int:
+        value = self._get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(key, value, "must be an integer")
+        if ge is not None and value < ge:
+            raise self.error(key, value, f"must be >= {ge}")
+        if le is not None and value > le:
+            raise self.error(key, value, f"must be <= {le}")
+        return value
+
+    def bool(self, key: str, default: Any = _MISSING) -> bool:
+        value = self._get(key, default)
+        if not isinstance(value, bool):
+            raise self.error(key, value, "must be true or false")
+        return value
+
+    def str(self, key: str, default: Any = _MISSING, *, choices: Iterable[str] | None = None) -> str:
+        value = self._get(key, default)
+        if not isinstance(value, str):
+            raise self.error(key, value, "must be a string")
+        if choices is not None and value not in tuple(choices):
+            raise self.error(key, value, f"must be one of {', '.join(choices)}")
+        return value
 
 
 def config_dirs() -> list[Path]:
