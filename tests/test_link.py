@@ -124,6 +124,12 @@ class Peer:
         self.sock.close()
 
 
+class Packets(list):
+    """A ``file`` for pymavlink's ``MAVLink``: keeps the packets it writes."""
+
+    write = list.append
+
+
 def vehicle_heartbeat():
     return mavlink.MAVLink_heartbeat_message(
         mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, 3, 3
@@ -367,7 +373,7 @@ def test_serial_over_a_pty():
 
 
 def _datagram_messages():
-    """One of each kind the fast path must decode like pymavlink: scalars, arrays, strings, zero tails."""
+    """One message of each kind of field: scalars, arrays, strings, zero tails."""
     return [
         vehicle_heartbeat(),
         mavlink.MAVLink_highres_imu_message(123456, 0.1, -0.2, -9.8, 0.01, 0.02, -0.03, 0.2, 0.0, 0.4, 1013.25,
@@ -383,74 +389,52 @@ def _datagram_messages():
     ]
 
 
-def test_a_datagram_of_packets_decodes_like_the_pymavlink_parser():
-    link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
+def test_a_datagram_of_packets_is_dispatched_as_pymavlinks_parser_reads_it():
+    """Several packets in one datagram (what a MAVLink 2 sender puts in one): each dispatched, in order, as the
+    message pymavlink's parser makes of it, and recorded as it arrived; a bad CRC or a cut datagram is counted
+    and skipped, an unknown message id is handed on as pymavlink's UNKNOWN_<id> and counted once."""
+    rec = []
+    link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0, recorder=lambda d, b, t: rec.append((d, b)))
+    got = []
+    link.add_listener(got.append)
     peer = Peer()
     packets = [peer.packet(m) for m in _datagram_messages()]
     datagram = b"".join(packets)
-    fast = link._datagram(datagram)
-    ref = mavlink.MAVLink(None)
-    slow = ref.parse_buffer(datagram)
-    peer.close()
-    assert fast is not None and len(fast) == len(slow) == len(packets)
+    addr = ("127.0.0.1", peer.port)
+    link._feed(datagram, addr)
+    ref = mavlink.MAVLink(None).parse_buffer(datagram)
+    assert [m.get_type() for m in got] == [m.get_type() for m in _datagram_messages()]
 
-    def same(a, b):  # NaN-aware field comparison
-        return a == b or (a != a and b != b) or (isinstance(a, list) and len(a) == len(b) and all(map(same, a, b)))
+    def seen(m):  # the message object as a listener reads it (JSON: NaN == NaN)
+        return type(m), bytes(m.get_msgbuf()), m.get_seq(), m.get_srcSystem(), m.get_srcComponent(), m.to_json()
 
-    for f, s in zip(fast, slow):
-        assert type(f) is type(s) and f.get_type() == s.get_type()
-        assert all(same(f.to_dict()[k], v) for k, v in s.to_dict().items())
-        assert bytes(f.get_msgbuf()) == bytes(s.get_msgbuf()) and f.get_payload() == s.get_payload()
-        assert vars(f._header) == vars(s._header) and f.get_crc() == s.get_crc()
-    # anything else goes to the robust parser
-    bad_crc = bytearray(datagram)
-    bad_crc[len(packets[0]) - 1] ^= 0xFF
+    assert [seen(m) for m in got] == [seen(m) for m in ref]
+    assert [b for _, b in rec] == packets and {d for d, _ in rec} == {"in"}
+    assert link.stats.rx_packets == len(packets) and link.stats.bad_packets == 0
+    bad_crc = bytearray(packets[0])
+    bad_crc[-1] ^= 0xFF
     unknown = bytearray(packets[0])
-    unknown[7] = 0xFE  # a message id pymavlink does not know
-    assert link._datagram(bytes(bad_crc)) is None and link._datagram(bytes(unknown)) is None
-    assert link._datagram(datagram[:-1]) is None and link._datagram(b"\x00" + datagram) is None
+    unknown[7:10] = (4242).to_bytes(3, "little")  # a message id the dialect does not know
+    assert 4242 not in mavlink.mavlink_map
+    link._feed(bytes(bad_crc), addr)
+    link._feed(datagram[:-1], addr)  # the last packet cut: the others are good
+    link._feed(bytes(unknown), addr)
+    peer.close()
+    assert link.stats.bad_packets == 2 and link.stats.bad_bytes == len(packets[0]) + len(packets[-1]) - 1
+    assert link.stats.rx_packets == 2 * len(packets) and got[-1].get_type() == "UNKNOWN_4242"
+    assert link.stats.by_type["UNKNOWN_4242"] == 1
 
 
-def test_every_message_type_decodes_like_pymavlink():
-    """The fast path on a packet of every type of the dialect, random payload bytes (NaNs, odd strings, zero tails
-    included): the same message object as pymavlink's parser makes, attribute for attribute."""
-    rng = np.random.default_rng(11)
-    link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0)
-
-    def same(a, b):
-        if isinstance(a, list | tuple):
-            return type(a) is type(b) and len(a) == len(b) and all(map(same, a, b))
-        if isinstance(a, mavlink.MAVLink_header):
-            return vars(a) == vars(b)
-        return a == b or (a != a and b != b)
-
-    for msg_id, cls in sorted(mavlink.mavlink_map.items()):
-        for tail in (0, 3):
-            payload = bytearray(rng.integers(0, 256, cls.unpacker.size, dtype=np.uint8).tobytes())
-            payload[len(payload) - tail :] = bytes(tail)
-            payload = payload.rstrip(b"\x00") or b"\x00"  # as a MAVLink 2 sender cuts it
-            header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, 7, 1, 1, msg_id & 0xFFFF, msg_id >> 16)
-            crc = mavlink.x25crc(header[1:] + payload)
-            crc.accumulate(bytes((cls.crc_extra,)))
-            packet = header + payload + struct.pack("<H", crc.crc)
-            (slow,) = mavlink.MAVLink(None).parse_buffer(packet)
-            (fast,) = link._datagram(packet)
-            assert type(fast) is type(slow), cls.msgname
-            assert vars(fast).keys() == vars(slow).keys(), cls.msgname
-            for k, v in vars(slow).items():
-                assert same(vars(fast)[k], v), (cls.msgname, k)
-
-
-def test_the_fast_packer_writes_pymavlinks_bytes_for_every_message_type_without_strings():
-    """``MavLink.send`` packs messages without strings itself: for every such type of the dialect, random field
-    values (decoded from random payloads: NaNs, zero tails and arrays included) and a running sequence, the bytes
-    on the wire are the ones pymavlink's ``MAVLink.send`` writes, and the link's counters move as pymavlink's."""
+def test_the_link_writes_pymavlinks_bytes_for_every_message_type():
+    """For every type of the dialect, random field values (decoded from random payloads: NaNs, odd strings, zero
+    tails and arrays included) and a running sequence, the bytes on the wire are the ones pymavlink's
+    ``MAVLink.send`` writes, and the link's counters move as pymavlink's."""
     rng = np.random.default_rng(5)
     written: list[bytes] = []
     link = MavLink("udpin:127.0.0.1:0", heartbeat_hz=0, sysid=3, compid=191)
     link._write_packet = written.append  # the encoder's output, without a socket
-    ref = mavlink.MAVLink(None, srcSystem=3, srcComponent=191)
-    fast = 0
+    ref_out = Packets()
+    ref = mavlink.MAVLink(ref_out, srcSystem=3, srcComponent=191)
     for msg_id, cls in sorted(mavlink.mavlink_map.items()):
         for tail in (0, 5):
             payload = bytearray(rng.integers(0, 256, cls.unpacker.size, dtype=np.uint8).tobytes())
@@ -459,11 +443,49 @@ def test_the_fast_packer_writes_pymavlinks_bytes_for_every_message_type_without_
             crc = mavlink.x25crc(header[1:] + payload)
             crc.accumulate(bytes((cls.crc_extra,)))
             (msg,) = mavlink.MAVLink(None).parse_buffer(header + payload + struct.pack("<H", crc.crc))
-            expected = bytes(msg.pack(ref))
-            ref.seq = (ref.seq + 1) % 256
+            ref.send(msg)
             link.send(msg)
-            assert written[-1] == expected, cls.msgname
-            fast += "s" not in cls.unpacker.format
-    assert fast > 200  # most types take the fast path
+            assert written[-1] == ref_out[-1], cls.msgname
+    assert len(written) == 2 * len(mavlink.mavlink_map)
     assert (link.mav.seq, link.mav.total_packets_sent) == (ref.seq, len(written))
     assert link.mav.total_bytes_sent == sum(map(len, written))
+
+
+def test_a_key_in_mav_signing_signs_what_the_link_sends_and_checks_what_it_receives():
+    """MAVLink 2 signing through pymavlink, switched on by the key alone: a vehicle-side link and an app-side link
+    with the same key talk signed both ways; an unsigned packet, or one signed with another key, is refused
+    (counted as bad, not dispatched)."""
+    key = bytes(range(32))
+
+    def sign(link: MavLink, secret: bytes) -> MavLink:
+        link.mav.signing.secret_key = secret
+        link.mav.signing.sign_outgoing = True
+        return link
+
+    async def main():
+        vehicle = await sign(MavLink("udpin:127.0.0.1:0", heartbeat_hz=0, sysid=1, compid=1), key).open()
+        url = f"udpout:127.0.0.1:{vehicle.local_address[1]}"
+        app = await sign(MavLink(url, heartbeat_hz=0), key).open()
+        stranger = await sign(MavLink(url, heartbeat_hz=0, sysid=9), bytes(32)).open()
+        unsigned = await MavLink(url, heartbeat_hz=0, sysid=8).open()
+        got = []
+        vehicle.add_listener(got.append)
+        try:
+            stranger.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            unsigned.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            app.mav.command_long_send(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            cmd = await vehicle.recv_match("COMMAND_LONG", timeout=2.0, condition=lambda m: m.get_srcSystem() == 1)
+            vehicle.mav.command_ack_send(400, 0, 0, 0, 1, 191)  # to the last sender: the app
+            ack = await app.recv_match("COMMAND_ACK", timeout=2.0)
+        finally:
+            for link in (vehicle, app, stranger, unsigned):
+                await link.close()
+        return cmd, ack, got, vehicle, app
+
+    cmd, ack, got, vehicle, app = run(main())
+    assert cmd is not None and cmd.get_signed() and cmd.command == 400
+    assert ack is not None and ack.get_signed() and ack.command == 400
+    assert [m.get_srcSystem() for m in got] == [1]  # the stranger's and the unsigned command were refused
+    assert vehicle.stats.bad_packets == 2 and vehicle.mav.signing.goodsig_count == 1
+    assert vehicle.mav.signing.badsig_count == 1  # the stranger's (the unsigned one has no signature to check)
+    assert app.mav.signing.goodsig_count == 1

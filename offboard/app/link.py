@@ -10,7 +10,10 @@ Connection strings follow mavutil / MAVProxy:
   ``serial:/dev/ttyUSB0:57600``; raw 8N1 through termios, no pyserial needed.
 
 Encoding and parsing are pymavlink's (``pymavlink.dialects.v20.ardupilotmega``, a superset of
-``common``), MAVLink 2 on the way out. Bytes that do not parse (bad magic, bad CRC, truncated
+``common``) through its public API: ``MAVLink.send`` and the ``<name>_send`` methods on the way out
+(MAVLink 2), ``MAVLink.parse_buffer`` on the way in. So MAVLink 2 signing is pymavlink's too: with a key
+in ``link.mav.signing`` (``secret_key``, ``sign_outgoing``) the link signs what it sends and checks the
+signatures of what it receives. Bytes that do not parse (bad magic, bad CRC, bad signature, truncated
 datagrams) are counted in :class:`LinkStats` and skipped; nothing received can raise out of the link.
 
 Every packet, in and out, is handed to an optional recorder ``recorder(direction, packet, t_wall)``
@@ -26,21 +29,17 @@ import asyncio
 import contextlib
 import ipaddress
 import logging
-import operator
 import os
 import socket
-import struct
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
-from offboard.core.mavlink2 import crc_mcrf4xx, msg_id_bytes, packet
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +47,22 @@ MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 DEFAULT_BAUD = 57600
 
 Recorder = Callable[[str, bytes, float], None]
-Listener = Callable[[Any], None]
+
+
+class Message(Protocol):
+    """A pymavlink message object as the link hands it on: pymavlink's public getters, and the fields of the
+    message's definition as attributes (``msg.time_boot_ms``; untyped, as pymavlink ships no type information)."""
+
+    def get_type(self) -> str: ...
+    def get_msgbuf(self) -> bytearray: ...
+    def get_srcSystem(self) -> int: ...
+    def get_srcComponent(self) -> int: ...
+    def get_seq(self) -> int: ...
+    def get_signed(self) -> bool: ...
+    def __getattr__(self, name: str) -> Any: ...
+
+
+Listener = Callable[[Message], None]
 
 
 class LinkError(ValueError):
@@ -187,20 +201,18 @@ class MavLink:
         self.heartbeat_hz = heartbeat_hz
         self.stats = LinkStats()
         self.mav = mavlink.MAVLink(_Wire(self), srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
+        self._parser = self._new_parser()
         self._listeners: list[Listener] = []
         self._last_seq: dict[tuple[int, int], int] = {}
         self._transport: asyncio.BaseTransport | None = None
         self._peer: tuple[str, int] | None = None  # where UDP packets go
         self._tasks: list[asyncio.Task[None]] = []
         self._serial_fd: int | None = None
-        self._server: asyncio.AbstractServer | None = None
+        self._server: asyncio.Server | None = None
         self._closed = False
         self._held = False
         self._dispatching = False
-        self._buffered: deque[Any] = deque()  # received while held, not yet dispatched
+        self._buffered: deque[Message] = deque()  # received while held, not yet dispatched
         self.connected = asyncio.Event()
 
     # -- lifecycle --------------------------------------------------------------------------------
@@ -282,13 +294,13 @@ class MavLink:
         type: str | set[str] | None = None,
         *,
         timeout: float = 1.0,
-        condition: Callable[[Any], bool] | None = None,
-    ) -> Any | None:
+        condition: Callable[[Message], bool] | None = None,
+    ) -> Message | None:
         """The next message of ``type`` (and matching ``condition``) within ``timeout`` s, else None."""
         types = {type} if isinstance(type, str) else type
-        fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        fut: asyncio.Future[Message] = asyncio.get_running_loop().create_future()
 
-        def listener(msg: Any) -> None:
+        def listener(msg: Message) -> None:
             if fut.done() or (types is not None and msg.get_type() not in types):
                 return
             if condition is None or condition(msg):
@@ -309,46 +321,48 @@ class MavLink:
                 self._peer = addr
                 self.connected.set()
         self.stats.rx_bytes += len(data)
-        good = self._datagram(data) if addr is not None else None
-        if good:  # whole packets of known types (the usual datagram): all good
-            for msg in good:
-                self._count_rx(msg, msg.get_type())
-        else:
-            good = self._parse(data, udp=addr is not None)
+        good = self._parse(data, udp=addr is not None)
         if self._held or self._buffered:
             self._buffered.extend(good)
         else:
             self._dispatch(good)
 
-    def _parse(self, data: bytes, udp: bool) -> list[Any]:
+    def _parse(self, data: bytes, udp: bool) -> list[Message]:
         """The good messages in ``data`` through pymavlink's robust parser; counts them and the bad bytes."""
         try:
             msgs = self._parser.parse_buffer(data) or []
         except Exception as exc:  # robust parsing should not raise; never let a packet kill the link
             log.debug("parser raised %r; resetting the parser", exc)
             msgs = []
-            self._reset_parser()
+            self._parser = self._new_parser()
             self.stats.bad_packets += 1
             self.stats.bad_bytes += len(data)
         if udp and self._parser.buf_len() > 0:
             # MAVLink over UDP never splits a packet across datagrams: a leftover is a truncated packet.
             self.stats.bad_packets += 1
             self.stats.bad_bytes += self._parser.buf_len()
-            self._reset_parser()
+            self._parser = self._new_parser()
         good = []
         for msg in msgs:
             name = msg.get_type()
-            if name == "BAD_DATA":
+            if name == "BAD_DATA":  # bad magic, length, CRC or signature
                 self.stats.bad_packets += 1
                 self.stats.bad_bytes += len(msg.data)
                 continue
-            if name.startswith("UNKNOWN_"):
-                self.stats.by_type[name] = self.stats.by_type.get(name, 0) + 1
             self._count_rx(msg, name)
             good.append(msg)
         return good
 
-    def _dispatch(self, msgs: Any) -> None:
+    def _new_parser(self) -> mavlink.MAVLink:
+        """A robust pymavlink parser that checks signatures with the link's ``mav.signing`` (the same object:
+        a key set up there signs what is sent and checks what arrives). A parser of its own, so the partial
+        packet it holds can be dropped (a truncated datagram) without touching the encoder's state."""
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+        parser.signing = self.mav.signing
+        return parser
+
+    def _dispatch(self, msgs: Iterable[Message]) -> None:
         """Record and hand on each of ``msgs`` (an iterable of good messages); the rest are buffered if a
         listener holds the link."""
         now = time.time()
@@ -388,33 +402,12 @@ class MavLink:
             self._buffered.clear()
             self._dispatch(msgs)
 
-    def _datagram(self, data: bytes) -> list[Any] | None:
-        """The messages of a datagram of whole, unsigned MAVLink 2 packets of known types (what a MAVLink 2
-        sender puts in one), decoded without pymavlink's byte-by-byte parser (:func:`_decode`: the same
-        message objects); None for anything else (another framing, a signature, an unknown message, a bad
-        CRC, a cut packet): the robust parser then reads the datagram."""
-        out = []
-        i, n = 0, len(data)
-        while i < n:
-            if data[i] != 0xFD or n - i < 12 or data[i + 2] != 0:  # magic, header + CRC, incompat flags
-                return None
-            end = i + 12 + data[i + 1]
-            if end > n:
-                return None
-            msg = _decode(data, i, end)
-            if msg is None:
-                return None
-            out.append(msg)
-            i = end
-        return out
-
-    def _count_rx(self, msg: Any, name: str) -> None:
+    def _count_rx(self, msg: Message, name: str) -> None:
         st = self.stats
         st.rx_packets += 1
         st.by_type[name] = st.by_type.get(name, 0) + 1
-        header = msg._header  # what get_srcSystem(), get_srcComponent() and get_seq() read
-        key = (header.srcSystem, header.srcComponent)
-        seq = header.seq
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        seq = msg.get_seq()
         last = self._last_seq.get(key)
         if last is not None:
             gap = (seq - last - 1) % 256
@@ -422,30 +415,11 @@ class MavLink:
                 st.rx_seq_lost += gap
         self._last_seq[key] = seq
 
-    def _reset_parser(self) -> None:
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
-
     # -- sending ----------------------------------------------------------------------------------
-    def send(self, msg: Any) -> None:
-        """Encode ``msg`` (a pymavlink message object) with our sysid/compid and sequence, and send it.
-
-        A message without strings is packed by :func:`_pack` (the bytes ``self.mav.send`` would write, in a
-        third of the time: the 250 Hz setpoint and the lockstep echo go this way); the others, and any message
-        when signing, by pymavlink. Unlike pymavlink's, the fast path leaves ``msg`` as it was (no
-        ``_msgbuf``, ``_header`` of the packet stored on it)."""
-        mav = self.mav
-        packer = _PACKERS.get(type(msg), False)
-        if packer is False:
-            packer = _PACKERS[type(msg)] = _Packer.of(type(msg))
-        if packer is None or mav.signing.sign_outgoing:
-            mav.send(msg)
-            return
-        buf = _pack(packer, msg, mav.seq, mav.srcSystem, mav.srcComponent)
-        self._write_packet(buf)
-        mav.seq = (mav.seq + 1) % 256
-        mav.total_packets_sent += 1
-        mav.total_bytes_sent += len(buf)
+    def send(self, msg: Message) -> None:
+        """Encode ``msg`` (a pymavlink message object) with our sysid/compid and sequence (signed if
+        ``mav.signing`` says so), and send it: ``self.mav.send``."""
+        self.mav.send(msg)
 
     def _write_packet(self, buf: bytes) -> None:
         now = time.time()
@@ -574,105 +548,6 @@ class _StreamProtocol(asyncio.Protocol):
     def connection_lost(self, exc: Exception | None) -> None:
         if not self.lost.done():
             self.lost.set_result(None)
-
-
-class _Layout:
-    """How pymavlink's ``decode`` turns a message type's wire payload into its constructor's arguments."""
-
-    def __init__(self, cls: Any) -> None:
-        self.cls = cls
-        self.crc_extra = bytes((cls.crc_extra,))
-        self.unpack = cls.unpacker.unpack
-        self.unpack_from = cls.unpacker.unpack_from
-        self.size = cls.unpacker.size
-        lengths = cls.lengths
-        self.plain = sum(lengths) == len(lengths)  # no arrays: arguments are the wire fields reordered
-        # per argument: (first wire item, count); count 1 for scalars and strings
-        self.items = [(sum(lengths[:o]), lengths[o]) for o in cls.orders]
-        first = [i for i, _ in self.items]
-        # the arguments of a plain layout in one call (itemgetter of one index returns the item, not a tuple)
-        self.arguments = operator.itemgetter(*first) if len(first) > 1 else lambda t: (t[first[0]],)
-        self.strings = "s" in cls.unpacker.format
-
-
-_LAYOUTS: dict[int, _Layout | None] = {}
-_HEADER_V2 = struct.Struct("<BBBBBBBHB")
-
-
-def _decode(data: bytes, start: int, end: int) -> Any | None:
-    """pymavlink's ``MAVLink.decode`` for one unsigned MAVLink 2 packet ``data[start:end]`` of a known type,
-    with the layout of each type worked out once: the same message object (fields, header, buffer); None if
-    the type is unknown or the CRC does not match."""
-    buf = bytearray(data[start:end])
-    _magic, mlen, incompat, compat, seq, sysid, compid, id_low, id_high = _HEADER_V2.unpack_from(buf)
-    msg_id = id_low | id_high << 16
-    layout = _LAYOUTS.get(msg_id, False)
-    if layout is False:
-        cls = mavlink.mavlink_map.get(msg_id)
-        layout = _LAYOUTS[msg_id] = _Layout(cls) if cls is not None else None
-    if layout is None:
-        return None
-    crc = buf[-2] | buf[-1] << 8
-    if crc_mcrf4xx(buf[1:-2] + layout.crc_extra) != crc:
-        return None
-    if mlen >= layout.size:
-        t = layout.unpack_from(buf, 10)
-    else:  # MAVLink 2 drops trailing zeros
-        t = layout.unpack(buf[10:-2] + bytes(layout.size - mlen))
-    if layout.plain:
-        args = layout.arguments(t)
-    else:
-        args = [t[i] if n == 1 or isinstance(t[i], bytes) else list(t[i : i + n]) for i, n in layout.items]
-    if layout.strings:
-        args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
-    m = layout.cls(*args)
-    m._signed = False
-    m._msgbuf = buf
-    m._payload = buf[6:-2]
-    m._crc = crc
-    m._header = mavlink.MAVLink_header(msg_id, incompat, compat, mlen, seq, sysid, compid)
-    return m
-
-
-class _Packer:
-    """pymavlink's ``pack`` of one message type without strings: its fields in wire order (arrays spread),
-    the struct of its payload, its id and CRC extra."""
-
-    def __init__(self, cls: Any) -> None:
-        self.fields = operator.attrgetter(*cls.ordered_fieldnames)  # a tuple: two fields or more (``of``)
-        self.arrays = [(i, n) for i, n in enumerate(cls.array_lengths) if n]
-        self.payload = cls.unpacker.pack
-        self.msg_id = msg_id_bytes(cls.id)
-        self.crc_extra = bytes((cls.crc_extra,))
-
-    @classmethod
-    def of(cls, msg_type: type) -> _Packer | None:
-        """The packer of a pymavlink message class; None for one with strings or a single field (or not a
-        dialect class): pymavlink packs those."""
-        if mavlink.mavlink_map.get(getattr(msg_type, "id", None)) is not msg_type:
-            return None
-        fmt = msg_type.unpacker.format
-        if "s" in fmt or "c" in fmt or len(msg_type.ordered_fieldnames) < 2:
-            return None
-        return cls(msg_type)
-
-
-_PACKERS: dict[type, _Packer | None] = {}
-
-
-def _pack(packer: _Packer, msg: Any, seq: int, sysid: int, compid: int) -> bytes:
-    """The unsigned MAVLink 2 packet of ``msg`` as pymavlink's ``MAVLink.send`` makes it (:func:`packet`)."""
-    values = packer.fields(msg)
-    if packer.arrays:  # each array's first n items in its place, as pymavlink's pack lists them
-        spread: list[Any] = []
-        last = 0
-        for i, n in packer.arrays:
-            spread += values[last:i]
-            spread += values[i][:n]
-            last = i + 1
-        spread += values[last:]
-        values = spread
-    return packet(packer.payload(*values), seq, sysid, compid, packer.msg_id, packer.crc_extra)
 
 
 def _family(host: str) -> int:
