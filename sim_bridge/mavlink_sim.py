@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import functools
 import json
 import logging
 import math
@@ -79,7 +80,6 @@ from sim_bridge.vehicle import (
     Vehicle,
     decode_custom_mode,
 )
-from sim_bridge.wire import Decoder, Packer
 
 log = logging.getLogger(__name__)
 
@@ -113,17 +113,7 @@ _CAPABILITIES = (
 _MAG_NED = (0.21, 0.015, 0.42)  # gauss, roughly PX4 SITL's home
 _NAN21 = [math.nan] * 21
 _STATE_MESSAGES = ("HIGHRES_IMU", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY")
-# the messages the sim sends from its state, packed by sim_bridge.wire (pymavlink's bytes, far cheaper)
-_P = {
-    name: Packer(mavlink, name)
-    for name in (
-        "HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "EXTENDED_SYS_STATE", "HIGHRES_IMU", "ATTITUDE",
-        "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY", "GLOBAL_POSITION_INT", "BATTERY_STATUS",
-        "HOME_POSITION", "AUTOPILOT_VERSION", "HIL_STATE_QUATERNION", "ACTUATOR_OUTPUT_STATUS", "CAMERA_TRIGGER",
-    )
-}  # fmt: skip
 _STREAM_BY_ID = {v: k for k, v in STREAMS.items()}
-_UNKNOWN = object()  # SimServer.handle: a message type not looked up yet
 
 
 class _StateSample(NamedTuple):
@@ -224,11 +214,16 @@ class Stream:
 
 
 DATAGRAM_MAX = 1400  # bytes: the packets of a step (a lockstep block) share datagrams up to this size
-# the setpoints that arrive every step, decoded without pymavlink's parser (sim_bridge.wire)
-_FAST_INPUT = {
-    cls.id: Decoder(mavlink, cls)
-    for cls in (mavlink.MAVLink_set_attitude_target_message, mavlink.MAVLink_set_actuator_control_target_message)
-}
+
+
+class _Wire:
+    """The ``file`` a link's pymavlink ``MAVLink`` writes each packet into: :meth:`Link.send_packet`."""
+
+    def __init__(self, link: Link) -> None:
+        self._link = link
+
+    def write(self, buf: bytes) -> None:
+        self._link.send_packet(buf)
 
 
 @dataclass
@@ -239,14 +234,18 @@ class Link:
     concatenated, as few datagrams of at most ``DATAGRAM_MAX`` bytes as they fill (PX4 batches its
     MAVLink UDP output the same way), when the step's work is done; otherwise at once. ``connected``:
     a send-only link on a connected socket (the ground truth), so the kernel's port-unreachable
-    errors show (``unreachable_wall``)."""
+    errors show (``unreachable_wall``).
+
+    ``mav`` is the link's pymavlink ``MAVLink``: it encodes (``mav.<name>_send(...)``, :meth:`send`) into
+    :meth:`send_packet` and parses what arrives, both through pymavlink's public API, so a key in
+    ``mav.signing`` signs what the link sends and checks what it receives."""
 
     name: str
     remote: tuple[str, int]
     server: SimServer
     rates: dict[str, float]
     connected: bool = False
-    mav: Any = None
+    mav: mavlink.MAVLink = field(init=False)
     transport: asyncio.DatagramTransport | None = None
     streams: dict[str, Stream] = field(default_factory=dict)
     rx: int = 0
@@ -262,7 +261,7 @@ class Link:
     _out_len: int = 0
 
     def __post_init__(self) -> None:
-        self.mav = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+        self.mav = mavlink.MAVLink(_Wire(self), srcSystem=SYSID, srcComponent=COMPID)
         self.mav.robust_parsing = True
         for name in STREAMS:
             hz = float(self.rates.get(name, 0.0))
@@ -276,15 +275,10 @@ class Link:
 
     def received(self, data: bytes, addr: tuple[str, int]) -> None:
         self.remote = addr
-        fast = _FAST_INPUT.get(data[7] | data[8] << 8 | data[9] << 16) if len(data) >= 12 else None
-        msg = fast.decode(data) if fast is not None else None
-        if msg is not None:
-            msgs = [msg]
-        else:
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except Exception:  # pymavlink raises on some garbage even with robust_parsing
-                return
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some garbage even with robust_parsing
+            return
         server = self.server
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
@@ -304,10 +298,8 @@ class Link:
             log.exception("handling %s", msg.get_type())
 
     def send(self, msg: Any) -> None:
-        """Send a pymavlink message object (with this link's sequence number)."""
-        buf = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        self.send_packet(buf)
+        """Send a pymavlink message object (with this link's sequence number): ``mav.send``."""
+        self.mav.send(msg)
 
     def send_packet(self, buf: bytes) -> None:
         """Send a packed MAVLink packet: now, or with the rest of the step (``SimServer.batching``)."""
@@ -409,7 +401,7 @@ class SimServer:
         for link, port in ((self.api, self.ports.api_local), (self.gcs, self.ports.gcs_local), (self.truth, 0)):
             remote = link.remote if link.connected else None
             transport, _ = await loop.create_datagram_endpoint(
-                lambda link=link: _Udp(link), local_addr=(HOST, port), remote_addr=remote
+                functools.partial(_Udp, link), local_addr=(HOST, port), remote_addr=remote
             )
             link.transport = transport
         if self.frame_source is not None:
@@ -556,7 +548,7 @@ class SimServer:
         return m["imu"], m["attitude"], m["velocity"]
 
     def _end_of_step_marker(self) -> None:
-        self.api.send_packet(_P["SYSTEM_TIME"].pack(self.api.mav, self._unix_us(), self.t_ms))
+        self.api.mav.system_time_send(self._unix_us(), self.t_ms)
 
     async def _lockstep_wait(self) -> None:
         """Until the answer the next block needs: to the marker of ``t_k - lead * period`` (lead 0: this one).
@@ -686,11 +678,11 @@ class SimServer:
     def _frame_out(self, seq: int, t_us: int) -> None:
         """A frame has been handed to the camera readers: CAMERA_TRIGGER on the API link, as PX4 sends when
         its camera trigger fires, with the frame's header ``t_us`` (sim time of the pose) and ``seq``."""
-        self.api.send_packet(_P["CAMERA_TRIGGER"].pack(self.api.mav, t_us, seq))
+        self.api.mav.camera_trigger_send(t_us, seq)
 
     def _statustext(self, severity: int, text: str) -> None:
         for link in self.links:
-            link.send(link.mav.statustext_encode(severity, text.encode()[:50]))
+            link.mav.statustext_send(severity, text.encode()[:50])
 
     def _unix_us(self) -> int:
         return 1_700_000_000_000_000 + self.t_us  # a fixed epoch + sim time: deterministic
@@ -704,7 +696,7 @@ class SimServer:
         alt = alt0 - (d - ground)
         return round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(-(d - ground) * 1000)
 
-    def _heartbeat(self, link: Link) -> bytes:
+    def _heartbeat(self, mav: mavlink.MAVLink) -> Any:
         v = self.vehicle
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
             mavlink.MAV_MODE_FLAG_AUTO_ENABLED
@@ -719,52 +711,52 @@ class SimServer:
             status = mavlink.MAV_STATE_ACTIVE
         else:
             status = mavlink.MAV_STATE_STANDBY
-        return _P["HEARTBEAT"].pack(
-            link.mav, mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, status
+        return mav.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, status
         )
 
-    def _message(self, link: Link, name: str) -> bytes | None:
-        """The packet of message ``name`` from the current state, or None if the sim cannot produce it."""
-        v, mav = self.vehicle, link.mav
+    def _message(self, mav: mavlink.MAVLink, name: str) -> Any:
+        """Message ``name`` from the current state (encoded by ``mav``), or None if the sim cannot produce it."""
+        v = self.vehicle
         t_ms, t_us = self.t_ms, self.t_us
         if name in _STATE_MESSAGES:  # the most frequent: first
             return self._state_message(mav, name)
         if name == "HEARTBEAT":
-            return self._heartbeat(link)
+            return self._heartbeat(mav)
         if name == "SYS_STATUS":
             volt, pct = self._battery()
-            return _P[name].pack(mav, _SENSORS, _SENSORS, _SENSORS, 200, volt, -1, pct, 0, 0, 0, 0, 0, 0)
+            return mav.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 200, volt, -1, pct, 0, 0, 0, 0, 0, 0)
         if name == "SYSTEM_TIME":
-            return _P[name].pack(mav, self._unix_us(), t_ms)
+            return mav.system_time_encode(self._unix_us(), t_ms)
         if name == "EXTENDED_SYS_STATE":
-            return _P[name].pack(mav, mavlink.MAV_VTOL_STATE_UNDEFINED, int(v.landed_state))
+            return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(v.landed_state))
         if name == "GLOBAL_POSITION_INT":
             lat, lon, alt, rel = self._geo()
             q = v.state.quaternion.tolist()
             vn = _rotate(_rot(q), v.state.velocity.tolist())
             yaw = math.atan2(2.0 * (q[1] * q[2] + q[0] * q[3]), 1.0 - 2.0 * (q[2] * q[2] + q[3] * q[3]))
             hdg = round(math.degrees(yaw) % 360.0 * 100) % 36000
-            return _P[name].pack(mav, t_ms, lat, lon, alt, rel, *(_int16(x * 100) for x in vn), hdg)
+            return mav.global_position_int_encode(t_ms, lat, lon, alt, rel, *(_int16(x * 100) for x in vn), hdg)
         if name == "BATTERY_STATUS":
             volt, pct = self._battery()
             cells = [round(volt / 4)] * 4 + [65535] * 6
-            return _P[name].pack(
-                mav, 0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, pct
+            return mav.battery_status_encode(
+                0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, pct
             )
         if name == "HOME_POSITION":
             lat0, lon0, alt0 = self.home
             ground = self.config.sim_vehicle.ground_z
-            return _P[name].pack(
-                mav, round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000), 0.0, 0.0, ground,
+            return mav.home_position_encode(
+                round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000), 0.0, 0.0, ground,
                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us,
             )  # fmt: skip
         if name == "AUTOPILOT_VERSION":
-            return _P[name].pack(
-                mav, _CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x5834
+            return mav.autopilot_version_encode(
+                _CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x5834
             )
         return None
 
-    def _state(self) -> _StateSample:
+    def _state(self) -> _StateSample | None:
         """This step's values of the state messages, computed once per step (plain floats: the state
         messages are float32 on the wire, and numpy on 3-vectors is slower than scalar arithmetic).
 
@@ -799,7 +791,7 @@ class SimServer:
         self._state_step, self._state_cache = self.clock.step, out
         return out
 
-    def _state_message(self, mav: Any, name: str) -> bytes | None:
+    def _state_message(self, mav: mavlink.MAVLink, name: str) -> Any:
         st = self._state()
         if st is None:
             return None
@@ -808,21 +800,21 @@ class SimServer:
             mag = _rotate_t(r, _MAG_NED)
             alt = self.home[2] - (st.position[2] - self.config.sim_vehicle.ground_z)
             pressure = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588  # hPa, ISA
-            return _P[name].pack(mav, st.t_imu, *st.accel, *st.gyro, *mag, pressure, 0.0, alt, 25.0, 0x1FFF, 0)
+            return mav.highres_imu_encode(st.t_imu, *st.accel, *st.gyro, *mag, pressure, 0.0, alt, 25.0, 0x1FFF, 0)
         t_att_ms = st.t_att // 1000
         if name == "ATTITUDE":
             # rot_to_euler (ZYX) on R(q)
             roll = math.atan2(r[7], r[8])
             pitch = math.asin(min(max(-r[6], -1.0), 1.0))
             yaw = math.atan2(r[3], r[0])
-            return _P[name].pack(mav, t_att_ms, roll, pitch, yaw, *w)
+            return mav.attitude_encode(t_att_ms, roll, pitch, yaw, *w)
         if name == "ATTITUDE_QUATERNION":
-            return _P[name].pack(mav, t_att_ms, *st.q, *w)
+            return mav.attitude_quaternion_encode(t_att_ms, *st.q, *w)
         if name == "LOCAL_POSITION_NED":
-            return _P[name].pack(mav, st.t_vel // 1000, *st.position, *st.v_ned)
+            return mav.local_position_ned_encode(st.t_vel // 1000, *st.position, *st.v_ned)
         # ODOMETRY: velocity in body axes of the reported attitude
-        return _P[name].pack(
-            mav, st.t_att, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *st.position, st.q,
+        return mav.odometry_encode(
+            st.t_att, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *st.position, st.q,
             *_rotate_t(r, st.v_ned), *w, _NAN21, _NAN21, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100,
         )  # fmt: skip
 
@@ -832,9 +824,9 @@ class SimServer:
         return volt_mv, round(rem * 100)
 
     def _send_stream(self, link: Link, name: str) -> None:
-        buf = self._message(link, name)
-        if buf is not None:
-            link.send_packet(buf)
+        msg = self._message(link.mav, name)
+        if msg is not None:
+            link.send(msg)
             if name == "HEARTBEAT":
                 link.last_heartbeat_wall = time.monotonic()
 
@@ -877,18 +869,18 @@ class SimServer:
         cm = [_int16(x * 100) for x in vn]
         speed = min(round(math.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + vn[2] * vn[2]) * 100), 65535)
         t_us, t_ms = self.t_us, self.t_ms
-        send = truth.send_packet
-        send(_P["HIL_STATE_QUATERNION"].pack(mav, t_us, q, *w, lat, lon, alt, *cm, speed, speed, *acc_mg))
-        send(_P["LOCAL_POSITION_NED"].pack(mav, t_ms, *pos, *vn))
-        send(_P["ATTITUDE_QUATERNION"].pack(mav, t_ms, *q, *w))
+        mav.hil_state_quaternion_send(t_us, q, *w, lat, lon, alt, *cm, speed, speed, *acc_mg)
+        mav.local_position_ned_send(t_ms, *pos, *vn)
+        mav.attitude_quaternion_send(t_ms, *q, *w)
         act = v.rotor_thrusts.tolist() + [0.0] * 28
-        send(_P["ACTUATOR_OUTPUT_STATUS"].pack(mav, t_us, 0xF if v.armed else 0, act))
+        mav.actuator_output_status_send(t_us, 0xF if v.armed else 0, act)
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, link: Link, msg: Any) -> None:
         kind = msg.get_type()
-        handler = self._handlers.get(kind, _UNKNOWN)
-        if handler is _UNKNOWN:  # looked up once per message type (a setpoint arrives every block)
+        try:
+            handler = self._handlers[kind]
+        except KeyError:  # looked up once per message type (a setpoint arrives every block)
             handler = self._handlers[kind] = getattr(self, f"_on_{kind.lower()}", None)
         if handler is not None:
             handler(link, msg)
@@ -949,12 +941,14 @@ class SimServer:
         elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             mid = r[0]
             name = _STREAM_BY_ID.get(mid) or {148: "AUTOPILOT_VERSION"}.get(mid)
-            ok = name is not None and (name not in _STATE_MESSAGES or self._state() is not None)
-            result = Result.ACCEPTED if ok else Result.DENIED
-            if ok:
+            if name is not None and (name not in _STATE_MESSAGES or self._state() is not None):
+                result = Result.ACCEPTED
 
                 def after(link: Link = link, name: str = name) -> None:
                     self._send_stream(link, name)  # after the ACK, so packed (and numbered) after it
+
+            else:
+                result = Result.DENIED
 
         elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             result = Result.ACCEPTED

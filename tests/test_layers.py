@@ -114,5 +114,5 @@ def test_the_check_finds_a_broken_import(module, source, why):
 def test_the_check_lets_the_composition_root_and_allowed_imports_pass():
     root = "from sim_bridge.harness import inprocess\nfrom offboard.app import app\n"
     assert violations(root, "offboard.cli.main") == []
-    assert violations("from offboard.core.config import Fields\nimport socket\n", "sim_bridge.wire") == []
+    assert violations("from offboard.core.config import Fields\nimport socket\n", "sim_bridge.mavlink_sim") == []
     assert violations("from . import geometry\n", "offboard.core", is_package=True) == []
