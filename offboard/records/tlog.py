@@ -39,7 +39,7 @@ SUSPECT_BACKWARDS_US, SUSPECT_FORWARDS_US = 1 * 10**6, 10 * 10**6
 @dataclass(frozen=True)
 class TlogRecord:
     offset: int  # byte offset of the record (its timestamp) in the file
-    t: float  # Unix time, s (the low two bits included, as pymavlink's ``_timestamp``)
+    t: float  # Unix time, s (the low two bits included, as pymavlink's tlog reader stamps its messages)
     link: int  # the two low timestamp bits: direction in offboard run folders, link number for MAVProxy
     msg: Any  # the pymavlink message
     raw: bytes  # the packet as recorded (header .. CRC [.. signature])
@@ -220,10 +220,7 @@ def iter_tlog(
             stats.unknown += 1
         stats.records += 1
         prev_us = usec
-        raw = data[p + 8 : end]
-        msg._timestamp = usec * 1e-6  # as pymavlink's mavlogfile sets them
-        msg._link = usec & 3
-        yield TlogRecord(p, usec * 1e-6, usec & 3, msg, raw)
+        yield TlogRecord(p, usec * 1e-6, usec & 3, msg, data[p + 8 : end])
         p = end
     if progress is not None:
         progress(1.0)
