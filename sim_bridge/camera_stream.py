@@ -62,7 +62,7 @@ def encode_frame(seq: int, t_us: int, image: np.ndarray) -> tuple[bytes, memoryv
     else:
         raise ValueError(f"frame must be (H, W) or (H, W, 3) uint8, got shape {img.shape}")
     header = HEADER.pack(MAGIC, VERSION, fmt, seq, t_us, img.shape[1], img.shape[0], img.nbytes)
-    return header, memoryview(img).cast("B")
+    return header, img.data.cast("B")
 
 
 def parse_header(buf: bytes) -> tuple[int, int, int, int, int, int, int]:
