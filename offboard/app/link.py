@@ -156,7 +156,7 @@ class LinkStats:
     tx_packets: int = 0
     rx_bytes: int = 0
     tx_bytes: int = 0
-    bad_packets: int = 0  # runs of unparseable bytes / packets failing CRC
+    bad_packets: int = 0  # runs of unparseable bytes / packets failing CRC or the signature check
     bad_bytes: int = 0
     rx_seq_lost: int = 0  # packets missing according to the senders' sequence numbers
     tx_errors: int = 0  # sends that the OS refused (peer gone, buffer full ...)
