@@ -19,6 +19,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.core.features import FeaturesLost, LineFeatures
+from offboard.records.reader import load_run
 from offboard.records.writer import LINK_IN, LINK_OUT, RunRecorder, new_run_dir, read_tlog, tlog_record
 
 REPO = Path(__file__).resolve().parent.parent
@@ -217,3 +218,67 @@ def test_control_rows_are_the_rows_csv_writer_writes(tmp_path):
             ))  # fmt: skip
     body = (tmp_path / "control.csv").read_bytes().split(b"\r\n", 1)[1]
     assert body == ref.getvalue().encode()
+
+
+def test_what_the_writer_writes_the_reader_reads(tmp_path):
+    """A run folder written by RunRecorder and loaded by offboard.records.reader.load_run: every file read back."""
+    veh = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    app = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    heartbeat = packet(veh, mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
+    setpoint = packet(app, mavlink.MAVLink_set_attitude_target_message(7, 1, 1, 128, (1, 0, 0, 0), 0.1, 0, 0, 0.5))
+    h = np.array([[0.0, 0.6, 0.8], [0.0, -0.6, 0.8]])
+    u = np.array([1.0, 0.0, 0.0])
+    frames = [
+        LineFeatures(1.0, h, u, np.array([0.9, 0.7])),
+        LineFeatures(1.02, -h, u),
+        FeaturesLost(1.033, "dark frame"),
+    ]
+    t0 = 1_700_000_000.0
+    config = {"link": {"connect": "udpin:127.0.0.1:14540"}, "flown": {"estimator": {"kind": "telemetry"}}}
+    with RunRecorder(tmp_path) as rec:
+        rec.packet("in", heartbeat, t0)
+        rec.packet("out", setpoint, t0 + 0.001)
+        for i, f in enumerate(frames):
+            rec.frame(f, seq=10 + i, t_wall=t0 + 0.01 * (i + 1))
+        rec.control(1.0, "servo", None, [0.1, 0.2, 0.3, 0.4], np.array([5.0, 2.5, -4.0]))
+        rec.event("transition", src="servo", dst="leave", hold_position=np.array([1.0, 2.0, -3.0]))
+        rec.config({k: v for k, v in config.items() if k != "flown"}, flown=config["flown"])
+        rec.summary({"outcome": "completed", "hover_thrust": 0.42})
+
+    run = load_run(tmp_path)
+    assert run.run_folder and run.tlog_path == tmp_path / "flight.tlog" and run.warnings == []
+    assert [(r.link, r.type, r.raw) for r in run.records] == [
+        (LINK_IN, "HEARTBEAT", heartbeat),
+        (LINK_OUT, "SET_ATTITUDE_TARGET", setpoint),
+    ]
+    assert [f.seq for f in run.features] == [10, 11, 12]
+    assert [f.t_wall for f in run.features] == pytest.approx([t0 + 0.01, t0 + 0.02, t0 + 0.03], abs=1e-6)
+    for got, sent in zip(run.features, frames):
+        assert type(got.features) is type(sent) and got.features.t == sent.t
+        if isinstance(sent, LineFeatures):
+            assert np.array_equal(got.features.h, sent.h) and np.array_equal(got.features.U, sent.U)
+            assert np.array_equal(got.features.confidence, sent.confidence)
+        else:
+            assert got.features.reason == "dark frame"
+    assert len(run.control) == 1
+    row = run.control[0]
+    assert (row["t"], row["phase"], row["sp_0"], row["z"]) == ("1.000000", "servo", "0.1", "-4.0000")
+    events = [(e["event"], e["dst"], e["hold_position"]) for e in run.events]
+    assert events == [("transition", "leave", [1.0, 2.0, -3.0])]
+    assert run.config == config
+    assert run.summary == {"outcome": "completed", "hover_thrust": 0.42}
+
+
+def test_the_reader_skips_what_a_crash_cut_and_says_so(tmp_path):
+    with RunRecorder(tmp_path) as rec:
+        for i in range(3):
+            rec.frame(FeaturesLost(1.0 + i, "dark frame"), seq=i, t_wall=1_700_000_000.0 + i)
+        rec.control(1.0, "idle", None, None)
+    with open(tmp_path / "features.jsonl", "a") as fh:
+        fh.write('{"t": 4.0, "seq"')  # the last line, cut mid-write
+    with open(tmp_path / "control.csv", "a") as fh:
+        fh.write("2.000000,idle")  # a row cut short
+    run = load_run(tmp_path)
+    assert [f.seq for f in run.features] == [0, 1, 2] and len(run.control) == 1
+    assert any("features.jsonl: line 4 is not JSON" in w for w in run.warnings)
+    assert any("control.csv: 1 incomplete row(s) skipped" in w for w in run.warnings)
