@@ -15,7 +15,7 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from offboard.analysis.replay import controller_from_config, estimator_from_config
+from offboard.analysis.rebuild import build_controller, estimator_from_config
 from offboard.app.app import AppSettings, LinkSettings, OffboardApp, run_app
 from offboard.core.config import Fields
 from offboard.core.control import IbvsController
@@ -87,7 +87,7 @@ async def _fly(folder: Path, config: dict[str, Any], estimator: str | None = Non
     try:
         features = _features(vehicle, lines)
         est = None if estimator is None else estimator_from_config(estimator, data)
-        return await run_app(settings, controller=controller_from_config(data), feature_source=features, estimator=est)
+        return await run_app(settings, controller=build_controller(data), feature_source=features, estimator=est)
     finally:
         await vehicle.stop()
 

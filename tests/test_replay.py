@@ -10,8 +10,11 @@ import shutil
 import numpy as np
 import pytest
 
-from offboard.analysis.replay import load_run, parse_assignment, replay, write_replay
+from offboard.analysis.recorded_config import parse_assignment
+from offboard.analysis.replay import replay
+from offboard.analysis.replay_result import write_replay
 from offboard.core.config import ConfigError
+from offboard.records.reader import load_run
 from tests.flight_records import app_run
 
 

@@ -16,6 +16,7 @@ Files at the edge only: each function writes one PNG; the data come from ``offbo
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +27,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from offboard.analysis.plots import trajectory_figure
-from offboard.analysis.replay import RunData
 from offboard.analysis.report import FAILSAFE_KINDS, FlightSeries, flight_series, setpoint_latency, tracking_errors
+from offboard.records.reader import RunData
 from offboard.records.writer import LINK_IN, LINK_OUT
 
 PHASE_COLORS = {"idle": "#dddddd", "takeoff": "#cfe2f3", "servo": "#d9ead3", "hover": "#fce5cd"}
@@ -73,7 +74,10 @@ def paper_columns(s: FlightSeries, lyapunov: tuple[np.ndarray, np.ndarray] | Non
     return cols
 
 
-def _lyapunov_from_replay(run: RunData, base: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
+Series = tuple[np.ndarray, np.ndarray]  # (vehicle time, value)
+
+
+def _lyapunov_from_replay(run: RunData, base: Mapping[str, Any] | None = None) -> Series | None:
     if not run.run_folder:
         return None
     from offboard.analysis.replay import replay
@@ -89,7 +93,9 @@ def _lyapunov_from_replay(run: RunData, base: Any = None) -> tuple[np.ndarray, n
     return a[:, 0], a[:, 1]
 
 
-def flight_figure(run: RunData, s: FlightSeries, path: Path, lyapunov: Any = None, base: Any = None) -> Path:
+def flight_figure(
+    run: RunData, s: FlightSeries, path: Path, lyapunov: Series | None = None, base: Mapping[str, Any] | None = None
+) -> Path:
     cols = paper_columns(s, lyapunov if lyapunov is not None else _lyapunov_from_replay(run, base))
     setpoint = {"speed": s.goal["v_d"]} if s.goal is not None else None
     window = "servo window" if s.servo is not None else "whole record"
@@ -98,7 +104,13 @@ def flight_figure(run: RunData, s: FlightSeries, path: Path, lyapunov: Any = Non
     return path
 
 
-def _shade_phases(ax: Any, phases: list[tuple[float, str]], t_end: float, to_axis=lambda t: t) -> None:
+def _same_time(t: float) -> float:
+    return t
+
+
+def _shade_phases(
+    ax: Any, phases: list[tuple[float, str]], t_end: float, to_axis: Callable[[float], float] = _same_time
+) -> None:
     for i, (t, ph) in enumerate(phases):
         t1 = phases[i + 1][0] if i + 1 < len(phases) else t_end
         ax.axvspan(to_axis(t), to_axis(t1), color=PHASE_COLORS.get(ph, "#eeeeee"), alpha=0.5, lw=0)
@@ -110,7 +122,7 @@ def errors_figure(run: RunData, s: FlightSeries, path: Path) -> Path:
     for a in ax:
         _shade_phases(a, s.phases, t_end)
     err = tracking_errors(s)
-    if err:
+    if err and s.goal is not None:
         ax[0].plot(err["t"], err["lateral"], label="lateral (across the lines)")
         ax[0].plot(err["t"], err["height"], label="height (z - z*)")
         ax[1].plot(err["t"], err["v_forward"], label="v . u")
@@ -201,8 +213,8 @@ def link_figure(run: RunData, s: FlightSeries, path: Path, top: int = 7) -> Path
         return float(np.interp(t, vv, wv)) - w0 if len(vv) else t
 
     _shade_phases(ax[3], s.phases, float(s.t_sp[-1]) if len(s.t_sp) else 0.0, v2w)
-    for t, ph in s.phases:
-        ax[3].text(v2w(t), 2.6, ph, fontsize=7, rotation=90, va="top")
+    for t_phase, ph in s.phases:
+        ax[3].text(v2w(t_phase), 2.6, ph, fontsize=7, rotation=90, va="top")
     if s.modes:
         mt = [m[0] - w0 for m in s.modes] + [span]
         labels = [m[1] for m in s.modes]
@@ -210,9 +222,9 @@ def link_figure(run: RunData, s: FlightSeries, path: Path, top: int = 7) -> Path
         y = [names.index(x) / max(len(names), 1) for x in labels]
         ax[3].step(mt, [*y, y[-1]], where="post", color="b", label="vehicle mode")
         shown = None
-        for t, lab, yy in zip(mt, labels, y):
+        for t_mode, lab, yy in zip(mt, labels, y):
             if lab != shown:
-                ax[3].text(t, yy + 0.03, lab, fontsize=7, color="b")
+                ax[3].text(t_mode, yy + 0.03, lab, fontsize=7, color="b")
                 shown = lab
         arm = [1.2 if m[2] else 1.05 for m in s.modes]
         ax[3].step(mt, [*arm, arm[-1]], where="post", color="g", label="armed (high)")
@@ -238,7 +250,9 @@ def link_figure(run: RunData, s: FlightSeries, path: Path, top: int = 7) -> Path
     return path
 
 
-def plot_run(run: RunData, out_dir: str | Path, lyapunov: Any = None, base: Any = None) -> dict[str, Path]:
+def plot_run(
+    run: RunData, out_dir: str | Path, lyapunov: Series | None = None, base: Mapping[str, Any] | None = None
+) -> dict[str, Path]:
     """All figures of a record into ``out_dir`` (``base``: a scenario for records whose config lacks one)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 """Figures of merit of a flight record: convergence, steady-state offsets, RMS tracking errors, setpoint rate,
 link quality and failsafe events, as a dict (JSON) and as text.
 
-Everything comes from the records themselves (``offboard.analysis.replay.load_run``): the vehicle's own telemetry in
+Everything comes from the records themselves (``offboard.records.reader.load_run``): the vehicle's own telemetry in
 the tlog (LOCAL_POSITION_NED, ATTITUDE_QUATERNION, HEARTBEAT), the setpoints sent, the features of each
 frame, ``control.csv`` (phase of each step) and ``events.jsonl``. The task's goal (the goal line, the desired
 speed and the goal image ``q*``) comes from the scenario tables of ``config.json``; without them the
@@ -27,24 +27,21 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from offboard.analysis.replay import (
-    SETPOINT_TYPES,
-    RunData,
-    _json_safe,
-    merge_overrides,
-    scenario_from_config,
-    setpoint_stamp,
-)
-from offboard.app.app import ms_to_s
+from offboard.analysis.json_safe import json_safe
+from offboard.analysis.packets import SETPOINT_TYPES, sender, setpoint_stamp, setpoint_values, vehicle_ids
+from offboard.analysis.rebuild import scenario_from_config
+from offboard.analysis.recorded_config import merge_overrides
+from offboard.app.app import GCS_OR_COMPANION_TYPES, ms_to_s
 from offboard.core.autopilots import PX4, autopilot_for
 from offboard.core.features import LineFeatures
 from offboard.core.geometry import quat_to_rot, rot_to_euler
+from offboard.records.reader import RunData
 from offboard.records.tlog import sequence_gaps
 from offboard.records.writer import LINK_IN, LINK_OUT
 
@@ -82,18 +79,11 @@ class FlightSeries:
         return np.interp(t_wall, w, v)
 
 
-def _vehicle_ids(run: RunData) -> tuple[int, int] | None:
-    for r in run.records:
-        if r.type == "HEARTBEAT" and r.msg.type not in (6, 18, 26, 27) and r.msg.autopilot != 8:
-            return r.msg.get_srcSystem(), r.msg.get_srcComponent()
-    return None
-
-
 def flight_series(
-    run: RunData, overrides: list[Mapping[str, Any]] | None = None, base: Mapping[str, Any] | None = None
+    run: RunData, overrides: Sequence[Mapping[str, Any]] | None = None, base: Mapping[str, Any] | None = None
 ) -> FlightSeries:
     """The series of ``run``; ``base`` (a scenario) is merged under the recorded config, ``overrides`` over it."""
-    veh = _vehicle_ids(run)
+    veh = vehicle_ids(run.records)
     pos_t, pos, vel = [], [], []
     att_t, quat = [], []
     sp_t, sp_w, sp = [], [], []
@@ -102,8 +92,7 @@ def flight_series(
     last_mode = None
     for r in run.records:
         m = r.msg
-        ids = (m.get_srcSystem(), m.get_srcComponent())
-        from_vehicle = (r.link == LINK_IN or not run.run_folder) and (veh is None or ids == veh)
+        from_vehicle = (r.link == LINK_IN or not run.run_folder) and (veh is None or sender(r) == veh)
         typ = r.type
         if from_vehicle:
             if typ == "LOCAL_POSITION_NED":
@@ -117,14 +106,12 @@ def flight_series(
                     quat.append(q)
                     pairs_w.append(r.t)
                     pairs_v.append(ms_to_s(m.time_boot_ms))
-            elif typ == "HEARTBEAT" and m.type not in (6, 18, 26, 27):
+            elif typ == "HEARTBEAT" and m.type not in GCS_OR_COMPANION_TYPES:
                 mode = ((autopilot_for(m.autopilot) or PX4).mode_name(m.custom_mode), bool(m.base_mode & 128))
                 if mode != last_mode:
                     modes.append((r.t, *mode))
                     last_mode = mode
         elif typ in SETPOINT_TYPES and (r.link == LINK_OUT or not run.run_folder):
-            from offboard.analysis.replay import setpoint_values
-
             sp_t.append(setpoint_stamp(m))
             sp_w.append(r.t)
             sp.append(setpoint_values(m))
@@ -174,8 +161,8 @@ def flight_series(
         if goal is None or len(att_t_a) == 0:
             d1.append(math.nan)
             continue
-        k = int(np.searchsorted(att_t_a, feats.t, side="right")) - 1
-        rot = quat_to_rot(quat_a[max(k, 0)])
+        i_att = int(np.searchsorted(att_t_a, feats.t, side="right")) - 1
+        rot = quat_to_rot(quat_a[max(i_att, 0)])
         d1.append(float(np.linalg.norm(rot.T @ goal["q_star"] - feats.h.sum(axis=0))))
     order = np.argsort(pairs_w, kind="stable") if pairs_w else np.zeros(0, int)
     return FlightSeries(
@@ -277,12 +264,12 @@ def setpoint_latency(run: RunData, s: FlightSeries) -> tuple[np.ndarray, np.ndar
     """(setpoint wall times, latency s): from the first telemetry packet of vehicle time t to the setpoint
     stamped t. Setpoints whose stamp no telemetry carried (hold setpoints before any) are left out."""
     first: dict[int, float] = {}
-    veh = _vehicle_ids(run)
+    veh = vehicle_ids(run.records)
     for r in run.records:
         if r.link != LINK_IN and run.run_folder:
             continue
         m = r.msg
-        if veh is not None and (m.get_srcSystem(), m.get_srcComponent()) != veh:
+        if veh is not None and sender(r) != veh:
             continue
         if r.type in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
             key = int(m.time_boot_ms)
@@ -305,7 +292,7 @@ def flight_report(
     *,
     fractions: tuple[float, ...] = (0.01, 0.1),
     position_tolerance: float = 0.1,
-    overrides: list[Mapping[str, Any]] | None = None,
+    overrides: Sequence[Mapping[str, Any]] | None = None,
     base: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     s = flight_series(run, overrides, base)
@@ -395,7 +382,7 @@ def flight_report(
          "t": float(s.vehicle_time(float(e["t_wall"]))) if "t_wall" in e else None}
         for e in run.events if e.get("event") == "transition"
     ]  # fmt: skip
-    return _json_safe(rep)
+    return json_safe(rep)
 
 
 def _fmt(x: Any, spec: str = ".3f", unit: str = "") -> str:

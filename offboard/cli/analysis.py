@@ -16,9 +16,12 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from offboard.core.config import ConfigError
+
+if TYPE_CHECKING:
+    from offboard.records.reader import RunData
 
 EXIT_BAD_ARGUMENT = 2
 
@@ -47,8 +50,8 @@ def progress_bar(label: str) -> Callable[[float], None] | None:
     return show
 
 
-def _load(run_arg: str) -> Any:
-    from offboard.analysis.replay import load_run
+def _load(run_arg: str) -> RunData:
+    from offboard.records.reader import load_run
 
     p = Path(run_arg)
     if not p.exists():
@@ -60,7 +63,7 @@ def _load(run_arg: str) -> Any:
 
 
 def _overrides(args: argparse.Namespace) -> list[dict[str, Any]]:
-    from offboard.analysis.replay import parse_assignment
+    from offboard.analysis.recorded_config import parse_assignment
     from offboard.core.config import load_toml
 
     out: list[dict[str, Any]] = []
@@ -94,13 +97,14 @@ def _scenario(args: argparse.Namespace) -> dict[str, Any] | None:
         raise ArgumentProblem(f"--scenario {name!r}: {exc}") from None
 
 
-def _default_out(run: Any, name: str) -> Path:
+def _default_out(run: RunData, name: str) -> Path:
     p = Path(run.path)
     return p / name if p.is_dir() else p.with_name(f"{p.stem}-{name}")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from offboard.analysis.replay import format_diff, replay, write_replay
+    from offboard.analysis.replay import replay
+    from offboard.analysis.replay_result import format_diff, write_replay
 
     run = _load(args.run)
     overrides = _overrides(args)
@@ -138,7 +142,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from offboard.analysis.replay import _json_safe
+    from offboard.analysis.json_safe import json_safe
     from offboard.analysis.report import flight_report, format_report
 
     if not 0.0 < args.tolerance:
@@ -148,7 +152,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         rep = flight_report(run, position_tolerance=args.tolerance, overrides=_overrides(args), base=_scenario(args))
     except ConfigError as exc:
         raise ArgumentProblem(f"--config/--set or config.json: {exc}") from None
-    text = json.dumps(_json_safe(rep), indent=2)
+    text = json.dumps(json_safe(rep), indent=2)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text + "\n", encoding="utf-8")
@@ -186,7 +190,7 @@ def _overrides_args(p: argparse.ArgumentParser) -> None:
                         "(repeatable, applied after --config)")  # fmt: skip
 
 
-def add_subcommands(sub: Any) -> None:
+def add_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``replay``, ``plot`` and ``report`` on an ``argparse`` sub-parsers object."""
     p = sub.add_parser(
         "replay",

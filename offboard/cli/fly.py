@@ -240,8 +240,8 @@ def _controller(sc: Scenario):
 def _finish(summary: Any, sc: Scenario) -> int:
     """Figures and report of the run folder; one paragraph on stdout."""
     from offboard.analysis.flightplots import plot_run
-    from offboard.analysis.replay import load_run
     from offboard.analysis.report import flight_report, format_report
+    from offboard.records.reader import load_run
 
     print(f"outcome: {summary.outcome} ({summary.reason})")
     if summary.run_dir is None:

@@ -191,11 +191,12 @@ def resolve_config(name: str | os.PathLike[str]) -> Path:
     raise ConfigError(f"scenario {str(name)!r} not found (known: {', '.join(known) or 'none'})")
 
 
-def _deep_merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``, table by table (as ``extends`` merges TOML files)."""
     out = dict(base)
     for k, v in over.items():
         if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = _deep_merge(dict(out[k]), v)
+            out[k] = deep_merge(out[k], v)
         else:
             out[k] = v
     return out
@@ -219,4 +220,4 @@ def load_toml(path: str | os.PathLike[str], _seen: tuple[Path, ...] = ()) -> dic
     if not isinstance(parent, str):
         raise ConfigError(f"{path}: extends = {parent!r}: must be a file name")
     base = load_toml(path.parent / parent, (*_seen, path))
-    return _deep_merge(base, data)
+    return deep_merge(base, data)

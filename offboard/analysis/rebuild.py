@@ -1,0 +1,142 @@
+"""The controller and the estimator of a flight, rebuilt from its config: the same classes the app flew with.
+
+- :func:`scenario_from_config`: the controller's part of a scenario from the config's tables;
+- :func:`build_controller`: the ``IbvsController`` to replay with, from the record or from the scenario tables;
+- :func:`estimator_from_config`: the app's estimator, the pass-through or the EKF.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, TypeAlias
+
+import numpy as np
+
+from offboard.app.app import TelemetryEstimator
+from offboard.core.config import ConfigError, Fields
+from offboard.core.control import ControlTarget, Gains, HoldGains, IbvsController, ModelParams, StateInput
+from offboard.core.features import FeaturesLost, LineFeatures
+from offboard.core.scenario import Scenario, SetPoint, Target
+from offboard.core.vehicle import VehicleParams
+
+if TYPE_CHECKING:
+    from estimator.telemetry import EkfTelemetryEstimator
+
+CONTROLLER_TABLES = ("vehicle", "target", "setpoint", "gains")  # the scenario tables the controller is made from
+
+ReplayEstimator: TypeAlias = "TelemetryEstimator | EkfTelemetryEstimator"
+
+
+class Controller(Protocol):
+    """What the app's control step (``offboard.core.step.ControlStep``) asks of a controller: an output with
+    ``t``, ``thrust``, ``tau`` and ``torque`` (the step checks them) for a state and the latest features."""
+
+    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> object: ...
+
+
+def scenario_from_config(cfg: Mapping[str, Any]) -> Scenario | None:
+    """The controller's part of a ``Scenario`` (vehicle, target, set point, gains) from the tables of a config
+    (``[vehicle]``, ``[target]``, ``[setpoint]``, ``[gains]``); None if the config has no scenario. The other
+    fields (initial state, perturbations, sensing, sim) are not needed here and are left None."""
+    if not all(isinstance(cfg.get(k), Mapping) for k in CONTROLLER_TABLES):
+        return None
+    src = "config: "
+    head = cfg.get("scenario")
+    return Scenario(
+        name=str(head.get("name", "replay")) if isinstance(head, Mapping) else "replay",
+        path=Path("config.json"),
+        description=str(head.get("description", "")) if isinstance(head, Mapping) else "",
+        duration=0.0,
+        vehicle=VehicleParams.from_fields(Fields(cfg["vehicle"], "vehicle", src)),
+        perturbations=None,  # type: ignore[arg-type]
+        target=Target.from_fields(Fields(cfg["target"], "target", src)),
+        setpoint=SetPoint.from_fields(Fields(cfg["setpoint"], "setpoint", src)),
+        gains=Gains.from_fields(Fields(cfg["gains"], "gains", src)),
+        initial=None,  # type: ignore[arg-type]
+        sensing=None,  # type: ignore[arg-type]
+        sim=None,  # type: ignore[arg-type]
+    )
+
+
+def _recorded_controller(recorded: Mapping[str, Any], gains: Mapping[str, Any]) -> IbvsController:
+    """``IbvsController`` from config.json's ``flown.controller`` (gains, target, model, feature_timeout,
+    hold gains), with ``gains`` on top of the recorded gains."""
+    try:
+        merged_gains = Gains.from_fields(Fields({**recorded["gains"], **gains}, "gains", "config: "))
+        t, m = recorded["target"], recorded["model"]
+        q0 = t.get("q_start_world")
+        target = ControlTarget(
+            np.asarray(t["q_star_world"], dtype=float),
+            float(t["v_d"]),
+            float(t.get("ramp_time", 0.0)),
+            None if q0 is None else np.asarray(q0, dtype=float),
+            float(t.get("t0", 0.0)),
+        )
+        return IbvsController(
+            merged_gains,
+            target,
+            ModelParams(float(m["mass"]), float(m["gravity"]), np.asarray(m["inertia"], dtype=float)),
+            float(recorded.get("feature_timeout", 0.5)),
+            HoldGains(**recorded.get("hold", {})),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"config.json flown.controller: {exc!r}") from None
+
+
+def _scenario_controller(scenario: Scenario, recorded: Mapping[str, Any] | None) -> IbvsController:
+    """``IbvsController(gains, control_target, model)`` of a scenario, as the app is given it, with the recorded
+    parameters a scenario does not hold (feature timeout, hold gains)."""
+    ctl = IbvsController(scenario.gains, scenario.control_target(), scenario.model())
+    if recorded is not None and "feature_timeout" in recorded:
+        ctl.feature_timeout = float(recorded["feature_timeout"])
+    if recorded is not None and isinstance(recorded.get("hold"), Mapping):
+        ctl.hold = HoldGains(**recorded["hold"])
+    return ctl
+
+
+def build_controller(
+    cfg: Mapping[str, Any], recorded: Mapping[str, Any] | None = None, *, from_tables: bool = False
+) -> IbvsController | None:
+    """The ``IbvsController`` of a flight. ``cfg``: its config (recorded + overrides); ``recorded``: the controller
+    config.json records (``flown.controller``), if any. The cases:
+
+    - the recorded controller, ``cfg``'s ``[gains]`` on top: a record that has one, unless ``from_tables``;
+    - the controller of ``cfg``'s scenario tables (``[vehicle]``, ``[target]``, ``[setpoint]``, ``[gains]``),
+      with the recorded feature timeout and hold gains: ``from_tables`` (a scenario given, or its tables
+      overridden), or nothing recorded (a record made before the app recorded its controller, or the app's
+      own config);
+    - the recorded controller again when ``from_tables`` but ``cfg`` has no scenario tables;
+    - None: neither recorded nor in the tables.
+    """
+    gains = cfg["gains"] if isinstance(cfg.get("gains"), Mapping) else {}
+    from_record = None if recorded is None else _recorded_controller(recorded, gains)
+    if from_record is not None and not from_tables:
+        return from_record
+    scenario = scenario_from_config(cfg)
+    if scenario is None:
+        return from_record
+    return _scenario_controller(scenario, recorded)
+
+
+def estimator_from_config(kind: str, cfg: Mapping[str, Any]) -> ReplayEstimator:
+    """The app's estimator: ``TelemetryEstimator`` (pass-through, the app's default) or the EKF behind the
+    app's interface (``estimator.telemetry.EkfTelemetryEstimator``) with the config's ``[estimator]`` table
+    (gravity defaulting to ``[vehicle] gravity``)."""
+    if kind == "telemetry":
+        return TelemetryEstimator()
+    if kind == "ekf":
+        from estimator.config import EstimatorConfig
+        from estimator.telemetry import EkfTelemetryEstimator
+
+        gravity = None
+        if isinstance(cfg.get("vehicle"), Mapping) and "gravity" in cfg["vehicle"]:
+            gravity = float(cfg["vehicle"]["gravity"])
+        table = cfg.get("estimator", {})
+        return EkfTelemetryEstimator(
+            EstimatorConfig.from_fields(Fields(table, "estimator", "config: "), gravity=gravity)
+        )
+    raise ConfigError(f"estimator {kind!r}: expected 'telemetry' or 'ekf'")
+
+
+__all__ = ["Controller", "ReplayEstimator", "build_controller", "estimator_from_config", "scenario_from_config"]
