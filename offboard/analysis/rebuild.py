@@ -112,11 +112,11 @@ def build_controller(
     gains = cfg["gains"] if isinstance(cfg.get("gains"), Mapping) else {}
     from_record = None if recorded is None else _recorded_controller(recorded, gains)
     if from_record is not None and not from_tables:
-        return from_record
+        return from_record  # the recorded controller
     scenario = scenario_from_config(cfg)
     if scenario is None:
-        return from_record
-    return _scenario_controller(scenario, recorded)
+        return from_record  # no tables to build from: the recorded controller, or none
+    return _scenario_controller(scenario, recorded)  # the scenario tables' controller
 
 
 def estimator_from_config(kind: str, cfg: Mapping[str, Any]) -> ReplayEstimator:

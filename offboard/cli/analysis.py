@@ -1,9 +1,9 @@
 """``offboard replay | plot | report RUN``: the analysis sub-commands over flight records.
 
 ``offboard/cli/main.py`` registers them with one call: ``add_subcommands(sub)`` on its sub-parsers object.
-Each command is a thin edge over ``offboard.analysis.replay``, ``offboard.analysis.report`` and
-``offboard.analysis.flightplots``; ``RUN`` is a run folder written by the app (``runs/<UTC time>-<name>``)
-or a bare ``.tlog`` (QGroundControl, MAVProxy).
+Each command is a thin edge over ``offboard.records.reader`` (the run folder read back),
+``offboard.analysis.replay``, ``offboard.analysis.report`` and ``offboard.analysis.flightplots``; ``RUN`` is a
+run folder written by the app (``runs/<UTC time>-<name>``) or a bare ``.tlog`` (QGroundControl, MAVProxy).
 Exit status 0 on success, 2 for a bad argument or config (the message names the option), 1 when a replay
 with the recorded config does not reproduce the recorded setpoints.
 """
@@ -240,7 +240,7 @@ def add_subcommands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry (``python -m offboard.cli.analysis replay RUN``) until offboard/cli/main.py registers us."""
+    """The analysis sub-commands alone: ``python -m offboard.cli.analysis replay RUN``."""
     parser = argparse.ArgumentParser(prog="offboard", description="Analysis of offboard flight records.")
     sub = parser.add_subparsers(dest="command", required=True)
     add_subcommands(sub)
