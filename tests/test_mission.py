@@ -7,7 +7,7 @@ import asyncio
 import json
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,6 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from offboard.app.app import AppSettings, LinkSettings, run_app
 from offboard.core.autopilots import ARDUPILOT, PX4, Autopilot, px4_custom_mode, px4_mode
+from offboard.core.control import ControllerOutput
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.core.mission import (
     MAV_CMD_COMPONENT_ARM_DISARM,
@@ -274,16 +275,6 @@ def test_ardupilot_refuses_torque_output_and_unknown_autopilots_fail():
 # -- the app against the scripted vehicle --------------------------------------------------------------
 
 
-@dataclass
-class Out:
-    t: float
-    thrust: float
-    thrust_rate: float
-    tau: np.ndarray
-    torque: np.ndarray
-    status: str
-
-
 class FakeController:
     """Hover at constant thrust, level: enough to check the plumbing (the IBVS law is tested elsewhere)."""
 
@@ -298,7 +289,7 @@ class FakeController:
         self.calls.append((state.t, time.time(), features))
         tilt = np.cross(np.array([0.0, 0.0, 1.0]), state.rotation.T @ np.array([0.0, 0.0, 1.0]))
         tau = 4.0 * tilt - 4.0 * state.omega
-        return Out(state.t, 6.0, 0.0, tau, 0.4 * tau, "servo")
+        return ControllerOutput(state.t, 6.0, 0.0, 0.0, tau, 0.4 * tau, "servo")
 
 
 async def features_from(vehicle: ScriptedVehicle, rate: float = 30.0, lose_after: float | None = None):

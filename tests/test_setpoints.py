@@ -154,6 +154,9 @@ def test_the_control_step_flags_a_refused_setpoint_and_sends_the_hover_hold_inst
     class Controller:
         thrust = 5.0
 
+        def reset(self, thrust, thrust_rate, t):
+            pass
+
         def update(self, est, features):
             return output(est.t, self.thrust, np.zeros(3), np.zeros(3))
 

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, TypeAlias
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import numpy as np
 
 from offboard.app.app import TelemetryEstimator
 from offboard.core.config import ConfigError, Fields
-from offboard.core.control import ControlTarget, Gains, HoldGains, IbvsController, ModelParams, StateInput
-from offboard.core.features import FeaturesLost, LineFeatures
+from offboard.core.control import ControlTarget, Gains, HoldGains, IbvsController, ModelParams
 from offboard.core.scenario import Scenario, SetPoint, Target
 from offboard.core.vehicle import VehicleParams
 
@@ -26,13 +25,6 @@ if TYPE_CHECKING:
 CONTROLLER_TABLES = ("vehicle", "target", "setpoint", "gains")  # the scenario tables the controller is made from
 
 ReplayEstimator: TypeAlias = "TelemetryEstimator | EkfTelemetryEstimator"
-
-
-class Controller(Protocol):
-    """What the app's control step (``offboard.core.step.ControlStep``) asks of a controller: an output with
-    ``t``, ``thrust``, ``tau`` and ``torque`` (the step checks them) for a state and the latest features."""
-
-    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> object: ...
 
 
 def scenario_from_config(cfg: Mapping[str, Any]) -> Scenario | None:
@@ -139,4 +131,4 @@ def estimator_from_config(kind: str, cfg: Mapping[str, Any]) -> ReplayEstimator:
     raise ConfigError(f"estimator {kind!r}: expected 'telemetry' or 'ekf'")
 
 
-__all__ = ["Controller", "ReplayEstimator", "build_controller", "estimator_from_config", "scenario_from_config"]
+__all__ = ["ReplayEstimator", "build_controller", "estimator_from_config", "scenario_from_config"]

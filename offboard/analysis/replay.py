@@ -56,7 +56,7 @@ from offboard.analysis.packets import (
     setpoint_values,
     vehicle_ids,
 )
-from offboard.analysis.rebuild import Controller, ReplayEstimator, build_controller, estimator_from_config
+from offboard.analysis.rebuild import ReplayEstimator, build_controller, estimator_from_config
 from offboard.analysis.recorded_config import Flown, merge_overrides, replay_settings, settings_from_config, touches
 from offboard.analysis.replay_result import EstimatorPoint, ReplayResult, ReplayStep
 from offboard.app.app import (
@@ -71,7 +71,7 @@ from offboard.app.app import (
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.core.geometry import quat_to_rot, rot_to_euler
 from offboard.core.mission import MissionConfig
-from offboard.core.step import ControlStep
+from offboard.core.step import Controller, ControlStep
 from offboard.records.reader import RunData
 from offboard.records.tlog import TlogRecord
 from offboard.records.writer import LINK_IN, LINK_OUT

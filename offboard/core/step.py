@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from offboard.core.control import ControllerOutput, torque_from_tau
+from offboard.core.control import ControllerOutput, StateInput, torque_from_tau
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.core.geometry import rot_to_euler
 from offboard.core.setpoints import (
@@ -41,7 +41,9 @@ CONTROLLER_OUTPUT_FIELDS = ("t", "thrust", "tau", "torque")
 class Controller(Protocol):
     """What the step asks of the injected controller (``offboard.core.control.IbvsController``)."""
 
-    def update(self, state: Any, features: LineFeatures | FeaturesLost | None) -> ControllerOutput: ...
+    def reset(self, thrust: float, thrust_rate: float, t: float) -> None: ...
+
+    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> ControllerOutput: ...
 
 
 @dataclass
@@ -60,7 +62,7 @@ class ControlStep:
     """The app's control step (see the module docstring). ``settings`` is an ``offboard.app.app.AppSettings``
     (``setpoints``, ``inertia``, ``hold_gains``, ``mission.start_position``/``start_yaw``, ``link`` targets)."""
 
-    def __init__(self, settings: Any, controller: Controller) -> None:
+    def __init__(self, settings: Any, controller: Controller | None) -> None:
         self.settings = settings
         self.controller = controller
         sp = settings.setpoints
@@ -127,16 +129,13 @@ class ControlStep:
         self, est: Any, features: LineFeatures | FeaturesLost | None
     ) -> tuple[ControllerOutput | None, BaseException | None]:
         s = self.settings
-        if not self.servo_started:
+        if self.controller is None:  # a replay without a controller does not step servo
+            return None, RuntimeError("no controller")
+        if not self.servo_started:  # the dynamic extension starts from the thrust flown until now
             self.servo_started = True
-            reset = getattr(self.controller, "reset", None)
-            if callable(reset):
-                last = self.last_output
-                thrust = last.thrust if last is not None else s.setpoints.mass * s.setpoints.gravity
-                try:
-                    reset(thrust, 0.0, est.t)
-                except TypeError:
-                    reset()
+            last = self.last_output
+            thrust = last.thrust if last is not None else s.setpoints.mass * s.setpoints.gravity
+            self.controller.reset(thrust, 0.0, est.t)
         try:
             out = self.controller.update(est, features)
             for name in CONTROLLER_OUTPUT_FIELDS:
@@ -172,4 +171,4 @@ class ControlStep:
         return replace(out, tau=tau, torque=torque_from_tau(tau, est.omega, self.settings.inertia))
 
 
-__all__ = ["ControlStep", "StepResult"]
+__all__ = ["ControlStep", "Controller", "StepResult"]
