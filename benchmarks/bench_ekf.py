@@ -40,8 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from estimator.config import EstimatorConfig, chi2_ppf  # noqa: E402
 from estimator.ekf import ErrorStateEkf  # noqa: E402
 from estimator.telemetry import EkfTelemetryEstimator  # noqa: E402
-from offboard.app.app import AttitudeSample, ImuSample, OdometrySample, PositionSample  # noqa: E402
 from offboard.core.config import load_toml  # noqa: E402
+from offboard.core.estimate import AttitudeSample, ImuSample, OdometrySample, PositionSample  # noqa: E402
 from offboard.core.geometry import quat_to_rot  # noqa: E402
 from sim_bridge.harness.evaluation import PAPER_VEHICLE, NeesRecorder, representative_flight, run_filter  # noqa: E402
 from sim_bridge.sensors import SensorConfig, SensorSuite  # noqa: E402

@@ -37,7 +37,9 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("MAVLINK20", "1")
 
-from offboard.app.app import AppSettings, FrameResult, LinkSettings, OffboardApp, run_event_loop  # noqa: E402
+from offboard.app.app import OffboardApp, run_event_loop  # noqa: E402
+from offboard.app.frames import FrameResult  # noqa: E402
+from offboard.app.settings import AppSettings, LinkSettings  # noqa: E402
 from offboard.core.features import exact_features  # noqa: E402
 from offboard.core.mission import MissionConfig  # noqa: E402
 from offboard.core.setpoints import SetpointConfig  # noqa: E402

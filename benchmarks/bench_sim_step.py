@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.app.app import load_app_settings
+from offboard.app.settings import load_app_settings
 from sim_bridge.camera_stream import HEADER, parse_header
 from sim_bridge.mavlink_sim import Ports, SimServer
 from sim_bridge.simconfig import load_sim_config, renderer_frame_source, sensor_config

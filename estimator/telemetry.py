@@ -1,15 +1,15 @@
-"""``EkfTelemetryEstimator``: the EKF behind the offboard app's estimator interface (``handle`` / ``estimate``).
+"""``EkfTelemetryEstimator``: the EKF behind the offboard app's estimator interface
+(:class:`offboard.core.estimate.Estimator`: ``handle`` / ``estimate``).
 
-``offboard.app.app`` hands every decoded telemetry sample to ``estimator.handle(sample)`` and asks
-``estimator.estimate()`` at each control step. Samples are recognised by their fields (duck typing, so this
-module does not depend on the app's classes):
+The app hands every decoded telemetry sample to ``estimator.handle(sample)`` and asks ``estimator.estimate()``
+at each control step. By sample type:
 
-- ``gyro`` + ``accel`` (HIGHRES_IMU / SCALED_IMU): an IMU sample -> prediction;
-- ``q`` + ``velocity_body`` (ODOMETRY): attitude + body-velocity measurements - the body velocity only while
+- :class:`ImuSample` (HIGHRES_IMU): prediction;
+- :class:`OdometrySample` (ODOMETRY): attitude + body-velocity measurements - the body velocity only while
   no NED velocity has arrived: PX4's ODOMETRY and LOCAL_POSITION_NED carry the same EKF2 velocity (the
   built-in sim's the same sensor sample), so fusing both would count one measurement twice;
-- ``q`` + ``omega`` (ATTITUDE_QUATERNION): an attitude measurement;
-- ``position`` + ``velocity`` (LOCAL_POSITION_NED): a NED velocity measurement (position is passed through).
+- :class:`AttitudeSample` (ATTITUDE_QUATERNION): an attitude measurement;
+- :class:`PositionSample` (LOCAL_POSITION_NED): a NED velocity measurement (position is passed through).
 
 The filter starts at the first attitude sample (velocity from the newest velocity sample if any, else 0 with a
 wide 1-sigma). ``estimate()`` is the state at the newest sample time the filter has accepted.
@@ -17,12 +17,18 @@ wide 1-sigma). ``estimate()`` is the state at the newest sample time the filter 
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from estimator.config import EstimatorConfig
 from estimator.ekf import ErrorStateEkf, StateEstimate
+from offboard.core.estimate import (
+    AttitudeSample,
+    EstimatorDescription,
+    ImuSample,
+    OdometrySample,
+    PositionSample,
+    Sample,
+)
 
 UNKNOWN_VELOCITY_SIGMA = 2.0  # m/s, initial 1-sigma when no velocity has been received before alignment
 
@@ -34,8 +40,10 @@ class EkfTelemetryEstimator:
         self._t = -np.inf
         self._vel_ned: np.ndarray | None = None
         self._position: np.ndarray | None = None
-        self.ignored = 0  # samples of no known shape
         self.duplicate_velocity = 0  # ODOMETRY body velocities not fused (a LOCAL_POSITION_NED velocity came)
+
+    def describe(self) -> EstimatorDescription:
+        return EstimatorDescription("ekf", self.config)
 
     def _stamp(self, t: float, used: bool | str) -> None:
         if used is True or used in ("accept", "pending", "reject", "reset"):
@@ -56,39 +64,35 @@ class EkfTelemetryEstimator:
         self.ekf.initialize(t, q, v0, covariance=np.diag(sig**2))
         self._t = float(t)
 
-    def handle(self, sample: Any) -> None:
+    def handle(self, sample: Sample) -> None:
         t = float(sample.t)
-        if hasattr(sample, "gyro") and hasattr(sample, "accel"):
+        if isinstance(sample, ImuSample):
             if self.ekf.initialized:
                 self._stamp(t, self.ekf.push_imu(t, sample.gyro, sample.accel))
-            return
-        if hasattr(sample, "q"):
+        elif isinstance(sample, (AttitudeSample, OdometrySample)):
             q = np.asarray(sample.q, dtype=float)
-            if hasattr(sample, "position"):
+            if isinstance(sample, OdometrySample):
                 self._position = np.asarray(sample.position, dtype=float)
             if not self.ekf.initialized:
                 if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 0.5:
                     return
                 self._start(t, q)
             self._stamp(t, self.ekf.push_attitude(t, q))
-            if hasattr(sample, "velocity_body"):
+            if isinstance(sample, OdometrySample):
                 if self._vel_ned is None:
                     self._stamp(t, self.ekf.push_velocity_body(t, sample.velocity_body))
                 else:
                     self.duplicate_velocity += 1
-            return
-        if hasattr(sample, "position") and hasattr(sample, "velocity"):
+        elif isinstance(sample, PositionSample):
             self._position = np.asarray(sample.position, dtype=float)
             self._vel_ned = np.asarray(sample.velocity, dtype=float)
             if self.ekf.initialized:
                 self._stamp(t, self.ekf.push_velocity_ned(t, sample.velocity))
-            return
-        self.ignored += 1
 
     def estimate(self) -> StateEstimate | None:
-        """The estimate at the newest accepted sample time (None before the first attitude sample). Same
-        first four fields as ``offboard.app.app.VehicleState`` / ``offboard.core.control.StateInput``, plus
-        ``position`` (passed through from the telemetry), ``covariance``, ``degraded`` and ``missing``."""
+        """The estimate at the newest accepted sample time (None before the first attitude sample). An
+        :class:`offboard.core.estimate.Estimate` (``position`` passed through from the telemetry), plus
+        ``covariance``, ``degraded`` and ``missing``."""
         if not self.ekf.initialized:
             return None
         return self.ekf.estimate(max(self._t, self.ekf.t), position=self._position)

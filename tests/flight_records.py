@@ -16,7 +16,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 
 from offboard.analysis.replay import controller_from_config, estimator_from_config
-from offboard.app.app import AppSettings, LinkSettings, OffboardApp, run_app
+from offboard.app.app import OffboardApp, run_app
+from offboard.app.settings import AppSettings, LinkSettings
 from offboard.core.config import Fields
 from offboard.core.control import IbvsController
 from offboard.core.features import exact_features

@@ -13,7 +13,9 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.app.app import AppSettings, FrameResult, LinkSettings, OffboardApp
+from offboard.app.app import OffboardApp
+from offboard.app.frames import FrameResult
+from offboard.app.settings import AppSettings, LinkSettings
 from offboard.core.features import FeaturesLost
 from offboard.core.mission import MissionConfig
 

@@ -26,7 +26,9 @@ os.environ.setdefault("MAVLINK20", "1")
 
 pytest.importorskip("sim_bridge.mavlink_sim")
 
-from offboard.app.app import AppSettings, FrameResult, LinkSettings, OffboardApp
+from offboard.app.app import OffboardApp
+from offboard.app.frames import FrameResult
+from offboard.app.settings import AppSettings, LinkSettings
 from offboard.core.autopilots import px4_mode
 from offboard.core.control import IbvsController
 from offboard.core.mission import MissionConfig
@@ -81,7 +83,7 @@ def positions(tlog: Path) -> np.ndarray:
 
 def pixel_features(sc, camera_port: int):
     """Frames from the sim's camera stream through the real extractor, in a worker thread."""
-    from offboard.app.app import camera_stream_frames, extract_in_thread, extractor_function
+    from offboard.app.frames import camera_stream_frames, extract_in_thread, extractor_function
     from offboard.core.camera import CameraConfig
     from offboard.core.config import Fields
     from offboard.core.vision import ExtractorConfig, LineExtractor

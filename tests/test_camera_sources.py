@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from offboard.app.app import camera_stream_frames, extract_in_thread, extractor_function
 from offboard.app.camera_sources import videocapture_frames
+from offboard.app.frames import camera_stream_frames, extract_in_thread, extractor_function
 from offboard.core import frame_wire
 from offboard.core.camera import CameraConfig
 from offboard.core.config import ConfigError, Fields
@@ -96,7 +96,7 @@ def test_missing_file_and_live_source_without_clock_are_refused(tmp_path):
 
 
 def test_the_sim_camera_stream_reader_takes_frames_and_names_a_bad_header():
-    """offboard.app.app.camera_stream_frames against a loopback TCP server writing the frame header of
+    """offboard.app.frames.camera_stream_frames against a loopback TCP server writing the frame header of
     offboard.core.frame_wire (the one sim_bridge.camera_stream writes): two good frames, then a bad magic."""
     image = np.arange(12, dtype=np.uint8).reshape(3, 4)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -30,6 +29,7 @@ from estimator.models import (
     velocity_body_predict,
     velocity_body_terms,
 )
+from offboard.core import estimate
 from offboard.core.config import ConfigError, Fields
 from offboard.core.geometry import quat_to_rot, so3_exp
 from offboard.core.vehicle import PlantState
@@ -663,41 +663,13 @@ def test_forward_time_jumps_do_not_stall_or_wreck_the_filter(flight):
     assert _recovered(r, 3.1) < 4.5
 
 
-# -- the app's estimator interface: telemetry samples as offboard.app.app decodes them (duck-typed) -----------
+# -- the app's estimator interface: telemetry samples as the app decodes them (offboard.core.estimate) ---------
 
-
-@dataclass(frozen=True)
-class Imu:  # HIGHRES_IMU
-    t: float
-    accel: np.ndarray
-    gyro: np.ndarray
-
-
-@dataclass(frozen=True)
-class Att:  # ATTITUDE_QUATERNION
-    t: float
-    q: np.ndarray
-    omega: np.ndarray
-
-
-@dataclass(frozen=True)
-class Pos:  # LOCAL_POSITION_NED
-    t: float
-    position: np.ndarray
-    velocity: np.ndarray
-
-
-@dataclass(frozen=True)
-class Odom:  # ODOMETRY
-    t: float
-    position: np.ndarray
-    q: np.ndarray
-    velocity_body: np.ndarray
-    omega: np.ndarray
+Imu, Att, Pos, Odom = estimate.ImuSample, estimate.AttitudeSample, estimate.PositionSample, estimate.OdometrySample
 
 
 def test_telemetry_estimator_behind_the_app_interface(flight):
-    """EkfTelemetryEstimator takes app-style samples (duck-typed) and returns a VehicleState-like estimate."""
+    """EkfTelemetryEstimator takes the app's samples and returns an estimate the controller can use."""
     from estimator.telemetry import EkfTelemetryEstimator
 
     est = EkfTelemetryEstimator(EstimatorConfig(gravity=G))

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from offboard.app.app import extract_in_thread
+from offboard.app.frames import extract_in_thread
 from offboard.core.features import FeaturesLost
 
 

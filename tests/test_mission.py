@@ -14,7 +14,8 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from offboard.app.app import AppSettings, LinkSettings, run_app
+from offboard.app.app import run_app
+from offboard.app.settings import AppSettings, LinkSettings
 from offboard.core.autopilots import ARDUPILOT, PX4, Autopilot, px4_custom_mode, px4_mode
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.core.mission import (
@@ -500,7 +501,7 @@ def test_vehicle_taking_over_is_not_fought(tmp_path):
 def test_link_toml_loads_and_unknown_or_bad_fields_are_named():
     import copy
 
-    from offboard.app.app import load_app_settings
+    from offboard.app.settings import load_app_settings
     from offboard.core.config import ConfigError, load_toml, resolve_config
 
     s = load_app_settings("link")
@@ -554,7 +555,7 @@ def test_status_line_and_meters():
 
 
 def test_wakeup_is_level_triggered_and_cancellable():
-    from offboard.app.app import Wakeup
+    from offboard.app.clock import Wakeup
 
     async def main():
         w = Wakeup()

@@ -17,10 +17,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from offboard.analysis.flightplots import plot_run
 from offboard.analysis.replay import load_run
 from offboard.analysis.report import flight_report, format_report
-from offboard.app.app import ms_to_s
 from offboard.core.config import Fields
 from offboard.core.features import exact_features
 from offboard.core.scenario import Target
+from offboard.records.stamps import ms_to_s
 from offboard.records.writer import RunRecorder, read_tlog
 from tests.flight_records import CONFIG, app_run
 

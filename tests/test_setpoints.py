@@ -153,7 +153,7 @@ def test_the_control_step_flags_a_refused_setpoint_and_sends_the_hover_hold_inst
     ``setpoint_refused``, says why, and the hover hold's setpoint goes out in its place."""
     from types import SimpleNamespace
 
-    from offboard.app.app import AppSettings
+    from offboard.app.settings import AppSettings
     from offboard.core.step import ControlStep
 
     class Controller:

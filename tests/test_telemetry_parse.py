@@ -6,15 +6,9 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.app.app import (
-    MAV_FRAME_BODY_FRD,
-    AttitudeSample,
-    ImuSample,
-    OdometrySample,
-    Telemetry,
-    TelemetryListener,
-    ms_to_s,
-)
+from offboard.app.telemetry import MAV_FRAME_BODY_FRD, Telemetry, TelemetryListener
+from offboard.core.estimate import AttitudeSample, ImuSample, OdometrySample
+from offboard.records.stamps import ms_to_s
 
 
 class _Samples(TelemetryListener):

@@ -50,24 +50,19 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.app.app import (
-    GCS_OR_COMPANION_TYPES,
-    SCENARIO_TABLES,
-    AppSettings,
-    LinkSettings,
-    Telemetry,
-    TelemetryEstimator,
-    TelemetryListener,
-    VehicleState,
-    ms_to_s,
-)
+from estimator.passthrough import TelemetryEstimator
+from offboard.app.flight_record import SCENARIO_TABLES
+from offboard.app.settings import AppSettings, LinkSettings
+from offboard.app.telemetry import GCS_OR_COMPANION_TYPES, Telemetry, TelemetryListener
 from offboard.core.config import ConfigError, Fields
+from offboard.core.estimate import VehicleState
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.core.geometry import quat_to_rot, rot_to_euler
 from offboard.core.mission import MissionConfig
 from offboard.core.setpoints import SetpointConfig
 from offboard.core.step import ControlStep
 from offboard.core.takeoff import HoldGains
+from offboard.records.stamps import ms_to_s
 from offboard.records.tlog import TlogRecord, TlogStats, read_tlog_file
 from offboard.records.writer import LINK_IN, LINK_OUT, TLOG_NAME
 

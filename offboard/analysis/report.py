@@ -41,10 +41,10 @@ from offboard.analysis.replay import (
     scenario_from_config,
     setpoint_stamp,
 )
-from offboard.app.app import ms_to_s
 from offboard.core.autopilots import PX4, autopilot_for
 from offboard.core.features import LineFeatures
 from offboard.core.geometry import quat_to_rot, rot_to_euler
+from offboard.records.stamps import ms_to_s
 from offboard.records.tlog import sequence_gaps
 from offboard.records.writer import LINK_IN, LINK_OUT
 

@@ -1,6 +1,6 @@
 """Camera sources other than the built-in simulator's stream: OpenCV VideoCapture (device, file, URL).
 
-Each yields :class:`offboard.app.app.CameraFrame` objects (``t`` on the vehicle clock, ``seq``, a uint8 image),
+Each yields :class:`offboard.app.frames.CameraFrame` objects (``t`` on the vehicle clock, ``seq``, a uint8 image),
 so the same ``extract_in_thread(frames, extractor_function(LineExtractor(...)))`` pipeline runs on rendered
 frames, video files and live cameras alike.
 
@@ -21,11 +21,12 @@ import time
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
+from typing import TypeGuard
 
 import cv2
 import numpy as np
 
-from offboard.app.app import CameraFrame
+from offboard.app.frames import CameraFrame
 from offboard.core.config import ConfigError
 
 GRAY8 = 1
@@ -36,7 +37,8 @@ def parse_source(source: str) -> int | str:
     return int(source) if source.isdigit() else source
 
 
-def is_file(source: int | str) -> bool:
+def is_file(source: int | str) -> TypeGuard[str]:
+    """A video file (a path, not a device index or a URL)."""
     return isinstance(source, str) and "://" not in source
 
 
@@ -88,6 +90,7 @@ async def videocapture_frames(
                     if delay > 0:
                         await asyncio.sleep(delay)
             else:
+                assert clock is not None  # a live source has one (checked above)
                 t = clock() - latency
             yield CameraFrame(t, seq, _gray(image), GRAY8)
             seq += 1

@@ -164,7 +164,7 @@ class SimulatorProcess:
 
 def pixel_feature_source(sc: Scenario, camera_port: int):
     """Frames from the sim's camera stream through the line extractor, in a worker thread."""
-    from offboard.app.app import camera_stream_frames, extract_in_thread, extractor_function
+    from offboard.app.frames import camera_stream_frames, extract_in_thread, extractor_function
 
     return extract_in_thread(camera_stream_frames(HOST, camera_port), extractor_function(_extractor(sc)))
 
@@ -174,8 +174,8 @@ def live_feature_source(sc: Scenario, camera: str, latency: float = 0.0):
 
     The returned source runs TIMESYNC on the app's link (``run_app`` calls its ``attach_link``).
     """
-    from offboard.app.app import extract_in_thread, extractor_function
     from offboard.app.camera_sources import parse_source, videocapture_frames
+    from offboard.app.frames import extract_in_thread, extractor_function
     from offboard.app.timesync import TimesyncEstimator, TimesyncSource, VehicleClock, frame_clock, synced_frames
 
     if not latency >= 0.0:
@@ -211,7 +211,7 @@ def make_estimator(kind: str, sc: Scenario):
 def app_settings(sc: Scenario, connect: str, mode: str, clock: str, duration: float | None, records: Path,
                  link_config: str = "link", **overrides: Any):
     """The app's settings: ``configs/link.toml`` ([link], [app], [failsafe]) with the scenario's vehicle."""
-    from offboard.app.app import AppSettings
+    from offboard.app.settings import AppSettings
 
     link_path = resolve_config(link_config)
     data = {**load_toml(sc.path), **load_toml(link_path)}
@@ -298,8 +298,9 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
     its frames are stamped at arrival on the vehicle clock that TIMESYNC on the app's link measures
     (:mod:`offboard.app.timesync`), minus ``camera_latency`` s; frames before the first reply are dropped.
     """
-    from offboard.app.app import extract_in_thread, extractor_function, run_app, run_event_loop
+    from offboard.app.app import run_app, run_event_loop
     from offboard.app.camera_sources import is_file, parse_source, videocapture_frames
+    from offboard.app.frames import extract_in_thread, extractor_function
 
     sc = load_scenario(scenario)
     settings = app_settings(sc, connect, mode, "wall", duration, records, link_config)

@@ -1,5 +1,5 @@
 """The built-in sim's camera-stream frame header (docs/sim.md, *Camera*), defined once: the sim writes it
-(:mod:`sim_bridge.camera_stream`), the app reads it (:func:`offboard.app.app.camera_stream_frames`). The flight
+(:mod:`sim_bridge.camera_stream`), the app reads it (:func:`offboard.app.frames.camera_stream_frames`). The flight
 code imports nothing from the sim, so the definition lives here.
 
 32 bytes, little-endian: magic ``b"X4FR"``, version, format, seq, t_us (sim time of the pose), width, height,

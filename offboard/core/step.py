@@ -42,7 +42,7 @@ class StepResult:
 
 
 class ControlStep:
-    """The app's control step (see the module docstring). ``settings`` is an ``offboard.app.app.AppSettings``
+    """The app's control step (see the module docstring). ``settings`` is an ``offboard.app.settings.AppSettings``
     (``setpoints``, ``inertia``, ``hold_gains``, ``mission.start_position``/``start_yaw``, ``link`` targets)."""
 
     def __init__(self, settings: Any, controller: Any) -> None:
