@@ -67,7 +67,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from offboard.app.app import ms_to_s  # noqa: E402
 from offboard.cli.fly import (  # noqa: E402
     FLY_LOCKSTEP_LEAD,
     HOST,
@@ -79,6 +78,7 @@ from offboard.cli.fly import (  # noqa: E402
     pixel_feature_source,
 )
 from offboard.core.scenario import load_scenario  # noqa: E402
+from offboard.records.stamps import ms_to_s  # noqa: E402
 from offboard.records.writer import LINK_OUT, read_tlog  # noqa: E402
 
 
@@ -261,17 +261,17 @@ class Timers:
 
 
 def install_timers(estimator: object) -> Timers:
-    from offboard.app.app import app, link
+    from offboard.app import app, link
     from offboard.core import step
-    from offboard.records.writer import writer as records
+    from offboard.records import writer as records
 
     t = Timers()
     t.wrap(link.MavLink, "_feed", "parse + dispatch (link._feed, Telemetry)")
     if estimator is not None:
         t.wrap(type(estimator), "handle", "EKF handle (not the app's)")
         t.wrap(type(estimator), "estimate", "EKF estimate (not the app's)")
-    t.wrap(app.OffboardApp, "_mission_step", "mission step")
-    t.wrap(app.OffboardApp, "_control_step", "control step bookkeeping (app)")
+    t.wrap(app.OffboardApp, "mission_step", "mission step")
+    t.wrap(app.OffboardApp, "control_step", "control step bookkeeping (app)")
     t.wrap(step.ControlStep, "step", "control law + setpoint (ControlStep.step)")
     t.wrap(link.MavLink, "send", "setpoint encode + send (MavLink.send)")
     for name in ("__call__", "packet", "control", "frame", "event"):  # the link calls the recorder: __call__
@@ -283,7 +283,7 @@ def install_timers(estimator: object) -> Timers:
 class FrameChain:
     """Wall stamps (``time.perf_counter``) of each frame's way through the app, per camera ``seq``: its first
     and last bytes read (``_CameraProtocol``), the extractor's start and end (worker thread), its features in
-    the event loop (``OffboardApp._frames_in``), the marker that waits for it held (``on_step_marker``) and the
+    the event loop (``LockstepClock.on_features``), the marker that waits for it held (``on_step_marker``) and the
     first send after its features are in (the setpoint of that marker)."""
 
     STAGES = (
@@ -304,23 +304,23 @@ class FrameChain:
         self.stamps.setdefault(seq, {}).setdefault(name, time.perf_counter())
 
     def install(self) -> None:
-        from offboard.app.app import app, link
+        from offboard.app import clock, frames, link
 
         chain = self
-        buffer_updated = app._CameraProtocol.buffer_updated
+        buffer_updated = frames._CameraProtocol.buffer_updated
 
         def timed_buffer_updated(protocol, nbytes):
             if protocol._frame is None and protocol._pos == 0:  # the first bytes of a frame (its header)
                 chain._reading_since = time.perf_counter()
             queued = protocol.frames.qsize()
             buffer_updated(protocol, nbytes)
-            if protocol.frames.qsize() > queued and isinstance(protocol.frames._queue[-1], app.CameraFrame):
+            if protocol.frames.qsize() > queued and isinstance(protocol.frames._queue[-1], frames.CameraFrame):
                 seq = protocol.frames._queue[-1].seq
                 chain.stamps.setdefault(seq, {})["first_byte"] = chain._reading_since
                 chain._stamp(seq, "complete")
 
-        app._CameraProtocol.buffer_updated = timed_buffer_updated
-        extractor_function = app.extractor_function
+        frames._CameraProtocol.buffer_updated = timed_buffer_updated
+        extractor_function = frames.extractor_function
 
         def timed_extractor_function(extractor):
             extract = extractor_function(extractor)
@@ -334,22 +334,22 @@ class FrameChain:
 
             return timed
 
-        app.extractor_function = timed_extractor_function  # pixel_feature_source imports it when called
-        frames_in, on_step_marker = app.OffboardApp._frames_in, app.OffboardApp.on_step_marker
+        frames.extractor_function = timed_extractor_function  # pixel_feature_source imports it when called
+        on_features, on_step_marker = clock.LockstepClock.on_features, clock.LockstepClock.on_step_marker
 
-        def timed_frames_in(a, seq, t):
-            if seq is not None:
-                chain._stamp(seq, "in_loop")
-                chain._waiting = seq
-            frames_in(a, seq, t)
+        def timed_on_features(c, result):
+            if result.seq is not None:
+                chain._stamp(result.seq, "in_loop")
+                chain._waiting = result.seq
+            on_features(c, result)
 
-        def timed_on_step_marker(a, t):
-            on_step_marker(a, t)
-            if a._marker_waiting and a._triggers:
-                chain._stamp(a._triggers[0][0], "held")
+        def timed_on_step_marker(c, t):
+            on_step_marker(c, t)
+            if c.schedule.waits():
+                chain._stamp(c.schedule._triggers[0][0], "held")
 
-        app.OffboardApp._frames_in = timed_frames_in
-        app.OffboardApp.on_step_marker = timed_on_step_marker
+        clock.LockstepClock.on_features = timed_on_features
+        clock.LockstepClock.on_step_marker = timed_on_step_marker
         send = link.MavLink.send
 
         def timed_send(lk, msg):
