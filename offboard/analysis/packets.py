@@ -9,7 +9,8 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.app.app import GCS_OR_COMPANION_TYPES, ms_to_s
+from offboard.app.telemetry import GCS_OR_COMPANION_TYPES
+from offboard.records.stamps import ms_to_s
 from offboard.records.tlog import TlogRecord
 
 SETPOINT_TYPES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET")

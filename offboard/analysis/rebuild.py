@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, TypeAlias
 
 import numpy as np
 
-from offboard.app.app import TelemetryEstimator
+from estimator.passthrough import TelemetryEstimator
 from offboard.core.config import ConfigError, Fields
 from offboard.core.control import ControlTarget, Gains, HoldGains, IbvsController, ModelParams
 from offboard.core.scenario import Scenario, SetPoint, Target

@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
-from offboard.app.app import SCENARIO_TABLES, AppSettings, LinkSettings
+from offboard.app.flight_record import SCENARIO_TABLES
+from offboard.app.settings import AppSettings, LinkSettings
 from offboard.core.config import ConfigError, deep_merge
 from offboard.core.mission import MissionConfig
 from offboard.core.setpoints import SetpointConfig

@@ -8,7 +8,7 @@ recorded when it is sent, right after the control step that made it. So the *fil
 the order in which the app's estimator saw the telemetry and made each setpoint, and the wall times
 interleave the feature results and events with it. Replay walks that merged sequence of events:
 
-- :class:`PacketEvent`, a received packet: it goes through ``offboard.app.app.Telemetry`` (the app's own
+- :class:`PacketEvent`, a received packet: it goes through ``offboard.app.telemetry.Telemetry`` (the app's own
   parser) into the estimator (``TelemetryEstimator`` like the app's default, or
   ``estimator.telemetry.EkfTelemetryEstimator``);
 - :class:`FeatureEvent`, a feature result: it becomes the controller's latest features, as in the app's
@@ -47,6 +47,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+from estimator.passthrough import TelemetryEstimator
 from offboard.analysis.packets import (
     SETPOINT_TYPES,
     decode,
@@ -59,20 +60,15 @@ from offboard.analysis.packets import (
 from offboard.analysis.rebuild import ReplayEstimator, build_controller, estimator_from_config
 from offboard.analysis.recorded_config import Flown, merge_overrides, replay_settings, settings_from_config, touches
 from offboard.analysis.replay_result import EstimatorPoint, ReplayResult, ReplayStep
-from offboard.app.app import (
-    AppSettings,
-    Sample,
-    Telemetry,
-    TelemetryEstimator,
-    TelemetryListener,
-    VehicleState,
-    ms_to_s,
-)
+from offboard.app.settings import AppSettings
+from offboard.app.telemetry import Telemetry, TelemetryListener
+from offboard.core.estimate import Sample, VehicleState
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.core.geometry import quat_to_rot, rot_to_euler
 from offboard.core.mission import MissionConfig
 from offboard.core.step import Controller, ControlStep
 from offboard.records.reader import RunData
+from offboard.records.stamps import ms_to_s
 from offboard.records.tlog import TlogRecord
 from offboard.records.writer import LINK_IN, LINK_OUT
 
@@ -171,7 +167,7 @@ def _reporting(items: Sequence[T], progress: Progress) -> Iterator[T]:
 
 
 class _ReplayListener(TelemetryListener):
-    """``offboard.app.app.Telemetry`` -> the replay: samples to the estimator; parameters kept (the mission is
+    """``offboard.app.telemetry.Telemetry`` -> the replay: samples to the estimator; parameters kept (the mission is
     not replayed, its phases come from control.csv); the clock is the record's wall time."""
 
     def __init__(self, mission: MissionConfig, estimator: ReplayEstimator) -> None:

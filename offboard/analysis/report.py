@@ -37,11 +37,12 @@ from offboard.analysis.json_safe import json_safe
 from offboard.analysis.packets import SETPOINT_TYPES, sender, setpoint_stamp, setpoint_values, vehicle_ids
 from offboard.analysis.rebuild import scenario_from_config
 from offboard.analysis.recorded_config import merge_overrides
-from offboard.app.app import GCS_OR_COMPANION_TYPES, ms_to_s
+from offboard.app.telemetry import GCS_OR_COMPANION_TYPES
 from offboard.core.autopilots import PX4, autopilot_for
 from offboard.core.features import LineFeatures
 from offboard.core.geometry import quat_to_rot, rot_to_euler
 from offboard.records.reader import RunData
+from offboard.records.stamps import ms_to_s
 from offboard.records.tlog import sequence_gaps
 from offboard.records.writer import LINK_IN, LINK_OUT
 
