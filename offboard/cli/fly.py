@@ -19,10 +19,21 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from offboard.core.config import ConfigError, Fields, load_toml, resolve_config
 from offboard.core.scenario import Scenario, load_scenario
+
+if TYPE_CHECKING:
+    from collections.abc import AsyncIterable, AsyncIterator
+
+    from estimator.telemetry import EkfTelemetryEstimator
+    from offboard.app.flight_record import RunSummary
+    from offboard.app.frames import FrameResult
+    from offboard.app.settings import AppSettings
+    from offboard.app.timesync import TimesyncSource
+    from offboard.core.control import IbvsController
+    from offboard.core.vision import LineExtractor
 
 HOST = "127.0.0.1"
 LOCKSTEP_WATCHDOG_S = 3.0  # s of wall time without telemetry before a failsafe, in lockstep
@@ -162,14 +173,14 @@ class SimulatorProcess:
         self.stop()
 
 
-def pixel_feature_source(sc: Scenario, camera_port: int):
+def pixel_feature_source(sc: Scenario, camera_port: int) -> AsyncIterator[FrameResult]:
     """Frames from the sim's camera stream through the line extractor, in a worker thread."""
     from offboard.app.frames import camera_stream_frames, extract_in_thread, extractor_function
 
     return extract_in_thread(camera_stream_frames(HOST, camera_port), extractor_function(_extractor(sc)))
 
 
-def live_feature_source(sc: Scenario, camera: str, latency: float = 0.0):
+def live_feature_source(sc: Scenario, camera: str, latency: float = 0.0) -> TimesyncSource[FrameResult]:
     """A live camera (device index or URL) on the TIMESYNC vehicle clock, through the line extractor.
 
     The returned source runs TIMESYNC on the app's link (``run_app`` calls its ``attach_link``).
@@ -185,7 +196,7 @@ def live_feature_source(sc: Scenario, camera: str, latency: float = 0.0):
     return TimesyncSource(extract_in_thread(synced_frames(frames), extractor_function(_extractor(sc))), sync)
 
 
-def _extractor(sc: Scenario):
+def _extractor(sc: Scenario) -> LineExtractor:
     """The line extractor for the scenario's [camera], [stripes] and target."""
     from offboard.core.camera import CameraConfig
     from offboard.core.vision import ExtractorConfig, LineExtractor
@@ -197,7 +208,7 @@ def _extractor(sc: Scenario):
     return LineExtractor(camera, ExtractorConfig.for_target(camera, stripes, len(sc.lines)))
 
 
-def make_estimator(kind: str, sc: Scenario):
+def make_estimator(kind: str, sc: Scenario) -> EkfTelemetryEstimator | None:
     """``telemetry``: the autopilot's own estimate passed through; ``ekf``: our EKF on the raw telemetry."""
     if kind == "telemetry":
         return None
@@ -209,7 +220,7 @@ def make_estimator(kind: str, sc: Scenario):
 
 
 def app_settings(sc: Scenario, connect: str, mode: str, clock: str, duration: float | None, records: Path,
-                 link_config: str = "link", **overrides: Any):
+                 link_config: str = "link", **overrides: Any) -> AppSettings:
     """The app's settings: ``configs/link.toml`` ([link], [app], [failsafe]) with the scenario's vehicle."""
     from offboard.app.link import parse_endpoint
     from offboard.app.settings import AppSettings
@@ -233,13 +244,13 @@ def app_settings(sc: Scenario, connect: str, mode: str, clock: str, duration: fl
     return dataclasses.replace(settings, setpoints=setpoints, mission=mission, link=link)
 
 
-def _controller(sc: Scenario):
+def _controller(sc: Scenario) -> IbvsController:
     from offboard.core.control import IbvsController
 
     return IbvsController(sc.gains, sc.control_target(), sc.model())
 
 
-def _finish(summary: Any, sc: Scenario) -> int:
+def _finish(summary: RunSummary, sc: Scenario) -> int:
     """Figures and report of the run folder; one paragraph on stdout."""
     from offboard.analysis.flightplots import plot_run
     from offboard.analysis.report import flight_report, format_report
@@ -280,6 +291,7 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
     print(f"offboard fly: {sc.name} ({sc.description}); {mode} setpoints, estimator {estimator}, "
           f"{'lockstep' if lockstep else f'real time x{speed}'}")
     with sim:
+        assert sim.proc is not None  # started by the with
         pinned = "" if sim.cpus_before is None else \
             f"; sim on CPU {sorted(os.sched_getaffinity(sim.proc.pid))}, app on CPU {sorted(os.sched_getaffinity(0))}"
         print(f"simulator up: API link on udp {port}, GCS on udp {sim.gcs_port}, "
@@ -306,6 +318,7 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
 
     sc = load_scenario(scenario)
     settings = app_settings(sc, connect, mode, "wall", duration, records, link_config)
+    features: AsyncIterable[FrameResult]
     if camera.startswith("sim:"):
         port = camera.split(":", 1)[1]
         if not (port.isdigit() and 0 < int(port) <= 65535):
