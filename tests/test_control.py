@@ -8,13 +8,13 @@ from offboard.core.control import (
     THRUST_AXIS,
     Gains,
     IbvsController,
-    StateInput,
     control_law,
     lemma_3_3_violation,
     sigma_block,
     thrust_force_rate,
     torque_from_tau,
 )
+from offboard.core.estimate import VehicleState
 from offboard.core.features import FeaturesLost, exact_features
 from offboard.core.geometry import cross, euler_to_rot
 from offboard.core.scenario import load_scenario
@@ -125,7 +125,7 @@ def test_law_refuses_non_positive_thrust(sc):
 
 
 def _state(t, rpy=(0, 0, 0), V=(0, 0, 0), W=(0, 0, 0)):
-    return StateInput(t, euler_to_rot(*rpy), np.array(V, float), np.array(W, float))
+    return VehicleState(t, euler_to_rot(*rpy), np.array(V, float), np.array(W, float))
 
 
 def test_controller_integrates_the_dynamic_extension_exactly(sc):

@@ -13,6 +13,7 @@ beside the code. The thrust direction is ``F = E3`` (body z, X4), the secondary 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Protocol
 
 import numpy as np
 
@@ -316,14 +317,20 @@ def torque_from_tau(tau: np.ndarray, omega: np.ndarray, inertia: np.ndarray) -> 
 # -- sampled controller ----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class StateInput:
-    """The state estimate the controller needs (Remark 3.1)."""
+class StateInput(Protocol):
+    """The state estimate the controller needs (Remark 3.1): any estimate with these (``VehicleState``, the EKF's)."""
 
-    t: float
-    rotation: np.ndarray  # R, body -> world
-    velocity: np.ndarray  # V, body, m/s
-    omega: np.ndarray  # Omega, body, rad/s
+    @property
+    def t(self) -> float: ...
+
+    @property
+    def rotation(self) -> np.ndarray: ...  # R, body -> world
+
+    @property
+    def velocity(self) -> np.ndarray: ...  # V, body, m/s
+
+    @property
+    def omega(self) -> np.ndarray: ...  # Omega, body, rad/s
 
 
 @dataclass

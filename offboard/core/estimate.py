@@ -13,6 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
+from offboard.core.control import StateInput
+
 
 @dataclass(frozen=True)
 class ImuSample:
@@ -47,20 +49,8 @@ class OdometrySample:
 Sample = ImuSample | AttitudeSample | PositionSample | OdometrySample
 
 
-class Estimate(Protocol):
-    """What the controller gets from an estimator (``offboard.core.control.StateInput`` has the first four)."""
-
-    @property
-    def t(self) -> float: ...
-
-    @property
-    def rotation(self) -> np.ndarray: ...  # R, body -> NED
-
-    @property
-    def velocity(self) -> np.ndarray: ...  # V, body FRD, m/s
-
-    @property
-    def omega(self) -> np.ndarray: ...  # Omega, body FRD, rad/s
+class Estimate(StateInput, Protocol):
+    """What the app's control step gets from an estimator: the controller's state and, where known, position."""
 
     @property
     def position(self) -> np.ndarray | None: ...  # NED, m (not used by the IBVS law)

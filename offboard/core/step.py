@@ -23,17 +23,20 @@ from typing import Any, Protocol
 import numpy as np
 
 from offboard.core.control import ControllerOutput, StateInput, torque_from_tau
+from offboard.core.estimate import Estimate
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.core.geometry import rot_to_euler
+from offboard.core.mission import MissionConfig
 from offboard.core.setpoints import (
     RatesSetpoint,
+    SetpointConfig,
     SetpointError,
     TorqueSetpoint,
     hold_setpoint,
     setpoint,
     setpoint_message,
 )
-from offboard.core.takeoff import PoseHold
+from offboard.core.takeoff import HoldGains, PoseHold
 
 CONTROLLER_OUTPUT_FIELDS = ("t", "thrust", "tau", "torque")
 
@@ -44,6 +47,35 @@ class Controller(Protocol):
     def reset(self, thrust: float, thrust_rate: float, t: float) -> None: ...
 
     def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> ControllerOutput: ...
+
+
+class StepTarget(Protocol):
+    """Whom the setpoints are for."""
+
+    @property
+    def target_system(self) -> int: ...
+
+    @property
+    def target_component(self) -> int: ...
+
+
+class StepSettings(Protocol):
+    """What the step reads of the app's settings (``offboard.app.settings.AppSettings`` has it)."""
+
+    @property
+    def setpoints(self) -> SetpointConfig: ...
+
+    @property
+    def inertia(self) -> np.ndarray: ...
+
+    @property
+    def hold_gains(self) -> HoldGains: ...
+
+    @property
+    def mission(self) -> MissionConfig: ...
+
+    @property
+    def link(self) -> StepTarget: ...
 
 
 @dataclass
@@ -62,7 +94,7 @@ class ControlStep:
     """The app's control step (see the module docstring). ``settings`` is an ``offboard.app.settings.AppSettings``
     (``setpoints``, ``inertia``, ``hold_gains``, ``mission.start_position``/``start_yaw``, ``link`` targets)."""
 
-    def __init__(self, settings: Any, controller: Controller | None) -> None:
+    def __init__(self, settings: StepSettings, controller: Controller | None) -> None:
         self.settings = settings
         self.controller = controller
         sp = settings.setpoints
@@ -79,7 +111,7 @@ class ControlStep:
 
     def step(
         self,
-        est: Any,
+        est: Estimate | None,
         mode: str,
         features: LineFeatures | FeaturesLost | None,
         position: np.ndarray | None,
@@ -126,7 +158,7 @@ class ControlStep:
         return StepResult(out, sp, msg, stamp, err, ran, failure, setpoint_refused=refused)
 
     def _servo_output(
-        self, est: Any, features: LineFeatures | FeaturesLost | None
+        self, est: Estimate, features: LineFeatures | FeaturesLost | None
     ) -> tuple[ControllerOutput | None, BaseException | None]:
         s = self.settings
         if self.controller is None:  # a replay without a controller does not step servo
@@ -147,7 +179,7 @@ class ControlStep:
 
     def _hold_output(
         self,
-        est: Any,
+        est: Estimate,
         mode: str,
         position: np.ndarray | None,
         velocity_ned: np.ndarray | None,

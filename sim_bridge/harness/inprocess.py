@@ -31,6 +31,7 @@ from offboard.core.control import (
     primary_errors,
     torque_from_tau,
 )
+from offboard.core.estimate import VehicleState
 from offboard.core.features import FeaturesLost, LineFeatures, WorldLine, exact_features
 from offboard.core.geometry import quat_to_rot, rot_to_euler
 from offboard.core.scenario import Scenario
@@ -68,7 +69,7 @@ class TruthWithAttitudeNoise:
         q = truth.quaternion
         if self.std_rad > 0.0:
             q = noisy_attitude(q, self.std_rad, self.rng)
-        return StateInput(truth.time, quat_to_rot(q), truth.velocity.copy(), truth.omega.copy())
+        return VehicleState(truth.time, quat_to_rot(q), truth.velocity.copy(), truth.omega.copy())
 
 
 LOG_COLUMNS = (
