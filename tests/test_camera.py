@@ -10,10 +10,10 @@ from offboard.core.camera import CameraConfig, default_mount_rotation
 from offboard.core.config import ConfigError, Fields, load_toml
 from offboard.core.geometry import euler_to_rot
 
-DIST = {"k1": -0.12, "k2": 0.02, "p1": 0.0005, "p2": -0.0003, "k3": 0.001}
+DISTORTED = CameraConfig(k1=-0.12, k2=0.02, p1=0.0005, p2=-0.0003, k3=0.001)
 
 
-def test_default_mount_looks_down_with_image_top_to_the_nose():
+def test_default_mount_looks_down_with_image_top_to_the_nose() -> None:
     cam = CameraConfig()
     r = cam.mount_rotation
     assert np.allclose(r, default_mount_rotation())
@@ -26,8 +26,8 @@ def test_default_mount_looks_down_with_image_top_to_the_nose():
     assert front[0] and px[0, 1] < cam.cy and np.isclose(px[0, 0], cam.cx)
 
 
-def test_distortion_round_trip_matches_opencv():
-    cam = CameraConfig(**DIST)
+def test_distortion_round_trip_matches_opencv() -> None:
+    cam = DISTORTED
     rng = np.random.default_rng(0)
     x, y = rng.uniform(-1.0, 1.0, 500), rng.uniform(-0.75, 0.75, 500)
     xd, yd = cam.distort(x, y)
@@ -40,8 +40,8 @@ def test_distortion_round_trip_matches_opencv():
     assert np.max(np.abs(ocv[:, 0, 0] - u)) < 1e-6 and np.max(np.abs(ocv[:, 0, 1] - v)) < 1e-6
 
 
-def test_project_unproject_round_trip():
-    cam = CameraConfig(**DIST)
+def test_project_unproject_round_trip() -> None:
+    cam = DISTORTED
     rng = np.random.default_rng(1)
     px = np.stack([rng.uniform(0, cam.width - 1, 200), rng.uniform(0, cam.height - 1, 200)], axis=1)
     rays = cam.unproject(px)
@@ -53,7 +53,7 @@ def test_project_unproject_round_trip():
     assert not front[0]
 
 
-def test_camera_pose_applies_mount_rotation_and_offset():
+def test_camera_pose_applies_mount_rotation_and_offset() -> None:
     cam = CameraConfig(mount_offset=np.array([0.1, 0.0, 0.05]))
     R = euler_to_rot(0.1, -0.2, 0.3)
     p = np.array([1.0, 2.0, -3.0])
@@ -64,8 +64,8 @@ def test_camera_pose_applies_mount_rotation_and_offset():
     assert np.allclose(cam.camera_to_body(cam.body_to_camera(v)), v)
 
 
-def test_scaled_keeps_the_field_of_view():
-    cam = CameraConfig(**DIST)
+def test_scaled_keeps_the_field_of_view() -> None:
+    cam = DISTORTED
     big = cam.scaled(1280, 960)
     # the same ray hits the same relative place of the image
     ray = np.array([[0.3, -0.2, 1.0]])
@@ -74,7 +74,7 @@ def test_scaled_keeps_the_field_of_view():
     assert np.allclose((b + 0.5) / 2.0 - 0.5, a, atol=1e-9)
 
 
-def test_from_fields_reads_the_example_config(tmp_path):
+def test_from_fields_reads_the_example_config() -> None:
     data = load_toml("configs/camera.toml")
     cam = CameraConfig.from_fields(Fields(data["camera"], "camera"))
     assert (cam.width, cam.height, cam.fx, cam.rate_hz) == (640, 480, 320.0, 30.0)
@@ -100,11 +100,11 @@ def test_from_fields_reads_the_example_config(tmp_path):
         ({"rate_hz": 0.0}, "camera.rate_hz"),
     ],
 )
-def test_from_fields_refuses_bad_values(table, needle):
+def test_from_fields_refuses_bad_values(table: dict[str, object], needle: str) -> None:
     with pytest.raises(ConfigError, match=needle):
         CameraConfig.from_fields(Fields(table, "camera"))
 
 
-def test_strong_distortion_is_detected_as_folding():
-    assert CameraConfig(**DIST).distortion_is_monotonic()
+def test_strong_distortion_is_detected_as_folding() -> None:
+    assert DISTORTED.distortion_is_monotonic()
     assert not CameraConfig(k1=-0.6).distortion_is_monotonic()

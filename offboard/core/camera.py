@@ -64,8 +64,6 @@ class CameraConfig:
             raise ValueError(f"image size {self.width}x{self.height} too small")
         if not (self.fx > 0.0 and self.fy > 0.0):
             raise ValueError("fx and fy must be > 0")
-        coeffs = (self.k1, self.k2, self.p1, self.p2, self.k3)
-        object.__setattr__(self, "_distorted", any(c != 0.0 for c in coeffs))
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
@@ -108,7 +106,7 @@ class CameraConfig:
 
     @property
     def has_distortion(self) -> bool:
-        return self._distorted
+        return any(c != 0.0 for c in (self.k1, self.k2, self.p1, self.p2, self.k3))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -151,14 +149,14 @@ class CameraConfig:
             drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
             fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
             fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+            # the Jacobian [[a, b], [b, d]] of the model (symmetric), inverted for the Newton step
             a = radial + 2.0 * x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x
             b = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
-            c = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
             d = radial + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x
-            det = a * d - b * c
+            det = a * d - b * b
             det = np.where(np.abs(det) < 1e-12, 1e-12, det)
             dx = (d * fx - b * fy) / det
-            dy = (a * fy - c * fx) / det
+            dy = (a * fy - b * fx) / det
             x = x - dx
             y = y - dy
             if float(np.max(np.abs(dx), initial=0.0)) < 1e-14 and float(np.max(np.abs(dy), initial=0.0)) < 1e-14:
