@@ -14,7 +14,7 @@ from sim_bridge.harness.pixel_source import PixelFeatureSource
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 LINES = parallel_lines(2, 2.0)  # y = -1 and y = +1, along world x, on the ground z = 0
-DIST = {"k1": -0.12, "k2": 0.02, "p1": 0.0005, "p2": -0.0003}
+DISTORTED = CameraConfig(k1=-0.12, k2=0.02, p1=0.0005, p2=-0.0003)
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -31,10 +31,11 @@ def visible_px(cam: CameraConfig, line: WorldLine, pos: np.ndarray, R: np.ndarra
     return float(np.sum(seg[ok[1:] & ok[:-1]]))
 
 
-def random_poses(cam: CameraConfig, n: int, seed: int, lines=LINES):
+def random_poses(cam: CameraConfig, n: int, seed: int, lines: list[WorldLine] = LINES
+                 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Camera 1-6 m above, tilt <= 25 deg, yaw <= 30 deg, both lines visible over >= 150 px."""
     rng = np.random.default_rng(seed)
-    out = []
+    out: list[tuple[np.ndarray, np.ndarray]] = []
     while len(out) < n:
         pos = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), -rng.uniform(1.0, 6.0)])
         roll, pitch = rng.uniform(-25, 25, 2)
@@ -46,19 +47,21 @@ def random_poses(cam: CameraConfig, n: int, seed: int, lines=LINES):
     return out
 
 
-def errors(f: LineFeatures, lines, pos, R) -> tuple[list[float], float]:
+def errors(f: LineFeatures, lines: list[WorldLine], pos: np.ndarray, R: np.ndarray) -> tuple[list[float], float]:
     truth = exact_features(lines, pos, R, 0.0)
     return [min(angle_deg(h, ht) for ht in truth.h) for h in f.h], angle_deg(f.U, truth.U)
 
 
 @pytest.mark.parametrize("distorted", [False, True], ids=["pinhole", "distorted"])
 @pytest.mark.parametrize("noise", [0.0, 3.0], ids=["clean", "noisy"])
-def test_accuracy_over_random_poses(distorted, noise):
-    cam = CameraConfig(**DIST) if distorted else CameraConfig()
+def test_accuracy_over_random_poses(distorted: bool, noise: float) -> None:
+    cam = DISTORTED if distorted else CameraConfig()
     st = StripeConfig(noise_sigma=noise, brightness_jitter=0.1 if noise else 0.0)
     ren = Renderer(cam, st, seed=3)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=2, tracking=False))
-    h_err, u_err, lost = [], [], 0
+    h_err: list[float] = []
+    u_err: list[float] = []
+    lost = 0
     poses = random_poses(cam, 60, seed=11 + distorted)
     for k, (pos, R) in enumerate(poses):
         f = ex.extract(ren.render(pos, R, LINES, frame=k), 0.0)
@@ -71,15 +74,14 @@ def test_accuracy_over_random_poses(distorted, noise):
         h_err += eh
         u_err.append(eu)
     assert lost <= 1
-    h_err, u_err = np.array(h_err), np.array(u_err)
     # issue #3 goals: median <= 0.1 deg, p99 <= 0.5 deg (measured ~0.01 / ~0.05 deg, see the benchmark)
-    assert np.median(h_err) <= 0.1 and np.percentile(h_err, 99) <= 0.5, (np.median(h_err), h_err.max())
-    assert np.median(u_err) <= 0.1 and np.percentile(u_err, 99) <= 0.5, (np.median(u_err), u_err.max())
+    assert np.median(h_err) <= 0.1 and np.percentile(h_err, 99) <= 0.5, (np.median(h_err), max(h_err))
+    assert np.median(u_err) <= 0.1 and np.percentile(u_err, 99) <= 0.5, (np.median(u_err), max(u_err))
     # regression guard, well inside the goals (the benchmark measures ~0.006 deg and ~0.015 deg)
     assert np.median(h_err) <= 0.03 and np.median(u_err) <= 0.05
 
 
-def test_sign_convention_and_body_frame():
+def test_sign_convention_and_body_frame() -> None:
     cam = CameraConfig()
     pos, R = np.array([0.5, 0.3, -3.0]), euler_to_rot(0.1, -0.15, 0.3)
     img = Renderer(cam, StripeConfig(), 0).render(pos, R, LINES)
@@ -92,7 +94,7 @@ def test_sign_convention_and_body_frame():
     assert np.allclose(np.linalg.norm(f.h, axis=1), 1.0) and np.allclose(f.h @ f.U, 0.0, atol=1e-9)
 
 
-def test_u_sign_follows_the_nose_when_flying_against_the_lines():
+def test_u_sign_follows_the_nose_when_flying_against_the_lines() -> None:
     cam = CameraConfig()
     pos, R = np.array([0.0, 0.2, -3.0]), euler_to_rot(0.05, 0.05, np.radians(170.0))
     img = Renderer(cam, StripeConfig(), 0).render(pos, R, LINES)
@@ -104,11 +106,12 @@ def test_u_sign_follows_the_nose_when_flying_against_the_lines():
     assert max(eh) < 0.2 and eu < 0.2
 
 
-def _frame(cam, st, pos, R, lines=LINES, seed=0):
+def _frame(cam: CameraConfig, st: StripeConfig, pos: np.ndarray, R: np.ndarray, lines: list[WorldLine] = LINES,
+           seed: int = 0) -> np.ndarray:
     return Renderer(cam, st, seed).render(pos, R, lines)
 
 
-def test_partial_occlusion_of_one_line():
+def test_partial_occlusion_of_one_line() -> None:
     cam = CameraConfig()
     st = StripeConfig(noise_sigma=2.0)
     pos, R = np.array([0.0, 0.0, -3.0]), euler_to_rot(0.05, -0.05, 0.1)
@@ -122,7 +125,7 @@ def test_partial_occlusion_of_one_line():
     assert min(f.confidence) < 0.6 < max(f.confidence)  # the occluded line is the less trusted
 
 
-def test_lines_leaving_the_image():
+def test_lines_leaving_the_image() -> None:
     cam = CameraConfig()
     st = StripeConfig(noise_sigma=2.0)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=2))
@@ -131,7 +134,7 @@ def test_lines_leaving_the_image():
     assert visible_px(cam, LINES[0], pos, R) == 0.0 < visible_px(cam, LINES[1], pos, R)
     for seed in range(12):  # the visible stripe (32 px wide) is found under every noise draw
         f = ex.extract(_frame(cam, st, pos, R, seed=seed), 0.0)
-        assert isinstance(f, FeaturesLost) and "1 usable line" in f.reason, (seed, f.reason)
+        assert isinstance(f, FeaturesLost) and "1 usable line" in f.reason, (seed, f)
     # three lines, the outer one out of view: the two visible ones are returned
     three = parallel_lines(3, 1.5)
     pos = np.array([0.0, 0.9, -1.2])
@@ -142,7 +145,7 @@ def test_lines_leaving_the_image():
     assert max(eh) < 0.2 and eu < 0.3
 
 
-def test_spurious_bright_edge_and_non_parallel_stripe_are_rejected():
+def test_spurious_bright_edge_and_non_parallel_stripe_are_rejected() -> None:
     cam = CameraConfig()
     st = StripeConfig(noise_sigma=2.0)
     pos, R = np.array([0.2, 0.1, -3.5]), euler_to_rot(-0.05, 0.08, -0.2)
@@ -180,12 +183,12 @@ def test_spurious_bright_edge_and_non_parallel_stripe_are_rejected():
     ],
     ids=["black", "flat", "wrong-size", "float", "2-channel", "empty", "none", "list"],
 )
-def test_bad_frames_give_features_lost(frame):
+def test_bad_frames_give_features_lost(frame: object) -> None:
     f = LineExtractor(CameraConfig(), ExtractorConfig(expected_lines=2)).extract(frame, 2.0)
     assert isinstance(f, FeaturesLost) and f.t == 2.0 and f.reason
 
 
-def test_dark_frame_and_colour_frame():
+def test_dark_frame_and_colour_frame() -> None:
     cam = CameraConfig()
     pos, R = np.array([0.0, 0.0, -3.0]), np.eye(3)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=2))
@@ -196,12 +199,12 @@ def test_dark_frame_and_colour_frame():
     assert isinstance(f, LineFeatures) and f.count == 2
 
 
-def test_dark_stripes_motion_blur_and_hd():
+def test_dark_stripes_motion_blur_and_hd() -> None:
     pos, R = np.array([0.3, -0.2, -2.5]), euler_to_rot(0.1, 0.05, 0.2)
     cases = [
         (CameraConfig(), StripeConfig(stripe_level=30.0, ground_level=140.0, noise_sigma=2.0)),
         (CameraConfig(), StripeConfig(motion_blur_px=6.0, motion_blur_angle_deg=30.0, noise_sigma=2.0)),
-        (CameraConfig(**DIST).scaled(1280, 720), StripeConfig(noise_sigma=2.0)),
+        (DISTORTED.scaled(1280, 720), StripeConfig(noise_sigma=2.0)),
     ]
     for cam, st in cases:
         f = LineExtractor(cam, ExtractorConfig(expected_lines=2, polarity=st.polarity)).extract(
@@ -215,8 +218,8 @@ def test_dark_stripes_motion_blur_and_hd():
     assert isinstance(f, LineFeatures) and max(errors(f, LINES, pos, R)[0]) < 0.1
 
 
-def test_tracking_along_a_trajectory():
-    cam = CameraConfig(**DIST)
+def test_tracking_along_a_trajectory() -> None:
+    cam = DISTORTED
     st = StripeConfig(noise_sigma=2.0)
     ren = Renderer(cam, st, seed=1)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=2, tracking=True))
@@ -240,14 +243,14 @@ def test_tracking_along_a_trajectory():
     assert ex._prev == []
 
 
-def test_pixel_feature_source():
-    cam = CameraConfig(**DIST)
+def test_pixel_feature_source() -> None:
+    cam = DISTORTED
     st = StripeConfig(noise_sigma=2.0)
     a = PixelFeatureSource(cam, st, LINES, seed=4)
     b = PixelFeatureSource(cam, st, LINES, seed=4)
     pos, R = np.array([1.0, 0.4, -4.0]), euler_to_rot(0.05, -0.1, 0.15)
     fa, fb = a.measure(0.5, pos, R), b.measure(0.5, pos, R)
-    assert isinstance(fa, LineFeatures) and fa.t == 0.5
+    assert isinstance(fa, LineFeatures) and isinstance(fb, LineFeatures) and fa.t == 0.5
     assert np.array_equal(fa.h, fb.h) and np.array_equal(fa.U, fb.U)
     eh, eu = errors(fa, LINES, pos, R)
     assert max(eh) < 0.1 and eu < 0.2
@@ -256,7 +259,7 @@ def test_pixel_feature_source():
     assert isinstance(a.measure(0.6, pos, euler_to_rot(np.pi, 0.0, 0.0)), FeaturesLost)
 
 
-def test_close_wide_stripes():
+def test_close_wide_stripes() -> None:
     # 0.7 m above stripes 0.8 m apart: each 10 cm stripe is ~45 px wide, both edges seed the Hough stage
     cam = CameraConfig()
     lines = parallel_lines(2, 0.8)
@@ -270,19 +273,21 @@ def test_close_wide_stripes():
     assert max(eh) < 0.1 and eu < 0.2
 
 
-def test_extractor_config_for_target():
-    cfg = ExtractorConfig.for_target(CameraConfig(), StripeConfig(stripe_level=20.0, width_m=0.2), 3, tracking=False)
-    assert cfg.expected_lines == 3 and cfg.polarity == -1 and not cfg.tracking
-    assert np.isclose(cfg.max_stripe_px, 320.0 * 0.2 / 0.6)
+def test_extractor_config_for_target() -> None:
+    cfg = ExtractorConfig.for_target(CameraConfig(), StripeConfig(stripe_level=20.0, width_m=0.2), 3)
+    assert cfg.expected_lines == 3 and cfg.polarity == -1
+    assert cfg.max_stripe_px is not None and np.isclose(cfg.max_stripe_px, 320.0 * 0.2 / 0.6)
+    # the widest stripe is never taken below 8 px
+    assert ExtractorConfig.for_target(CameraConfig(), StripeConfig(width_m=0.005), 2).max_stripe_px == 8.0
 
 
-def test_pixel_feature_source_refuses_a_target_off_the_ground():
+def test_pixel_feature_source_refuses_a_target_off_the_ground() -> None:
     bad = [WorldLine(np.array([0.0, -1.0, -0.5]), np.array([1.0, 0.0, 0.0])), LINES[1]]
     with pytest.raises(ValueError, match="ground plane"):
         PixelFeatureSource(CameraConfig(), StripeConfig(), bad)
 
 
-def test_tilted_mount_gives_body_frame_features():
+def test_tilted_mount_gives_body_frame_features() -> None:
     # camera pitched 20 deg toward the nose and rolled 5 deg: the features are still body-frame h_i, U
     from offboard.core.config import Fields
 
@@ -294,7 +299,7 @@ def test_tilted_mount_gives_body_frame_features():
     assert max(eh) < 0.1 and eu < 0.2
 
 
-def test_u_sign_stays_continuous_across_a_lost_frame():
+def test_u_sign_stays_continuous_across_a_lost_frame() -> None:
     # yawing through 90 deg relative to the lines, with a black frame at 90 deg: with tracking, U keeps
     # the sign of the track (the true u = +x), where the body-x reference alone would flip it
     cam = CameraConfig()

@@ -1,9 +1,11 @@
-"""The extractor's fast paths against the previous formulas, kept here as the references: the batched
-refinement (``LineExtractor._refine``: all seeds' profiles in one set of array operations) gives the same
-lines as the one-line-at-a-time refinement, to rounding, the frame's percentiles are numpy's, and U and the h_i
-are formed with ``np.cross``'s bits."""
+"""The extractor against plain references: the batched refinement (``LineExtractor._refine``: all seeds'
+profiles in one set of array operations) gives the same lines as a one-line-at-a-time refinement written
+plainly, to rounding; the frame's percentiles are those of the sorted samples; U and the h_i are formed with
+``np.cross``'s bits."""
 
 from __future__ import annotations
+
+import math
 
 import cv2
 import numpy as np
@@ -16,7 +18,7 @@ from offboard.core.vision import DetectedLine, ExtractorConfig, LineExtractor, _
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 LINES = parallel_lines(2, 2.0)
-DIST = {"k1": -0.12, "k2": 0.02, "p1": 0.0005, "p2": -0.0003}
+DISTORTED = CameraConfig(k1=-0.12, k2=0.02, p1=0.0005, p2=-0.0003)
 
 
 def _median(x: np.ndarray) -> float:
@@ -25,7 +27,7 @@ def _median(x: np.ndarray) -> float:
     return float(s[n // 2]) if n % 2 else 0.5 * float(s[n // 2 - 1] + s[n // 2])
 
 
-def ref_sample_line(ex: LineExtractor, n: np.ndarray):
+def ref_sample_line(ex: LineExtractor, n: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     a, b, c = n
     ab = float(np.hypot(a, b))
     if ab < 1e-9:
@@ -58,36 +60,29 @@ def ref_sample_line(ex: LineExtractor, n: np.ndarray):
     return p0[None, :] + lam_in[:, None] * d[None, :], nrm
 
 
-def ref_centroid(prof, a, b, pol, margin=3, bg=3):
+def ref_centroid(prof: np.ndarray, a: np.ndarray, b: np.ndarray, pol: int, margin: int = 3, bg: int = 3
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Profile by profile: the first moment of the stripe over ``[a - margin, b + margin]`` above the line
+    through the means of the ``bg`` samples on each side."""
     k, n = prof.shape
-    lo, hi = a - margin, b + margin
-    good = (lo - bg >= 0) & (hi + bg <= n - 1)
-    lo = np.clip(lo, bg, n - 1 - bg)
-    hi = np.clip(hi, lo, n - 1 - bg)
-    j = np.arange(n, dtype=np.float64)
-    c0, c1 = np.zeros((k, n + 1)), np.zeros((k, n + 1))
-    np.cumsum(prof, axis=1, out=c0[:, 1:])
-    np.cumsum(prof * j[None, :], axis=1, out=c1[:, 1:])
-    rows = np.arange(k)
-
-    def span(c, x0, x1):
-        return c[rows, x1 + 1] - c[rows, x0]
-
-    bl = span(c0, lo - bg, lo - 1) / bg
-    br = span(c0, hi + 1, hi + bg) / bg
-    xl, xr = lo - (bg + 1) / 2.0, hi + (bg + 1) / 2.0
-    slope = (br - bl) / (xr - xl)
-    m = (hi - lo + 1).astype(float)
-    sj = (lo + hi) * m / 2.0
-    sjj = (hi * (hi + 1) * (2 * hi + 1) - (lo - 1) * lo * (2 * lo - 1)) / 6.0
-    s0 = (span(c0, lo, hi) - (m * bl + slope * (sj - m * xl))) * pol
-    s1 = (span(c1, lo, hi) - (bl * sj + slope * (sjj - xl * sj))) * pol
-    good &= s0 > 0.0
-    return np.where(good, s1 / np.where(good, s0, 1.0), 0.5 * (a + b)), good
+    cen, good = 0.5 * (a + b), np.zeros(k, bool)
+    for i in range(k):
+        lo, hi = a[i] - margin, b[i] + margin
+        ok = lo - bg >= 0 and hi + bg <= n - 1
+        lo = min(max(lo, bg), n - 1 - bg)
+        hi = min(max(hi, lo), n - 1 - bg)
+        p = prof[i].astype(np.float64)
+        bl, br = p[lo - bg : lo].mean(), p[hi + 1 : hi + bg + 1].mean()
+        xl, xr = lo - (bg + 1) / 2.0, hi + (bg + 1) / 2.0
+        j = np.arange(lo, hi + 1, dtype=np.float64)
+        above = pol * (p[lo : hi + 1] - (bl + (br - bl) / (xr - xl) * (j - xl)))
+        if ok and above.sum() > 0.0:
+            cen[i], good[i] = (above * j).sum() / above.sum(), True
+    return cen, good
 
 
 def ref_refine(ex: LineExtractor, img: np.ndarray, n: np.ndarray, half_px: float) -> DetectedLine | None:
-    """The previous ``LineExtractor._refine`` of one seed (commit a762601)."""
+    """The refinement of one seed, written plainly."""
     cfg, cam = ex.config, ex.camera
     sampled = ref_sample_line(ex, n)
     if sampled is None:
@@ -144,21 +139,22 @@ def ref_refine(ex: LineExtractor, img: np.ndarray, n: np.ndarray, half_px: float
     if rms > cfg.max_rms_px or conf < cfg.min_confidence:
         return None
     centre = rays[keep][count // 2]
+    assert normal is not None
     return DetectedLine(normal, centre / centre[2], conf, _median(width[keep]), rms, count)
 
 
-def _cases():
+def _cases() -> list[tuple[CameraConfig, StripeConfig, int]]:
     """(camera, stripes, polarity) with bright, dark and either-polarity stripes, pinhole and distorted."""
     return [
         (CameraConfig(), StripeConfig(noise_sigma=2.0), 1),
-        (CameraConfig(**DIST), StripeConfig(noise_sigma=3.0, brightness_jitter=0.1), 1),
+        (DISTORTED, StripeConfig(noise_sigma=3.0, brightness_jitter=0.1), 1),
         (CameraConfig(), StripeConfig(stripe_level=30.0, ground_level=140.0, noise_sigma=2.0), -1),
-        (CameraConfig(**DIST), StripeConfig(noise_sigma=2.0, motion_blur_px=5.0), 0),
+        (DISTORTED, StripeConfig(noise_sigma=2.0, motion_blur_px=5.0), 0),
     ]
 
 
 @pytest.mark.parametrize("case", range(4))
-def test_batched_refinement_matches_the_one_line_reference(case):
+def test_batched_refinement_matches_the_one_line_reference(case: int) -> None:
     cam, st, pol = _cases()[case]
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=2, polarity=pol, tracking=False))
     ren = Renderer(cam, st, seed=case)
@@ -184,32 +180,32 @@ def test_batched_refinement_matches_the_one_line_reference(case):
         seeds += [(np.array([0.0, 0.0, 1.0]), 10.0), (np.array([1.0, 0.0, 5.0]) / np.sqrt(26.0), 10.0)]
         got = ex._refine(img, seeds)
         assert len(got) == len(seeds)
-        for (n, half), ln in zip(seeds, got, strict=True):
+        for (n, half), line in zip(seeds, got, strict=True):
             ref = ref_refine(ex, img, n, half)
             compared += 1
-            assert (ln is None) == (ref is None), (k, n, half)
-            if ref is None:
+            assert (line is None) == (ref is None), (k, n, half)
+            if line is None or ref is None:
                 continue
             found += 1
-            assert abs(abs(float(ln.n @ ref.n)) - 1.0) < 1e-12
-            np.testing.assert_allclose(ln.point, ref.point, rtol=0, atol=1e-12)
-            assert ln.inliers == ref.inliers
-            assert ln.width_px == pytest.approx(ref.width_px, abs=1e-9)
-            assert ln.rms_px == pytest.approx(ref.rms_px, rel=1e-9, abs=1e-12)
-            assert ln.confidence == pytest.approx(ref.confidence, rel=1e-9)
+            assert abs(abs(float(line.n @ ref.n)) - 1.0) < 1e-12
+            np.testing.assert_allclose(line.point, ref.point, rtol=0, atol=1e-12)
+            assert line.inliers == ref.inliers
+            assert line.width_px == pytest.approx(ref.width_px, abs=1e-9)
+            assert line.rms_px == pytest.approx(ref.rms_px, rel=1e-9, abs=1e-12)
+            assert line.confidence == pytest.approx(ref.confidence, rel=1e-9)
     assert found > compared // 4  # the comparison is not only of rejections
 
 
-def test_each_line_sees_only_its_own_window():
+def test_each_line_sees_only_its_own_window() -> None:
     """A stronger stripe just outside a narrow window does not capture that line's profiles, although a
     wider window in the same batch covers it."""
     cam = CameraConfig()
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=2))
     rng = np.random.default_rng(5)
-    img = np.clip(90.0 + rng.normal(0.0, 2.0, cam.shape), 0, 255)
-    img[:, 296:306] = 170.0  # the stripe
-    img[:, 330:342] = 255.0  # a brighter one 30 px to its right
-    img = cv2.GaussianBlur(img.astype(np.uint8), (0, 0), 0.8)
+    level = np.clip(90.0 + rng.normal(0.0, 2.0, cam.shape), 0, 255)
+    level[:, 296:306] = 170.0  # the stripe
+    level[:, 330:342] = 255.0  # a brighter one 30 px to its right
+    img = cv2.GaussianBlur(level.astype(np.uint8), (0, 0), 0.8)
     ex.detect(img)
     x_centre = (300.5 - cam.cx) / cam.fx
     seeds = [(np.array([1.0, 0.0, -x_centre]) / np.hypot(1.0, x_centre), 14.0),
@@ -219,11 +215,12 @@ def test_each_line_sees_only_its_own_window():
         ref = ref_refine(ex, img, n, half)
         assert ln is not None and ref is not None
         np.testing.assert_allclose(ln.point, ref.point, rtol=0, atol=1e-12)
+    assert got[0] is not None and got[1] is not None
     assert abs(got[0].point[0] * cam.fx + cam.cx - 300.5) < 0.5  # the narrow window's own stripe
     assert got[1].point[0] * cam.fx + cam.cx > 320.0  # the wide window: the brighter stripe
 
 
-def test_batched_refinement_of_no_seed_and_of_unusable_seeds():
+def test_batched_refinement_of_no_seed_and_of_unusable_seeds() -> None:
     cam = CameraConfig()
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=2))
     img = Renderer(cam, StripeConfig(), 0).render(np.array([0.0, 0.0, -3.0]), np.eye(3), LINES)
@@ -232,7 +229,7 @@ def test_batched_refinement_of_no_seed_and_of_unusable_seeds():
         == [None, None]
 
 
-def test_percentiles_match_numpy():
+def test_percentiles_match_numpy() -> None:
     rng = np.random.default_rng(2)
     for k in range(60):
         img = rng.integers(0, 256, (int(rng.integers(16, 400)), int(rng.integers(16, 500))), dtype=np.uint8)
@@ -240,12 +237,13 @@ def test_percentiles_match_numpy():
             img[:] = k  # a flat frame
         elif k % 3 == 1:
             img = np.clip(rng.normal(90.0, 5.0, img.shape), 0, 255).astype(np.uint8)  # a narrow histogram
-        hist = np.bincount(img[::2, ::2].ravel(), minlength=256).cumsum()
-        ref = np.searchsorted(hist, np.array([0.01, 0.5, 0.99]) * hist[-1])
+        # the smallest value v with at least q N of the N samples <= v
+        samples = np.sort(img[::2, ::2].ravel())
+        ref = [samples[max(math.ceil(q * samples.size) - 1, 0)] for q in np.array([0.01, 0.5, 0.99])]
         assert _percentiles(img) == tuple(int(x) for x in ref)
 
 
-def test_features_cross_products_have_np_cross_bits():
+def test_features_cross_products_have_np_cross_bits() -> None:
     """q2 (Section III-B) and orient_normal with geometry.cross: the same bits as with ``np.cross``."""
     rng = np.random.default_rng(5)
     for _ in range(300):

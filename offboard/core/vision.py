@@ -45,13 +45,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import cv2
 import numpy as np
 
 from offboard.core.camera import CameraConfig
 from offboard.core.features import FeaturesLost, LineFeatures, orient_normal, q2_normalized
-from offboard.core.geometry import cross
+
+
+class StripeLook(Protocol):
+    """What the extractor needs to know of the painted stripes (``sim_bridge.renderer.StripeConfig`` is one)."""
+
+    @property
+    def polarity(self) -> int: ...  # +1 stripes brighter than the ground, -1 darker
+
+    @property
+    def width_m(self) -> float: ...  # painted width
 
 
 @dataclass(frozen=True)
@@ -81,18 +91,12 @@ class ExtractorConfig:
     u_reference_gap_s: float = 1.0  # the last U (even across lost frames) fixes U's sign for this long
 
     @classmethod
-    def for_target(cls, camera: CameraConfig, stripes: object, line_count: int, **overrides: object) -> ExtractorConfig:
-        """The settings for a target of ``line_count`` stripes drawn as ``stripes`` (a
-        ``sim_bridge.renderer.StripeConfig`` or anything with ``polarity`` and ``width_m``): the expected
-        count, the stripes' polarity and the widest stripe to expect, the painted width seen from 0.6 m
-        (the region of the paper's Fig. 6 keeps the camera farther than that from the lines)."""
-        kw: dict[str, object] = {
-            "expected_lines": int(line_count),
-            "polarity": int(stripes.polarity),
-            "max_stripe_px": max(8.0, camera.fx * float(stripes.width_m) / 0.6),
-        }
-        kw.update(overrides)
-        return cls(**kw)
+    def for_target(cls, camera: CameraConfig, stripes: StripeLook, line_count: int) -> ExtractorConfig:
+        """The settings for a target of ``line_count`` stripes drawn as ``stripes``: the expected count, the
+        stripes' polarity and the widest stripe to expect, the painted width seen from 0.6 m (the region of
+        the paper's Fig. 6 keeps the camera farther than that from the lines)."""
+        return cls(expected_lines=int(line_count), polarity=int(stripes.polarity),
+                   max_stripe_px=max(8.0, camera.fx * float(stripes.width_m) / 0.6))
 
 
 @dataclass(frozen=True)
@@ -363,7 +367,7 @@ class LineExtractor:
         na, nb, px, py, dx, dy, lo, hi, inside = np.array(geom).T
         valid = inside != 0.0
         px, py, dx, dy = px[:, None], py[:, None], dx[:, None], dy[:, None]
-        lam = _linspace(lo, hi, 3 * cfg.profiles)
+        lam = np.linspace(lo, hi, 3 * cfg.profiles, axis=1)
         u, v = self.camera.normalized_to_pixel(px + lam * dx, py + lam * dy)
         w, h = self.camera.width, self.camera.height
         vis = (u >= 2.0) & (u <= w - 3.0) & (v >= 2.0) & (v <= h - 3.0)
@@ -372,7 +376,7 @@ class LineExtractor:
         rows = np.arange(n.shape[0])
         first = np.argmax(vis, axis=1)
         last = lam.shape[1] - 1 - np.argmax(vis[:, ::-1], axis=1)
-        lam_in = _linspace(lam[rows, first], lam[rows, last], cfg.profiles)
+        lam_in = np.linspace(lam[rows, first], lam[rows, last], cfg.profiles, axis=1)
         span_px = np.hypot(u[rows, last] - u[rows, first], v[rows, last] - v[rows, first])
         valid &= (vis.sum(axis=1) >= cfg.min_points) & (span_px >= 4.0 * cfg.min_points)
         return px + lam_in * dx, py + lam_in * dy, np.stack([na, nb], axis=1), valid
@@ -409,27 +413,23 @@ class LineExtractor:
         last = 2 * J - first
         # pixels per profile step at each profile's centre (distortion changes it away from the centre)
         scale = np.maximum(0.5 * np.hypot(mu[:, J + 1] - mu[:, J - 1], mv[:, J + 1] - mv[:, J - 1]), 1e-3)
-        # central difference of the profile (index i <-> sample i + 1), smoothed inside each row's window
-        # (its end samples as they are), sign-normalised, zero outside the window (an edge found there is
-        # weaker than any threshold)
+        # central difference of the profile (index i <-> sample i + 1), smoothed by [1, 2, 1] / 4 inside each
+        # row's window (its end samples as they are), zero outside the window (an edge found there is weaker
+        # than any threshold)
         g_raw = prof[:, 2:] - prof[:, :-2]
-        g = g_raw.copy()
-        g[:, 1:-1] = 0.5 * g_raw[:, 1:-1] + 0.25 * (g_raw[:, :-2] + g_raw[:, 2:])
-        g3, g_raw3 = g.reshape(n_lines, P, -1), g_raw.reshape(n_lines, P, -1)
-        for k, J_k in enumerate(J_l):
-            if J_k < J:
-                g3[k, :, J - J_k] = g_raw3[k, :, J - J_k]
-                g3[k, :, J + J_k - 2] = g_raw3[k, :, J + J_k - 2]
-                g3[k, :, : J - J_k] = 0.0
-                g3[k, :, J + J_k - 1:] = 0.0
+        smooth = g_raw.copy()
+        smooth[:, 1:-1] = 0.5 * g_raw[:, 1:-1] + 0.25 * (g_raw[:, :-2] + g_raw[:, 2:])
+        col = np.arange(g_raw.shape[1])
+        inside = (col >= first[:, None]) & (col <= last[:, None] - 2)
+        window_end = (col == first[:, None]) | (col == last[:, None] - 2)
+        g = np.where(inside, np.where(window_end, g_raw, smooth), 0.0)
         if cfg.polarity != 0:
             pol: int | np.ndarray = cfg.polarity
         else:  # +1 when bright-on-dark stripes explain a line's profiles better than dark-on-bright, else -1
-            col = np.arange(g_raw.shape[1])
-            inside = (col >= first[:, None]) & (col <= last[:, None] - 2)
             rising_first = (np.argmax(np.where(inside, g_raw, -np.inf), axis=1)
                             < np.argmin(np.where(inside, g_raw, np.inf), axis=1))
             pol = np.repeat(np.where(rising_first.reshape(n_lines, P).mean(axis=1) >= 0.5, 1, -1), P)
+        # sign-normalised (the stripe's first edge rising), in DN per pixel
         g *= ((0.5 * pol) / scale)[:, None]
         ia = np.argmax(g, axis=1)
         ib = np.argmin(g, axis=1)
@@ -450,14 +450,15 @@ class LineExtractor:
         rays[:, :, 0] = px + mid * nrm[:, 0:1]
         rays[:, :, 1] = py + mid * nrm[:, 1:2]
         rays[:, :, 2] = 1.0
-        rays /= np.sqrt(np.einsum("lpi,lpi->lp", rays, rays))[:, :, None]
+        rays /= np.linalg.norm(rays, axis=2, keepdims=True)
         # the plane through the optical centre fitted to each line's rays, with outlier rejection (a line
         # whose kept rays stop changing stays as it is: the same rays give the same fit)
         keep, count = ok, n_kept
         for _ in range(3):
             alive &= count >= cfg.min_points
-            normal = np.linalg.eigh(np.matmul((rays * keep[:, :, None]).transpose(0, 2, 1), rays))[1][:, :, 0]
-            res_px = np.matmul(rays, normal[:, :, None])[:, :, 0] * cam.fx
+            scatter = np.einsum("lp,lpi,lpj->lij", keep, rays, rays)  # sum of r r^T over the kept rays
+            normal = np.linalg.eigh(scatter)[1][:, :, 0]  # its least eigenvector: the plane's normal
+            res_px = np.einsum("lpi,li->lp", rays, normal) * cam.fx
             res_abs = np.abs(res_px)
             sigma = 1.4826 * _masked_median(res_abs, keep, count)
             new = ok & (res_abs < np.maximum(cfg.fit_tol_px, 3.0 * sigma)[:, None])
@@ -489,7 +490,7 @@ class LineExtractor:
         best, best_score = lines[:0], -np.inf
         for i in range(len(lines)):
             for j in range(i + 1, len(lines)):
-                d = cross(lines[i].n, lines[j].n)
+                d = np.cross(lines[i].n, lines[j].n)
                 nd = float(np.linalg.norm(d))
                 if nd < sin_merge:
                     continue
@@ -506,23 +507,10 @@ class LineExtractor:
 
 
 def _percentiles(img: np.ndarray) -> tuple[int, int, int]:
-    """1st, 50th and 99th percentiles of a uint8 image (from a 2x2-subsampled histogram)."""
-    h, w = img.shape
-    if h % 2 == 0 and w % 2 == 0:  # the nearest-neighbour halving is img[::2, ::2], at half the cost of the copy
-        sub = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_NEAREST)
-    else:
-        sub = np.ascontiguousarray(img[::2, ::2])
-    hist = cv2.calcHist([sub], [0], None, [256], [0, 256]).ravel()
-    hist = hist.cumsum(dtype=np.float64)
-    p1, p50, p99 = np.searchsorted(hist, np.array([0.01, 0.5, 0.99]) * hist[-1])
+    """1st, 50th and 99th percentiles of a uint8 image (of every other pixel of every other row)."""
+    cumulative = np.cumsum(np.bincount(img[::2, ::2].ravel(), minlength=256))
+    p1, p50, p99 = np.searchsorted(cumulative, np.array([0.01, 0.5, 0.99]) * cumulative[-1])
     return int(p1), int(p50), int(p99)
-
-
-def _linspace(start: np.ndarray, stop: np.ndarray, num: int) -> np.ndarray:
-    """``np.linspace(start, stop, num, axis=1)`` for 1-D ``start`` and ``stop`` (the same formula, less overhead)."""
-    out = np.arange(num, dtype=np.float64) * ((stop - start) / (num - 1))[:, None] + start[:, None]
-    out[:, -1] = stop
-    return out
 
 
 def _masked_median(x: np.ndarray, mask: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -540,35 +528,26 @@ def _stripe_centroid(prof: np.ndarray, a: np.ndarray, b: np.ndarray, pol: int | 
     The first moment of the stripe's intensity over ``[a - margin, b + margin]``, above a linear
     background through the means of ``bg`` samples on each side, all within the row's samples
     ``[first, last]``. Unlike interpolating the edge peaks it is not biased by the edges' sampling
-    phase. The cost is O(samples) per profile.
-    Returns the centres (sample indices) and a validity mask.
+    phase. Returns the centres (sample indices) and a validity mask.
     """
-    k, n = prof.shape
     lo = a - margin
     hi = b + margin
     good = (lo - bg >= first) & (hi + bg <= last)
-    lo = np.minimum(np.maximum(lo, first + bg), last - bg)
-    hi = np.minimum(np.maximum(hi, lo), last - bg)
-    # the sums over the background ranges [lo - bg, lo - 1] and [hi + 1, hi + bg] and the stripe [lo, hi]
-    # of each row, the rows laid end to end with a zero after each (every range ends inside its row)
-    w = np.zeros((2, k, n + 1))
-    w[0, :, :n] = prof
-    w[1, :, :n] = prof * np.arange(n, dtype=np.float64)
-    start = np.arange(k)[:, None] * (n + 1)
-    at = np.add.reduceat(w.reshape(2, -1), (start + np.stack([lo - bg, lo, hi + 1, hi + bg + 1], axis=1)).ravel(),
-                         axis=1).reshape(2, k, 4)
-    bl = at[0, :, 0] / bg
-    br = at[0, :, 2] / bg
-    xl = lo - (bg + 1) / 2.0
+    lo = np.minimum(np.maximum(lo, first + bg), last - bg)[:, None]
+    hi = np.minimum(np.maximum(hi[:, None], lo), last[:, None] - bg)
+    prof = prof.astype(np.float64)
+    j = np.arange(prof.shape[1], dtype=np.float64)
+    left = (j >= lo - bg) & (j < lo)  # the background samples on each side, and the stripe's
+    right = (j > hi) & (j <= hi + bg)
+    stripe = (j >= lo) & (j <= hi)
+    bl = np.sum(prof * left, axis=1, keepdims=True) / bg
+    br = np.sum(prof * right, axis=1, keepdims=True) / bg
+    xl = lo - (bg + 1) / 2.0  # where the two background means are taken
     xr = hi + (bg + 1) / 2.0
-    slope = (br - bl) / (xr - xl)
-    m = (hi - lo + 1).astype(float)
-    sj = (lo + hi) * m / 2.0  # sum of j over [lo, hi]
-    sjj = (hi * (hi + 1) * (2 * hi + 1) - (lo - 1) * lo * (2 * lo - 1)) / 6.0  # sum of j^2
-    s0 = at[0, :, 1] - (m * bl + slope * (sj - m * xl))
-    s1 = at[1, :, 1] - (bl * sj + slope * (sjj - xl * sj))
-    s0 *= pol
-    s1 *= pol
+    sign = np.reshape(pol, (-1, 1))  # the polarity of each row (or of all)
+    above = sign * (prof - (bl + (br - bl) / (xr - xl) * (j - xl)))  # the stripe above the background line
+    s0 = np.sum(above * stripe, axis=1)
+    s1 = np.sum(above * j * stripe, axis=1)
     good &= s0 > 0.0
     cen = np.where(good, s1 / np.where(good, s0, 1.0), 0.5 * (a + b))
     return cen, good

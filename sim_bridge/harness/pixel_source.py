@@ -7,7 +7,7 @@ import numpy as np
 from offboard.core.camera import CameraConfig
 from offboard.core.features import FeaturesLost, LineFeatures, WorldLine
 from offboard.core.vision import ExtractorConfig, LineExtractor
-from sim_bridge.renderer import Renderer, frame_index
+from sim_bridge.renderer import Renderer, StripeConfig, frame_index
 
 
 class PixelFeatureSource:
@@ -19,7 +19,7 @@ class PixelFeatureSource:
     ``(seed, t)``, so a run is reproducible.
     """
 
-    def __init__(self, camera: CameraConfig, stripes: object, lines: list[WorldLine], seed: int = 0,
+    def __init__(self, camera: CameraConfig, stripes: StripeConfig, lines: list[WorldLine], seed: int = 0,
                  extractor: ExtractorConfig | None = None) -> None:
         self.camera = camera
         self.lines = list(lines)
