@@ -3,7 +3,6 @@
     python benchmarks/bench_vision.py            # all figures (about a minute)
     python benchmarks/bench_vision.py --poses 200 --quick
     python benchmarks/bench_vision.py --timing-only
-    python benchmarks/bench_vision.py --method raycast   # the renderer's exact ray-cast path
 
 Accuracy: random poses with the camera 1-6 m above two stripes 2 m apart (y = -1, +1, along world x),
 tilt <= 25 deg, yaw <= 30 deg, kept when both lines are visible over >= 150 px (the extractor cannot
@@ -37,7 +36,8 @@ from offboard.core.vision import ExtractorConfig, LineExtractor
 from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
 
 LINES = parallel_lines(2, 2.0)
-DISTORTED = {"k1": -0.12, "k2": 0.02, "p1": 0.0005, "p2": -0.0003}
+DISTORTED = CameraConfig(k1=-0.12, k2=0.02, p1=0.0005, p2=-0.0003)
+Pose = tuple[np.ndarray, np.ndarray]  # body position (NED) and R (body -> world)
 
 
 def visible_length_px(cam: CameraConfig, line: WorldLine, position: np.ndarray, rotation: np.ndarray,
@@ -54,9 +54,10 @@ def visible_length_px(cam: CameraConfig, line: WorldLine, position: np.ndarray, 
 
 
 def sample_poses(cam: CameraConfig, count: int, rng: np.random.Generator, lines: list[WorldLine] = LINES,
-                 min_visible_px: float = 150.0) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
+                 min_visible_px: float = 150.0) -> tuple[list[Pose], float]:
     """``count`` random visible poses and the acceptance rate of the rejection sampling."""
-    out, tries = [], 0
+    out: list[Pose] = []
+    tries = 0
     while len(out) < count:
         tries += 1
         pos = np.array([rng.uniform(-2.0, 2.0), rng.uniform(-2.0, 2.0), -rng.uniform(1.0, 6.0)])
@@ -75,11 +76,14 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), float(a @ b))))
 
 
-def accuracy(cam: CameraConfig, stripes: StripeConfig, poses, seed: int = 0):
+def accuracy(cam: CameraConfig, stripes: StripeConfig, poses: list[Pose], seed: int = 0
+             ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Per-pose errors: (h errors (deg, signed match to the exact lines), U errors, lost count)."""
     ren = Renderer(cam, stripes, seed)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=len(LINES), polarity=stripes.polarity, tracking=False))
-    h_err, u_err, lost, wrong_count = [], [], 0, 0
+    h_err: list[float] = []
+    u_err: list[float] = []
+    lost = wrong_count = 0
     for k, (pos, R) in enumerate(poses):
         frame = ren.render(pos, R, LINES, frame=k)
         f = ex.extract(frame, 0.0)
@@ -96,7 +100,8 @@ def accuracy(cam: CameraConfig, stripes: StripeConfig, poses, seed: int = 0):
     return np.array(h_err), np.array(u_err), lost, wrong_count
 
 
-def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repeats: int = 3):
+def timing(cam: CameraConfig, stripes: StripeConfig, poses: list[Pose], tracking: bool, repeats: int = 3
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-frame times (ms) of ``extract`` - wall clock and this thread's CPU time - and of the renderer.
 
     The frames are rendered first, then extracted ``repeats`` times in a row (the tracker is reset
@@ -104,13 +109,16 @@ def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repe
     """
     ren = Renderer(cam, stripes, 0)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=len(LINES), polarity=stripes.polarity, tracking=tracking))
-    frames, r_times, r_cpu = [], [], []
+    frames: list[np.ndarray] = []
+    r_times: list[float] = []
+    r_cpu: list[float] = []
     for k, (pos, R) in enumerate(poses):
         t0, c0 = time.perf_counter(), time.thread_time()
         frames.append(ren.render(pos, R, LINES, frame=k))
         r_cpu.append(time.thread_time() - c0)
         r_times.append(time.perf_counter() - t0)
-    wall, cpu = [], []
+    wall: list[float] = []
+    cpu: list[float] = []
     for _ in range(repeats):
         ex.reset()
         for k, fr in enumerate(frames):
@@ -121,13 +129,14 @@ def timing(cam: CameraConfig, stripes: StripeConfig, poses, tracking: bool, repe
     return np.array(wall) * 1e3, np.array(cpu) * 1e3, np.array(r_times) * 1e3, np.array(r_cpu) * 1e3
 
 
-def timing_between_renders(cam: CameraConfig, stripes: StripeConfig, poses) -> np.ndarray:
+def timing_between_renders(cam: CameraConfig, stripes: StripeConfig, poses: list[Pose]) -> np.ndarray:
     """This thread's CPU time (ms) of ``extract`` per tracked frame when each extraction follows a render."""
     ren = Renderer(cam, stripes, 0)
     ex = LineExtractor(cam, ExtractorConfig(expected_lines=len(LINES), polarity=stripes.polarity))
-    frame, cpu = ren.render(*poses[0], LINES, frame=0), []
+    frame = ren.render(poses[0][0], poses[0][1], LINES, frame=0)
+    cpu: list[float] = []
     for k in range(1, len(poses)):
-        nxt = ren.render(*poses[k], LINES, frame=k)
+        nxt = ren.render(poses[k][0], poses[k][1], LINES, frame=k)
         c0 = time.thread_time()
         ex.extract(frame, (k - 1) / cam.rate_hz)
         cpu.append(time.thread_time() - c0)
@@ -135,7 +144,7 @@ def timing_between_renders(cam: CameraConfig, stripes: StripeConfig, poses) -> n
     return np.array(cpu) * 1e3
 
 
-def trajectory(n: int, rng: np.random.Generator):
+def trajectory(n: int) -> list[Pose]:
     """A smooth 30 Hz trajectory inside the region (for tracking timings)."""
     t = np.arange(n) / 30.0
     out = []
@@ -159,18 +168,16 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="skip the 1280x720 timings")
     ap.add_argument("--timing-only", action="store_true", help="skip the accuracy figures")
-    ap.add_argument("--method", default="auto", choices=("auto", "homography", "raycast"),
-                    help="the renderer's StripeConfig.method")
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    print(f"OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}, renderer method {args.method}")
+    print(f"OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}")
 
     base = CameraConfig()
     for dist in () if args.timing_only else (False, True):
-        cam = CameraConfig(**DISTORTED) if dist else base
+        cam = DISTORTED if dist else base
         poses, acc = sample_poses(cam, args.poses, np.random.default_rng(args.seed))
         for noise in (0.0, 3.0):
-            st = StripeConfig(noise_sigma=noise, method=args.method)
+            st = StripeConfig(noise_sigma=noise)
             h, u, lost, wrong = accuracy(cam, st, poses, seed=args.seed)
             print(f"\n640x480 distortion={'on ' if dist else 'off'} noise_sigma={noise:.0f} DN  "
                   f"poses={len(poses)} (acceptance {acc:.0%})  lost={lost}  wrong_count={wrong}")
@@ -180,13 +187,12 @@ def main() -> None:
     print("\nTiming (ms per frame, cv2.setNumThreads(1), distortion on, noise 2 DN)")
     sizes = [(640, 480)] + ([] if args.quick else [(1280, 720)])
     for w, hgt in sizes:
-        cam = CameraConfig(**DISTORTED)
-        cam = cam if w == cam.width else cam.scaled(w, hgt)
-        st = StripeConfig(noise_sigma=2.0, method=args.method)
+        cam = DISTORTED if w == DISTORTED.width else DISTORTED.scaled(w, hgt)
+        st = StripeConfig(noise_sigma=2.0)
         poses, _ = sample_poses(cam, 200, np.random.default_rng(7))
         cold_w, cold_c, rend, rend_c = timing(cam, st, poses, tracking=False)
-        track_w, track_c, _, _ = timing(cam, st, trajectory(300, np.random.default_rng(8)), tracking=True)
-        track_r = timing_between_renders(cam, st, trajectory(300, np.random.default_rng(8)))
+        track_w, track_c, _, _ = timing(cam, st, trajectory(300), tracking=True)
+        track_r = timing_between_renders(cam, st, trajectory(300))
         rows = (
             ("frame->features cold, wall", cold_w),
             ("frame->features cold, cpu", cold_c),
@@ -200,7 +206,7 @@ def main() -> None:
             print(f"  {w}x{hgt} {name:32s} median {np.median(x):6.2f}  p99 {np.percentile(x, 99):6.2f}")
     cam = CameraConfig()  # the flight scenarios' lens (no distortion): renderer only
     poses, _ = sample_poses(cam, 200, np.random.default_rng(7))
-    ren = Renderer(cam, StripeConfig(noise_sigma=2.0, method=args.method), 0)
+    ren = Renderer(cam, StripeConfig(noise_sigma=2.0), 0)
     cpu = []
     for k, (pos, R) in enumerate(poses):
         c0 = time.thread_time()
