@@ -166,9 +166,9 @@ class Renderer:
         self._ray_norm2 = (x * x + y * y + 1.0).astype(np.float32)
         self._u_ideal = (camera.fx * x + camera.cx).astype(np.float32)
         self._v_ideal = (camera.fy * y + camera.cy).astype(np.float32)
-        # the tile in DN, padded by one texel of its own wrap so that bilinear lookups never leave it
+        # the tile in DN
         ground = np.maximum(stripes.ground_level + stripes.texture_contrast * texture_tile(self.seed), 0.0)
-        self._texture = np.pad(ground, ((0, 1), (0, 1)), mode="wrap").astype(np.float32)
+        self._texture = ground.astype(np.float32)
         self._motion_kernel = _motion_kernel(stripes.motion_blur_px, stripes.motion_blur_angle_deg)
         self._noise: np.ndarray | None = None
 
@@ -207,12 +207,12 @@ class Renderer:
         dx, dy, dz = (r0 * x + r1 * y + r2 for r0, r1, r2 in r.tolist())  # world ray of every pixel
         sky = ~(dz > 1e-6) | (height**2 * self._ray_norm2 >= (st.max_range_m * dz) ** 2)
         t = height / np.where(sky, 1.0, dz)
-        # texel coordinates of the ground point (relative to the camera's, which keeps float32 precise),
-        # wrapped into the periodic tile
+        # texel coordinates of the ground point: the camera's, wrapped into the tile, plus the offset from it
+        # (small, which keeps float32 precise); the tile repeats (BORDER_WRAP)
         texel, n = st.texture_scale_m, _TEXTURE_SIZE
-        tx = np.mod(t * dx / texel + float(c[0]) / texel % n, n)
-        ty = np.mod(t * dy / texel + float(c[1]) / texel % n, n)
-        img = cv2.remap(self._texture, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        tx = t * dx / texel + float(c[0]) / texel % n
+        ty = t * dy / texel + float(c[1]) / texel % n
+        img = cv2.remap(self._texture, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         cover = np.zeros(self.camera.shape, np.float32)
         for line in lines:
             fa, fb = stripe_edges(line, c, r, self.camera.K, st.width_m, st.ground_z)
