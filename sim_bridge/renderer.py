@@ -19,8 +19,10 @@ The rendering model, pixel by pixel (``(u, v)`` a sensor pixel, NED world, camer
    are straight lines in the ideal pinhole image (the camera's ``fx, fy``, no distortion), where the
    pixel sits at ``(fx x + cx, fy y + cy)``. With ``a`` and ``b`` the signed distances in ideal pixels
    from the pixel to the edges (positive inside), the stripe covers ``max(0, min(a, 1/2) + min(b, 1/2))``
-   of the pixel: a one-pixel box filter across each edge (right for stripes thinner than a pixel too).
-   Where stripes overlap the largest coverage counts; the pixel is ``ground + coverage * (stripe_level -
+   of the pixel: a one-pixel box filter across each edge (right for stripes thinner than a pixel too; with
+   lens distortion the box is a pixel of the ideal image, a sensor pixel scaled by the distortion's local
+   magnification). An edge whose image is the line at infinity (a degenerate pose) is not drawn. Where
+   stripes overlap the largest coverage counts; the pixel is ``ground + coverage * (stripe_level -
    ground)``.
 5. **Optics.** Optional Gaussian PSF (``psf_sigma_px``, kernel truncated at 3 sigma) and linear motion
    blur (``motion_blur_px`` along ``motion_blur_angle_deg``).
@@ -130,10 +132,11 @@ def texture_tile(seed: int) -> np.ndarray:
 
 
 def stripe_edges(line: WorldLine, c: np.ndarray, r_wc: np.ndarray, k: np.ndarray, width_m: float,
-                 ground_z: float) -> tuple[np.ndarray, np.ndarray]:
+                 ground_z: float) -> tuple[np.ndarray, np.ndarray] | None:
     """The stripe's two edges as linear forms ``f . (u, v, 1)`` of the ideal pinhole pixel ``(u, v)`` (camera
     matrix ``k``, optical centre ``c``, attitude ``r_wc``) whose value is the signed distance in pixels to the
-    edge, positive inside the stripe (where the pixel's ray points down, ``d_z > 0``).
+    edge, positive inside the stripe (where the pixel's ray points down, ``d_z > 0``); None when an edge's
+    image is the line at infinity.
 
     With ``e`` the line's in-ground unit normal and ``s = e . (g - p)`` the ground point's lateral offset
     from the line, ``(s + w/2) d_z`` and ``(w/2 - s) d_z`` are linear in the pixel; their zero lines are
@@ -148,7 +151,10 @@ def stripe_edges(line: WorldLine, c: np.ndarray, r_wc: np.ndarray, k: np.ndarray
     half = width_m / 2.0
     fa = height * lateral + (half - offset) * q[2]
     fb = -height * lateral + (half + offset) * q[2]
-    return fa / math.hypot(fa[0], fa[1]), fb / math.hypot(fb[0], fb[1])
+    na, nb = math.hypot(fa[0], fa[1]), math.hypot(fb[0], fb[1])
+    if na < 1e-15 or nb < 1e-15:
+        return None
+    return fa / na, fb / nb
 
 
 class Renderer:
@@ -166,7 +172,7 @@ class Renderer:
         self._ray_norm2 = (x * x + y * y + 1.0).astype(np.float32)
         self._u_ideal = (camera.fx * x + camera.cx).astype(np.float32)
         self._v_ideal = (camera.fy * y + camera.cy).astype(np.float32)
-        # the tile in DN
+        # the texture tile in DN
         ground = np.maximum(stripes.ground_level + stripes.texture_contrast * texture_tile(self.seed), 0.0)
         self._texture = ground.astype(np.float32)
         self._motion_kernel = _motion_kernel(stripes.motion_blur_px, stripes.motion_blur_angle_deg)
@@ -205,8 +211,9 @@ class Renderer:
         # (Python floats times float32 arrays stay float32)
         x, y = self._x, self._y
         dx, dy, dz = (r0 * x + r1 * y + r2 for r0, r1, r2 in r.tolist())  # world ray of every pixel
+        # not pointing down (or not finite), or the ground point t |ray| = height |ray| / dz beyond range
         sky = ~(dz > 1e-6) | (height**2 * self._ray_norm2 >= (st.max_range_m * dz) ** 2)
-        t = height / np.where(sky, 1.0, dz)
+        t = height / np.where(sky, 1.0, dz)  # (any finite t for the sky, painted over below)
         # texel coordinates of the ground point: the camera's, wrapped into the tile, plus the offset from it
         # (small, which keeps float32 precise); the tile repeats (BORDER_WRAP)
         texel, n = st.texture_scale_m, _TEXTURE_SIZE
@@ -215,8 +222,10 @@ class Renderer:
         img = cv2.remap(self._texture, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         cover = np.zeros(self.camera.shape, np.float32)
         for line in lines:
-            fa, fb = stripe_edges(line, c, r, self.camera.K, st.width_m, st.ground_z)
-            a, b = self._at_ideal_pixels(fa), self._at_ideal_pixels(fb)
+            edges = stripe_edges(line, c, r, self.camera.K, st.width_m, st.ground_z)
+            if edges is None:
+                continue
+            a, b = self._at_ideal_pixels(edges[0]), self._at_ideal_pixels(edges[1])
             cover = np.maximum(cover, np.minimum(a, 0.5) + np.minimum(b, 0.5))
         img += cover * (st.stripe_level - img)
         img[sky] = st.sky_level
