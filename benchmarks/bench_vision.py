@@ -32,8 +32,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runs without 
 from offboard.core.camera import CameraConfig
 from offboard.core.features import FeaturesLost, WorldLine, exact_features
 from offboard.core.geometry import euler_to_rot
+from offboard.core.scene import StripeConfig
 from offboard.core.vision import ExtractorConfig, LineExtractor
-from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
+from sim_bridge.renderer import Renderer, parallel_lines
 
 LINES = parallel_lines(2, 2.0)
 DISTORTED = CameraConfig(k1=-0.12, k2=0.02, p1=0.0005, p2=-0.0003)

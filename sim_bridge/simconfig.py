@@ -178,7 +178,8 @@ def renderer_frame_source(cfg: SimConfig, seed: int) -> tuple[Any, float] | None
         return None
     try:
         from offboard.core.camera import CameraConfig
-        from sim_bridge.renderer import Renderer, StripeConfig, frame_source, parallel_lines
+        from offboard.core.scene import StripeConfig
+        from sim_bridge.renderer import Renderer, frame_source, parallel_lines
     except ImportError:
         return None
     where = f"{cfg.source}: "

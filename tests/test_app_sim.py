@@ -86,8 +86,8 @@ def pixel_features(sc, camera_port: int):
     from offboard.app.frames import camera_stream_frames, extract_in_thread, extractor_function
     from offboard.core.camera import CameraConfig
     from offboard.core.config import Fields
+    from offboard.core.scene import StripeConfig
     from offboard.core.vision import ExtractorConfig, LineExtractor
-    from sim_bridge.renderer import StripeConfig
 
     cam = CameraConfig.from_fields(Fields(sc.raw.get("camera", {}), "camera"))
     stripes = StripeConfig.from_fields(Fields(sc.raw.get("stripes", {}), "stripes"))

@@ -14,8 +14,9 @@ from offboard.core.config import ConfigError, Fields
 from offboard.core.features import LineFeatures, exact_features
 from offboard.core.geometry import euler_to_rot
 from offboard.core.scenario import load_scenario
+from offboard.core.scene import StripeConfig
 from offboard.core.vision import ExtractorConfig, LineExtractor
-from sim_bridge.renderer import Renderer, StripeConfig
+from sim_bridge.renderer import Renderer
 
 FPS = 30.0
 

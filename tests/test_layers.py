@@ -4,6 +4,8 @@ imports included) points down the layers, and the pure core and the estimator im
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -116,3 +118,21 @@ def test_the_check_lets_the_composition_root_and_allowed_imports_pass():
     assert violations(root, "offboard.cli.main") == []
     assert violations("from offboard.core.config import Fields\nimport socket\n", "sim_bridge.mavlink_sim") == []
     assert violations("from . import geometry\n", "offboard.core", is_package=True) == []
+
+
+def test_flying_a_real_vehicle_loads_nothing_of_the_simulator():
+    """What `offboard run` builds before it flies (settings, extractor, controller, estimator, the app) imports no
+    sim_bridge module: the composition root starts the simulator only for `offboard fly` and `offboard sim`."""
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "import offboard.cli.fly as fly, offboard.app.app\n"
+        "from offboard.core.scenario import load_scenario\n"
+        "sc = load_scenario('paper_ideal_pixels')\n"
+        "fly._extractor(sc); fly._controller(sc); fly.make_estimator('ekf', sc)\n"
+        "fly.app_settings(sc, 'udpin:127.0.0.1:14540', 'rates', 'wall', None, Path('runs'))\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'sim_bridge'))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

@@ -10,8 +10,9 @@ from offboard.core.camera import CameraConfig
 from offboard.core.config import ConfigError, Fields, load_toml
 from offboard.core.features import WorldLine
 from offboard.core.geometry import euler_to_rot
+from offboard.core.scene import StripeConfig
 from sim_bridge import renderer as rd
-from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
+from sim_bridge.renderer import Renderer, parallel_lines
 
 LINES = parallel_lines(2, 2.0)
 PLAIN = StripeConfig(texture_contrast=0.0, psf_sigma_px=0.0)

@@ -9,9 +9,10 @@ import pytest
 from offboard.core.camera import CameraConfig
 from offboard.core.features import FeaturesLost, LineFeatures, WorldLine, exact_features
 from offboard.core.geometry import euler_to_rot
+from offboard.core.scene import StripeConfig
 from offboard.core.vision import ExtractorConfig, LineExtractor
 from sim_bridge.harness.pixel_source import PixelFeatureSource
-from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
+from sim_bridge.renderer import Renderer, parallel_lines
 
 LINES = parallel_lines(2, 2.0)  # y = -1 and y = +1, along world x, on the ground z = 0
 DISTORTED = CameraConfig(k1=-0.12, k2=0.02, p1=0.0005, p2=-0.0003)

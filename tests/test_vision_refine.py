@@ -14,8 +14,9 @@ import pytest
 from offboard.core.camera import CameraConfig
 from offboard.core.features import orient_normal, q2, q2_normalized
 from offboard.core.geometry import cross, euler_to_rot
+from offboard.core.scene import StripeConfig
 from offboard.core.vision import DetectedLine, ExtractorConfig, LineExtractor, _percentiles
-from sim_bridge.renderer import Renderer, StripeConfig, parallel_lines
+from sim_bridge.renderer import Renderer, parallel_lines
 
 LINES = parallel_lines(2, 2.0)
 DISTORTED = CameraConfig(k1=-0.12, k2=0.02, p1=0.0005, p2=-0.0003)

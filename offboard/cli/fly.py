@@ -199,8 +199,8 @@ def live_feature_source(sc: Scenario, camera: str, latency: float = 0.0) -> Time
 def _extractor(sc: Scenario) -> LineExtractor:
     """The line extractor for the scenario's [camera], [stripes] and target."""
     from offboard.core.camera import CameraConfig
+    from offboard.core.scene import StripeConfig
     from offboard.core.vision import ExtractorConfig, LineExtractor
-    from sim_bridge.renderer import StripeConfig
 
     where = f"{sc.path}: "
     camera = CameraConfig.from_fields(Fields(sc.raw.get("camera", {}), "camera", where))

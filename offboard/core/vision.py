@@ -55,7 +55,7 @@ from offboard.core.features import FeaturesLost, LineFeatures, orient_normal, q2
 
 
 class StripeLook(Protocol):
-    """What the extractor needs to know of the painted stripes (``sim_bridge.renderer.StripeConfig`` is one)."""
+    """What the extractor needs to know of the painted stripes (``offboard.core.scene.StripeConfig`` is one)."""
 
     @property
     def polarity(self) -> int: ...  # +1 stripes brighter than the ground, -1 darker

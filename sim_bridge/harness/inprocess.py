@@ -152,8 +152,8 @@ def make_feature_source(sc: Scenario) -> FeatureSource:
     if sc.sensing.features == "exact":
         return ExactFeatures(sc.lines)
     from offboard.core.camera import CameraConfig
+    from offboard.core.scene import StripeConfig
     from sim_bridge.harness.pixel_source import PixelFeatureSource
-    from sim_bridge.renderer import StripeConfig
 
     where = f"{sc.path}: "
     camera = CameraConfig.from_fields(Fields(sc.raw.get("camera", {}), "camera", where))

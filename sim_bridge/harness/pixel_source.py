@@ -6,8 +6,9 @@ import numpy as np
 
 from offboard.core.camera import CameraConfig
 from offboard.core.features import FeaturesLost, LineFeatures, WorldLine
+from offboard.core.scene import StripeConfig
 from offboard.core.vision import ExtractorConfig, LineExtractor
-from sim_bridge.renderer import Renderer, StripeConfig, frame_index
+from sim_bridge.renderer import Renderer, frame_index
 
 
 class PixelFeatureSource:
