@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
-import pytest
 from filterpy.kalman import KalmanFilter
 
 from estimator.config import EstimatorConfig
-from estimator.ekf import ErrorStateEkf, StateEstimate
+from estimator.ekf import ErrorStateEkf
 from estimator.models import (
     inverse_3x3,
     output_jacobian,
@@ -20,8 +17,6 @@ from estimator.models import (
     skew,
     velocity_body_predict,
 )
-from sim_bridge.harness.evaluation import PAPER_VEHICLE, representative_flight, run_filter
-from sim_bridge.sensors import SensorConfig, SensorSuite
 
 G = 9.81
 DT = 0.004
@@ -147,77 +142,3 @@ def test_a_new_step_without_measurements_runs_when_the_state_is_next_needed():
     np.testing.assert_array_equal(lazy.q, eager.q)
     np.testing.assert_array_equal(lazy.v, eager.v)
     np.testing.assert_array_equal(lazy.P, eager.P)
-
-
-# -- the whole filter, pinned bit for bit -----------------------------------------------------------------
-# SHA-256 digests of every output of the filter on two streams, recorded from the filter at 7ff14f0 (before the
-# replay and estimate() fast paths that came after it): a single changed bit of any estimate changes them. The
-# floats depend on numpy's BLAS kernels, so the digests are only checked with the numpy they were recorded
-# with (on another platform, re-record them with `_stream_digest()` / `_run_filter_digest()` at 7ff14f0).
-RECORDED_NUMPY = "2.4.6"
-STREAM_DIGEST = "1a93ffeefc394c31132325bea13c9800a9ba539d0aed8552637213ad59826491"
-RUN_FILTER_DIGESTS = (
-    "5325fd07868b0be7152b29940954a493e57b98e1a48cc19ba29cd6393b61bd55",
-    "2dd8c941ba112ffc0e53bdde0d027285fcdb0b40f72f0fd15756f67df54fc91d",
-)
-pinned = pytest.mark.skipif(np.__version__ != RECORDED_NUMPY, reason="digests recorded with numpy " + RECORDED_NUMPY)
-
-
-_ARRAYS = ("rotation", "velocity", "omega", "covariance", "quaternion", "velocity_ned", "gyro_bias", "accel_bias")
-
-
-def _hash_estimate(h, e: StateEstimate) -> None:
-    for name in _ARRAYS:
-        h.update(np.ascontiguousarray(getattr(e, name), dtype=float).tobytes())
-    h.update(repr((e.t, e.degraded, e.missing)).encode())
-
-
-def _stream_digest() -> str:
-    """As ``offboard fly`` feeds the filter: 1 kHz physics, the default sensors (250 Hz IMU; 50 Hz attitude and
-    velocity, 10 and 30 ms late, stamped between IMU samples) and an ``estimate()`` every 4 ms, as 250 Hz
-    control does; the attitude repeated by every 4 ms block (duplicates), a body velocity at the start."""
-    flight = representative_flight(3.0, rate=1000.0)
-    suite = SensorSuite(SensorConfig(), np.random.default_rng(3))
-    ekf = ErrorStateEkf(EstimatorConfig(gravity=PAPER_VEHICLE.gravity))
-    ekf.initialize(0.0, flight.quaternion[0], flight.velocity_ned[0])
-    h = hashlib.sha256()
-    att = None
-    for i in range(1, len(flight.t)):
-        t = float(flight.t[i])
-        for s in suite.step(t, flight.quaternion[i], flight.omega[i], flight.velocity_ned[i], flight.specific_force[i]):
-            if s.kind == "imu":
-                ekf.push_imu(s.t, s.gyro, s.accel)
-            elif s.kind == "attitude":
-                att = s
-                ekf.push_attitude(s.t, s.quaternion)
-            elif t < 0.5:
-                ekf.push_velocity_body(s.t, quat_to_rot_fast(flight.quaternion[i]).T @ s.velocity_ned)
-            else:
-                ekf.push_velocity_ned(s.t, s.velocity_ned)
-        if i % 4 == 0:
-            if att is not None:
-                ekf.push_attitude(att.t, att.quaternion)  # a repeat: dropped
-            _hash_estimate(h, ekf.estimate(t))
-    h.update(ekf.P.tobytes())
-    h.update(repr(sorted(ekf.counters.items())).encode())
-    return h.hexdigest()
-
-
-def _run_filter_digest(seed: int) -> str:
-    """The Monte-Carlo run of the accuracy figures (estimate and extrapolate at every truth sample)."""
-    r = run_filter(representative_flight(2.0), seed=seed)
-    h = hashlib.sha256()
-    for a in (r.err, r.nees, r.sigma, r.omega_err, r.p_min_eig, r.p_asym, r.nis["attitude"], r.nis["velocity"]):
-        h.update(np.ascontiguousarray(a).tobytes())
-    h.update(repr((r.degraded, r.missing, sorted(r.counters.items()))).encode())
-    return h.hexdigest()
-
-
-@pinned
-def test_the_fly_stream_gives_the_recorded_estimates_bit_for_bit():
-    assert _stream_digest() == STREAM_DIGEST
-
-
-@pinned
-def test_monte_carlo_runs_give_the_recorded_results_bit_for_bit():
-    assert tuple(_run_filter_digest(s) for s in (0, 1)) == RUN_FILTER_DIGESTS

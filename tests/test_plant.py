@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -5,6 +7,7 @@ from offboard.core.config import ConfigError, Fields
 from offboard.core.geometry import quat_to_rot
 from offboard.core.vehicle import Perturbations, PlantState, VehicleParams, drag_force, torque_surge
 from sim_bridge.plant import X4Plant
+from tests.reference import assert_within_reference
 
 PAPER = {"mass": 0.6, "inertia_diag": [0.4, 0.4, 0.6], "gravity": 10.0, "arm": 0.25, "kappa": 0.01}
 
@@ -113,17 +116,39 @@ def test_unknown_vehicle_field_refused():
         VehicleParams.from_fields(Fields({**PAPER, "mas": 1.0}, "vehicle"))
 
 
-def test_plant_numbers_are_pinned():
-    """The plant is the reference shared by the MAVLink sim and the in-process runner: its results must stay
-    bit-identical through refactoring. The digest of 500 RK4 steps (drag on; no surge, whose sin/cos would
-    pin the platform's libm too) was computed with the plant before its float-list fast path."""
-    import hashlib
+# -- the plant against a recorded reference trajectory ----------------------------------------------------
+# The plant is the reference shared by the MAVLink sim and the in-process runner. tests/data/plant_reference.npz
+# holds 500 RK4 steps of a drag-on, tumbling airframe (every 5th state; no surge, whose sin/cos would bring in
+# the platform's libm). The order of a sum's terms moves the last bits, a changed equation far more: the states
+# must stay within PLANT_REL_TOL of each component's largest magnitude. When the plant is meant to change,
+# re-record with
+#     PYTHONPATH=$PWD python3 -c "from tests.test_plant import record_plant_reference; record_plant_reference()"
+PLANT_REFERENCE = Path(__file__).resolve().parent / "data" / "plant_reference.npz"
+PLANT_EVERY = 5
+PLANT_REL_TOL = 1e-12
 
+
+def plant_trajectory() -> np.ndarray:
+    """Every ``PLANT_EVERY``-th state vector of 500 steps of 2 ms with a varying wrench, drag on."""
     plant = X4Plant(params(), Perturbations(np.array([0.3, 0.3, 0.5]), None))
     s = PlantState(np.array([5.0, 2.5, -4.0]), np.array([0.4, -0.1, 0.2]), np.array([0.9, 0.1, -0.2, 0.3]),
                    np.array([0.1, -0.2, 0.05]))  # fmt: skip
-    h = hashlib.sha256()
+    kept = []
     for k in range(500):
         s = plant.step_wrench(s, 0.002, 6.0 + 0.001 * (k % 7), np.array([0.01, -0.02, 0.0001 * (k % 5)]))
-        h.update(s.as_vector().tobytes())
-    assert h.hexdigest()[:32] == "c34303f7563e742afb57822d537f2d91"
+        if k % PLANT_EVERY == PLANT_EVERY - 1:
+            kept.append(s.as_vector())
+    return np.array(kept)
+
+
+def record_plant_reference(path: Path = PLANT_REFERENCE) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, states=plant_trajectory())
+
+
+def test_plant_follows_the_recorded_trajectory():
+    with np.load(PLANT_REFERENCE) as ref:
+        expected = ref["states"]
+    actual = plant_trajectory()
+    assert_within_reference(actual, expected, PLANT_REL_TOL, "plant states")
+    assert not np.allclose(actual[-1], actual[0])  # the airframe moved: the comparison is not between constants
