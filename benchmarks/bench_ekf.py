@@ -28,6 +28,7 @@ import argparse
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -43,11 +44,21 @@ from estimator.telemetry import EkfTelemetryEstimator  # noqa: E402
 from offboard.app.app import AttitudeSample, ImuSample, OdometrySample, PositionSample  # noqa: E402
 from offboard.core.config import load_toml  # noqa: E402
 from offboard.core.geometry import quat_to_rot  # noqa: E402
-from sim_bridge.harness.evaluation import PAPER_VEHICLE, NeesRecorder, representative_flight, run_filter  # noqa: E402
+from sim_bridge.harness.evaluation import (  # noqa: E402
+    PAPER_VEHICLE,
+    NeesRecorder,
+    RunResult,
+    representative_flight,
+    run_filter,
+)
+from sim_bridge.sensors import AttitudeSample as SensedAttitude  # noqa: E402
+from sim_bridge.sensors import ImuSample as SensedImu  # noqa: E402
 from sim_bridge.sensors import SensorConfig, SensorSuite  # noqa: E402
+from sim_bridge.sensors import VelocitySample as SensedVelocity  # noqa: E402
 from sim_bridge.simconfig import load_sim_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
+Call = ImuSample | AttitudeSample | PositionSample | OdometrySample | None  # a sample handed over, or estimate()
 
 
 def _median_us(samples: list[int]) -> float:
@@ -111,7 +122,7 @@ def bench_speed(n: int = 5000) -> dict[str, float]:
     }
 
 
-def fly_stream(duration: float = 8.0) -> tuple[list, dict[str, float]]:
+def fly_stream(duration: float = 8.0) -> tuple[list[Call], dict[str, float]]:
     """The calls ``offboard fly`` makes on its estimator, for ``duration`` s of the representative flight.
 
     As the built-in sim does it (``sim_bridge/mavlink_sim.py``: ``_step``, ``_publish``, ``_state_message``): a
@@ -131,18 +142,24 @@ def fly_stream(duration: float = 8.0) -> tuple[list, dict[str, float]]:
     interval = {n: 1.0 / float(rates[n]) for n in names}
     flight = representative_flight(duration, rate=1.0 / dt)
     suite = SensorSuite(SensorConfig(), np.random.default_rng(0))
-    newest: dict[str, object] = {}
+    imu: SensedImu | None = None
+    att: SensedAttitude | None = None
+    vel: SensedVelocity | None = None
     due = dict.fromkeys(names, 0.0)  # requested at t = 0: each stream fires at the multiples of its interval
     per_block = round(period / dt)
-    calls: list = []
+    calls: list[Call] = []
     late: dict[str, dict[float, float]] = {"attitude": {}, "velocity": {}, "odometry": {}}
     t_imu = -np.inf
     for i in range(1, len(flight.t)):
         t = float(flight.t[i])
         for x in suite.step(t, flight.quaternion[i], flight.omega[i], flight.velocity_ned[i], flight.specific_force[i]):
-            newest[x.kind] = x
-        if len(newest) == 3:
-            imu, att, vel = newest["imu"], newest["attitude"], newest["velocity"]
+            if x.kind == "imu":
+                imu = x
+            elif x.kind == "attitude":
+                att = x
+            else:
+                vel = x
+        if imu is not None and att is not None and vel is not None:
             t_att_us = round(att.t * 1e6)
             for n in names:
                 if t < due[n] - 1e-9:
@@ -172,8 +189,9 @@ def _first(late: dict[str, dict[float, float]], kind: str, t: float, t_imu: floa
     late[kind].setdefault(t, t_imu - t)
 
 
-def bench_fly_stream(rounds: int = 5, duration: float = 8.0) -> dict[str, float]:
-    """CPU per sim second of the estimator on :func:`fly_stream` (best of ``rounds``) and per IMU sample."""
+def bench_fly_stream(rounds: int = 5, duration: float = 8.0) -> tuple[dict[str, float], dict[str, float]]:
+    """CPU per sim second of the estimator on :func:`fly_stream` (best of ``rounds``) and per IMU sample, the
+    filter's work on the stream; and the rate of each message kind (per second)."""
     calls, late = fly_stream(duration)
     best = np.inf
     for _ in range(rounds):
@@ -186,27 +204,26 @@ def bench_fly_stream(rounds: int = 5, duration: float = 8.0) -> dict[str, float]
                 est.handle(c)
         best = min(best, time.thread_time() - t0)
     n_imu = sum(isinstance(c, ImuSample) for c in calls)
-    c = est.ekf.counters
+    counters = est.ekf.counters
     work = _work_counts(calls)
-    rejected = sum(v for k, v in c.items() if k.endswith("_rejected"))
-    fused = c["attitude"] + c["velocity"] + c["velocity_body"]
+    rejected = sum(v for k, v in counters.items() if k.endswith("_rejected"))
+    fused = counters["attitude"] + counters["velocity"] + counters["velocity_body"]
     rates = {k.__name__: sum(isinstance(x, k) for x in calls) / duration
              for k in (ImuSample, AttitudeSample, PositionSample, OdometrySample)}  # fmt: skip
     return {
-        "rates": rates,
         "estimates_per_s": sum(x is None for x in calls) / duration,
         "ms_per_s": best / duration * 1e3,
         "us_per_imu": best / n_imu * 1e6,
-        "replays_per_s": c["replays"] / duration,
+        "replays_per_s": counters["replays"] / duration,
         **{f"{k}_per_s": v / duration for k, v in work.items()},
         "refusions_per_s": (work["updates"] - rejected - fused) / duration,
         "rejected": rejected,
         "fused": fused,
         **{f"late_{k}": v for k, v in late.items()},
-    }
+    }, rates
 
 
-def _work_counts(calls: list) -> dict[str, int]:
+def _work_counts(calls: list[Call]) -> dict[str, int]:
     """What the filter does on the stream (an untimed pass with its methods wrapped): step runs (new steps and
     re-runs after delayed measurements), covariance predicts, measurement updates (re-fusions included)."""
     est = EkfTelemetryEstimator(EstimatorConfig(gravity=PAPER_VEHICLE.gravity))
@@ -214,7 +231,7 @@ def _work_counts(calls: list) -> dict[str, int]:
     for key, name in (("step_runs", "_run_step"), ("predicts", "_predict"), ("updates", "_fuse")):
         method = getattr(est.ekf, name)
 
-        def counted(*args, _method=method, _key=key):
+        def counted(*args: object, _method: Callable[..., object] = method, _key: str = key) -> object:
             counts[_key] += 1
             return _method(*args)
 
@@ -254,7 +271,7 @@ def bench_accuracy(runs: int, duration: float = 6.0) -> None:
     _report_gating(results)
 
 
-def _report_gating(results) -> None:
+def _report_gating(results: list[RunResult]) -> None:
     rejected = sum(r.counters.get("attitude_rejected", 0) + r.counters.get("velocity_rejected", 0) for r in results)
     total = sum(len(r.nis["attitude"]) + len(r.nis["velocity"]) for r in results)
     print(f"  gated (NIS > chi2 99.9%): {rejected} of {total}")
@@ -333,8 +350,7 @@ def main() -> None:
           f"[{spread['predict+update split']:.1f}]   (step split: two predicts)")  # fmt: skip
     print(f"  per IMU sample, default sensors      {s['per_sample_default']:7.1f} us  "
           f"(filter only, amortised, incl. {s['replays_per_s']:.0f} delayed-measurement replays/s)")  # fmt: skip
-    fly = bench_fly_stream()
-    r = fly["rates"]
+    fly, r = bench_fly_stream()
     print(f"  fly stream: {fly['ms_per_s']:.1f} ms CPU per sim second, {fly['us_per_imu']:.1f} us per IMU sample"
           f"   goal <= 30 ms  (per second: {r['ImuSample']:.0f} HIGHRES_IMU, {r['AttitudeSample']:.0f}"
           f" ATTITUDE_QUATERNION, {r['PositionSample']:.0f} LOCAL_POSITION_NED, {r['OdometrySample']:.0f} ODOMETRY,"

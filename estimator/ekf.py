@@ -2,13 +2,9 @@
 
 The nonlinear parts - nominal propagation, innovations, Jacobians - are :mod:`estimator.models`; what is left
 for the 12-dimensional error state (kept at zero between steps) is a *linear* Kalman step, filterpy's
-``KalmanFilter``: the Joseph-form ``update(y, R, H)``, and ``predict(F, Q)``'s ``P <- F P F^T + Q`` - written
-out as filterpy's own expression (the same bits, tested), as its bookkeeping for the zero error state (``F x``,
-the prior copies) costs more than the product, and with the replays the filter predicts about three times
-per IMU sample. The
-gate's NIS comes first, from :func:`estimator.models.innovation_nis` (closed-form ``S^-1``). After each update
-the error estimate is injected into the nominal state and ``P <- G P G^T``. The nominal state is kept as
-tuples of floats (the hot path is scalar Python; numpy only for the 12x12 products).
+``KalmanFilter``: ``predict(F, Q)``, ``P <- F P F^T + Q``, and the Joseph-form ``update(y, R, H)``. The gate's
+NIS comes first, from :func:`estimator.models.innovation_nis`. After each update the error estimate is injected
+into the nominal state (:class:`estimator.models.NominalState`) and ``P <- G P G^T``.
 
 Timing. Every sample is processed at its own timestamp, never at its arrival time:
 
@@ -47,37 +43,40 @@ from filterpy.kalman import KalmanFilter
 
 from estimator.config import EstimatorConfig, chi2_ppf
 from estimator.models import (
+    H_ATTITUDE,
+    H_VELOCITY_NED,
     N_ERR,
+    ImuReading,
+    NominalState,
     attitude_residual,
+    error_transition,
+    held_imu_at_rest,
+    inject,
     innovation_nis,
-    inverse_3x3,
-    output_terms,
-    predict_step,
-    quat_times_exp_floats,
-    quat_to_rot_fast,
+    output_jacobian,
+    propagate_nominal,
     reset_covariance,
-    velocity_body_terms,
+    velocity_body_jacobian,
+    velocity_body_predict,
 )
+from offboard.core.control import StateInput
+from offboard.core.geometry import quat_normalize, quat_to_rot
 
-_ZERO3 = (0.0, 0.0, 0.0)
-_EYE3 = np.eye(3)
+_ZERO3 = np.zeros(3)
 _SOURCE_REORDER = 3  # consecutive older stamps from one source before its newest stamp is distrusted
 _FROZEN_SIGMA = 1e-6  # 1-sigma of b_a when estimate_accel_bias is off: b_a stays ~0, P stays positive definite
 
 
 @dataclass(frozen=True)
-class StateEstimate:
-    """What the controller consumes (Remark 3.1): ``R`` (body -> NED), ``V`` (body FRD), ``Omega`` (body).
+class StateEstimate(StateInput):
+    """What the controller consumes (Remark 3.1): ``R`` (body -> NED), ``V`` (body FRD), ``Omega`` (body), the
+    fields of :class:`offboard.core.control.StateInput`; and what is known of them.
 
     ``covariance`` is 9x9 over ``(dtheta, dV, dOmega)``: ``dtheta`` the body-frame attitude error
     (``R_true = R Exp(dtheta)``), then body velocity and body rate errors. ``degraded`` lists the states
     (``attitude``, ``velocity``, ``omega``) not backed by their sensors; ``missing`` lists the sources
     (``imu``, ``attitude``, ``velocity``, ``clock``) behind that."""
 
-    t: float
-    rotation: np.ndarray
-    velocity: np.ndarray
-    omega: np.ndarray
     covariance: np.ndarray
     degraded: tuple[str, ...] = ()
     missing: tuple[str, ...] = ()
@@ -86,6 +85,14 @@ class StateEstimate:
     gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
     position: np.ndarray | None = None  # NED, passed through by adapters that receive it (not estimated)
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """The filter's state at one instant: the nominal state and the error covariance ``P``."""
+
+    x: NominalState
+    P: np.ndarray
 
 
 class _Meas:
@@ -98,23 +105,47 @@ class _Meas:
         self.z = z
         self.decision: str | None = None  # None until first processed; then accept / reject / reset
         self.nis = math.nan
-        self.post: tuple | None = None  # (q, v, b_g, b_a, P) right after it was last fused
+        self.post: _Snapshot | None = None  # the state right after it was last fused
+
+
+@dataclass(frozen=True)
+class _Prediction:
+    """One predict's arguments: its length, the IMU readings over it, whether it takes the gap process noise."""
+
+    dt: float
+    imu: ImuReading
+    gap: bool
+
+
+@dataclass(frozen=True)
+class _Interval:
+    """A step's interval ``(t0, t0 + span]``: the IMU readings at its two ends (linearly interpolated between) and
+    whether it takes the gap process noise."""
+
+    t0: float
+    span: float
+    start: ImuReading
+    end: ImuReading
+    gap: bool
+
+    def part(self, ta: float, tb: float) -> _Prediction:
+        """The predict over ``(ta, tb]`` inside the interval, with the readings at its midpoint."""
+        u = (0.5 * (ta + tb) - self.t0) / self.span
+        return _Prediction(tb - ta, _lerp(self.start, self.end, u), self.gap)
 
 
 class _Step:
-    """IMU sample closing the interval ``(t_prev, t]`` (readings as float tuples), the measurements inside it,
-    and the state at ``t``."""
+    """IMU sample closing the interval ``(t_prev, t]``, the measurements inside it, and the state at ``t``."""
 
-    __slots__ = ("P", "accel", "ba", "bg", "gyro", "meas", "q", "t", "v", "virtual", "whole")
+    __slots__ = ("imu", "meas", "state", "t", "virtual", "whole")
 
-    def __init__(self, t: float, gyro: tuple | None, accel: tuple | None, virtual: bool) -> None:
+    def __init__(self, t: float, imu: ImuReading | None, virtual: bool) -> None:
         self.t = t
-        self.gyro = gyro
-        self.accel = accel
+        self.imu = imu
         self.virtual = virtual
         self.meas: list[_Meas] = []
-        self.whole: tuple | None = None  # (span, gyro and accel averaged over the step, Q), once known
-        self.q = self.v = self.bg = self.ba = self.P = None
+        self.whole: _Prediction | None = None  # the step in one piece (the mean of its two samples), once known
+        self.state: _Snapshot | None = None
 
 
 _SOURCES = ("attitude", "velocity", "velocity_body")
@@ -138,8 +169,8 @@ class ErrorStateEkf:
         self.record_nis = record_nis
         self.nis: dict[str, list[float]] = {k: [] for k in _SOURCES}
         self._gate = chi2_ppf(cfg.gate_probability, 3)
-        self._r_att = cfg.attitude_noise**2  # both measurement noises are isotropic: r I
-        self._r_vel = cfg.velocity_noise**2
+        self._r_att = cfg.attitude_noise**2 * np.eye(3)  # filterpy's R: both measurement noises are isotropic
+        self._r_vel = cfg.velocity_noise**2 * np.eye(3)
         self._q_density = np.concatenate(
             (
                 np.full(3, cfg.gyro_noise_density**2),
@@ -151,16 +182,10 @@ class ErrorStateEkf:
         self._gap_density = np.concatenate(
             (np.full(3, cfg.gap_attitude_walk**2), np.full(3, cfg.gap_velocity_walk**2), np.zeros(6))
         )
-        self._q_cache: dict[tuple[float, bool], np.ndarray] = {}
-        self._omega_cache: tuple[float, np.ndarray] = (math.nan, np.zeros((9, 9)))
-        self._q = (1.0, 0.0, 0.0, 0.0)
-        self._v = self._bg = self._ba = _ZERO3
+        self._x = NominalState(np.array([1.0, 0.0, 0.0, 0.0]), _ZERO3, _ZERO3, _ZERO3)
         self._P = np.eye(N_ERR)
         self.kf = KalmanFilter(dim_x=N_ERR, dim_z=3)  # the linear error-state step; P lives in self._P
         self.kf.x = np.zeros(N_ERR)  # the error state, zero between updates (1-D: z and dx are 1-D too)
-        self.kf.inv = inverse_3x3  # S^-1 of update's 3x3 S in closed form (filterpy's hook; default np.linalg.inv)
-        self._h_select = {j: np.eye(3, N_ERR, j) for j in (0, 3)}  # attitude, NED velocity: selections
-        self._r_mat = {r: r * _EYE3 for r in (self._r_att, self._r_vel)}  # filterpy's R, built once
         self.initialized = False
         self._reset_bookkeeping()
 
@@ -174,7 +199,7 @@ class ErrorStateEkf:
         self._last_src: dict[str, float] = {}
         self._last_imu_t = -math.inf  # newest *real* IMU sample
         self._t_start = -math.inf  # alignment / time-base start (acts as an IMU sample for the timeout)
-        self._last_gyro = _ZERO3
+        self._last_gyro: np.ndarray = _ZERO3
         self._imu_dt = math.nan
         self._backwards = 0
         self._since_imu = 0  # measurements received since the newest real IMU sample
@@ -194,11 +219,13 @@ class ErrorStateEkf:
         ``init_*_sigma``."""
         cfg = self.cfg
         self._reset_bookkeeping()
-        q = np.asarray(quaternion, dtype=float)
-        self._q = quat_times_exp_floats(q / np.linalg.norm(q), 0.0, 0.0, 0.0)
-        self._v = _floats3(velocity_ned)
-        self._bg = _ZERO3 if gyro_bias is None else _floats3(gyro_bias)
-        self._ba = _ZERO3 if accel_bias is None else _floats3(accel_bias)
+        q = quat_normalize(np.asarray(quaternion, dtype=float))
+        self._x = NominalState(
+            -q if q[0] < 0.0 else q,
+            _vec3(velocity_ned),
+            _ZERO3 if gyro_bias is None else _vec3(gyro_bias),
+            _ZERO3 if accel_bias is None else _vec3(accel_bias),
+        )
         if covariance is None:
             sig = np.concatenate(
                 (
@@ -210,7 +237,7 @@ class ErrorStateEkf:
             )
             covariance = np.diag(sig**2)
         self._P = np.array(covariance, dtype=float)
-        anchor = _Step(float(t), None, None, False)
+        anchor = _Step(float(t), None, False)
         self._t_start = anchor.t
         self._store(anchor)
         self._steps.append(anchor)
@@ -227,36 +254,42 @@ class ErrorStateEkf:
     @property
     def q(self) -> np.ndarray:
         self._sync()
-        return np.array(self._q)
+        return self._x.q.copy()
 
     @property
     def v(self) -> np.ndarray:
         self._sync()
-        return np.array(self._v)
+        return self._x.v.copy()
 
     @property
     def bg(self) -> np.ndarray:
         self._sync()
-        return np.array(self._bg)
+        return self._x.b_g.copy()
 
     @property
     def ba(self) -> np.ndarray:
         self._sync()
-        return np.array(self._ba)
+        return self._x.b_a.copy()
 
     @property
     def P(self) -> np.ndarray:
         self._sync()
         return self._P
 
-    # Snapshots hold references, not copies: the nominal state is immutable tuples, every operation rebinds P to
-    # a new array, and the only in-place write (the reset G P G^T in _fuse) is to the array filterpy's update has
-    # just made. The exact-replay test guards this.
+    # Snapshots hold references, not copies: no array of the nominal state or P is ever written in place, every
+    # operation makes new ones (and the properties above hand out copies). The exact-replay test guards this.
+    def _snapshot(self) -> _Snapshot:
+        return _Snapshot(self._x, self._P)
+
+    def _restore(self, state: _Snapshot | None) -> None:
+        assert state is not None, "a step or measurement before the current one has been run"
+        self._x, self._P = state.x, state.P
+
     def _store(self, s: _Step) -> None:
-        s.q, s.v, s.bg, s.ba, s.P = self._q, self._v, self._bg, self._ba, self._P
+        s.state = self._snapshot()
 
     def _load(self, s: _Step) -> None:
-        self._q, self._v, self._bg, self._ba, self._P = s.q, s.v, s.bg, s.ba, s.P
+        self._restore(s.state)
 
     def _sync(self) -> None:
         """Bring the state to the newest step: re-run the steps after ``_valid`` (left by a delayed measurement)."""
@@ -266,47 +299,39 @@ class ErrorStateEkf:
         self._valid = len(steps) - 1
 
     # -- propagation --------------------------------------------------------------------------------
-    def _predict(self, dt: float, gyro: tuple, accel: tuple, q_mat: np.ndarray) -> None:
-        """The nominal step over ``dt > 0`` and ``P <- F P F^T + Q``: filterpy's ``KalmanFilter.predict`` of the zero
-        error state, written as its own expression (``_alpha_sq`` 1) so as to skip its bookkeeping - ``F x`` of the
-        zero ``x`` and the copies to ``x_prior`` / ``P_prior`` cost more than the product; the same bits (tested)."""
-        self._q, self._v, f_mat = predict_step(self._q, self._v, self._bg, self._ba, gyro, accel, dt, self._gravity)
-        self._P = np.dot(np.dot(f_mat, self._P), f_mat.T) + q_mat
+    def _propagated(self, x: NominalState, p: np.ndarray, pred: _Prediction) -> tuple[NominalState, np.ndarray]:
+        """The nominal step (:func:`estimator.models.propagate_nominal`) and filterpy's ``P <- F P F^T + Q`` of
+        the zero error state, with ``F`` at the estimate before the step."""
+        kf = self.kf
+        kf.P = p
+        kf.predict(F=error_transition(x, pred.imu, pred.dt), Q=self._process_noise(pred.dt, pred.gap))
+        return propagate_nominal(x, pred.imu, pred.dt, self._gravity), kf.P
+
+    def _predict(self, pred: _Prediction) -> None:
+        """Propagate the filter's state over one predict."""
+        self._x, self._P = self._propagated(self._x, self._P, pred)
 
     def _process_noise(self, dt: float, gap: bool) -> np.ndarray:
-        """``Q`` of a ``dt`` interval (diagonal; cached, the IMU's intervals repeat)."""
-        q_mat = self._q_cache.get((dt, gap))
-        if q_mat is None:
-            q_diag = self._q_density * dt
-            if gap:
-                q_diag = q_diag + self._gap_density * dt
-            if len(self._q_cache) > 64:
-                self._q_cache.clear()
-            q_mat = self._q_cache[(dt, gap)] = np.diag(q_diag)
-        return q_mat
+        """``Q`` of a ``dt`` interval: the noise densities times ``dt`` (diagonal), plus the gap's if ``gap``."""
+        density = self._q_density + self._gap_density if gap else self._q_density
+        return np.diag(density * dt)
 
-    def _interval(self, prev: _Step, step: _Step) -> tuple:
-        """``(t0, g0, g1, a0, a1, span, gap)`` of the step after ``prev``: its start, the IMU samples at its two ends
-        (the later one at both before the first), its length and whether it takes the gap process noise."""
-        g1, a1 = step.gyro, step.accel
-        g0 = prev.gyro if prev.gyro is not None else g1
-        a0 = prev.accel if prev.accel is not None else a1
+    def _interval(self, prev: _Step, step: _Step) -> _Interval:
+        """The interval of the step after ``prev``: the IMU samples at its two ends (the later one at both before
+        the first), its length and whether it takes the gap process noise."""
+        end = step.imu
+        assert end is not None, "every step after the anchor closes on an IMU sample"
         span = step.t - prev.t
-        return prev.t, g0, g1, a0, a1, span, step.virtual or prev.virtual or span > self.cfg.imu_gap
+        gap = step.virtual or prev.virtual or span > self.cfg.imu_gap
+        return _Interval(prev.t, span, prev.imu if prev.imu is not None else end, end, gap)
 
-    def _whole(self, prev: _Step, step: _Step) -> tuple:
-        """``step``'s run in one piece - its span, the mean of its two IMU samples, its ``Q`` - as ``_predict``'s
-        arguments, kept on the step: every replay re-runs the step with them."""
-        _, g0, g1, a0, a1, span, gap = self._interval(prev, step)
-        step.whole = (span, _lerp(g0, g1, 0.5), _lerp(a0, a1, 0.5), self._process_noise(span, gap))
+    def _whole(self, prev: _Step, step: _Step) -> _Prediction:
+        """``step``'s predict in one piece, with the mean of its two IMU samples; kept on the step, as every replay
+        re-runs the step with it."""
+        if step.whole is None:
+            interval = self._interval(prev, step)
+            step.whole = _Prediction(interval.span, _lerp(interval.start, interval.end, 0.5), interval.gap)
         return step.whole
-
-    def _predict_part(self, ta: float, tb: float, interval: tuple) -> None:
-        """Predict over ``(ta, tb]`` inside a step (:meth:`_interval`) with the IMU readings at its midpoint."""
-        t0, g0, g1, a0, a1, span, gap = interval
-        mid = (0.5 * (ta + tb) - t0) / span
-        dt = tb - ta
-        self._predict(dt, _lerp(g0, g1, mid), _lerp(a0, a1, mid), self._process_noise(dt, gap))
 
     def _run_step(self, prev: _Step, step: _Step, first: int = 0) -> None:
         """Propagate from ``prev`` (state loaded) through ``step``, fusing its measurements in time order - from
@@ -315,7 +340,7 @@ class ErrorStateEkf:
         uses their value at its midpoint."""
         meas = step.meas
         if not meas:  # most runs: the whole step with the mean of its two samples, the state stored as its snapshot
-            self._predict(*(step.whole or self._whole(prev, step)))
+            self._predict(self._whole(prev, step))
             self._store(step)
             return
         t0, t1 = prev.t, step.t
@@ -324,15 +349,12 @@ class ErrorStateEkf:
         for i in range(first, len(meas)):
             m = meas[i]
             if m.t > tc:
-                if tc == t0 and m.t == t1:
-                    self._predict(*(step.whole or self._whole(prev, step)))
-                else:
-                    self._predict_part(tc, m.t, interval)
+                self._predict(self._whole(prev, step) if tc == t0 and m.t == t1 else interval.part(tc, m.t))
                 tc = m.t
             self._fuse(m)
-            m.post = (self._q, self._v, self._bg, self._ba, self._P)
+            m.post = self._snapshot()
         if t1 > tc:
-            self._predict_part(tc, t1, interval)
+            self._predict(interval.part(tc, t1))
         self._close(step)
 
     def _close(self, step: _Step) -> None:
@@ -380,11 +402,11 @@ class ErrorStateEkf:
                 # m alone at the end of the step: the state before it is the step's own prediction, its snapshot
                 self._load(step)
                 self._fuse(m)
-                m.post = (self._q, self._v, self._bg, self._ba, self._P)
+                m.post = self._snapshot()
                 self._close(step)
             else:
                 if i:
-                    self._q, self._v, self._bg, self._ba, self._P = step.meas[i - 1].post
+                    self._restore(step.meas[i - 1].post)
                 else:
                     self._load(steps[k - 1])
                 self._run_step(steps[k - 1], step, i)
@@ -396,18 +418,17 @@ class ErrorStateEkf:
     # -- inputs ---------------------------------------------------------------------------------------
     def push_imu(self, t: float, gyro: np.ndarray, accel: np.ndarray) -> bool:
         """An IMU sample (rate rad/s and specific force m/s^2, body FRD) stamped ``t``. True if used."""
-        g = _floats3(gyro)
-        a = _floats3(accel)
-        if not (math.isfinite(t) and math.isfinite(g[0] + g[1] + g[2] + a[0] + a[1] + a[2])):
+        imu = ImuReading(_vec3(gyro), _vec3(accel))
+        if not (math.isfinite(t) and np.all(np.isfinite(imu.gyro)) and np.all(np.isfinite(imu.accel))):
             self.counters["imu_nonfinite"] += 1
             return False
         if not self.initialized:
             self.counters["imu_before_init"] += 1
             return False
         last = self._steps[-1].t
-        if t == last and len(self._steps) == 1 and self._steps[0].gyro is None:
-            self._steps[0].gyro, self._steps[0].accel = g, a  # first sample at the alignment time
-            self._last_imu_t, self._last_gyro = t, g
+        if t == last and len(self._steps) == 1 and self._steps[0].imu is None:
+            self._steps[0].imu = imu  # first sample at the alignment time
+            self._last_imu_t, self._last_gyro = t, imu.gyro
             self.counters["imu"] += 1
             return True
         if t == self._last_imu_t:
@@ -420,52 +441,47 @@ class ErrorStateEkf:
             self.counters["imu_out_of_order"] += 1
             self._backwards += 1
             if self._backwards >= self.cfg.clock_reset_samples:
-                self._clock_reset(t, g, a)
+                self._clock_reset(t, imu)
                 return True
             return False
         self._backwards = 0
         if math.isfinite(self._last_imu_t) and t - last > self.cfg.max_imu_outage:
             # a forward jump of the IMU clock (or an outage longer than we are willing to dead-reckon)
             self.counters["imu_time_jump"] += 1
-            self._clock_reset(t, g, a, lost=self.cfg.max_imu_outage)
+            self._clock_reset(t, imu, lost=self.cfg.max_imu_outage)
             return True
         if math.isfinite(self._last_imu_t):
             self._imu_dt = t - self._last_imu_t
         self._since_imu = 0
-        self._append_step(_Step(t, g, a, False))
+        self._append_step(_Step(t, imu, False))
         self._last_imu_t = t
-        self._last_gyro = g
+        self._last_gyro = imu.gyro
         self.counters["imu"] += 1
         return True
 
-    def _clock_reset(self, t: float, gyro: tuple, accel: tuple, lost: float | None = None) -> None:
+    def _clock_reset(self, t: float, imu: ImuReading, lost: float | None = None) -> None:
         """Accept a new IMU time base: keep the state, widen P over the time lost meanwhile."""
         if lost is None:
             lost = self._backwards * (self._imu_dt if math.isfinite(self._imu_dt) else self.cfg.imu_gap)
         self._sync()
-        q, v, bg, ba, p = self._q, self._v, self._bg, self._ba, self._P
         self.counters["clock_resets"] += 1
         self._reset_bookkeeping()
-        self._P = p + np.diag(self._gap_density * lost)
-        self._q, self._v, self._bg, self._ba = q, v, bg, ba
-        anchor = _Step(t, gyro, accel, False)
+        self._P = self._P + np.diag(self._gap_density * lost)
+        anchor = _Step(t, imu, False)
         self._store(anchor)
         self._steps.append(anchor)
         self._times.append(t)
         self._valid = 0
         self._last_imu_t = t
-        self._last_gyro = gyro
+        self._last_gyro = imu.gyro
 
-    def _held_imu(self) -> tuple[tuple, tuple]:
+    def _held_imu(self) -> ImuReading:
         """The newest IMU sample, or (before any) the readings of a vehicle at rest in this attitude."""
         last = self._steps[-1]
-        if last.gyro is not None:
-            return last.gyro, last.accel
+        if last.imu is not None:
+            return last.imu
         self._sync()
-        g = self.cfg.gravity
-        r = quat_to_rot_fast(self._q)
-        ba = self._ba
-        return self._bg, (ba[0] - g * r[2, 0], ba[1] - g * r[2, 1], ba[2] - g * r[2, 2])
+        return held_imu_at_rest(self._x, self._gravity)
 
     def push_attitude(self, t: float, quaternion: np.ndarray) -> str:
         """An attitude quaternion (w, x, y, z; body -> NED) describing time ``t``. Returns what became of it:
@@ -478,15 +494,13 @@ class ErrorStateEkf:
         if q.shape != (4,):
             self.counters["attitude_invalid"] += 1
             return "invalid"
-        qf = q.tolist()
-        n2 = qf[0] * qf[0] + qf[1] * qf[1] + qf[2] * qf[2] + qf[3] * qf[3]
+        n2 = float(q @ q)
         if math.isfinite(n2) and not 0.25 < n2 < 2.25:
             self.counters["attitude_invalid"] += 1
             return "invalid"
         if math.isfinite(n2):
-            inv = 1.0 / math.sqrt(n2)
-            qf = [x * inv for x in qf]
-        return self._push_meas(t, "attitude", tuple(qf), n2)
+            q = q / math.sqrt(n2)
+        return self._push_meas(t, "attitude", q, math.isfinite(n2))
 
     def push_velocity_ned(self, t: float, velocity_ned: np.ndarray) -> str:
         """A NED velocity (m/s, LOCAL_POSITION_NED vx vy vz) describing time ``t``; returns as push_attitude."""
@@ -497,15 +511,14 @@ class ErrorStateEkf:
         return self._push_vec3(t, "velocity_body", velocity_body)
 
     def _push_vec3(self, t: float, kind: str, z: np.ndarray) -> str:
-        z = np.asarray(z, dtype=float)
+        z = np.array(z, dtype=float)
         if z.shape != (3,):
             self.counters[f"{kind}_invalid"] += 1
             return "invalid"
-        zf = tuple(z.tolist())
-        return self._push_meas(t, kind, zf, zf[0] * zf[0] + zf[1] * zf[1] + zf[2] * zf[2])
+        return self._push_meas(t, kind, z, math.isfinite(float(z @ z)))
 
-    def _push_meas(self, t: float, kind: str, z: tuple, sq: float) -> str:
-        if not (math.isfinite(t) and math.isfinite(sq)):
+    def _push_meas(self, t: float, kind: str, z: np.ndarray, finite: bool) -> str:
+        if not (math.isfinite(t) and finite):
             self.counters[f"{kind}_nonfinite"] += 1
             return "nonfinite"
         if not self.initialized:
@@ -545,9 +558,9 @@ class ErrorStateEkf:
             silent = t - max(self._last_imu_t, self._t_start) > self.cfg.imu_timeout
             if silent and self._since_imu >= 2:
                 # the IMU is silent (and not just one odd stamp): advance on a virtual step holding the last sample
-                gyro, accel = self._held_imu()
+                held = self._held_imu()
                 self._pending.append(m)
-                self._append_step(_Step(t, gyro, accel, True))
+                self._append_step(_Step(t, held, True))
                 self.counters["virtual_steps"] += 1
             else:
                 self._pending.append(m)
@@ -566,23 +579,18 @@ class ErrorStateEkf:
         """Gate (first time only; replays reuse the decision), update (Joseph form), inject, reset."""
         if m.decision == "reject":
             return
-        h = None
+        x = self._x
         if m.kind == "attitude":
-            y = attitude_residual(self._q, m.z).tolist()
-            r_m, j = self._r_att, 0
+            y, h, r_m, j = attitude_residual(x.q, m.z), H_ATTITUDE, self._r_att, 0
         elif m.kind == "velocity":
-            v, z = self._v, m.z
-            y = [z[0] - v[0], z[1] - v[1], z[2] - v[2]]
-            r_m, j = self._r_vel, 3
+            y, h, r_m, j = m.z - x.v, H_VELOCITY_NED, self._r_vel, 3
         else:  # velocity_body
-            (bx, by, bz), h = velocity_body_terms(self._q, self._v)
-            z = m.z
-            y = [z[0] - bx, z[1] - by, z[2] - bz]
-            r_m, j = self._r_vel, 3
+            r = quat_to_rot(x.q)
+            y, h, r_m, j = m.z - velocity_body_predict(r, x.v), velocity_body_jacobian(r, x.v), self._r_vel, 3
         p = self._P
         if m.decision == "reset":
             p = _inflated(p, j, y)
-        nis = innovation_nis(p, y, r_m, h, j)
+        nis = innovation_nis(p, h, y, r_m)
         if m.decision is None:  # first time: NIS of the prior, then decide
             m.nis = nis
             if self.record_nis:
@@ -605,15 +613,11 @@ class ErrorStateEkf:
         # dtheta^/2, I); both keep P symmetric to rounding, _run_step symmetrises it at the end of the step
         kf = self.kf
         kf.P = p
-        kf.update(np.asarray(y), R=self._r_mat[r_m], H=self._h_select[j] if h is None else h)
-        d = kf.x.tolist()
+        kf.update(y, R=r_m, H=h)
+        dx = kf.x
         kf.x = np.zeros(N_ERR)  # injected below: the error state is zero again
-        self._P = reset_covariance(kf.P, d[0:3])  # kf.P is update's new array, no snapshot's
-        self._q = quat_times_exp_floats(self._q, d[0], d[1], d[2])
-        v, bg, ba = self._v, self._bg, self._ba
-        self._v = (v[0] + d[3], v[1] + d[4], v[2] + d[5])
-        self._bg = (bg[0] + d[6], bg[1] + d[7], bg[2] + d[8])
-        self._ba = (ba[0] + d[9], ba[1] + d[10], ba[2] + d[11])
+        self._P = reset_covariance(kf.P, dx[0:3])
+        self._x = inject(x, dx)
 
     # -- outputs --------------------------------------------------------------------------------------
     def missing(self, t_now: float) -> tuple[str, ...]:
@@ -653,28 +657,22 @@ class ErrorStateEkf:
     def extrapolate(self, t_now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q, v_ned, P)`` (P: full 12x12) at ``t_now``, extrapolated from the newest step with the held IMU
         sample when ``t_now`` is later (at most 1 s); the newest step itself otherwise."""
-        q, v, p = self._extrapolate(t_now)
-        return np.array(q), np.array(v), p
+        x, p = self._extrapolate(t_now)
+        return x.q.copy(), x.v.copy(), p
 
-    def _extrapolate(self, t_now: float) -> tuple[tuple, tuple, np.ndarray]:
+    def _extrapolate(self, t_now: float) -> tuple[NominalState, np.ndarray]:
         self._sync()
-        q, v, p = self._q, self._v, self._P
         dt = min(t_now - self._steps[-1].t, 1.0)
-        if dt > 0.0:
-            gyro, accel = self._held_imu()
-            q, v, fm = predict_step(q, v, self._bg, self._ba, gyro, accel, dt, self.cfg.gravity)
-            q_diag = (self._q_density + (self._gap_density if dt > self.cfg.imu_gap else 0.0)) * dt
-            p = fm @ p @ fm.T + np.diag(q_diag)
-        return q, v, p
+        if dt <= 0.0:
+            return self._x, self._P
+        return self._propagated(self._x, self._P, _Prediction(dt, self._held_imu(), dt > self.cfg.imu_gap))
 
     def _omega_noise(self) -> np.ndarray:
         """The gyro's white noise on ``Omega`` (9x9, in the ``dOmega`` block) at the IMU's sample interval."""
         imu_dt = self._imu_dt if self._imu_dt > 0 else self.cfg.imu_gap
-        if self._omega_cache[0] != imu_dt:
-            noise = np.zeros((9, 9))
-            noise[6:9, 6:9] = (self.cfg.gyro_noise_density**2 / imu_dt) * np.eye(3)
-            self._omega_cache = (imu_dt, noise)
-        return self._omega_cache[1]
+        noise = np.zeros((9, 9))
+        noise[6:9, 6:9] = (self.cfg.gyro_noise_density**2 / imu_dt) * np.eye(3)
+        return noise
 
     def estimate(self, t_now: float | None = None, position: np.ndarray | None = None) -> StateEstimate:
         """The estimate at ``t_now`` (default: the newest step's time), see :meth:`extrapolate`; ``position`` is
@@ -683,39 +681,42 @@ class ErrorStateEkf:
             raise RuntimeError("ErrorStateEkf.estimate() before initialize()")
         last = self._steps[-1]
         t_now = last.t if t_now is None else float(t_now)
-        q, v, p = self._extrapolate(t_now)
-        rotation, v_body, j = output_terms(q, v)
-        cov = j @ p @ j.T
-        cov += self._omega_noise()
-        bg = self._bg
-        g = self._last_gyro if last.gyro is not None else _ZERO3
+        x, p = self._extrapolate(t_now)
+        r = quat_to_rot(x.q)
+        j = output_jacobian(r, x.v)
+        cov = j @ p @ j.T + self._omega_noise()
+        gyro = self._last_gyro if last.imu is not None else _ZERO3
         miss = self.missing(t_now)
         return StateEstimate(
             t=t_now,
-            rotation=rotation,
-            velocity=np.array(v_body),
-            omega=np.array((g[0] - bg[0], g[1] - bg[1], g[2] - bg[2])),
+            rotation=r,
+            velocity=velocity_body_predict(r, x.v),
+            omega=gyro - x.b_g,
             covariance=0.5 * (cov + cov.T),
             degraded=self._degraded(miss, p),
             missing=miss,
-            quaternion=np.array(q),
-            velocity_ned=np.array(v),
-            gyro_bias=np.array(bg),
-            accel_bias=np.array(self._ba),
+            quaternion=x.q.copy(),
+            velocity_ned=x.v.copy(),
+            gyro_bias=x.b_g.copy(),
+            accel_bias=x.b_a.copy(),
             position=position,
         )
 
 
-def _lerp(a: tuple, b: tuple, u: float) -> tuple[float, float, float]:
-    return (a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]), a[2] + u * (b[2] - a[2]))
+def _lerp(a: ImuReading, b: ImuReading, u: float) -> ImuReading:
+    """The readings a fraction ``u`` of the way from ``a`` to ``b``."""
+    return ImuReading(a.gyro + u * (b.gyro - a.gyro), a.accel + u * (b.accel - a.accel))
 
 
-def _floats3(x) -> tuple[float, float, float]:
-    a, b, c = np.asarray(x, dtype=float).tolist()
-    return (a, b, c)
+def _vec3(x: np.ndarray) -> np.ndarray:
+    """``x`` as a new float 3-vector."""
+    v = np.array(x, dtype=float)
+    if v.shape != (3,):
+        raise ValueError(f"expected a 3-vector, got shape {v.shape}")
+    return v
 
 
-def _inflated(p: np.ndarray, j: int, y) -> np.ndarray:
+def _inflated(p: np.ndarray, j: int, y: np.ndarray) -> np.ndarray:
     """Re-acquisition after persistent gating: widen the state block ``j..j+2`` by the innovation itself."""
     p = p.copy()
     p[j : j + 3, j : j + 3] += np.diag(np.square(y))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,65 +11,66 @@ import pytest
 from scipy.stats import chi2
 
 from estimator.config import EstimatorConfig, chi2_ppf
-from estimator.ekf import ErrorStateEkf
+from estimator.ekf import ErrorStateEkf, StateEstimate
 from estimator.models import (
     H_ATTITUDE,
     H_VELOCITY_NED,
+    ImuReading,
+    NominalState,
     attitude_residual,
     error_transition,
     inject,
     innovation_nis,
     output_jacobian,
-    predict_step,
     propagate_nominal,
     quat_times_exp,
-    quat_to_rot_fast,
     reset_covariance,
     reset_jacobian,
     state_error,
     velocity_body_jacobian,
     velocity_body_predict,
-    velocity_body_terms,
 )
 from offboard.core.config import ConfigError, Fields
 from offboard.core.geometry import quat_to_rot, so3_exp
 from offboard.core.vehicle import PlantState
-from sim_bridge.harness.evaluation import PAPER_PERTURBATIONS, PAPER_VEHICLE, representative_flight, run_filter
-from sim_bridge.sensors import AttitudeSample, ImuSample, SensorConfig, VelocitySample
+from sim_bridge.harness.ekf_source import EkfStateSource
+from sim_bridge.harness.evaluation import (
+    PAPER_PERTURBATIONS,
+    PAPER_VEHICLE,
+    Fault,
+    Flight,
+    RunResult,
+    representative_flight,
+    run_filter,
+)
+from sim_bridge.sensors import AttitudeSample, ImuSample, Sample, SensorConfig, VelocitySample
 
 G = PAPER_VEHICLE.gravity
 N_MC = 50
 
 
-def _random_state(rng, rate_scale=1.0):
+def _random_state(rng: np.random.Generator, rate_scale: float = 1.0) -> tuple[NominalState, ImuReading]:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     q = q if q[0] >= 0 else -q
-    v = rng.normal(size=3)
     bg = 0.05 * rng.normal(size=3)
-    ba = 0.2 * rng.normal(size=3)
-    gyro = rate_scale * rng.normal(size=3) + bg
-    accel = np.array([0.0, 0.0, -G]) + rng.normal(size=3)
-    return q, v, bg, ba, gyro, accel
-
-
-def _boxminus(x, y):
-    return state_error(*x, *y)
+    x = NominalState(q, rng.normal(size=3), bg, 0.2 * rng.normal(size=3))
+    imu = ImuReading(rate_scale * rng.normal(size=3) + bg, np.array([0.0, 0.0, -G]) + rng.normal(size=3))
+    return x, imu
 
 
 # -- Jacobians ------------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(("rate_scale", "dt"), [(0.0, 0.004), (1.0, 0.004), (3.0, 0.05), (20.0, 0.02)])
-def test_process_jacobian_matches_central_differences(rate_scale, dt):
+def test_process_jacobian_matches_central_differences(rate_scale: float, dt: float) -> None:
     rng = np.random.default_rng(int(rate_scale * 10) + 1)
-    q, v, bg, ba, gyro, accel = _random_state(rng, rate_scale)
-    f_an = error_transition(quat_to_rot_fast(q), gyro - bg, accel - ba, dt)
+    x, imu = _random_state(rng, rate_scale)
+    f_an = error_transition(x, imu, dt)
 
-    def prop(dx):
-        qp, vp, bgp, bap = inject(q, v, bg, ba, dx)
-        q1, v1 = propagate_nominal(qp, vp, bgp, bap, gyro, accel, dt, G)
-        return (q1, v1, bgp, bap)
+    def prop(dx: np.ndarray) -> NominalState:
+        xp = inject(x, dx)
+        return propagate_nominal(xp, imu, dt, G)
 
     ref = prop(np.zeros(12))
     eps = 1e-6
@@ -76,74 +78,63 @@ def test_process_jacobian_matches_central_differences(rate_scale, dt):
     for i in range(12):
         d = np.zeros(12)
         d[i] = eps
-        f_num[:, i] = (_boxminus(prop(d), ref) - _boxminus(prop(-d), ref)) / (2 * eps)
+        f_num[:, i] = (state_error(prop(d), ref) - state_error(prop(-d), ref)) / (2 * eps)
     np.testing.assert_allclose(f_an, f_num, atol=1e-8)
-    # and the filter's fused hot path is the same map and the same Jacobian
-    q2, v2, f2 = predict_step(q, v, bg, ba, gyro, accel, dt, G)
-    np.testing.assert_allclose(q2, ref[0], atol=1e-14)
-    np.testing.assert_allclose(v2, ref[1], atol=1e-13)
-    np.testing.assert_allclose(f2, f_an, atol=1e-13)
 
 
-def test_measurement_jacobians_match_central_differences():
+def test_measurement_jacobians_match_central_differences() -> None:
     rng = np.random.default_rng(5)
-    q, v, bg, ba, _, _ = _random_state(rng)
-    x = (q, v, bg, ba)
+    x, _ = _random_state(rng)
     eps = 1e-6
 
-    def num(h, ref_fun=None):
+    def num(h: Callable[[NominalState], np.ndarray]) -> np.ndarray:
         cols = []
         for i in range(12):
             d = np.zeros(12)
             d[i] = eps
-            cols.append((h(inject(*x, d)) - h(inject(*x, -d))) / (2 * eps))
+            cols.append((h(inject(x, d)) - h(inject(x, -d))) / (2 * eps))
         return np.array(cols).T
 
     # attitude: innovation z boxminus h(x) with z = h(x_true): d/d dx of Log(R_hat^T R(x + dx))
-    np.testing.assert_allclose(num(lambda xx: attitude_residual(q, xx[0])), H_ATTITUDE, atol=1e-8)
-    np.testing.assert_allclose(num(lambda xx: xx[1]), H_VELOCITY_NED, atol=1e-8)
-    r = quat_to_rot_fast(q)
+    np.testing.assert_allclose(num(lambda xx: attitude_residual(x.q, xx.q)), H_ATTITUDE, atol=1e-8)
+    np.testing.assert_allclose(num(lambda xx: xx.v), H_VELOCITY_NED, atol=1e-8)
+    r = quat_to_rot(x.q)
     np.testing.assert_allclose(
-        num(lambda xx: velocity_body_predict(quat_to_rot_fast(xx[0]), xx[1])), velocity_body_jacobian(r, v), atol=1e-8
+        num(lambda xx: velocity_body_predict(quat_to_rot(xx.q), xx.v)), velocity_body_jacobian(r, x.v), atol=1e-8
     )
-    vb, h_vb = velocity_body_terms(q, v)  # the filter's fused hot path: the same prediction and Jacobian
-    np.testing.assert_allclose(vb, velocity_body_predict(r, v), atol=1e-15)
-    np.testing.assert_allclose(h_vb, velocity_body_jacobian(r, v), atol=1e-15)
     # outputs (dtheta, V_body, Omega = gyro - b_g)
     gyro = rng.normal(size=3)
 
-    def out(xx):
-        rr = quat_to_rot_fast(xx[0])
-        return np.concatenate((attitude_residual(q, xx[0]), rr.T @ xx[1], gyro - xx[2]))
+    def out(xx: NominalState) -> np.ndarray:
+        return np.concatenate((attitude_residual(x.q, xx.q), quat_to_rot(xx.q).T @ xx.v, gyro - xx.b_g))
 
-    np.testing.assert_allclose(num(out), output_jacobian(r, v), atol=1e-8)
+    np.testing.assert_allclose(num(out), output_jacobian(r, x.v), atol=1e-8)
 
 
-def test_gate_nis_is_filterpys_and_the_reset_is_g_p_gt():
-    """The gate's NIS (innovation_nis: closed-form S^-1, blocks of P for a selection H) is filterpy's y^T S^-1 y for
-    the attitude, NED velocity and body velocity updates; reset_covariance is G P+ G^T."""
+def test_gate_nis_is_filterpys_and_the_reset_is_g_p_gt() -> None:
+    """The gate's NIS (innovation_nis) is filterpy's y^T S^-1 y for the attitude, NED velocity and body velocity
+    updates; reset_covariance is G P+ G^T, and not P+."""
     from filterpy.kalman import KalmanFilter
 
     rng = np.random.default_rng(8)
     a = rng.normal(size=(12, 12))
     p = a @ a.T * 1e-3 + 1e-4 * np.eye(12)
     y = 0.01 * rng.normal(size=3)
-    q, v = _random_state(rng)[0:2]
-    dense = velocity_body_jacobian(quat_to_rot_fast(q), v)
-    for h, j, r_var in ((None, 0, 1e-4), (None, 3, 2.5e-3), (dense, 3, 2.5e-3)):
-        h_full = dense if h is not None else (H_ATTITUDE if j == 0 else H_VELOCITY_NED)
+    x, _ = _random_state(rng)
+    dense = velocity_body_jacobian(quat_to_rot(x.q), x.v)
+    for h, r_var in ((H_ATTITUDE, 1e-4), (H_VELOCITY_NED, 2.5e-3), (dense, 2.5e-3)):
         kf = KalmanFilter(dim_x=12, dim_z=3)
         kf.x, kf.P = np.zeros(12), p.copy()
-        kf.update(y, R=r_var * np.eye(3), H=h_full)
-        nis = innovation_nis(p, y, r_var, h, j)
+        kf.update(y, R=r_var * np.eye(3), H=h)
+        nis = innovation_nis(p, h, y, r_var * np.eye(3))
         assert nis == pytest.approx(float(y @ kf.SI @ y), rel=1e-10)
         g = reset_jacobian(kf.x[0:3])
-        p_reset = reset_covariance(kf.P.copy(), kf.x[0:3])
+        p_reset = reset_covariance(kf.P, kf.x[0:3])
         np.testing.assert_allclose(p_reset, g @ kf.P @ g.T, rtol=1e-10, atol=1e-15)
         assert np.max(np.abs(p_reset - kf.P)) > 1e-3 * np.max(np.abs(kf.P[0:3, 0:3]))  # the reset does something
 
 
-def test_reset_jacobian_matches_finite_differences():
+def test_reset_jacobian_matches_finite_differences() -> None:
     """After injecting dtheta_hat the error is redefined, dtheta' = Log(Exp(dtheta_hat)^T Exp(dtheta)); G is
     its Jacobian to first order in |dtheta_hat| (the standard ESKF reset), so the mismatch is O(|dtheta_hat|^2)."""
     rng = np.random.default_rng(6)
@@ -165,26 +156,26 @@ def test_reset_jacobian_matches_finite_differences():
         np.testing.assert_allclose(g[3:, 3:], np.eye(9))
 
 
-def test_helpers_agree_with_geometry_module():
+def test_quaternion_perturbation_and_residual_are_exp_and_log() -> None:
     rng = np.random.default_rng(7)
     for _ in range(20):
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         phi = rng.normal(size=3)
-        np.testing.assert_allclose(quat_to_rot_fast(q), quat_to_rot(q), atol=1e-14)
         np.testing.assert_allclose(quat_to_rot(quat_times_exp(q, phi)), quat_to_rot(q) @ so3_exp(phi), atol=1e-12)
+        assert quat_times_exp(q, phi)[0] >= 0.0
         np.testing.assert_allclose(attitude_residual(q, quat_times_exp(q, 0.3 * phi / np.linalg.norm(phi))),
                                    0.3 * phi / np.linalg.norm(phi), atol=1e-12)  # fmt: skip
 
 
-def test_chi2_ppf_matches_scipy():
+def test_chi2_ppf_matches_scipy() -> None:
     for p in (0.025, 0.5, 0.975, 0.999):
         for dof in (1, 3, 6, 12, 600):
             assert chi2_ppf(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-6)
     assert EstimatorConfig().gate3 == pytest.approx(16.266, abs=1e-3)
 
 
-def test_estimator_config_from_fields():
+def test_estimator_config_from_fields() -> None:
     c = EstimatorConfig.from_fields(Fields({"velocity_noise": 0.1}, "estimator"), gravity=10.0)
     assert c.gravity == 10.0 and c.velocity_noise == 0.1
     assert EstimatorConfig.from_fields(Fields({"gravity": 9.81}, "estimator"), gravity=10.0).gravity == 9.81
@@ -202,21 +193,21 @@ def test_estimator_config_from_fields():
 
 
 @pytest.fixture(scope="module")
-def flight():
+def flight() -> Flight:
     return representative_flight(duration=4.0)
 
 
 @pytest.fixture(scope="module")
-def mc(flight):
+def mc(flight: Flight) -> list[RunResult]:
     return [run_filter(flight, seed=s, every=5) for s in range(N_MC)]
 
 
-def _in_bounds(avg, dof, n_runs):
+def _in_bounds(avg: np.ndarray, dof: int, n_runs: int) -> tuple[float, float, float]:
     lo, hi = chi2.ppf([0.025, 0.975], dof * n_runs) / n_runs
     return lo, hi, np.mean((avg > lo) & (avg < hi))
 
 
-def test_mc_average_nees_inside_95_percent_bounds(mc):
+def test_mc_average_nees_inside_95_percent_bounds(mc: list[RunResult]) -> None:
     nees = np.mean([r.nees for r in mc], axis=0)  # average over runs at each epoch (12 dof)
     lo, hi, frac = _in_bounds(nees, 12, N_MC)
     assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
@@ -229,7 +220,7 @@ def test_mc_average_nees_inside_95_percent_bounds(mc):
 
 
 @pytest.mark.parametrize("kind", ["attitude", "velocity"])
-def test_mc_average_nis_inside_95_percent_bounds(mc, kind):
+def test_mc_average_nis_inside_95_percent_bounds(mc: list[RunResult], kind: str) -> None:
     n_upd = min(len(r.nis[kind]) for r in mc)
     assert n_upd > 150
     nis = np.mean([r.nis[kind][:n_upd] for r in mc], axis=0)  # average over runs at each update
@@ -241,7 +232,7 @@ def test_mc_average_nis_inside_95_percent_bounds(mc, kind):
     assert lo_p < pooled.mean() < hi_p, (pooled.mean(), lo_p, hi_p)
 
 
-def test_mc_filter_beats_the_raw_measurements(mc):
+def test_mc_filter_beats_the_raw_measurements(mc: list[RunResult]) -> None:
     rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
     att = rms(np.concatenate([np.linalg.norm(r.err[:, 0:3], axis=1) for r in mc]))
     raw_att = rms(np.concatenate([r.raw_att_err for r in mc]))
@@ -254,7 +245,7 @@ def test_mc_filter_beats_the_raw_measurements(mc):
     assert om < raw_om, (om, raw_om)
 
 
-def test_mc_covariance_stays_symmetric_positive_definite_and_gating_is_rare(mc):
+def test_mc_covariance_stays_symmetric_positive_definite_and_gating_is_rare(mc: list[RunResult]) -> None:
     for r in mc:
         assert r.finite
         assert np.all(r.p_min_eig > 0.0)
@@ -268,7 +259,7 @@ def test_mc_covariance_stays_symmetric_positive_definite_and_gating_is_rare(mc):
 # -- timing: delayed measurements are fused at their own time ------------------------------------
 
 
-def _samples(flight, sensor_cfg, seed=3):
+def _samples(flight: Flight, sensor_cfg: SensorConfig, seed: int = 3) -> list[tuple[float, Sample]]:
     from sim_bridge.sensors import SensorSuite
 
     suite = SensorSuite(sensor_cfg, np.random.default_rng(seed))
@@ -280,7 +271,7 @@ def _samples(flight, sensor_cfg, seed=3):
     return out
 
 
-def _feed(ekf, s):
+def _feed(ekf: ErrorStateEkf, s: Sample) -> bool | str:
     if s.kind == "imu":
         return ekf.push_imu(s.t, s.gyro, s.accel)
     if s.kind == "attitude":
@@ -288,13 +279,13 @@ def _feed(ekf, s):
     return ekf.push_velocity_ned(s.t, s.velocity_ned)
 
 
-def _ekf(flight, cfg=None):
+def _ekf(flight: Flight, cfg: EstimatorConfig | None = None) -> ErrorStateEkf:
     ekf = ErrorStateEkf(cfg or EstimatorConfig(gravity=G))
     ekf.initialize(float(flight.t[0]) - 1e-3, flight.quaternion[0], flight.velocity_ned[0])
     return ekf
 
 
-def test_delayed_measurements_give_the_same_estimate_as_undelayed_ones(flight):
+def test_delayed_measurements_give_the_same_estimate_as_undelayed_ones(flight: Flight) -> None:
     """Buffer + replay is exact: the same samples delivered 30-60 ms late give the same state."""
     sc = SensorConfig(attitude_latency=0.0, velocity_latency=0.0)
     samples = [s for _, s in _samples(flight, sc)]
@@ -332,7 +323,7 @@ def test_delayed_measurements_give_the_same_estimate_as_undelayed_ones(flight):
     assert np.linalg.norm(c.v - a.v) > 10 * np.linalg.norm(b.v - a.v) + 1e-6
 
 
-def test_measurement_between_imu_samples_is_fused_at_its_stamp():
+def test_measurement_between_imu_samples_is_fused_at_its_stamp() -> None:
     """A velocity measurement stamped mid-step is fused after propagating exactly to its stamp."""
     cfg = EstimatorConfig(gravity=G)
     ekf = ErrorStateEkf(cfg)
@@ -351,28 +342,28 @@ def test_measurement_between_imu_samples_is_fused_at_its_stamp():
 
 
 @pytest.fixture(scope="module")
-def long_flight():
+def long_flight() -> Flight:
     return representative_flight(duration=9.0)
 
 
-def _drop(kind, t0, t1):
-    def fault(t, samples):
+def _drop(kind: str, t0: float, t1: float) -> Fault:
+    def fault(t: float, samples: list[Sample]) -> list[Sample]:
         return [s for s in samples if not (s.kind == kind and t0 <= s.t < t1)]
 
     return fault
 
 
-def _recovered(r, t_from, k_sigma=4.0):
+def _recovered(r: RunResult, t_from: float, k_sigma: float = 4.0) -> float:
     sel = r.t >= t_from
     z = np.abs(r.err[sel, 0:6]) / r.sigma[sel, 0:6]
     return float(np.max(z))
 
 
-def _ok_cov(r):
-    return r.finite and np.all(r.p_min_eig > 0.0) and np.all(r.p_asym < 1e-12)
+def _ok_cov(r: RunResult) -> bool:
+    return r.finite and bool(np.all(r.p_min_eig > 0.0) and np.all(r.p_asym < 1e-12))
 
 
-def test_imu_gap_half_a_second(flight):
+def test_imu_gap_half_a_second(flight: Flight) -> None:
     r = run_filter(flight, seed=11, fault=_drop("imu", 2.0, 2.5), every=5)
     assert _ok_cov(r)
     gap = (r.t > 2.06) & (r.t < 2.5)
@@ -387,7 +378,7 @@ def test_imu_gap_half_a_second(flight):
     assert np.degrees(np.max(np.linalg.norm(r.err[gap, 0:3], axis=1))) < 3.0
 
 
-def test_velocity_source_lost_for_five_seconds(long_flight):
+def test_velocity_source_lost_for_five_seconds(long_flight: Flight) -> None:
     r = run_filter(long_flight, seed=12, fault=_drop("velocity", 1.5, 6.5), every=5)
     assert _ok_cov(r)
     lost = (r.t > 1.5 + 0.35) & (r.t < 6.5)
@@ -403,8 +394,8 @@ def test_velocity_source_lost_for_five_seconds(long_flight):
     assert np.max(np.linalg.norm(r.err[after, 3:6], axis=1)) < 0.1
 
 
-def test_nan_burst_is_rejected_counted_and_survived(flight):
-    def nan_burst(t, samples):
+def test_nan_burst_is_rejected_counted_and_survived(flight: Flight) -> None:
+    def nan_burst(t: float, samples: list[Sample]) -> list[Sample]:
         out = []
         for s in samples:
             if 1.5 <= s.t < 1.8:
@@ -430,8 +421,8 @@ def test_nan_burst_is_rejected_counted_and_survived(flight):
     assert _recovered(r, 2.2) < 4.5
 
 
-def test_single_backwards_timestamp_is_dropped(flight):
-    def glitch(t, samples):
+def test_single_backwards_timestamp_is_dropped(flight: Flight) -> None:
+    def glitch(t: float, samples: list[Sample]) -> list[Sample]:
         return [ImuSample(s.t - 1.0, s.gyro, s.accel) if (s.kind == "imu" and abs(s.t - 2.0) < 1e-9) else s
                 for s in samples]  # fmt: skip
 
@@ -442,13 +433,13 @@ def test_single_backwards_timestamp_is_dropped(flight):
     np.testing.assert_allclose(r.err[-1], ref.err[-1], atol=2e-3)  # one missing IMU sample: negligible
 
 
-def test_clock_jump_backwards_is_detected_reported_and_recovered(flight):
+def test_clock_jump_backwards_is_detected_reported_and_recovered(flight: Flight) -> None:
     jump_at, jump = 2.0, 1.5
 
-    def vehicle_time(t):
+    def vehicle_time(t: float) -> float:
         return t - jump if t >= jump_at else t
 
-    def shifted(t, samples):
+    def shifted(t: float, samples: list[Sample]) -> list[Sample]:
         out = []
         for s in samples:
             if s.t >= jump_at:
@@ -471,7 +462,7 @@ def test_clock_jump_backwards_is_detected_reported_and_recovered(flight):
     assert _recovered(r, jump_at + 0.6) < 4.5
 
 
-def test_duplicates_out_of_order_and_outliers_are_counted():
+def test_duplicates_out_of_order_and_outliers_are_counted() -> None:
     ekf = ErrorStateEkf(EstimatorConfig(gravity=G))
     ekf.initialize(0.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
     f = np.array([0.0, 0.0, -G])
@@ -494,7 +485,7 @@ def test_duplicates_out_of_order_and_outliers_are_counted():
     assert ekf.counters["attitude_nonfinite"] == 1 and ekf.counters["velocity_too_old"] == 1
 
 
-def test_persistent_offset_is_reacquired_after_gate_resets():
+def test_persistent_offset_is_reacquired_after_gate_resets() -> None:
     """A source that jumps (e.g. an autopilot yaw reset) is rejected, then re-acquired, not ignored forever."""
     cfg = EstimatorConfig(gravity=G)
     ekf = ErrorStateEkf(cfg)
@@ -513,7 +504,7 @@ def test_persistent_offset_is_reacquired_after_gate_resets():
     assert np.all(np.linalg.eigvalsh(ekf.P) > 0)
 
 
-def test_without_a_velocity_source_velocity_is_reported_degraded(flight):
+def test_without_a_velocity_source_velocity_is_reported_degraded(flight: Flight) -> None:
     r = run_filter(flight, SensorConfig(velocity_rate=0.0), seed=16, every=5)
     assert _ok_cov(r)
     assert all("velocity" in d and "attitude" not in d for d in r.degraded[20:])
@@ -522,7 +513,7 @@ def test_without_a_velocity_source_velocity_is_reported_degraded(flight):
 # -- adapter for the in-process runner -----------------------------------------------------------
 
 
-def _drive(source, flight, n=None):
+def _drive(source: EkfStateSource, flight: Flight, n: int | None = None) -> list[StateEstimate]:
     out = []
     for i, s in enumerate(flight.states[: n or len(flight.states)]):
         out.append(source.update(s, float(flight.thrust[i])) if i else source.reset(s))
@@ -530,11 +521,9 @@ def _drive(source, flight, n=None):
 
 
 @pytest.mark.parametrize("with_vehicle", [True, False])
-def test_ekf_state_source_tracks_truth(flight, with_vehicle):
-    from sim_bridge.harness.ekf_source import EkfStateSource
-
-    kw = {"vehicle": PAPER_VEHICLE, "drag": PAPER_PERTURBATIONS.drag} if with_vehicle else {}
-    src = EkfStateSource(SensorConfig(), EstimatorConfig(gravity=G), seed=3, **kw)
+def test_ekf_state_source_tracks_truth(flight: Flight, with_vehicle: bool) -> None:
+    vehicle, drag = (PAPER_VEHICLE, PAPER_PERTURBATIONS.drag) if with_vehicle else (None, None)
+    src = EkfStateSource(SensorConfig(), EstimatorConfig(gravity=G), seed=3, vehicle=vehicle, drag=drag)
     est = _drive(src, flight)
     k0 = 250
     att = [np.linalg.norm(attitude_residual(flight.quaternion[i], _q(e.rotation))) for i, e in enumerate(est)][k0:]
@@ -549,9 +538,7 @@ def test_ekf_state_source_tracks_truth(flight, with_vehicle):
     assert src.counters["imu"] == len(flight.t) - 1  # reset() aligns, update() samples
 
 
-def test_ekf_state_source_is_deterministic_and_checks_gravity(flight):
-    from sim_bridge.harness.ekf_source import EkfStateSource
-
+def test_ekf_state_source_is_deterministic_and_checks_gravity(flight: Flight) -> None:
     a = _drive(EkfStateSource(seed=4, estimator_config=EstimatorConfig(gravity=G), vehicle=PAPER_VEHICLE), flight, 300)
     b = _drive(EkfStateSource(seed=4, estimator_config=EstimatorConfig(gravity=G), vehicle=PAPER_VEHICLE), flight, 300)
     np.testing.assert_array_equal(a[-1].rotation, b[-1].rotation)
@@ -561,11 +548,9 @@ def test_ekf_state_source_is_deterministic_and_checks_gravity(flight):
 
 
 @pytest.mark.parametrize("imu_rate", [1000.0, 250.0])
-def test_ekf_state_source_at_1khz_calls(imu_rate):
+def test_ekf_state_source_at_1khz_calls(imu_rate: float) -> None:
     """Called at 1 kHz: with a 1 kHz IMU every call is a step; with a 250 Hz IMU the estimate between IMU
     samples is extrapolated from the newest step (and still accurate, and not flagged)."""
-    from sim_bridge.harness.ekf_source import EkfStateSource
-
     fl = representative_flight(duration=2.0, rate=1000.0)
     src = EkfStateSource(SensorConfig(imu_rate=imu_rate), EstimatorConfig(gravity=G), seed=5, vehicle=PAPER_VEHICLE,
                          drag=PAPER_PERTURBATIONS.drag)  # fmt: skip
@@ -579,24 +564,24 @@ def test_ekf_state_source_at_1khz_calls(imu_rate):
     assert all(e.t == s.time for e, s in zip(est, fl.states, strict=True))
 
 
-def _q(r):
+def _q(r: np.ndarray) -> np.ndarray:
     from offboard.core.geometry import rot_to_quat
 
     return rot_to_quat(r)
 
 
-def test_state_estimate_covariance_is_the_output_covariance(flight):
+def test_state_estimate_covariance_is_the_output_covariance(flight: Flight) -> None:
     """The 9x9 output covariance is J P J^T (+ gyro white noise on Omega)."""
     r = run_filter(flight, seed=17, every=50)
     ekf = r.ekf
     est = ekf.estimate()
-    j = output_jacobian(quat_to_rot_fast(ekf.q), ekf.v)
+    j = output_jacobian(quat_to_rot(ekf.q), ekf.v)
     np.testing.assert_allclose(est.covariance[0:6, 0:6], (j @ ekf.P @ j.T)[0:6, 0:6], atol=1e-15)
     assert np.all(np.diag(est.covariance)[6:9] > np.diag(ekf.P)[6:9])
     _ = PlantState  # (the adapter takes PlantState; imported for the type)
 
 
-def test_configs_sensors_toml_loads_and_documents_the_defaults():
+def test_configs_sensors_toml_loads_and_documents_the_defaults() -> None:
     from pathlib import Path
 
     from offboard.core.config import load_toml
@@ -615,9 +600,8 @@ def test_configs_sensors_toml_loads_and_documents_the_defaults():
     assert ec.gyro_noise_density == sc.gyro_noise_density and ec.attitude_noise == sc.attitude_noise
 
 
-def test_closed_loop_with_the_ekf_in_the_loop_flies_like_truth_in_the_loop():
+def test_closed_loop_with_the_ekf_in_the_loop_flies_like_truth_in_the_loop() -> None:
     """The controller fed by EkfStateSource (sensors -> EKF) flies the perturbed flight as it does on truth."""
-    from sim_bridge.harness.ekf_source import EkfStateSource
     from sim_bridge.harness.evaluation import _velocity_command, closed_loop_flight
 
     src = EkfStateSource(SensorConfig(), EstimatorConfig(gravity=G), seed=2, vehicle=PAPER_VEHICLE,
@@ -634,11 +618,11 @@ def test_closed_loop_with_the_ekf_in_the_loop_flies_like_truth_in_the_loop():
     assert all(e.degraded == () for e in ests[50:])
 
 
-def test_forward_time_jumps_do_not_stall_or_wreck_the_filter(flight):
+def test_forward_time_jumps_do_not_stall_or_wreck_the_filter(flight: Flight) -> None:
     """A future-stamped measurement is dropped (>2 s) or merely waits (<2 s); a forward IMU clock jump
     re-anchors; either way the IMU keeps being used and the estimate recovers."""
 
-    def glitches(t, samples):
+    def glitches(t: float, samples: list[Sample]) -> list[Sample]:
         out = []
         for s in samples:
             fields = {f: getattr(s, f) for f in s.__dataclass_fields__ if f != "kind"}
@@ -696,7 +680,7 @@ class Odom:  # ODOMETRY
     omega: np.ndarray
 
 
-def test_telemetry_estimator_behind_the_app_interface(flight):
+def test_telemetry_estimator_behind_the_app_interface(flight: Flight) -> None:
     """EkfTelemetryEstimator takes app-style samples (duck-typed) and returns a VehicleState-like estimate."""
     from estimator.telemetry import EkfTelemetryEstimator
 
@@ -719,7 +703,7 @@ def test_telemetry_estimator_behind_the_app_interface(flight):
     assert e.degraded == () and est.ekf.counters["imu"] > 0.95 * len(flight.t)
 
 
-def test_telemetry_estimator_with_odometry_body_velocity(flight):
+def test_telemetry_estimator_with_odometry_body_velocity(flight: Flight) -> None:
     from estimator.telemetry import EkfTelemetryEstimator
 
     est = EkfTelemetryEstimator(EstimatorConfig(gravity=G))
@@ -728,17 +712,19 @@ def test_telemetry_estimator_with_odometry_body_velocity(flight):
         if s.kind == "imu":
             est.handle(Imu(s.t, s.accel, s.gyro))
         else:  # ODOMETRY: the attitude sample plus a noisy body velocity at the same stamp
+            assert s.kind == "attitude"  # no velocity source
             j = int(round(s.t / (flight.t[1] - flight.t[0])))
             vb = flight.velocity_body[j] + 0.05 * rng.standard_normal(3)
             est.handle(Odom(s.t, np.zeros(3), s.quaternion, vb, np.zeros(3)))
     e = est.estimate()
+    assert e is not None
     c = est.ekf.counters
     assert c["velocity_body"] > 150 and c.get("velocity_body_rejected", 0) < 3
     assert np.linalg.norm(e.velocity - flight.velocity_body[-1]) < 0.1
     assert e.degraded == ()
 
 
-def test_telemetry_estimator_fuses_one_velocity_when_odometry_repeats_local_position(flight):
+def test_telemetry_estimator_fuses_one_velocity_when_odometry_repeats_local_position(flight: Flight) -> None:
     """PX4 (and the built-in sim) send the same velocity in LOCAL_POSITION_NED and ODOMETRY: only the NED one
     is fused once it has arrived, so no measurement counts twice."""
     from estimator.telemetry import EkfTelemetryEstimator
@@ -755,20 +741,20 @@ def test_telemetry_estimator_fuses_one_velocity_when_odometry_repeats_local_posi
             n_velocity += 1
             est.handle(Pos(s.t, np.zeros(3), s.velocity_ned))
             q = flight.quaternion[int(round(s.t / dt))]  # ODOMETRY: the same velocity, in the body frame
-            est.handle(Odom(s.t, np.zeros(3), q, quat_to_rot_fast(q).T @ s.velocity_ned, np.zeros(3)))
+            est.handle(Odom(s.t, np.zeros(3), q, quat_to_rot(q).T @ s.velocity_ned, np.zeros(3)))
     c = est.ekf.counters
     assert n_velocity > 150 and c["velocity"] > 150 and c.get("velocity_body", 0) == 0
     assert est.duplicate_velocity == n_velocity
-    assert est.estimate().degraded == ()
+    e = est.estimate()
+    assert e is not None and e.degraded == ()
 
 
-def test_mc_consistency_on_the_paper_perturbed_scenario_with_the_ekf_in_the_loop():
+def test_mc_consistency_on_the_paper_perturbed_scenario_with_the_ekf_in_the_loop() -> None:
     """50 runs of the project's paper_perturbed scenario (IBVS control at 250 Hz, 1 kHz plant, drag, torque
     surge) with sensors + EKF in the loop, each with its own sensor seed: average NEES and NIS inside their
     two-sided 95 % bounds. Short runs (1.2 s) to keep the suite fast; `benchmarks/bench_ekf.py --paper 50`
     runs 4 s."""
     from offboard.core.scenario import load_scenario
-    from sim_bridge.harness.ekf_source import EkfStateSource
     from sim_bridge.harness.evaluation import NeesRecorder
     from sim_bridge.harness.inprocess import run_scenario
 

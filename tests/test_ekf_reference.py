@@ -1,4 +1,5 @@
-"""The whole filter against recorded reference trajectories: its outputs on two streams, within a stated tolerance.
+"""The filter against references: its outputs on two streams against recorded trajectories, within a stated
+tolerance; and its replay shortcuts against the plain runs they save, bit for bit.
 
 ``tests/data/ekf_reference.npz`` holds what the filter gave on
 
@@ -23,7 +24,7 @@ import numpy as np
 import pytest
 
 from estimator.config import EstimatorConfig
-from estimator.ekf import ErrorStateEkf
+from estimator.ekf import ErrorStateEkf, _Prediction
 from offboard.core.geometry import quat_to_rot
 from sim_bridge.harness.evaluation import PAPER_VEHICLE, representative_flight, run_filter
 from sim_bridge.sensors import SensorConfig, SensorSuite
@@ -100,7 +101,7 @@ def record_reference(path: Path = REFERENCE) -> None:
     for seed in MONTE_CARLO_SEEDS:
         arrays.update(monte_carlo_outputs(seed))
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **arrays)
+    np.savez_compressed(path, allow_pickle=False, **arrays)
 
 
 def _assert_matches_reference(actual: dict[str, np.ndarray]) -> None:
@@ -114,16 +115,16 @@ def _assert_matches_reference(actual: dict[str, np.ndarray]) -> None:
             assert_within_reference(value, expected, REL_TOL, name)
 
 
-def test_the_fly_stream_gives_the_recorded_estimates():
+def test_the_fly_stream_gives_the_recorded_estimates() -> None:
     _assert_matches_reference(fly_stream_outputs())
 
 
-def test_monte_carlo_runs_give_the_recorded_results():
+def test_monte_carlo_runs_give_the_recorded_results() -> None:
     for seed in MONTE_CARLO_SEEDS:
         _assert_matches_reference(monte_carlo_outputs(seed))
 
 
-def test_the_comparison_fails_on_a_changed_filter():
+def test_the_comparison_fails_on_a_changed_filter() -> None:
     """The tolerance is tight enough to see a change far below the filter's noise: gyro noise density 1 % off."""
     flight = representative_flight(2.0)
     cfg = EstimatorConfig(gravity=PAPER_VEHICLE.gravity)
@@ -133,3 +134,85 @@ def test_the_comparison_fails_on_a_changed_filter():
         expected = ref["run0_err"]
     with pytest.raises(AssertionError, match="run0_err: deviates"):
         assert_within_reference(r.err[::RUN_EVERY], expected, REL_TOL, "run0_err")
+
+
+# -- the replay shortcuts against the plain runs -----------------------------------------------------------
+
+G = 9.81
+DT = 0.004
+
+
+def _counting(ekf: ErrorStateEkf) -> list[int]:
+    """Count covariance predicts (one per propagated interval)."""
+    calls = [0]
+    predict = ekf._predict
+
+    def counted(pred: _Prediction) -> None:
+        calls[0] += 1
+        predict(pred)
+
+    setattr(ekf, "_predict", counted)  # noqa: B010 (an instance attribute shadowing the method)
+    return calls
+
+
+def _imu(ekf: ErrorStateEkf, k: int) -> None:
+    w = 0.1 * k
+    ekf.push_imu(k * DT, np.array([0.2 + w, -0.1, 0.05 * w]), np.array([0.3, 0.1 * w, -G + 0.2]))
+
+
+def _started() -> ErrorStateEkf:
+    ekf = ErrorStateEkf(EstimatorConfig(gravity=G))
+    ekf.initialize(0.0, np.array([0.99, 0.05, -0.08, 0.1]), np.array([1.0, -0.5, 0.2]))
+    for k in range(4):
+        _imu(ekf, k)
+    return ekf
+
+
+Q_MEAS = np.array([0.99, 0.06, -0.07, 0.1])
+V_MEAS = np.array([1.05, -0.45, 0.25])
+
+
+def test_a_delayed_measurement_at_its_steps_end_is_fused_on_the_steps_snapshot() -> None:
+    """A measurement stamped at an IMU sample's time, alone in that step, arriving once the step has been run: it
+    is fused on the step's stored prediction (no predict of that step again), bit for bit as if it had been in
+    the step when the step was first run."""
+    ref = _started()
+    ref.push_attitude(4 * DT, Q_MEAS)  # pending: fused when the IMU sample at 4 DT closes the step
+    ref.push_velocity_ned(4 * DT, V_MEAS)
+    for k in range(4, 8):
+        _imu(ref, k)
+    fast = _started()
+    for k in range(4, 8):
+        _imu(fast, k)
+    fast.estimate()  # every step run: the step ending at 4 DT is current
+    calls = _counting(fast)
+    assert fast.push_attitude(4 * DT, Q_MEAS) == "accept"
+    assert calls[0] == 0  # the step ending at the stamp is not predicted again
+    assert fast.push_velocity_ned(4 * DT, V_MEAS) == "accept"  # resumes right after the attitude's update
+    assert calls[0] == 0
+    fast.estimate()
+    assert calls[0] == 3  # the three steps after it
+    np.testing.assert_array_equal(fast.q, ref.q)
+    np.testing.assert_array_equal(fast.v, ref.v)
+    np.testing.assert_array_equal(fast.P, ref.P)
+
+
+def test_a_new_step_without_measurements_runs_when_the_state_is_next_needed() -> None:
+    """An IMU sample closing a step with no measurement in it defers the step's run to the next read (or the
+    next IMU sample), so a delayed measurement arriving in between costs no wasted run - with the same result."""
+    eager = _started()
+    lazy = _started()
+    calls = _counting(lazy)
+    for k in range(4, 8):
+        _imu(eager, k)
+        eager.estimate()
+        _imu(lazy, k)
+        assert calls[0] == k - 3  # the step before the newest is run now, the newest one waits
+    for ekf in (eager, lazy):
+        ekf.push_attitude(5.5 * DT, Q_MEAS)
+    assert calls[0] == 6  # the step from 5 DT to 6 DT, split at the stamp; the newest step still waits
+    lazy.estimate()
+    assert calls[0] == 7  # the newest step, run once
+    np.testing.assert_array_equal(lazy.q, eager.q)
+    np.testing.assert_array_equal(lazy.v, eager.v)
+    np.testing.assert_array_equal(lazy.P, eager.P)

@@ -16,12 +16,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator.config import EstimatorConfig
-from estimator.ekf import ErrorStateEkf
-from estimator.models import E3, quat_times_exp, state_error
+from estimator.ekf import ErrorStateEkf, StateEstimate
+from estimator.models import E3, NominalState, attitude_residual, quat_times_exp, state_error
 from offboard.core.geometry import vee
 from offboard.core.vehicle import Perturbations, PlantState, VehicleParams, drag_force
+from sim_bridge.harness.ekf_source import EkfStateSource
 from sim_bridge.plant import X4Plant
-from sim_bridge.sensors import SensorConfig, SensorSuite
+from sim_bridge.sensors import Sample, SensorConfig, SensorSuite
 
 PAPER_VEHICLE = VehicleParams(0.6, np.diag([0.4, 0.4, 0.6]), 10.0, 0.25, 0.01)
 PAPER_PERTURBATIONS = Perturbations(drag=np.array([0.3, 0.3, 0.5]), torque_surge_amplitude=0.05)
@@ -94,9 +95,11 @@ def representative_flight(duration: float = 8.0, rate: float = 250.0, perturbed:
     )
 
 
-def closed_loop_flight(source, duration: float = 6.0, rate: float = 250.0, perturbed: bool = True):
-    """The same flight with ``source`` (e.g. :class:`sim_bridge.harness.ekf_source.EkfStateSource`) *in the loop*: the
-    controller sees ``source.update(truth, thrust)`` instead of the truth. Returns (truth states, estimates)."""
+def closed_loop_flight(
+    source: EkfStateSource, duration: float = 6.0, rate: float = 250.0, perturbed: bool = True
+) -> tuple[list[PlantState], list[StateEstimate]]:
+    """The same flight with ``source`` *in the loop*: the controller sees ``source.update(truth, thrust)`` instead of
+    the truth. Returns (truth states, estimates)."""
     p = PAPER_VEHICLE
     plant = X4Plant(p, PAPER_PERTURBATIONS if perturbed else Perturbations())
     dt = 1.0 / rate
@@ -115,7 +118,7 @@ def closed_loop_flight(source, duration: float = 6.0, rate: float = 250.0, pertu
 
 
 # A fault hook rewrites the delivered sample stream: (time index, list of samples) -> list of samples.
-Fault = Callable[[float, list], list]
+Fault = Callable[[float, list[Sample]], list[Sample]]
 
 
 @dataclass
@@ -130,12 +133,12 @@ class RunResult:
     omega_err: np.ndarray  # (K, 3) estimate - truth
     raw_gyro_err: np.ndarray  # (K, 3) raw gyro - truth
     finite: bool
-    degraded: list  # (K,) tuples of degraded states at the evaluated samples
-    missing: list  # (K,) tuples of missing sources at the evaluated samples
+    degraded: list[tuple[str, ...]]  # (K,) tuples of degraded states at the evaluated samples
+    missing: list[tuple[str, ...]]  # (K,) tuples of missing sources at the evaluated samples
     p_min_eig: np.ndarray  # (K,) smallest eigenvalue of the filter's P (at the newest step)
     p_asym: np.ndarray  # (K,) max |P - P^T|
-    nis: dict
-    counters: dict
+    nis: dict[str, np.ndarray]
+    counters: dict[str, int]
     ekf: ErrorStateEkf
 
 
@@ -187,9 +190,7 @@ def run_filter(
                 ekf.push_attitude(s.t, s.quaternion)
                 j = int(np.argmin(np.abs(flight.t - s.t)))
                 if abs(flight.t[j] - s.t) < 1e-9 and np.all(np.isfinite(s.quaternion)):
-                    raw_att.append(
-                        np.linalg.norm(state_error(flight.quaternion[j], _Z, _Z, _Z, s.quaternion, _Z, _Z, _Z)[0:3])
-                    )
+                    raw_att.append(np.linalg.norm(attitude_residual(s.quaternion, flight.quaternion[j])))
             else:
                 ekf.push_velocity_ned(s.t, s.velocity_ned)
                 j = int(np.argmin(np.abs(flight.t - s.t)))
@@ -199,10 +200,8 @@ def run_filter(
             continue
         t_query = clock(t) if clock is not None else t
         est = ekf.estimate(t_query)
-        e = state_error(
-            flight.quaternion[i], flight.velocity_ned[i], suite.imu.gyro_bias, suite.imu.accel_bias,
-            est.quaternion, est.velocity_ned, est.gyro_bias, est.accel_bias,
-        )  # fmt: skip
+        truth = NominalState(flight.quaternion[i], flight.velocity_ned[i], suite.imu.gyro_bias, suite.imu.accel_bias)
+        e = state_error(truth, _nominal(est))
         p = ekf.extrapolate(t_query)[2]
         err[i] = e
         sigma[i] = np.sqrt(np.clip(np.diag(p), 0.0, None))
@@ -227,24 +226,27 @@ def run_filter(
     )  # fmt: skip
 
 
-_Z = np.zeros(3)
+def _nominal(est: StateEstimate) -> NominalState:
+    """The nominal state an estimate reports."""
+    return NominalState(est.quaternion, est.velocity_ned, est.gyro_bias, est.accel_bias)
 
 
 class NeesRecorder:
     """A ``StateSource`` for ``sim_bridge.harness.inprocess.run_scenario``: EkfStateSource, plus NEES against truth."""
 
-    def __init__(self, src) -> None:
+    def __init__(self, src: EkfStateSource) -> None:
         self.src = src
         src.ekf.record_nis = True
         self.nees: list[float] = []
         self.att: list[float] = []
         self.vel: list[float] = []
 
-    def estimate(self, truth, applied_thrust):
+    def estimate(self, truth: PlantState, applied_thrust: float) -> StateEstimate:
         est = self.src.update(truth, applied_thrust)
+        assert self.src.sensors is not None  # update() has reset the source
         imu = self.src.sensors.imu
-        e = state_error(truth.quaternion, truth.velocity_ned, imu.gyro_bias, imu.accel_bias,
-                        est.quaternion, est.velocity_ned, est.gyro_bias, est.accel_bias)  # fmt: skip
+        true_x = NominalState(truth.quaternion, truth.velocity_ned, imu.gyro_bias, imu.accel_bias)
+        e = state_error(true_x, _nominal(est))
         p = self.src.ekf.extrapolate(truth.time)[2]
         self.nees.append(float(e @ np.linalg.solve(p, e)))
         self.att.append(float(np.linalg.norm(e[0:3])))
