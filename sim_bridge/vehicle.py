@@ -615,7 +615,7 @@ class Vehicle:
             i2 = min(max(i2 + e2 * dt, -0.5), 0.5)
             i3 = min(max(i3 + e3 * dt, -0.5), 0.5)
             self._rate_integ = [i1, i2, i3]
-        ix, iy, iz = self.plant._inertia  # diagonal (the plant refuses any other)
+        ix, iy, iz = np.diag(self.plant.params.inertia).tolist()  # diagonal (the plant refuses any other)
         return (
             ix * (kp_rp * e1 + ki_rp * i1) + (w2 * (iz * w3) - w3 * (iy * w2)),
             iy * (kp_rp * e2 + ki_rp * i2) + (w3 * (ix * w1) - w1 * (iz * w3)),

@@ -9,25 +9,26 @@ from offboard.core.vehicle import Perturbations, PlantState, VehicleParams, drag
 from sim_bridge.plant import X4Plant
 from tests.reference import assert_within_reference
 
-PAPER = {"mass": 0.6, "inertia_diag": [0.4, 0.4, 0.6], "gravity": 10.0, "arm": 0.25, "kappa": 0.01}
+INERTIA_DIAG = [0.4, 0.4, 0.6]
+PAPER = {"mass": 0.6, "inertia_diag": INERTIA_DIAG, "gravity": 10.0, "arm": 0.25, "kappa": 0.01}
 
 
-def params(**over):
+def params(**over: object) -> VehicleParams:
     return VehicleParams.from_fields(Fields({**PAPER, **over}, "vehicle"))
 
 
-def hover_state():
+def hover_state() -> PlantState:
     return PlantState(np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
 
 
-def test_hover_is_an_equilibrium():
+def test_hover_is_an_equilibrium() -> None:
     plant = X4Plant(params())
     s = plant.advance(hover_state(), 0.01, 100, 6.0, np.zeros(3))
     np.testing.assert_allclose(s.position, 0, atol=1e-12)
     np.testing.assert_allclose(s.velocity, 0, atol=1e-12)
 
 
-def test_free_fall_and_thrust_direction():
+def test_free_fall_and_thrust_direction() -> None:
     plant = X4Plant(params())
     s = plant.advance(hover_state(), 0.001, 1000, 0.0, np.zeros(3))
     assert s.position[2] == pytest.approx(0.5 * 10.0 * 1.0**2, rel=1e-9)  # falls down (+z NED)
@@ -35,7 +36,7 @@ def test_free_fall_and_thrust_direction():
     assert s.position[2] == pytest.approx(-0.5 * 10.0, rel=1e-9)  # 2 g of thrust climbs at g
 
 
-def test_rk4_is_fourth_order():
+def test_rk4_is_fourth_order() -> None:
     plant = X4Plant(params())
     s0 = PlantState(np.zeros(3), np.array([1.0, 0.5, -0.2]), np.array([1.0, 0, 0, 0]), np.array([0.3, -0.5, 1.0]))
     torque = np.array([0.05, -0.02, 0.03])
@@ -45,7 +46,7 @@ def test_rk4_is_fourth_order():
     assert 12 < errs[0] / errs[1] < 20  # 2^4 = 16
 
 
-def test_rotation_stays_orthonormal_over_a_million_steps():
+def test_rotation_stays_orthonormal_over_a_million_steps() -> None:
     """The plant's fixed-step scheme over 10^6 steps of a tumbling, yawing airframe."""
     plant = X4Plant(params())
     s = PlantState(np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), np.array([2.0, -1.0, 3.0]))
@@ -56,17 +57,17 @@ def test_rotation_stays_orthonormal_over_a_million_steps():
     assert np.all(np.isfinite(s.omega))
 
 
-def test_euler_equation_energy_conserved_without_torque():
+def test_euler_equation_energy_conserved_without_torque() -> None:
     plant = X4Plant(params())
     w0 = np.array([0.5, 1.0, -0.7])
     s0 = PlantState(np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), w0)
     s = plant.advance(s0, 1e-3, 5000, 6.0, np.zeros(3))
-    inertia = np.diag(PAPER["inertia_diag"])
+    inertia = np.diag(INERTIA_DIAG)
     assert s.omega @ inertia @ s.omega == pytest.approx(w0 @ inertia @ w0, rel=1e-9)
     assert np.linalg.norm(inertia @ s.omega) == pytest.approx(np.linalg.norm(inertia @ w0), rel=1e-9)
 
 
-def test_drag_72_and_surge_71():
+def test_drag_72_and_surge_71() -> None:
     np.testing.assert_allclose(drag_force(np.array([1.0, -2.0, 0.5]), np.array([0.3, 0.3, 0.5])),
                                [-0.3, 1.2, -0.125])
     t = 7.0
@@ -80,8 +81,8 @@ def test_drag_72_and_surge_71():
                                torque_surge(t, 0.05), atol=1e-15)
 
 
-def test_numpy_and_float_derivatives_agree_with_the_equations():
-    """The float-level derivative against (1)-(4) written with numpy."""
+def test_derivative_is_the_rigid_body_equations() -> None:
+    """The derivative against (1), (2) and (4) restated with numpy."""
     plant = X4Plant(params())
     rng = np.random.default_rng(3)
     q = rng.normal(size=4)
@@ -90,7 +91,7 @@ def test_numpy_and_float_derivatives_agree_with_the_equations():
     thrust, torque = 5.5, rng.normal(size=3)
     d = plant.derivative(0.0, x, thrust, torque)
     r, v, w = quat_to_rot(q), x[3:6], x[10:13]
-    inertia = np.diag(PAPER["inertia_diag"])
+    inertia = np.diag(INERTIA_DIAG)
     np.testing.assert_allclose(d[0:3], r @ v, atol=1e-12)
     np.testing.assert_allclose(d[3:6], -np.cross(w, v) + (-thrust * np.array([0, 0, 1]) + 6.0 * r.T @ [0, 0, 1]) / 0.6,
                                atol=1e-12)
@@ -106,12 +107,12 @@ def test_numpy_and_float_derivatives_agree_with_the_equations():
         ("kappa", "x", "vehicle.kappa = 'x': must be a number"),
     ],
 )
-def test_bad_vehicle_config_names_the_field(field, value, message):
+def test_bad_vehicle_config_names_the_field(field: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace(".", r"\.")):
         params(**{field: value})
 
 
-def test_unknown_vehicle_field_refused():
+def test_unknown_vehicle_field_refused() -> None:
     with pytest.raises(ConfigError, match=r"unknown field.*mas"):
         VehicleParams.from_fields(Fields({**PAPER, "mas": 1.0}, "vehicle"))
 
@@ -146,7 +147,7 @@ def record_plant_reference(path: Path = PLANT_REFERENCE) -> None:
     np.savez_compressed(path, states=plant_trajectory())
 
 
-def test_plant_follows_the_recorded_trajectory():
+def test_plant_follows_the_recorded_trajectory() -> None:
     with np.load(PLANT_REFERENCE) as ref:
         expected = ref["states"]
     actual = plant_trajectory()
