@@ -22,6 +22,7 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -73,21 +74,21 @@ class ImuSample:
     t: float
     gyro: np.ndarray  # rad/s, body FRD
     accel: np.ndarray  # m/s^2, specific force, body FRD
-    kind: str = "imu"
+    kind: Literal["imu"] = "imu"
 
 
 @dataclass(frozen=True)
 class AttitudeSample:
     t: float
     quaternion: np.ndarray  # (w, x, y, z), body -> NED
-    kind: str = "attitude"
+    kind: Literal["attitude"] = "attitude"
 
 
 @dataclass(frozen=True)
 class VelocitySample:
     t: float
     velocity_ned: np.ndarray  # m/s
-    kind: str = "velocity"
+    kind: Literal["velocity"] = "velocity"
 
 
 Sample = ImuSample | AttitudeSample | VelocitySample
@@ -99,39 +100,33 @@ class ImuModel:
     def __init__(self, cfg: SensorConfig, rng: np.random.Generator) -> None:
         self.cfg = cfg
         self.rng = rng
-        # the biases as floats (the sample runs at the IMU rate; numpy on 3-vectors is slower than floats)
-        self._bg = (cfg.gyro_bias_sigma * rng.standard_normal(3)).tolist()
-        self._ba = (cfg.accel_bias_sigma * rng.standard_normal(3)).tolist()
-        self._sg = cfg.gyro_noise_density * math.sqrt(cfg.imu_rate)
+        self._bg = cfg.gyro_bias_sigma * rng.standard_normal(3)  # turn-on biases
+        self._ba = cfg.accel_bias_sigma * rng.standard_normal(3)
+        self._sg = cfg.gyro_noise_density * math.sqrt(cfg.imu_rate)  # per-sample white noise sigmas
         self._sa = cfg.accel_noise_density * math.sqrt(cfg.imu_rate)
         self._t: float | None = None
 
     @property
     def gyro_bias(self) -> np.ndarray:
-        return np.array(self._bg)
+        return self._bg.copy()
 
     @property
     def accel_bias(self) -> np.ndarray:
-        return np.array(self._ba)
+        return self._ba.copy()
 
     def sample(self, t: float, omega: np.ndarray, specific_force: np.ndarray) -> ImuSample:
         # one draw for the bias walks and the white noise: the same numbers as a draw of 3 for each
         walk = self._t is not None and t > self._t
-        n = self.rng.standard_normal(12 if walk else 6).tolist()
-        bg, ba = self._bg, self._ba
-        if walk:  # b += sigma_w sqrt(dt) xi
+        n = self.rng.standard_normal(12 if walk else 6)
+        if self._t is not None and walk:  # b += sigma_w sqrt(dt) xi
             sq = math.sqrt(t - self._t)
-            kg, ka = self.cfg.gyro_bias_random_walk * sq, self.cfg.accel_bias_random_walk * sq
-            bg = self._bg = [bg[0] + kg * n[0], bg[1] + kg * n[1], bg[2] + kg * n[2]]
-            ba = self._ba = [ba[0] + ka * n[3], ba[1] + ka * n[4], ba[2] + ka * n[5]]
+            self._bg = self._bg + self.cfg.gyro_bias_random_walk * sq * n[0:3]
+            self._ba = self._ba + self.cfg.accel_bias_random_walk * sq * n[3:6]
             n = n[6:]
         self._t = t
-        w1, w2, w3 = omega.tolist()
-        f1, f2, f3 = specific_force.tolist()
-        sg, sa = self._sg, self._sa
-        gyro = [w1 + bg[0] + sg * n[0], w2 + bg[1] + sg * n[1], w3 + bg[2] + sg * n[2]]  # Omega + b_g + n_g
-        accel = [f1 + ba[0] + sa * n[3], f2 + ba[1] + sa * n[4], f3 + ba[2] + sa * n[5]]  # a + b_a + n_a
-        return ImuSample(t, np.array(gyro), np.array(accel))
+        gyro = omega + self._bg + self._sg * n[0:3]  # Omega + b_g + n_g
+        accel = specific_force + self._ba + self._sa * n[3:6]  # a + b_a + n_a
+        return ImuSample(t, gyro, accel)
 
 
 def noisy_attitude(q: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:

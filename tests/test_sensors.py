@@ -10,7 +10,7 @@ import pytest
 from estimator.models import attitude_residual
 from offboard.core.config import ConfigError, Fields
 from offboard.core.geometry import euler_to_quat
-from sim_bridge.sensors import ImuModel, SensorConfig, SensorSuite, noisy_attitude
+from sim_bridge.sensors import ImuModel, Sample, SensorConfig, SensorSuite, VelocitySample, noisy_attitude
 
 Q0 = euler_to_quat(0.1, -0.2, 0.7)
 OMEGA = np.array([0.1, -0.2, 0.3])
@@ -18,7 +18,7 @@ V_NED = np.array([0.5, -0.1, 0.2])
 F_BODY = np.array([0.0, 0.0, -10.0])
 
 
-def _stream(cfg: SensorConfig, seed: int, n: int = 500, rate: float = 250.0) -> list:
+def _stream(cfg: SensorConfig, seed: int, n: int = 500, rate: float = 250.0) -> list[Sample]:
     suite = SensorSuite(cfg, np.random.default_rng(seed))
     out = []
     for i in range(n):
@@ -26,7 +26,7 @@ def _stream(cfg: SensorConfig, seed: int, n: int = 500, rate: float = 250.0) -> 
     return out
 
 
-def _flat(samples: list) -> np.ndarray:
+def _flat(samples: list[Sample]) -> np.ndarray:
     parts = []
     for s in samples:
         parts.append([s.t])
@@ -36,7 +36,7 @@ def _flat(samples: list) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def test_defaults_are_the_datasheet_figures():
+def test_defaults_are_the_datasheet_figures() -> None:
     c = SensorConfig()
     assert c.gyro_noise_density == pytest.approx(0.014 * math.pi / 180.0)  # BMI088 0.014 deg/s/sqrt(Hz)
     assert c.accel_noise_density == pytest.approx(175e-6 * 9.80665)  # BMI088 175 ug/sqrt(Hz)
@@ -44,7 +44,7 @@ def test_defaults_are_the_datasheet_figures():
     assert c.attitude_noise == pytest.approx(math.radians(0.5))
 
 
-def test_from_fields_reads_validates_and_refuses_unknown_keys():
+def test_from_fields_reads_validates_and_refuses_unknown_keys() -> None:
     c = SensorConfig.from_fields(Fields({"imu_rate": 500.0, "velocity_latency": 0.05}, "sensors"))
     assert c.imu_rate == 500.0 and c.velocity_latency == 0.05 and c.attitude_rate == SensorConfig().attitude_rate
     with pytest.raises(ConfigError, match="imu_rate"):
@@ -57,7 +57,7 @@ def test_from_fields_reads_validates_and_refuses_unknown_keys():
         SensorConfig.from_fields(Fields({"imu_rat": 250.0}, "sensors"))
 
 
-def test_deterministic_per_seed_and_different_across_seeds():
+def test_deterministic_per_seed_and_different_across_seeds() -> None:
     a = _flat(_stream(SensorConfig(), 7))
     b = _flat(_stream(SensorConfig(), 7))
     c = _flat(_stream(SensorConfig(), 8))
@@ -65,7 +65,7 @@ def test_deterministic_per_seed_and_different_across_seeds():
     assert a.shape == c.shape and not np.allclose(a, c)
 
 
-def test_imu_white_noise_matches_density():
+def test_imu_white_noise_matches_density() -> None:
     cfg = SensorConfig(gyro_bias_sigma=0.0, accel_bias_sigma=0.0, gyro_bias_random_walk=0.0, accel_bias_random_walk=0.0)
     imu = ImuModel(cfg, np.random.default_rng(1))
     n = 20000
@@ -83,7 +83,7 @@ def test_imu_white_noise_matches_density():
     assert abs(np.corrcoef(g[:-1, 0], g[1:, 0])[0, 1]) < 0.03
 
 
-def test_imu_bias_turn_on_spread_and_random_walk_growth():
+def test_imu_bias_turn_on_spread_and_random_walk_growth() -> None:
     cfg = SensorConfig(gyro_noise_density=0.0, accel_noise_density=0.0)
     rng = np.random.default_rng(2)
     imus = [ImuModel(cfg, rng) for _ in range(1000)]
@@ -104,20 +104,20 @@ def test_imu_bias_turn_on_spread_and_random_walk_growth():
     np.testing.assert_allclose(s.gyro, OMEGA + imus[0].gyro_bias, atol=1e-12)
 
 
-def test_attitude_noise_is_white_unit_and_of_the_stated_size():
+def test_attitude_noise_is_white_unit_and_of_the_stated_size() -> None:
     rng = np.random.default_rng(3)
     sigma = math.radians(0.5)
-    errs = []
+    residuals = []
     for _ in range(5000):
         q = noisy_attitude(Q0, sigma, rng)
         assert abs(np.linalg.norm(q) - 1.0) < 1e-12 and q[0] >= 0.0
-        errs.append(attitude_residual(Q0, q))
-    errs = np.array(errs)
+        residuals.append(attitude_residual(Q0, q))
+    errs = np.array(residuals)
     np.testing.assert_allclose(errs.std(axis=0), sigma, rtol=0.05)
     assert np.all(np.abs(errs.mean(axis=0)) < 4.0 * sigma / math.sqrt(len(errs)))
 
 
-def test_rates_latency_and_stamps():
+def test_rates_latency_and_stamps() -> None:
     cfg = SensorConfig()
     suite = SensorSuite(cfg, np.random.default_rng(4))
     arrivals = []  # (arrival time, sample)
@@ -135,29 +135,32 @@ def test_rates_latency_and_stamps():
         assert np.all(lags >= latency - 1e-9) and np.all(lags < latency + 1.0 / rate + 1e-9), kind
         stamps = np.array([s.t for _, s in kinds[kind]])
         assert np.all(np.diff(stamps) > 0.0)
-    vel = np.array([s.velocity_ned for _, s in kinds["velocity"]]) - V_NED
+    vel = np.array([s.velocity_ned for _, s in kinds["velocity"] if isinstance(s, VelocitySample)]) - V_NED
+    assert len(vel) == len(kinds["velocity"])
     assert 0.5 * cfg.velocity_noise < vel.std() < 1.5 * cfg.velocity_noise
 
 
-def test_disabled_sources_produce_nothing():
+def test_disabled_sources_produce_nothing() -> None:
     samples = _stream(SensorConfig(attitude_rate=0.0, velocity_rate=0.0), 5, n=100)
     assert samples and all(s.kind == "imu" for s in samples)
 
 
-def test_imu_float_path_is_the_numpy_formulas():
-    """ImuModel.sample (floats) against the model written with numpy on 3-vectors, the same draws: equal bits."""
+def test_imu_samples_are_rate_plus_bias_plus_noise_from_one_draw_per_sample() -> None:
+    """ImuModel.sample against the model restated from the same generator: one draw per sample (6, or 12 with the
+    bias walks first), ``Omega + b_g + n_g`` and ``a + b_a + n_a``."""
     cfg = SensorConfig()
     imu, rng = ImuModel(cfg, np.random.default_rng(5)), np.random.default_rng(5)
     bg, ba = cfg.gyro_bias_sigma * rng.standard_normal(3), cfg.accel_bias_sigma * rng.standard_normal(3)
     sg, sa = cfg.gyro_noise_density * math.sqrt(cfg.imu_rate), cfg.accel_noise_density * math.sqrt(cfg.imu_rate)
-    inputs, t_last = np.random.default_rng(6), None
+    inputs = np.random.default_rng(6)
+    t_last: float | None = None
     for k in range(50):
         t = 0.004 * (k // 2 * 2)  # each time twice: no walk the second time
         omega, force = inputs.normal(size=3), inputs.normal(size=3)
         sample = imu.sample(t, omega, force)
         walk = t_last is not None and t > t_last
         n = rng.standard_normal(12 if walk else 6)
-        if walk:
+        if t_last is not None and walk:
             sq = math.sqrt(t - t_last)
             bg = bg + cfg.gyro_bias_random_walk * sq * n[0:3]
             ba = ba + cfg.accel_bias_random_walk * sq * n[3:6]

@@ -8,7 +8,7 @@ from offboard.core.vehicle import PlantState
 from sim_bridge.mavlink_sim import _velocity_ned
 
 
-def test_float_velocity_ned_is_the_plant_states():
+def test_float_velocity_ned_is_the_plant_states() -> None:
     """The float ``R(q) V`` of the ground truth and the sensor models against ``PlantState.velocity_ned``."""
     rng = np.random.default_rng(11)
     for _ in range(200):
