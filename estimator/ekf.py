@@ -49,12 +49,11 @@ from estimator.models import (
     ImuReading,
     NominalState,
     attitude_residual,
-    error_transition,
     held_imu_at_rest,
     inject,
     innovation_nis,
     output_jacobian,
-    propagate_nominal,
+    predict,
     reset_covariance,
     velocity_body_jacobian,
     velocity_body_predict,
@@ -300,12 +299,13 @@ class ErrorStateEkf:
 
     # -- propagation --------------------------------------------------------------------------------
     def _propagated(self, x: NominalState, p: np.ndarray, pred: _Prediction) -> tuple[NominalState, np.ndarray]:
-        """The nominal step (:func:`estimator.models.propagate_nominal`) and filterpy's ``P <- F P F^T + Q`` of
-        the zero error state, with ``F`` at the estimate before the step."""
+        """The nominal step and its ``F`` (:func:`estimator.models.predict`), and filterpy's ``P <- F P F^T + Q`` of
+        the zero error state."""
+        x_next, f_mat = predict(x, pred.imu, pred.dt, self._gravity)
         kf = self.kf
         kf.P = p
-        kf.predict(F=error_transition(x, pred.imu, pred.dt), Q=self._process_noise(pred.dt, pred.gap))
-        return propagate_nominal(x, pred.imu, pred.dt, self._gravity), kf.P
+        kf.predict(F=f_mat, Q=self._process_noise(pred.dt, pred.gap))
+        return x_next, kf.P
 
     def _predict(self, pred: _Prediction) -> None:
         """Propagate the filter's state over one predict."""

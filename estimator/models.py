@@ -16,8 +16,8 @@ specific force ``f = accel_mean - b_a`` (the filter averages the two IMU samples
 
     R+ = R Exp(w dt),   v+ = v + (R Exp(w dt / 2) f + g e3) dt,   b+ = b.
 
-:func:`error_transition` is the *exact* Jacobian of that map with respect to the error state (checked
-against finite differences in ``tests/test_ekf.py``). The paper (Remark 3.1) leaves the filter to the reader:
+:func:`predict` gives that map and its *exact* Jacobian with respect to the error state (checked against
+finite differences in ``tests/test_ekf.py``). The paper (Remark 3.1) leaves the filter to the reader:
 the equations here are the standard error-state filter's, not numbered in it. No I/O, no clock.
 """
 
@@ -81,37 +81,34 @@ def quat_times_exp(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
 # -- process model --------------------------------------------------------------------------------
 
 
-def propagate_nominal(x: NominalState, imu: ImuReading, dt: float, gravity: float) -> NominalState:
-    """``x+`` after ``dt`` with mean IMU readings ``imu``: ``R+ = R Exp(w dt)``, ``v+ = v + (R Exp(w dt / 2) f +
-    g e3) dt``, biases unchanged."""
-    w = imu.gyro - x.b_g
-    f = imu.accel - x.b_a
-    v_next = x.v + dt * (quat_to_rot(x.q) @ (so3_exp(0.5 * dt * w) @ f)) + (dt * gravity) * E3
-    return NominalState(quat_times_exp(x.q, dt * w), v_next, x.b_g, x.b_a)
+def predict(x: NominalState, imu: ImuReading, dt: float, gravity: float) -> tuple[NominalState, np.ndarray]:
+    """``(x+, F)``: the nominal state after ``dt`` with the mean IMU readings ``imu``, and the exact Jacobian
+    ``F = d dx+ / d dx`` of that map at the estimate ``x``.
 
+    With ``R = R_hat`` at the start of the step, ``w`` and ``f`` the bias-corrected mean rate and specific force
+    and ``M = Exp(w dt / 2)``:
 
-def error_transition(x: NominalState, imu: ImuReading, dt: float) -> np.ndarray:
-    """Exact Jacobian ``F = d dx+ / d dx`` of :func:`propagate_nominal` at the estimate ``x``.
+        R+ = R Exp(w dt),   v+ = v + (R M f + g e3) dt,   b+ = b,
 
-    With ``R = R_hat`` at the start of the step, ``w`` and ``f`` the bias-corrected mean rate and specific
-    force and ``M = Exp(w dt / 2)``, the non-identity blocks are
+    and the non-identity blocks of ``F`` are
 
         dtheta+ = Exp(-w dt) dtheta - dt J_r(w dt) db_g
         dv+     = dv - dt R (M f)^ dtheta + (dt^2 / 2) R M f^ J_r(w dt / 2) db_g - dt R M db_a
     """
     w = imu.gyro - x.b_g
     f = imu.accel - x.b_a
-    r = quat_to_rot(x.q)
     phi = dt * w
     m = so3_exp(0.5 * phi)
+    r = quat_to_rot(x.q)
     rm = r @ m
+    x_next = NominalState(quat_times_exp(x.q, phi), x.v + dt * (rm @ f) + (dt * gravity) * E3, x.b_g, x.b_a)
     f_big = np.eye(N_ERR)
     f_big[0:3, 0:3] = so3_exp(phi).T
     f_big[0:3, 6:9] = -dt * right_jacobian(phi)
     f_big[3:6, 0:3] = -dt * (r @ skew(m @ f))
     f_big[3:6, 6:9] = (0.5 * dt * dt) * (rm @ skew(f) @ right_jacobian(0.5 * phi))
     f_big[3:6, 9:12] = -dt * rm
-    return f_big
+    return x_next, f_big
 
 
 def held_imu_at_rest(x: NominalState, gravity: float) -> ImuReading:

@@ -18,11 +18,10 @@ from estimator.models import (
     ImuReading,
     NominalState,
     attitude_residual,
-    error_transition,
     inject,
     innovation_nis,
     output_jacobian,
-    propagate_nominal,
+    predict,
     quat_times_exp,
     reset_covariance,
     reset_jacobian,
@@ -66,11 +65,10 @@ def _random_state(rng: np.random.Generator, rate_scale: float = 1.0) -> tuple[No
 def test_process_jacobian_matches_central_differences(rate_scale: float, dt: float) -> None:
     rng = np.random.default_rng(int(rate_scale * 10) + 1)
     x, imu = _random_state(rng, rate_scale)
-    f_an = error_transition(x, imu, dt)
+    f_an = predict(x, imu, dt, G)[1]
 
     def prop(dx: np.ndarray) -> NominalState:
-        xp = inject(x, dx)
-        return propagate_nominal(xp, imu, dt, G)
+        return predict(inject(x, dx), imu, dt, G)[0]
 
     ref = prop(np.zeros(12))
     eps = 1e-6
@@ -80,6 +78,13 @@ def test_process_jacobian_matches_central_differences(rate_scale: float, dt: flo
         d[i] = eps
         f_num[:, i] = (state_error(prop(d), ref) - state_error(prop(-d), ref)) / (2 * eps)
     np.testing.assert_allclose(f_an, f_num, atol=1e-8)
+    # and the map itself: R+ = R Exp(w dt), v+ = v + (R Exp(w dt / 2) f + g e3) dt, biases held
+    w, f = imu.gyro - x.b_g, imu.accel - x.b_a
+    x_next = predict(x, imu, dt, G)[0]
+    np.testing.assert_allclose(quat_to_rot(x_next.q), quat_to_rot(x.q) @ so3_exp(dt * w), atol=1e-12)
+    v_next = x.v + dt * (quat_to_rot(x.q) @ so3_exp(0.5 * dt * w) @ f + G * np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(x_next.v, v_next, atol=1e-12)
+    np.testing.assert_array_equal(np.concatenate((x_next.b_g, x_next.b_a)), np.concatenate((x.b_g, x.b_a)))
 
 
 def test_measurement_jacobians_match_central_differences() -> None:

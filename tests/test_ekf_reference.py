@@ -9,8 +9,11 @@ tolerance; and its replay shortcuts against the plain runs they save, bit for bi
 
 Floats are compared within ``REL_TOL`` of each component's largest magnitude over the recording (a component:
 one entry of a vector or matrix output, through time): the BLAS kernels and the order of a sum's terms change
-the last bits, a changed equation changes far more. Counters, gating decisions, ``degraded`` and ``missing`` are
-compared exactly. When the filter's behaviour is meant to change, re-record (and say so in the commit)::
+the last bits - the filter written with its products in another order stays within about 1e-12 of scale (its
+output covariance moves most) - while a changed equation or parameter changes far more (1 % more gyro noise
+density: :func:`test_the_comparison_fails_on_a_changed_filter`). Counters, gating decisions, ``degraded`` and
+``missing`` are compared exactly. When the filter's behaviour is meant to change, re-record (and say so in the
+commit)::
 
     PYTHONPATH=$PWD python3 -c "from tests.test_ekf_reference import record_reference; record_reference()"
 """

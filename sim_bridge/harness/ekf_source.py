@@ -97,8 +97,8 @@ class EkfStateSource:
         return self.last
 
     def estimate(self, truth: PlantState, applied_thrust: float) -> StateEstimate:
-        """Same as :meth:`update` (the ``sim_bridge.harness.inprocess.StateSource`` protocol's name). The result has
-        the fields of ``offboard.core.control.StateInput`` (``t, rotation, velocity, omega``) first."""
+        """Same as :meth:`update` (the ``sim_bridge.harness.inprocess.StateSource`` protocol's name); a
+        :class:`StateEstimate` is an ``offboard.core.control.StateInput``."""
         return self.update(truth, applied_thrust)
 
     @property
