@@ -656,7 +656,7 @@ class Vehicle:
             i2 = min(max(i2 + e2 * dt, -0.5), 0.5)
             i3 = min(max(i3 + e3 * dt, -0.5), 0.5)
             self._rate_integ = [i1, i2, i3]
-        ix, iy, iz = self.plant._inertia  # diagonal (the plant refuses any other)
+        ix, iy, iz = np.diag(self.plant.params.inertia).tolist()  # diagonal (the plant refuses any other)
         return (
             ix * (kp_rp * e1 + ki_rp * i1) + (w2 * (iz * w3) - w3 * (iy * w2)),
             iy * (kp_rp * e2 + ki_rp * i2) + (w3 * (ix * w1) - w1 * (iz * w3)),
@@ -805,7 +805,7 @@ class Vehicle:
                 self._specific_force = self._measured_specific_force()
                 self._draw_imu_noise()
                 return
-        self.state = self.plant.step_wrench(self.state, dt, self.thrust, self._torque)  # the achieved wrench
+        self.state = self.plant.step_wrench(self.state, dt, self.thrust, np.array(self._torque))  # the achieved wrench
         self.t = self.state.time
         if self.armed and not self.have_taken_off and self.state.position[2] < self.config.ground_z - 0.05:
             self.have_taken_off = True
