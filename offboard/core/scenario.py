@@ -20,7 +20,7 @@ from offboard.core.geometry import euler_to_quat, euler_to_rot
 from offboard.core.vehicle import Perturbations, PlantState, VehicleParams
 
 OTHER_TABLES = ("camera", "stripes", "sensors", "estimator", "link", "app", "failsafe",
-                "sim_vehicle", "sim_link", "sim_failsafe", "sim_params")
+                "sim_vehicle", "sim_link", "sim_failsafe", "sim_params", "rates_gains")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,282 @@
+"""The rates-level IBVS law: the backstepping of Section III stopped where body rates and thrust enter.
+
+When the vehicle takes body rates and a collective thrust (SET_ATTITUDE_TARGET), the force ``F`` of (5)
+has the world-frame rate ``D(F) = -dT/dt bold_F - T Omega x bold_F`` (docs/paper-notes.md, note 3), which
+``(dT/dt, Omega_1, Omega_2)`` assign directly. The law is then the delta3 step of the paper's design:
+the virtual assignments of ``D(F) x U`` and ``U^T D(F)`` that the paper's delta4 and eta4 track
+(between (29) and (30)) are realised exactly, solved for ``(dT/dt, pi_F Omega)``, and ``F^T Omega`` serves
+the yaw task at its first stage ((53) with ``sigma2 = 0``). Derivation, Lyapunov function, inner-loop
+margin and the gains: docs/paper-notes.md, note 12.
+
+Pure: :func:`rates_law` is a function of the features, the state estimate ``(R, V, Omega)`` and the
+thrust ``T`` the law integrates (a first-order dynamic extension ``dT/dt = thrust_rate``);
+:class:`RatesController` owns ``T`` for sampled use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from offboard.core.config import ConfigError, Fields
+from offboard.core.control import (
+    E3,
+    THRUST_AXIS,
+    YAW_REFERENCE,
+    ControlTarget,
+    HoldGains,
+    ModelParams,
+    StateInput,
+    Y,
+    thrust_force,
+)
+from offboard.core.features import FeaturesLost, LineFeatures, delta1, q1
+from offboard.core.geometry import cross
+from offboard.core.scenario import Scenario
+
+# -- gains and the Lyapunov condition ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RatesGains:
+    """The ``[rates_gains]`` table: the gains of (24), (27), (30) and (53) for the rates-level law."""
+
+    k1: float  # kg m/s, (24)
+    k2: float  # 1/m, (27)
+    k3: float  # kg/s, (30)
+    l2: float  # 1/s, (27)
+    l3: float  # 1/s, (30)
+    c1: float  # 1/s, (53)
+    lambda_min: float  # 1/m, (17): the region the Lyapunov condition is checked on
+    lambda_max: float  # 1/m, (17)
+
+    @classmethod
+    def from_fields(cls, f: Fields) -> RatesGains:
+        values = {name: f.float(name, gt=0.0) for name in ("k1", "k2", "k3", "l2", "l3", "c1")}
+        lam_min = f.float("lambda_min", gt=0.0)
+        lam_max = f.float("lambda_max", gt=lam_min)
+        f.done()
+        gains = cls(**values, lambda_min=lam_min, lambda_max=lam_max)
+        problem = rates_lyapunov_violation(gains)
+        if problem:
+            raise f.section_error(problem)
+        return gains
+
+    @property
+    def force_rate_gain(self) -> float:
+        """``k1^2 k2 (k1 k2 + k3) / m^2`` times ``m^2``: the paper's assignment of ``D(F) x U``, (30)."""
+        return self.k1**2 * self.k2 * (self.k1 * self.k2 + self.k3)
+
+
+def rates_gains(sc: Scenario) -> RatesGains:
+    """The scenario's ``[rates_gains]`` table, validated (errors name the file and field)."""
+    if "rates_gains" not in sc.raw:
+        raise ConfigError(f"{sc.path}: missing section rates_gains (the rates-level law's gains)")
+    return RatesGains.from_fields(Fields(sc.raw["rates_gains"], "rates_gains", f"{sc.path}: "))
+
+
+def sigma3_block(gains: RatesGains, lam: float) -> np.ndarray:
+    """The 3x3 block of Sigma_3 for one eigenvalue ``lam`` of Q (note 12): ``-m dL3/dt = X'Sigma_3 X``
+    with ``X = (delta1, delta2, delta3, eta2, eta3)`` when the rates are realised."""
+    k1, k2, k3 = gains.k1, gains.k2, gains.k3
+    s13 = -k1 * lam / 2.0
+    return np.array([[k1 * lam, 0.0, s13], [0.0, k1 * (k2 - lam), s13], [s13, s13, k3]])
+
+
+def sigma3_matrix(gains: RatesGains, Q: np.ndarray, mass: float) -> np.ndarray:
+    """The full 11x11 Sigma_3 for ``X = (delta1, delta2, delta3, eta2, eta3)`` (note 12)."""
+    k1, k2, k3 = gains.k1, gains.k2, gains.k3
+    eye, zero = np.eye(3), np.zeros((3, 3))
+    s13 = -k1 * Q / 2.0
+    s = np.zeros((11, 11))
+    s[:9, :9] = np.block([[k1 * Q, zero, s13], [zero, k1 * (k2 * eye - Q), s13], [s13, s13, k3 * eye]])
+    s[9:, 9:] = np.diag([mass * gains.l2, mass * gains.l3])
+    return s
+
+
+def rates_lyapunov_violation(gains: RatesGains) -> str | None:
+    """Why Sigma_3 fails to be positive definite on ``lambda_min <= lambda(Q) <= lambda_max``, or None.
+
+    The block is affine in ``lam``, so checking both ends is exact (the argument of note 5).
+    """
+    if gains.k2 <= gains.lambda_max:
+        return f"k2 = {gains.k2} must exceed lambda_max = {gains.lambda_max} (27)"
+    for lam in (gains.lambda_min, gains.lambda_max):
+        eig = float(np.linalg.eigvalsh(sigma3_block(gains, lam)).min())
+        if eig <= 0.0:
+            return (
+                f"Sigma_3 is not positive definite at lambda(Q) = {lam}: smallest eigenvalue {eig:.4g} with "
+                f"k1={gains.k1}, k2={gains.k2}, k3={gains.k3} (raise k3 or lower k1, docs/paper-notes.md note 12)"
+            )
+    return None
+
+
+def rate_loop_margin(gains: RatesGains, lam: float, mass: float) -> float:
+    """The largest time constant ``tau_r`` of a first-order rate loop for which the law, linearised about
+    steady flight, stays stable in the channel whose eigenvalue of Q is ``lam`` (note 12, Routh on
+    ``tau_r s^4 + s^3 + a s^2 + b s + c``): ``tau_r < (m / k2) (1 / k1 - lam / (k1 k2 + k3))``."""
+    return (mass / gains.k2) * (1.0 / gains.k1 - lam / (gains.k1 * gains.k2 + gains.k3))
+
+
+# -- the law ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RatesErrors:
+    """The errors of the rates-level design: (11), (24), (28) and (18), (29)."""
+
+    delta1: np.ndarray
+    delta2: np.ndarray
+    delta3: np.ndarray
+    eta2: float
+    eta3: float
+
+    @property
+    def lyapunov(self) -> float:
+        """``L3 = S_{1,2} + S_3``, (25) and (32) (note 12)."""
+        d = (self.delta1, self.delta2, self.delta3)
+        return 0.5 * (sum(float(x @ x) for x in d) + self.eta2**2 + self.eta3**2)
+
+    def stacked(self) -> np.ndarray:
+        """``X = (delta1, delta2, delta3, eta2, eta3)``."""
+        return np.concatenate((self.delta1, self.delta2, self.delta3, [self.eta2, self.eta3]))
+
+
+def rates_errors(
+    d1: np.ndarray,
+    U: np.ndarray,
+    rotation: np.ndarray,
+    velocity: np.ndarray,
+    thrust: float,
+    gains: RatesGains,
+    target: ControlTarget,
+    p: ModelParams,
+) -> RatesErrors:
+    """(24), (28), (18), (29) behind the image error ``delta1`` (11), from ``(R, V, T)``.
+
+    The same first stages as ``control.primary_errors``, which also forms delta4 and eta4 from
+    ``(Omega, dT/dt)`` with the torque design's gains; here they are read with :class:`RatesGains`.
+    """
+    k1, k2, l2, m = gains.k1, gains.k2, gains.l2, p.mass
+    force = thrust_force(thrust, rotation, p)  # (5)
+    delta2 = (m / k1) * cross(velocity, U) - d1  # (24)
+    delta3 = (m / (k1**2 * k2)) * cross(force, U) + delta2  # (28)
+    eta2 = m * (float(U @ velocity) - target.v_d)  # (18)
+    eta3 = float(force @ U) / l2 + eta2  # (29)
+    return RatesErrors(d1, delta2, delta3, eta2, eta3)
+
+
+def force_rate_demand(e: RatesErrors, U: np.ndarray, gains: RatesGains, mass: float) -> np.ndarray:
+    """The stabilising function of the delta3 step: ``D(F)^v``, the world-frame rate of F (in the body)
+    with ``D(F) x U = -k1^2 k2 (k1 k2 + k3) / m^2 delta3`` and ``U^T D(F) = -l2 (l2 + l3) eta3``
+    (the virtual assignments before (30), note 4's l2 factor; note 12). delta3 is orthogonal to U, so
+    ``a = U (U^T a) + U x (a x U)`` gives it in one line."""
+    across = -(gains.force_rate_gain / mass**2) * cross(U, e.delta3)
+    return across - gains.l2 * (gains.l2 + gains.l3) * e.eta3 * U
+
+
+@dataclass(frozen=True)
+class RatesTerms:
+    """The law's intermediate terms at one evaluation (records, figures and tests read them)."""
+
+    errors: RatesErrors
+    sigma1: np.ndarray  # the yaw task's error (48)
+    force_rate: np.ndarray  # D(F)^v, body, N/s (note 12)
+
+
+@dataclass(frozen=True)
+class RatesOutput:
+    """What the rates-level law asks of the vehicle: body rates and thrust, as SET_ATTITUDE_TARGET takes
+    them (the app normalises the thrust with the hover throttle, ``setpoints.normalized_thrust``)."""
+
+    t: float  # s, the state's time
+    thrust: float  # T, N: the collective thrust to command now
+    thrust_rate: float  # dT/dt, N/s: the law's input to its first-order extension of T
+    rates: np.ndarray  # Omega_sp, body FRD, rad/s
+    status: str  # "servo" (the law) or "hold" (level hover, features lost)
+    law: RatesTerms | None = None  # None for the hold
+
+
+def rates_law(
+    features: LineFeatures,
+    rotation: np.ndarray,
+    velocity: np.ndarray,
+    thrust: float,
+    gains: RatesGains,
+    target: ControlTarget,
+    p: ModelParams,
+) -> RatesOutput:
+    """Body rates and thrust rate for the current measurements, and the thrust ``T`` (note 12).
+
+    ``D(F) = -dT/dt F - T Omega x F`` (note 3) is solved for the demand ``D(F)^v``: along the thrust
+    axis ``dT/dt = -F^T D(F)^v``, across it ``pi_F Omega = -F x D(F)^v / T``; the yaw rate is the yaw
+    task's virtual input, ``F^T Omega = -c1 Y^T sigma1`` ((53) with ``sigma2 = 0``). The measured
+    body rate is not an input: the rates are the law's output.
+    """
+    if thrust <= 1e-6:
+        raise ValueError(f"thrust T = {thrust} <= 0: the rates-level law needs T > 0 (note 12)")
+    F, U = THRUST_AXIS, features.U
+    q_star_body = rotation.T @ target.goal(features.t)  # q* is fixed in the world (Section II)
+    d1 = delta1(q_star_body, features.h)  # (10)-(11)
+    e = rates_errors(d1, U, rotation, velocity, thrust, gains, target, p)
+    demand = force_rate_demand(e, U, gains, p.mass)
+    thrust_rate = -float(F @ demand)  # F^T D(F) = -dT/dt (note 3)
+    sigma1 = U - YAW_REFERENCE  # (48), q2^0 ~ U
+    yaw_rate = -gains.c1 * float(Y @ sigma1)  # (53) with sigma2 = 0
+    rates = -cross(F, demand) / thrust + yaw_rate * F  # F x D(F) = -T pi_F Omega (note 3)
+    return RatesOutput(features.t, thrust, thrust_rate, rates, "servo", RatesTerms(e, sigma1, demand))
+
+
+# -- sampled controller --------------------------------------------------------------------------
+
+
+@dataclass
+class RatesController:
+    """Sampled use of :func:`rates_law`: owns the thrust ``T`` and its extension ``dT/dt = thrust_rate``.
+
+    ``update`` integrates ``T`` exactly under the previous ``dT/dt`` from the previous time stamp to
+    this one, then evaluates the law. Features older than ``feature_timeout``, or none yet, switch to a
+    level hover (body rates that level the airframe, T brought to the hover thrust) until they return.
+    """
+
+    gains: RatesGains
+    target: ControlTarget
+    model: ModelParams
+    feature_timeout: float = 0.5
+    hold: HoldGains = field(default_factory=HoldGains)
+
+    def __post_init__(self) -> None:
+        self.reset(self.model.mass * self.model.gravity)
+
+    def reset(self, thrust: float, t: float | None = None) -> None:
+        self.thrust = float(thrust)
+        self._thrust_rate = 0.0
+        self._t = t
+        self._features: LineFeatures | None = None
+
+    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> RatesOutput:
+        if self._t is not None:
+            dt = state.t - self._t
+            if dt < 0.0:
+                raise ValueError(f"time went backwards: {self._t} -> {state.t}")
+            self.thrust += self._thrust_rate * dt
+        self._t = state.t
+        if isinstance(features, LineFeatures):
+            self._features = features
+            if self.target.ramp_time > 0.0 and self.target.q_start_world is None:
+                self.target = self.target.started(features.t, state.rotation @ q1(features.h))
+        seen = self._features
+        if seen is not None and state.t - seen.t <= self.feature_timeout and self.thrust > 1e-6:
+            out = rates_law(seen, state.rotation, state.velocity, self.thrust, self.gains, self.target, self.model)
+            self._thrust_rate = out.thrust_rate
+            return replace(out, t=state.t)
+        rates, self._thrust_rate = self._hold(state)
+        return RatesOutput(state.t, self.thrust, self._thrust_rate, rates, "hold")
+
+    def _hold(self, state: StateInput) -> tuple[np.ndarray, float]:
+        """Level the airframe by its rates and bring T to the hover thrust (no yaw or position control)."""
+        g_body = state.rotation.T @ E3  # world down, in the body
+        rates = (self.hold.attitude / self.hold.rate) * cross(E3, g_body)  # small-angle tilt error
+        hover = self.model.mass * self.model.gravity / max(float(g_body[2]), 0.5)
+        return rates, -self.hold.thrust * (self.thrust - hover)
