@@ -204,7 +204,7 @@ def closed_loop_jacobian(sc: Scenario, gains: RatesGains, time_constant: float, 
     """The Jacobian of the continuous rates-level closed loop behind a first-order rate loop (no rate
     limit) about steady flight along the goal line at ``v_d``, level, nose along the lines.
 
-    State ``(p_across, p_down, V, phi, Omega, T)`` (13): the position along the lines is left out (nothing
+    State ``(p_across, p_down, V, phi, Omega, T)`` (12): the position along the lines is left out (nothing
     depends on it), ``phi`` is the body-frame rotation vector of the attitude's deviation, ``dphi/dt =
     Omega`` to first order. Central differences of step ``eps``.
     """
