@@ -18,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runs without 
 
 from offboard.core.control import control_law
 from offboard.core.features import exact_features
+from offboard.core.rates_law import rates_gains, rates_law
 from offboard.core.scenario import load_scenario
 from sim_bridge.harness.inprocess import run_scenario
 from sim_bridge.plant import X4Plant
@@ -48,6 +49,9 @@ def main() -> None:
     print(f"exact features (2 lines):         {feats_us:7.2f} us")
     law = lambda: control_law(feats, r, state.velocity, state.omega, 6.0, 0.0, sc.gains, target, model)  # noqa: E731
     print(f"control law (41)-(42), (57):      {per_call_us(law, 2000):7.2f} us")
+    gains = rates_gains(sc)
+    rates = lambda: rates_law(feats, r, state.velocity, 6.0, gains, target, model)  # noqa: E731
+    print(f"rates-level law (note 12):        {per_call_us(rates, 2000):7.2f} us")
 
     for name in ("paper_ideal", "paper_perturbed", "paper_ideal_limited"):
         s = load_scenario(name)
