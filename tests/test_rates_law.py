@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from offboard.core.config import ConfigError, Fields
-from offboard.core.control import THRUST_AXIS, YAW_REFERENCE, StateInput, Y, thrust_force
+from offboard.core.control import THRUST_AXIS, YAW_REFERENCE, Y, thrust_force
+from offboard.core.estimate import VehicleState
 from offboard.core.features import FeaturesLost, exact_features, interaction_q
 from offboard.core.geometry import cross, euler_to_quat, projector, quat_to_rot, skew
 from offboard.core.rates_law import (
@@ -244,14 +245,14 @@ def test_controller_integrates_thrust_and_holds_level_when_features_are_lost(
     model = scenario.model()
     ctl = RatesController(gains, scenario.control_target(), model)
     s = scenario.initial
-    state = StateInput(0.0, s.rotation, s.velocity, s.omega)
+    state = VehicleState(0.0, s.rotation, s.velocity, s.omega)
     out = ctl.update(state, exact_features(scenario.lines, s.position, s.rotation, 0.0))
     assert out.status == "servo"
-    later = ctl.update(StateInput(0.01, s.rotation, s.velocity, s.omega), None)
+    later = ctl.update(VehicleState(0.01, s.rotation, s.velocity, s.omega), None)
     assert later.thrust == pytest.approx(out.thrust + 0.01 * out.thrust_rate)
     tilted = quat_to_rot(euler_to_quat(0.1, 0.0, 0.0))
-    lost = ctl.update(StateInput(1.0, tilted, s.velocity, s.omega), FeaturesLost(1.0, "dark"))
+    lost = ctl.update(VehicleState(1.0, tilted, s.velocity, s.omega), FeaturesLost(1.0, "dark"))
     assert lost.status == "hold" and lost.law is None
     assert lost.rates[0] < 0.0  # rolled right: roll back left
     with pytest.raises(ValueError, match="time went backwards"):
-        ctl.update(StateInput(0.5, s.rotation, s.velocity, s.omega), None)
+        ctl.update(VehicleState(0.5, s.rotation, s.velocity, s.omega), None)

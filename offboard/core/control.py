@@ -184,6 +184,29 @@ def thrust_force_rate(thrust: float, thrust_rate: float, omega: np.ndarray) -> n
     return -thrust_rate * THRUST_AXIS - thrust * cross(omega, THRUST_AXIS)
 
 
+def thrust_vector_errors(
+    delta1: np.ndarray,
+    U: np.ndarray,
+    rotation: np.ndarray,
+    velocity: np.ndarray,
+    thrust: float,
+    k1: float,
+    k2: float,
+    l2: float,
+    target: ControlTarget,
+    p: ModelParams,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """``(delta2, delta3, eta2, eta3)``: the backstepping errors up to the thrust vector, (24), (28), (18),
+    (29), behind the image error ``delta1`` (11). Shared by the torque design and the rates design (note 12)."""
+    m = p.mass
+    force = thrust_force(thrust, rotation, p)  # (5)
+    delta2 = (m / k1) * cross(velocity, U) - delta1  # (24)
+    delta3 = (m / (k1**2 * k2)) * cross(force, U) + delta2  # (28)
+    eta2 = m * (float(U @ velocity) - target.v_d)  # (18)
+    eta3 = float(force @ U) / l2 + eta2  # (29)
+    return delta2, delta3, eta2, eta3
+
+
 def primary_errors(
     delta1: np.ndarray,
     U: np.ndarray,
@@ -199,13 +222,9 @@ def primary_errors(
     """The backstepping errors (18), (24), (28)-(31) behind the image error ``delta1`` (11)."""
     k1, k2, k3, l2, l3 = gains.k1, gains.k2, gains.k3, gains.l2, gains.l3
     m = p.mass
-    force = thrust_force(thrust, rotation, p)
+    delta2, delta3, eta2, eta3 = thrust_vector_errors(delta1, U, rotation, velocity, thrust, k1, k2, l2, target, p)
     force_rate = thrust_force_rate(thrust, thrust_rate, omega)
-    delta2 = (m / k1) * cross(velocity, U) - delta1  # (24)
-    delta3 = (m / (k1**2 * k2)) * cross(force, U) + delta2  # (28)
     delta4 = (m**2 / (k1**2 * k2 * (k1 * k2 + k3))) * cross(force_rate, U) + delta3  # (31)
-    eta2 = m * (float(U @ velocity) - target.v_d)  # (18)
-    eta3 = float(force @ U) / l2 + eta2  # (29)
     eta4 = float(U @ force_rate) / (l2 * (l2 + l3)) + eta3  # (31), corrected l2 factor (note 4)
     return PrimaryErrors(delta1, delta2, delta3, delta4, eta2, eta3, eta4)
 

@@ -29,7 +29,7 @@ from offboard.core.control import (
     ModelParams,
     StateInput,
     Y,
-    thrust_force,
+    thrust_vector_errors,
 )
 from offboard.core.features import FeaturesLost, LineFeatures, delta1, q1
 from offboard.core.geometry import cross
@@ -153,17 +153,10 @@ def rates_errors(
     target: ControlTarget,
     p: ModelParams,
 ) -> RatesErrors:
-    """(24), (28), (18), (29) behind the image error ``delta1`` (11), from ``(R, V, T)``.
-
-    The same first stages as ``control.primary_errors``, which also forms delta4 and eta4 from
-    ``(Omega, dT/dt)`` with the torque design's gains; here they are read with :class:`RatesGains`.
-    """
-    k1, k2, l2, m = gains.k1, gains.k2, gains.l2, p.mass
-    force = thrust_force(thrust, rotation, p)  # (5)
-    delta2 = (m / k1) * cross(velocity, U) - d1  # (24)
-    delta3 = (m / (k1**2 * k2)) * cross(force, U) + delta2  # (28)
-    eta2 = m * (float(U @ velocity) - target.v_d)  # (18)
-    eta3 = float(force @ U) / l2 + eta2  # (29)
+    """(24), (28), (18), (29) behind the image error ``delta1`` (11), from ``(R, V, T)``, with the rates
+    design's gains (``control.thrust_vector_errors``, the torque design's first stages)."""
+    delta2, delta3, eta2, eta3 = thrust_vector_errors(d1, U, rotation, velocity, thrust, gains.k1, gains.k2,
+                                                      gains.l2, target, p)
     return RatesErrors(d1, delta2, delta3, eta2, eta3)
 
 

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from offboard.core.config import Fields
-from offboard.core.control import IbvsController, StateInput
+from offboard.core.control import IbvsController
+from offboard.core.estimate import VehicleState
 from offboard.core.features import exact_features
 from offboard.core.geometry import quat_multiply, quat_to_rot, rotvec_to_quat
 from offboard.core.rates_law import RatesController, RatesGains, rates_law
@@ -165,7 +166,7 @@ def fly(
         t = k * period
         state.time = t
         r = state.rotation
-        est = StateInput(t, r, state.velocity.copy(), state.omega.copy())
+        est = VehicleState(t, r, state.velocity.copy(), state.omega.copy())
         feats = exact_features(sc.lines, state.position, r, t)
         if law == "rates":
             out = rates_ctl.update(est, feats)
