@@ -22,6 +22,7 @@ import numpy as np
 
 from offboard.core.config import ConfigError, Fields
 from offboard.core.control import (
+    ControllerOutput,
     ControlTarget,
     IbvsController,
     ModelParams,
@@ -29,11 +30,11 @@ from offboard.core.control import (
     StateInput,
     control_law,
     primary_errors,
-    torque_from_tau,
 )
 from offboard.core.estimate import VehicleState
 from offboard.core.features import FeaturesLost, LineFeatures, WorldLine, exact_features
 from offboard.core.geometry import quat_to_rot, rot_to_euler
+from offboard.core.mixing import Allocation
 from offboard.core.scenario import Scenario
 from offboard.core.vehicle import PlantState
 from sim_bridge.plant import X4Plant
@@ -215,14 +216,13 @@ def _run_continuous(sc: Scenario, duration: float, progress: Callable[[float], N
         r0 = sc.initial.rotation
         target = target.started(0.0, r0 @ exact_features(lines, sc.initial.position, r0, 0.0).h.sum(axis=0))
 
-    def wrench(t: float, x: np.ndarray):
+    def wrench(t: float, x: np.ndarray) -> tuple[ControllerOutput, Allocation]:
         r = quat_to_rot(x[6:10])
         feats = exact_features(lines, x[0:3], r, t)
         law = control_law(feats, r, x[3:6], x[10:13], x[13], x[14], sc.gains, target, model)
-        alloc = mixer.allocate(x[13], torque_from_tau(law.tau, x[10:13], model.inertia))
-        return law, alloc
+        return law, mixer.allocate(x[13], law.torque)
 
-    def deriv(t: float, x: np.ndarray) -> tuple[np.ndarray, object]:
+    def deriv(t: float, x: np.ndarray) -> tuple[np.ndarray, Allocation]:
         law, alloc = wrench(t, x)
         d = plant.derivative(t, x[:13], alloc.thrust, alloc.torque)
         return np.concatenate((d, [x[14], law.f])), alloc
