@@ -91,7 +91,9 @@ class X4Plant:
         y[6], y[7], y[8], y[9] = y[6] / n, y[7] / n, y[8] / n, y[9] / n
         return y
 
-    def advance(self, state: PlantState, dt: float, steps: int, thrust: float, torque: np.ndarray) -> PlantState:
+    def advance(
+        self, state: PlantState, dt: float, steps: int, thrust: float, torque: np.ndarray | tuple[float, ...]
+    ) -> PlantState:
         """``steps`` RK4 steps of length ``dt`` with the wrench ``(T, Gamma)`` held (zero-order hold)."""
         # (tolist: the same floats as float() of each element, without the concatenation and the copies)
         x = state.position.tolist() + state.velocity.tolist() + state.quaternion.tolist() + state.omega.tolist()
@@ -103,7 +105,9 @@ class X4Plant:
         array = np.array
         return PlantState(array(x[0:3]), array(x[3:6]), array(x[6:10]), array(x[10:13]), t0 + steps * dt)
 
-    def step_wrench(self, state: PlantState, dt: float, thrust: float, torque: np.ndarray) -> PlantState:
+    def step_wrench(
+        self, state: PlantState, dt: float, thrust: float, torque: np.ndarray | tuple[float, ...]
+    ) -> PlantState:
         """One RK4 step of length ``dt`` with the wrench held constant, then ``q <- q / |q|``."""
         return self.advance(state, dt, 1, thrust, torque)
 

@@ -1,9 +1,13 @@
 """Reading the sim's configuration: ``configs/sim.toml`` with a scenario deep-merged over it.
 
 Sections read here: ``[vehicle]`` (:class:`VehicleParams`), ``[perturbations]``, ``[initial]`` (the
-start pose, if the scenario has one), ``[sim_vehicle]``, ``[sim_link]``, ``[sim_failsafe]``, ``[sim_params]``
-(``sim_`` tables: a scenario file is read by the app too, whose ``[link]`` and ``[failsafe]`` are its own).
-Every other section of a scenario belongs to someone else and is left alone.
+start pose, if the scenario has one), ``[sim_vehicle]`` (with ``[sim_vehicle.inner_loop]``), ``[sim_link]``,
+``[sim_failsafe]``, ``[sim_params]`` (``sim_`` tables: a scenario file is read by the app too, whose ``[link]``
+and ``[failsafe]`` are its own). Every other section of a scenario belongs to someone else and is left alone.
+
+``[sim_vehicle] preset = "NAME"`` (in the scenario or sim.toml) layers ``configs/presets/NAME.toml`` between
+sim.toml and the scenario: sim.toml < preset < scenario. A preset holds ``[sim_vehicle]`` (its inner-loop model)
+and ``[sim_params]`` only: it says what the autopilot is like, not the airframe or the scenario.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from offboard.core.config import ConfigError, Fields, load_toml, resolve_config
+from offboard.core.config import ConfigError, Fields, config_dirs, load_toml, resolve_config
 from offboard.core.geometry import euler_to_quat
 from offboard.core.vehicle import Perturbations, PlantState, VehicleParams
 from sim_bridge.vehicle import FAILSAFE_PARAMS, PARAM_SPECS, SimVehicleConfig, read_param_overrides
@@ -124,23 +128,62 @@ def sim_toml_path() -> Path:
     return resolve_config("sim")
 
 
+_PRESET_TABLES = ("sim_vehicle", "sim_params")
+
+
+def preset_names() -> list[str]:
+    """The presets in ``presets/`` of :func:`offboard.core.config.config_dirs`."""
+    return sorted({p.stem for d in config_dirs() if (d / "presets").is_dir() for p in (d / "presets").glob("*.toml")})
+
+
+def load_preset(name: str, where: str = "sim_vehicle.preset") -> dict[str, Any]:
+    """The tables of ``configs/presets/<name>.toml``; ``where`` names the field in errors."""
+    paths = [d / "presets" / f"{name}.toml" for d in config_dirs()] if name and Path(name).name == name else []
+    path = next((p for p in paths if p.is_file()), None)
+    if path is None:
+        raise ConfigError(f"{where} = {name!r}: no such preset (known: {', '.join(preset_names()) or 'none'})")
+    data = load_toml(path)
+    others = sorted(set(data) - set(_PRESET_TABLES))
+    if others:
+        raise ConfigError(f"{path}: a preset holds only [{'], ['.join(_PRESET_TABLES)}], not {', '.join(others)}")
+    if "preset" in data.get("sim_vehicle", {}):
+        raise ConfigError(f"{path}: sim_vehicle.preset: a preset cannot name another")
+    return data
+
+
+def _preset_name(data: Mapping[str, Any]) -> str:
+    table = data.get("sim_vehicle")
+    name = table.get("preset", "") if isinstance(table, Mapping) else ""
+    return name if isinstance(name, str) else ""  # (a non-string is refused by SimVehicleConfig.from_fields)
+
+
 def load_sim_config(scenario: str | None = None) -> SimConfig:
-    """``configs/sim.toml``, with ``scenario`` (a name or a path) merged over it when given."""
+    """``configs/sim.toml``, with ``scenario`` (a name or a path) merged over it when given, and the preset either
+    names layered between the two."""
     base_path = sim_toml_path()
     data = load_toml(base_path)
     source = str(base_path)
+    over: dict[str, Any] = {}
     if scenario and Path(scenario).stem != "sim":
         path = resolve_config(scenario)
         over = load_toml(path)
-        # The scenario's vehicle and start state are whole: a scenario without rotor limits must not
-        # inherit sim.toml's. The sim's own sections merge key by key.
-        data = _merge({k: v for k, v in data.items() if k not in over or k not in _WHOLE}, over)
         source = f"{path} (over {base_path.name})"
+    preset = _preset_name(_merge(data, over))
+    if preset:
+        data = _merge(data, load_preset(preset, f"{source}: sim_vehicle.preset"))
+    # The scenario's vehicle and start state are whole: a scenario without rotor limits must not
+    # inherit sim.toml's. The sim's own sections merge key by key.
+    data = _merge({k: v for k, v in data.items() if k not in over or k not in _WHOLE}, over)
     return config_from_data(data, source)
 
 
 def config_from_data(data: Mapping[str, Any], source: str = "<data>") -> SimConfig:
+    """The sim's config from merged tables. A ``[sim_vehicle] preset`` is layered under ``data`` (which is then
+    unchanged if :func:`load_sim_config` layered it already)."""
     where = f"{source}: "
+    preset = _preset_name(data)
+    if preset:
+        data = _merge(load_preset(preset, f"{where}sim_vehicle.preset"), data)
     vehicle = VehicleParams.from_fields(Fields(data.get("vehicle", {}), "vehicle", where))
     perturbations = Perturbations.from_fields(Fields(data.get("perturbations", {}), "perturbations", where))
     sim_vehicle = SimVehicleConfig.from_fields(Fields(data.get("sim_vehicle", {}), "sim_vehicle", where))

@@ -29,9 +29,14 @@ What it models, and how closely
   :meth:`X4Mixer.allocate` (rotor limits, PX4-like priorities; per step as ``allocate_floats``). The
   position loop of Hold/Takeoff/Land follows mc_pos_control (MPC_XY_P, MPC_Z_P, MPC_*_VEL_P_ACC/I_ACC,
   MPC_TILTMAX_AIR).
-- **Thrust curve**: normalised thrust ``u`` in [0, 1] gives ``T = m g u / MPC_THR_HOVER`` (linear,
-  so hover is exactly MPC_THR_HOVER; PX4's THR_MDL_FAC = 0). Above what the rotors can give, the
-  mixer saturates.
+- **Thrust curve**: normalised thrust ``u`` in [0, 1] gives ``T = m g u / u_hover`` (linear, PX4's
+  THR_MDL_FAC = 0), ``u_hover`` = MPC_THR_HOVER unless the inner-loop model sets a true hover throttle
+  that differs from it. Above what the rotors can give, the mixer saturates.
+- **Inner-loop model** (``[sim_vehicle.inner_loop]``, :class:`InnerLoopConfig`; every effect off by default,
+  and then the vehicle flies bit for bit as without it): the rate target's first-order response and
+  angular-acceleration limit (ArduPilot's ``input_shaping_ang_vel``), the true hover throttle, a fixed
+  attitude-estimate error, angle boost (ArduPilot's ATC_ANGLE_BOOST). Drag is the plant's (72) per axis,
+  ``[perturbations] drag_coefficients``. Presets in ``configs/presets/`` (``[sim_vehicle] preset``).
 - **Ground**: the plane ``z = ground_z`` (NED). On it the vehicle rests level (yaw kept) until the
   thrust lifts it; it touches down when it reaches it descending. Landed state for
   EXTENDED_SYS_STATE is derived from that and the mode.
@@ -49,7 +54,7 @@ from enum import IntEnum
 import numpy as np
 
 from offboard.core.config import ConfigError, Fields
-from offboard.core.geometry import euler_to_quat, quat_conjugate, quat_multiply, rot_to_quat
+from offboard.core.geometry import euler_to_quat, quat_conjugate, quat_multiply, quat_to_rot, rot_to_quat
 from offboard.core.vehicle import Perturbations, PlantState, VehicleParams
 from sim_bridge.plant import E3, X4Plant
 
@@ -245,6 +250,50 @@ def read_param_overrides(f: Fields, names: tuple[str, ...] | None = None) -> dic
 # -- configuration of the sim vehicle ------------------------------------------------------------
 
 
+def _axes(f: Fields, key: str, default: float, *, hi: float) -> tuple[float, float, float]:
+    """A roll/pitch/yaw triple of ``key``, each in [0, hi]."""
+    v = f.vector(key, 3, [default] * 3)
+    if np.any(v < 0.0) or np.any(v > hi):
+        raise f.error(key, v.tolist(), f"each must be in [0, {hi}]")
+    return float(v[0]), float(v[1]), float(v[2])
+
+
+@dataclass(frozen=True)
+class InnerLoopConfig:
+    """``[sim_vehicle.inner_loop]``: how the inner loop differs from the ideal one (docs/sim.md, "Inner-loop model").
+
+    The defaults switch every effect off: the vehicle then flies bit for bit as it does without this table."""
+
+    rate_time_constant: tuple[float, float, float] = (0.0, 0.0, 0.0)  # s, roll/pitch/yaw; 0 = the rate PI alone
+    angular_accel_max: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad/s^2, roll/pitch/yaw; 0 = no limit
+    hover_throttle: float | None = None  # the true hover throttle; None = MPC_THR_HOVER's value (exact)
+    attitude_bias_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # roll/pitch/yaw of the estimate in body axes
+    bias_in_attitude_loop: bool = True  # the vehicle's own attitude loop flies the biased estimate
+    angle_boost: bool = False  # offboard thrust scaled by 1 / cos(tilt) (ArduPilot ATC_ANGLE_BOOST)
+
+    @property
+    def shapes_rates(self) -> bool:
+        return any(self.rate_time_constant) or any(self.angular_accel_max)
+
+    @property
+    def biased(self) -> bool:
+        return any(self.attitude_bias_deg)
+
+    @classmethod
+    def from_fields(cls, f: Fields) -> InnerLoopConfig:
+        tau = _axes(f, "rate_time_constant", 0.0, hi=2.0)
+        acc = _axes(f, "angular_accel_max", 0.0, hi=1.0e4)
+        hover = f.optional_float("hover_throttle", ge=0.1, le=0.8)  # MPC_THR_HOVER's range
+        b = f.vector("attitude_bias_deg", 3, [0.0, 0.0, 0.0])
+        if np.any(np.abs(b) > 10.0):
+            raise f.error("attitude_bias_deg", b.tolist(), "each must be within +-10 deg (a small estimate error)")
+        out = cls(tau, acc, hover, (float(b[0]), float(b[1]), float(b[2])),
+                  f.bool("bias_in_attitude_loop", True), f.bool("angle_boost", False))
+        f.done()
+        return out
+
+
+
 @dataclass(frozen=True)
 class SimVehicleConfig:
     """``[sim_vehicle]``: the sim-only parts (integration step, start, home, sensor noise)."""
@@ -260,6 +309,8 @@ class SimVehicleConfig:
     gyro_noise: float = 0.0  # white noise std per sample, rad/s
     accel_noise: float = 0.0  # m/s^2
     sensors: str = "ideal"  # telemetry: "ideal" (true state + the noise above) or "model" (sim_bridge.sensors)
+    preset: str = ""  # configs/presets/<preset>.toml, merged under the scenario (sim_bridge.simconfig); "" = none
+    inner_loop: InnerLoopConfig = field(default_factory=InnerLoopConfig)
 
     @classmethod
     def from_fields(cls, f: Fields) -> SimVehicleConfig:
@@ -274,9 +325,11 @@ class SimVehicleConfig:
         gyro = f.float("gyro_noise", 0.0, ge=0.0)
         accel = f.float("accel_noise", 0.0, ge=0.0)
         sensors = f.str("sensors", "ideal", choices=("ideal", "model"))
+        preset = f.str("preset", "")
+        inner = InnerLoopConfig.from_fields(f.section("inner_loop", {}))
         f.done()
         xyz = (float(pos[0]), float(pos[1]), float(pos[2]))
-        return cls(dt, start, xyz, yaw, ground_z, lat, lon, alt, gyro, accel, sensors)
+        return cls(dt, start, xyz, yaw, ground_z, lat, lon, alt, gyro, accel, sensors, preset, inner)
 
 
 # -- setpoints ------------------------------------------------------------------------------------
@@ -373,9 +426,15 @@ class Vehicle:
         self._torque: tuple[float, ...] = (0.0, 0.0, 0.0)
         self.saturated = False
         self._rate_integ = [0.0, 0.0, 0.0]
+        inner = self._inner = c.inner_loop
+        self._rate_target: list[float] = [0.0, 0.0, 0.0]  # the body rate the rate PI tracked in the last step
+        self._rate_target_step = -1  # the physics step it belongs to (shaping continues from the step before only)
+        self._steps = 0  # physics steps taken
+        b = inner.attitude_bias_deg
+        self._q_bias = euler_to_quat(*(math.radians(x) for x in b)) if inner.biased else None
         self._pos = _PosCtl()
         self._hold_pos = self.state.position.copy()
-        self._hold_yaw = self.yaw
+        self._hold_yaw = self._loop_yaw
         self._takeoff_z = 0.0
         self._takeoff_climb = False
         self._specific_force = np.zeros(3)
@@ -398,6 +457,33 @@ class Vehicle:
         return math.atan2(r[1, 0], r[0, 0])
 
     @property
+    def reported_quaternion(self) -> np.ndarray:
+        """The attitude the vehicle reports (ATTITUDE, ATTITUDE_QUATERNION, ODOMETRY): its estimate, the truth
+        rotated by the inner-loop model's fixed bias in body axes, ``q_est = q (x) q_bias``; the truth itself
+        without a bias (the same array, not a copy)."""
+        if self._q_bias is None:
+            return self.state.quaternion
+        return quat_multiply(self.state.quaternion, self._q_bias)
+
+    @property
+    def _loop_quaternion(self) -> np.ndarray:
+        """The attitude the vehicle's own loops fly (attitude P, angle boost, the yaw it holds)."""
+        return self.reported_quaternion if self._inner.bias_in_attitude_loop else self.state.quaternion
+
+    @property
+    def _loop_yaw(self) -> float:
+        if self._q_bias is None or not self._inner.bias_in_attitude_loop:
+            return self.yaw
+        r = quat_to_rot(self._loop_quaternion)
+        return math.atan2(r[1, 0], r[0, 0])
+
+    @property
+    def rate_target(self) -> np.ndarray:
+        """The body rate (FRD, rad/s) the rate PI tracked in the last step: the rate setpoint, shaped by the
+        inner-loop model's time constant and angular-acceleration limit when it has them."""
+        return np.array(self._rate_target)
+
+    @property
     def rotor_thrusts(self) -> np.ndarray:
         """The rotor thrusts of the last step, N, order (fr, fl, rr, rl)."""
         return np.array(self._rotor_thrusts)
@@ -412,8 +498,23 @@ class Vehicle:
         return self.vp.mass * self.vp.gravity
 
     def thrust_from_normalised(self, u: float) -> float:
-        """The thrust curve: ``T = m g u / MPC_THR_HOVER`` for ``u`` clipped to [0, 1]."""
-        return self.hover_thrust_n * min(max(u, 0.0), 1.0) / self.params.values["MPC_THR_HOVER"]
+        """The thrust curve: ``T = m g u / u_hover`` for ``u`` clipped to [0, 1]. ``u_hover`` is the true hover
+        throttle: the inner-loop model's ``hover_throttle`` if set, else MPC_THR_HOVER (which the vehicle reports
+        and its own position loop uses either way)."""
+        hover = self._inner.hover_throttle
+        if hover is None:
+            hover = self.params.values["MPC_THR_HOVER"]
+        return self.hover_thrust_n * min(max(u, 0.0), 1.0) / hover
+
+    def _boosted(self, u: float) -> float:
+        """Angle boost (ArduPilot ATC_ANGLE_BOOST, ``AC_AttitudeControl_Multi::get_throttle_boosted``): ``u`` times
+        ``min(max(10 cos t, 0), 1) / min(max(cos t, 0.1), 1)`` for the estimated tilt ``t``, so that the vertical
+        thrust is the commanded one up to 84 deg (faded out towards 90); ``u`` itself when boost is off."""
+        if not self._inner.angle_boost:
+            return u
+        _, qx, qy, _ = self._loop_quaternion.tolist()
+        c = 1.0 - 2.0 * (qx * qx + qy * qy)  # R33 = cos(tilt)
+        return u * min(max(10.0 * c, 0.0), 1.0) / min(max(c, 0.1), 1.0)
 
     @property
     def full_thrust_n(self) -> float:
@@ -577,7 +678,7 @@ class Vehicle:
     # -- mode entry -----------------------------------------------------------------------------------
     def _enter_hold(self) -> None:
         self._hold_pos = self.state.position.copy()
-        self._hold_yaw = self.yaw
+        self._hold_yaw = self._loop_yaw
         self._pos.integ = [0.0, 0.0, 0.0]
 
     def _enter_takeoff(self, alt_above_home: float | None) -> None:
@@ -589,19 +690,20 @@ class Vehicle:
                 self._say(2, f"Using minimum takeoff altitude: {minimum:.2f} m")
             alt_above_home = minimum
         self._hold_pos = self.state.position.copy()
-        self._hold_yaw = self.yaw
+        self._hold_yaw = self._loop_yaw
         self._takeoff_z = self.config.ground_z - alt_above_home
         self._takeoff_climb = self.state.position[2] > self._takeoff_z + 0.1  # else: already higher
         self._pos.integ = [0.0, 0.0, 0.0]
 
     def _enter_land(self) -> None:
         self._hold_pos = self.state.position.copy()
-        self._hold_yaw = self.yaw
+        self._hold_yaw = self._loop_yaw
         self._pos.integ = [0.0, 0.0, 0.0]
 
     def _reset_integrators(self) -> None:
         self._rate_integ = [0.0, 0.0, 0.0]
         self._pos.integ = [0.0, 0.0, 0.0]
+        self._rate_target_step = -1
 
     # -- supervision (failsafe, auto-disarm) ---------------------------------------------------------
     def _supervise(self) -> None:
@@ -641,14 +743,43 @@ class Vehicle:
                     self._disarm("auto preflight disarming")
 
     # -- controllers ------------------------------------------------------------------------------------
+    def _shape_rates(self, rates_sp: list[float], dt: float) -> tuple[list[float], list[float]]:
+        """The inner-loop model's rate target, per axis as ArduPilot's ``input_shaping_ang_vel``: the target moves
+        towards the setpoint as a first-order lag of time constant ``tau`` (exact over the step: by
+        ``(1 - exp(-dt / tau))`` of the gap; the whole gap when ``tau`` = 0), that move limited to ``a_max dt``
+        (ATC_ACCEL_*_MAX; no limit when 0). Returns (the target at the start of this step, its slope over the
+        step). The target starts from the measured rate when the rate loop did not run in the step before."""
+        inner = self._inner
+        if self._rate_target_step != self._steps - 1:
+            self._rate_target = self.state.omega.tolist()
+        start = list(self._rate_target)
+        slope = []
+        for i in range(3):
+            gap = rates_sp[i] - start[i]
+            tau, a_max = inner.rate_time_constant[i], inner.angular_accel_max[i]
+            move = -gap * math.expm1(-dt / tau) if tau > 0.0 else gap
+            if a_max > 0.0:
+                move = min(max(move, -a_max * dt), a_max * dt)
+            slope.append(move / dt)
+        self._rate_target = [start[i] + slope[i] * dt for i in range(3)]
+        return start, slope
+
     def _rate_control(self, rates_sp: np.ndarray, dt: float) -> tuple[float, float, float]:
         """Rate PI with gyroscopic feed-forward: ``I (kp e + ki int e) + w x I w`` (scalar arithmetic on
-        purpose: this runs every physics step, numpy on 3-vectors is several times slower)."""
+        purpose: this runs every physics step, numpy on 3-vectors is several times slower). With the inner-loop
+        model's rate shaping, ``e`` is the error to the shaped target and ``I`` times the target's slope is fed
+        forward, so that the body rate follows the target (first order, limited slope) exactly on the model."""
         p = self.params.values
         kp_rp, kp_y = p["SIM_RATE_RP_P"], p["SIM_RATE_Y_P"]
         ki_rp, ki_y = p["SIM_RATE_RP_I"], p["SIM_RATE_Y_I"]
         w1, w2, w3 = self.state.omega.tolist()
-        s1, s2, s3 = rates_sp.tolist()
+        shaped = self._inner.shapes_rates
+        if shaped:
+            (s1, s2, s3), (a1, a2, a3) = self._shape_rates(rates_sp.tolist(), dt)
+        else:
+            self._rate_target = rates_sp.tolist()
+            s1, s2, s3 = self._rate_target
+        self._rate_target_step = self._steps
         e1, e2, e3 = s1 - w1, s2 - w2, s3 - w3
         i1, i2, i3 = self._rate_integ
         if not self.on_ground and not self.saturated:
@@ -657,15 +788,18 @@ class Vehicle:
             i3 = min(max(i3 + e3 * dt, -0.5), 0.5)
             self._rate_integ = [i1, i2, i3]
         ix, iy, iz = self.plant._inertia  # diagonal (the plant refuses any other)
-        return (
+        g1, g2, g3 = (
             ix * (kp_rp * e1 + ki_rp * i1) + (w2 * (iz * w3) - w3 * (iy * w2)),
             iy * (kp_rp * e2 + ki_rp * i2) + (w3 * (ix * w1) - w1 * (iz * w3)),
             iz * (kp_y * e3 + ki_y * i3) + (w1 * (iy * w2) - w2 * (ix * w1)),
         )
+        if shaped:
+            return g1 + ix * a1, g2 + iy * a2, g3 + iz * a3
+        return g1, g2, g3
 
     def _attitude_control(self, q_sp: np.ndarray, rates_ff: np.ndarray) -> np.ndarray:
         p = self.params
-        qe = quat_multiply(quat_conjugate(self.state.quaternion), q_sp)
+        qe = quat_multiply(quat_conjugate(self._loop_quaternion), q_sp)
         if qe[0] < 0.0:
             qe = -qe
         k = np.array([p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_YAW_P"]])
@@ -732,10 +866,10 @@ class Vehicle:
                 g1, g2, g3 = (float(g) for g in sp.torque)
                 return float(sp.thrust), (g1, g2, g3)
             if isinstance(sp, RatesThrust):
-                return self.thrust_from_normalised(sp.thrust), self._rate_control(sp.rates, dt)
+                return self.thrust_from_normalised(self._boosted(sp.thrust)), self._rate_control(sp.rates, dt)
             if isinstance(sp, AttitudeThrust):
                 rates = self._attitude_control(sp.quaternion, sp.rates_ff)
-                return self.thrust_from_normalised(sp.thrust), self._rate_control(rates, dt)
+                return self.thrust_from_normalised(self._boosted(sp.thrust)), self._rate_control(rates, dt)
             if isinstance(sp, PositionTarget):
                 yaw = self._hold_yaw if sp.yaw is None else sp.yaw
                 if sp.yaw is None and sp.yaw_rate is not None:
@@ -782,10 +916,12 @@ class Vehicle:
             self.ground_since = self.t
         self.on_ground = True
         self._rate_integ = [0.0, 0.0, 0.0]
+        self._rate_target_step = -1
 
     def step(self, dt: float | None = None) -> None:
         """Advance by ``dt`` (default: the configured step): supervise, control, allocate, integrate."""
         dt = self.config.dt if dt is None else dt
+        self._steps += 1
         self._supervise()
         thrust, torque = self._wrench_demand(dt)
         self._rotor_thrusts, self.thrust, self._torque, self.saturated = self.mixer.allocate_floats(thrust, torque)
