@@ -79,7 +79,7 @@ def step_time_constants(v: Vehicle, step: np.ndarray) -> np.ndarray:
     return np.array([crossing(t, w[:, i], 1.0 - math.exp(-1.0)) for i in range(3)])
 
 
-def test_rate_step_response_has_the_configured_time_constant_per_axis():
+def test_rate_step_response_has_the_configured_time_constant_per_axis() -> None:
     tau = (0.08, 0.15, 0.3)
     step = np.array([0.3, -0.2, 0.25])
     measured = step_time_constants(vehicle(InnerLoopConfig(rate_time_constant=tau)), step)
@@ -95,9 +95,10 @@ def test_rate_step_response_has_the_configured_time_constant_per_axis():
 
 
 @pytest.mark.parametrize("tau", [(0.0, 0.0, 0.0), (0.05, 0.05, 0.1)])
-def test_rate_target_slope_never_exceeds_the_angular_acceleration_limit(tau):
-    a_max = np.array([19.2, 19.2, 4.7])
-    v = vehicle(InnerLoopConfig(rate_time_constant=tau, angular_accel_max=tuple(a_max)))
+def test_rate_target_slope_never_exceeds_the_angular_acceleration_limit(tau: tuple[float, float, float]) -> None:
+    limit = (19.2, 19.2, 4.7)
+    a_max = np.array(limit)
+    v = vehicle(InnerLoopConfig(rate_time_constant=tau, angular_accel_max=limit))
     offboard(v, RatesThrust(np.zeros(3), 0.5))
     sp = np.array([1.0, -1.0, 0.3])
     log = fly(v, 0.3, RatesThrust(sp, 0.5)) + fly(v, 1.0, RatesThrust(-sp, 0.5))  # a step, then a reversal
@@ -114,7 +115,7 @@ def test_rate_target_slope_never_exceeds_the_angular_acceleration_limit(tau):
     assert rate[-1] == pytest.approx(-sp, abs=2e-3)
 
 
-def test_the_limit_shapes_the_attitude_loops_rate_setpoint_too():
+def test_the_limit_shapes_the_attitude_loops_rate_setpoint_too() -> None:
     a_max = (19.2, 19.2, 4.7)
     v = vehicle(InnerLoopConfig(angular_accel_max=a_max))
     sp = AttitudeThrust(euler_to_quat(math.radians(30.0), math.radians(-20.0), 0.5), 0.5, np.zeros(3))
@@ -127,7 +128,7 @@ def test_the_limit_shapes_the_attitude_loops_rate_setpoint_too():
     assert (math.degrees(roll), math.degrees(pitch), yaw) == pytest.approx((30.0, -20.0, 0.5), abs=0.3)
 
 
-def test_hovers_at_the_true_hover_throttle_not_the_reported_one():
+def test_hovers_at_the_true_hover_throttle_not_the_reported_one() -> None:
     inner = InnerLoopConfig(hover_throttle=0.4903)
     v = vehicle(inner, MPC_THR_HOVER=0.5)
     assert v.params["MPC_THR_HOVER"] == 0.5  # what the vehicle reports
@@ -151,7 +152,7 @@ def rotation_angle(q: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("in_loop", [True, False])
-def test_reported_attitude_is_the_truth_rotated_by_the_bias(in_loop):
+def test_reported_attitude_is_the_truth_rotated_by_the_bias(in_loop: bool) -> None:
     bias = (1.0, -1.5, 2.0)
     q_bias = euler_to_quat(*np.radians(bias))
     v = vehicle(InnerLoopConfig(attitude_bias_deg=bias, bias_in_attitude_loop=in_loop))
@@ -171,12 +172,12 @@ def test_reported_attitude_is_the_truth_rotated_by_the_bias(in_loop):
         math.degrees(rotation_angle(q_bias)), abs=0.2)  # 2.7 deg
 
 
-def test_without_a_bias_the_reported_attitude_is_the_truth():
+def test_without_a_bias_the_reported_attitude_is_the_truth() -> None:
     v = vehicle()
     assert v.reported_quaternion is v.state.quaternion
 
 
-def test_hold_returns_to_its_position_and_keeps_its_estimated_heading_with_a_biased_estimate():
+def test_hold_returns_to_its_position_and_keeps_its_estimated_heading_with_a_biased_estimate() -> None:
     bias = (1.0, -1.5, 2.0)
     v = vehicle(InnerLoopConfig(attitude_bias_deg=bias))
     excursion = 0.0
@@ -189,7 +190,7 @@ def test_hold_returns_to_its_position_and_keeps_its_estimated_heading_with_a_bia
 
 
 @pytest.mark.parametrize("tilt_deg", [20.0, 40.0])
-def test_angle_boost_keeps_height_at_tilt(tilt_deg):
+def test_angle_boost_keeps_height_at_tilt(tilt_deg: float) -> None:
     q = euler_to_quat(math.radians(tilt_deg), 0.0, 0.0)
     sp = AttitudeThrust(q, 0.5, np.zeros(3))  # MPC_THR_HOVER: hover thrust, whatever the tilt
     boosted = vehicle(InnerLoopConfig(angle_boost=True))
@@ -209,7 +210,7 @@ def test_angle_boost_keeps_height_at_tilt(tilt_deg):
     assert plain.state.position[2] > -10.0 + 0.5 * 10.0 * (1.0 - math.cos(math.radians(tilt_deg))) * 2.0**2  # sinks
 
 
-def test_drag_per_axis_is_the_plants_72():
+def test_drag_per_axis_is_the_plants_72() -> None:
     """Drag is [perturbations] drag_coefficients, per body axis: D_i = -c_i |V_i| V_i, as the plant has it."""
     c = np.array([0.3, 0.6, 0.5])
     v = vehicle(perturbations=Perturbations(drag=c), velocity=(2.0, 2.0, 0.0))
@@ -246,7 +247,7 @@ def mixed_flight(v: Vehicle) -> np.ndarray:
     return np.array(out)
 
 
-def test_defaults_fly_bit_for_bit_as_the_vehicle_without_an_inner_loop_table():
+def test_defaults_fly_bit_for_bit_as_the_vehicle_without_an_inner_loop_table() -> None:
     reference = mixed_flight(vehicle(limited=True))
     explicit = InnerLoopConfig((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.5, (0.0, 0.0, 0.0), True, False)
     assert np.array_equal(mixed_flight(vehicle(explicit, limited=True)), reference)  # hover 0.5 = MPC_THR_HOVER
@@ -266,7 +267,7 @@ def write(directory: Path, name: str, text: str) -> Path:
     return path
 
 
-def test_presets_carry_the_measured_figures_and_a_scenario_selects_them(tmp_path):
+def test_presets_carry_the_measured_figures_and_a_scenario_selects_them(tmp_path: Path) -> None:
     paper = CONFIGS / "paper_ideal.toml"
     scenario = write(tmp_path, "s.toml", f'extends = "{paper}"\n[sim_vehicle]\npreset = "ardupilot_like"\n')
     cfg = load_sim_config(str(scenario))
@@ -295,22 +296,22 @@ def test_presets_carry_the_measured_figures_and_a_scenario_selects_them(tmp_path
 @pytest.mark.parametrize(
     ("table", "message"),
     [
-        ({"rate_time_constant": [-0.1, 0.0, 0.0]}, r"sim_vehicle\.inner_loop\.rate_time_constant = \[-0\.1, 0\.0, 0\.0\]"),
-        ({"rate_time_constant": [0.1, 0.1]}, r"sim_vehicle\.inner_loop\.rate_time_constant = \[0\.1, 0\.1\]"),
-        ({"angular_accel_max": [19.2, -1.0, 4.7]}, r"sim_vehicle\.inner_loop\.angular_accel_max = \[19\.2, -1\.0"),
-        ({"hover_throttle": 0.95}, r"sim_vehicle\.inner_loop\.hover_throttle = 0\.95: must be <= 0\.8"),
-        ({"hover_throttle": 0.0}, r"sim_vehicle\.inner_loop\.hover_throttle = 0\.0: must be >= 0\.1"),
-        ({"attitude_bias_deg": [20.0, 0.0, 0.0]}, r"sim_vehicle\.inner_loop\.attitude_bias_deg = \[20\.0, 0\.0, 0\.0\]"),
-        ({"angle_boost": 1}, r"sim_vehicle\.inner_loop\.angle_boost = 1: must be true or false"),
-        ({"rate_tau": [0.1, 0.1, 0.1]}, r"sim_vehicle\.inner_loop: unknown field\(s\) rate_tau"),
+        ({"rate_time_constant": [-0.1, 0.0, 0.0]}, r"\.rate_time_constant = \[-0\.1, 0\.0, 0\.0\]: each must be in"),
+        ({"rate_time_constant": [0.1, 0.1]}, r"\.rate_time_constant = \[0\.1, 0\.1\]: must be a list of 3"),
+        ({"angular_accel_max": [19.2, -1.0, 4.7]}, r"\.angular_accel_max = \[19\.2, -1\.0, 4\.7\]: each must be"),
+        ({"hover_throttle": 0.95}, r"\.hover_throttle = 0\.95: must be <= 0\.8"),
+        ({"hover_throttle": 0.0}, r"\.hover_throttle = 0\.0: must be >= 0\.1"),
+        ({"attitude_bias_deg": [20.0, 0.0, 0.0]}, r"\.attitude_bias_deg = \[20\.0, 0\.0, 0\.0\]: each must be within"),
+        ({"angle_boost": 1}, r"\.angle_boost = 1: must be true or false"),
+        ({"rate_tau": [0.1, 0.1, 0.1]}, r": unknown field\(s\) rate_tau"),
     ],
 )
-def test_inner_loop_values_are_validated_at_load(table, message):
-    with pytest.raises(ConfigError, match=message):
+def test_inner_loop_values_are_validated_at_load(table: dict[str, object], message: str) -> None:
+    with pytest.raises(ConfigError, match=r"^x\.toml: sim_vehicle\.inner_loop" + message):
         config_from_data({"vehicle": dict(X4), "sim_vehicle": {"inner_loop": table}}, "x.toml")
 
 
-def test_bad_presets_are_refused_with_their_name(tmp_path, monkeypatch):
+def test_bad_presets_are_refused_with_their_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ConfigError, match=r"sim_vehicle\.preset = 'px5_like': no such preset \(known: ardupilot_like"):
         config_from_data({"vehicle": dict(X4), "sim_vehicle": {"preset": "px5_like"}})
     with pytest.raises(ConfigError, match=r"sim_vehicle\.preset = '\.\./sim': no such preset"):
@@ -326,7 +327,7 @@ def test_bad_presets_are_refused_with_their_name(tmp_path, monkeypatch):
         config_from_data({"vehicle": dict(X4), "sim_vehicle": {"preset": "bad"}})
 
 
-def test_shaping_restarts_from_the_measured_rate_after_the_torque_mode():
+def test_shaping_restarts_from_the_measured_rate_after_the_torque_mode() -> None:
     v = vehicle(InnerLoopConfig(rate_time_constant=(0.1, 0.1, 0.1), angular_accel_max=(19.2, 19.2, 4.7)))
     offboard(v, TorqueThrust(6.0, np.array([0.08, 0.0, 0.0])))
     fly(v, 0.5, TorqueThrust(6.0, np.array([0.08, 0.0, 0.0])))  # spun up to 0.1 rad/s in roll, past the loop
