@@ -427,6 +427,7 @@ class Vehicle:
         self.saturated = False
         self._rate_integ = [0.0, 0.0, 0.0]
         inner = self._inner = c.inner_loop
+        self._shapes_rates = inner.shapes_rates  # (read every step: looked up once)
         self._rate_target: list[float] = [0.0, 0.0, 0.0]  # the body rate the rate PI tracked in the last step
         self._rate_target_step = -1  # the physics step it belongs to (shaping continues from the step before only)
         self._steps = 0  # physics steps taken
@@ -773,7 +774,7 @@ class Vehicle:
         kp_rp, kp_y = p["SIM_RATE_RP_P"], p["SIM_RATE_Y_P"]
         ki_rp, ki_y = p["SIM_RATE_RP_I"], p["SIM_RATE_Y_I"]
         w1, w2, w3 = self.state.omega.tolist()
-        shaped = self._inner.shapes_rates
+        shaped = self._shapes_rates
         if shaped:
             (s1, s2, s3), (a1, a2, a3) = self._shape_rates(rates_sp.tolist(), dt)
         else:
