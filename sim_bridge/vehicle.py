@@ -293,7 +293,6 @@ class InnerLoopConfig:
         return out
 
 
-
 @dataclass(frozen=True)
 class SimVehicleConfig:
     """``[sim_vehicle]``: the sim-only parts (integration step, start, home, sensor noise)."""
