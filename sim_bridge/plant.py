@@ -66,7 +66,9 @@ class X4Plant:
         y[6:10] /= np.linalg.norm(y[6:10])
         return y
 
-    def advance(self, state: PlantState, dt: float, steps: int, thrust: float, torque: np.ndarray) -> PlantState:
+    def advance(
+        self, state: PlantState, dt: float, steps: int, thrust: float, torque: np.ndarray | tuple[float, ...]
+    ) -> PlantState:
         """``steps`` RK4 steps of length ``dt`` with the wrench ``(T, Gamma)`` held (zero-order hold)."""
         x = state.as_vector()
         thrust = float(thrust)
@@ -76,7 +78,9 @@ class X4Plant:
             x = self._rk4(t0 + k * dt, x, dt, thrust, torque)
         return PlantState.from_vector(x, t0 + steps * dt)
 
-    def step_wrench(self, state: PlantState, dt: float, thrust: float, torque: np.ndarray) -> PlantState:
+    def step_wrench(
+        self, state: PlantState, dt: float, thrust: float, torque: np.ndarray | tuple[float, ...]
+    ) -> PlantState:
         """One RK4 step of length ``dt`` with the wrench held constant, then ``q <- q / |q|``."""
         return self.advance(state, dt, 1, thrust, torque)
 
