@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the sim with parsed options (``python -m sim_bridge`` and ``offboard sim``)."""
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr)
     from sim_bridge.camera_stream import synthetic_frame_source
-    from sim_bridge.mavlink_sim import Ports, SimServer, print_ready, serve
+    from sim_bridge.mavlink_sim import PortInUseError, Ports, SimServer, print_ready, serve
     from sim_bridge.simconfig import load_sim_config, renderer_frame_source, sensor_config
 
     try:
@@ -147,6 +147,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         asyncio.run(go())
+    except PortInUseError as exc:  # one line, as for a bad option: the user picks other ports
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -44,11 +44,14 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import errno
 import functools
 import json
 import logging
 import math
 import os
+import re
+import socket
 import struct
 import sys
 import time
@@ -63,6 +66,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from offboard.core.events import BY_NAME, EVENT_CRC_EXTRA, MSG_ID_EVENT, EventDef, event_payload, navigation_mode
 from sim_bridge.camera_stream import CameraServer, FrameSource
 from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
 from sim_bridge.sensors import SensorConfig, SensorSuite
@@ -194,6 +198,88 @@ class Ports:
         return cls(**values)
 
 
+class PortInUseError(RuntimeError):
+    """A port the sim must bind is taken (another flight, PX4 SITL, a GCS ...); the message names it."""
+
+
+def _bind_udp(port: int, what: str, remote: tuple[str, int] | None) -> socket.socket:
+    """A UDP socket bound to ``HOST:port`` (0: ephemeral), connected to ``remote`` if given. No SO_REUSEADDR or
+    SO_REUSEPORT: a port another socket holds is refused (:class:`PortInUseError`), never shared."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((HOST, port))
+        if remote is not None:
+            sock.connect(remote)
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise PortInUseError(_in_use("UDP", port, what)) from None
+        raise
+    sock.setblocking(False)
+    return sock
+
+
+def _in_use(proto: str, port: int, what: str) -> str:
+    return (f"{proto} port {HOST}:{port} ({what}) is already in use (another flight or autopilot on this machine?); "
+            "choose free ports with --ports or [sim_link]")
+
+
+def _bad_data_reason(reason: str) -> str:
+    """The counter of a pymavlink BAD_DATA ``reason`` (docs/sim.md, Bad input)."""
+    if reason == "Bad prefix":
+        return "bad_prefix"
+    if "CRC" in reason:
+        return "bad_crc"
+    if "signature" in reason:
+        return "bad_sign"
+    return "malformed"  # a length, flags or payload that does not decode
+
+
+class RateLimitedLog:
+    """Log lines at most once a second (wall clock) per key; the ones held back are counted in the next line."""
+
+    def __init__(self, period: float = 1.0) -> None:
+        self.period = period
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def note(self, key: str, detail: str) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -math.inf) < self.period:
+            self._held[key] = self._held.get(key, 0) + 1
+            return
+        self._last[key] = now
+        held = self._held.pop(key, 0)
+        log.warning("%s: %s%s", key, detail, f" (and {held} more since the last line)" if held else "")
+
+
+class _GuardedMAVLink(mavlink.MAVLink):
+    """pymavlink's ``MAVLink`` whose :meth:`send` (every ``<name>_send`` goes through it) drops, counts and logs a
+    message that cannot be packed instead of raising into the sim's loop."""
+
+    def __init__(self, link: Link, file: _Wire, srcSystem: int, srcComponent: int) -> None:
+        super().__init__(file, srcSystem=srcSystem, srcComponent=srcComponent)
+        self._link = link
+
+    def send(self, mavmsg: Any, force_mavlink1: bool = False) -> None:
+        try:
+            super().send(mavmsg, force_mavlink1=force_mavlink1)
+        except (struct.error, ArithmeticError, ValueError, TypeError) as exc:
+            self._link.refuse("pack", f"{mavmsg.get_type()} not sent: {exc!r}")
+
+
+class _EventMessage(mavlink.MAVLink_message):
+    """A MAVLink EVENT (410) packet around a payload from ``offboard.core.events`` (pymavlink 2.4.50 has no EVENT
+    class), framed by pymavlink like any message."""
+
+    def __init__(self, payload: bytes) -> None:
+        super().__init__(MSG_ID_EVENT, "EVENT")
+        self._payload = payload
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        return bytes(self._pack(mav, EVENT_CRC_EXTRA, self._payload, force_mavlink1=force_mavlink1))
+
+
 class _Udp(asyncio.DatagramProtocol):
     def __init__(self, link: Link) -> None:
         self.link = link
@@ -257,12 +343,15 @@ class Link:
     last_heartbeat_wall: float = 0.0
     active: list[tuple[str, Stream]] | None = None  # the streams that are on (None: to be listed again)
     next_due: float = -math.inf  # sim time when the first of them is due
+    gcs_seen: bool = False  # a GCS heartbeat came in on this link: it gets STATUSTEXT (as PX4 sends it)
+    dropped: dict[str, int] = field(default_factory=dict)  # refused input by reason (docs/sim.md, Bad input)
     _out: list[bytes] = field(default_factory=list)
     _out_len: int = 0
+    _parser: mavlink.MAVLink = field(init=False)
 
     def __post_init__(self) -> None:
-        self.mav = mavlink.MAVLink(_Wire(self), srcSystem=SYSID, srcComponent=COMPID)
-        self.mav.robust_parsing = True
+        self.mav = _GuardedMAVLink(self, _Wire(self), srcSystem=SYSID, srcComponent=COMPID)
+        self._parser = self._new_parser()
         for name in STREAMS:
             hz = float(self.rates.get(name, 0.0))
             interval = 1.0 / hz if hz > 0 else 0.0
@@ -274,16 +363,33 @@ class Link:
         return self.transport.get_extra_info("sockname")[1]
 
     def received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.remote = addr
+        """A datagram: its good packets are handled, everything else counted in ``dropped`` by reason (nothing
+        received can raise out of here). The link's peer (``remote``) moves to ``addr`` only on a CRC-valid packet
+        of a known message from a GCS or companion (not from an autopilot component: another vehicle, or one
+        posing as this one), so garbage never re-targets it."""
         try:
-            msgs = self.mav.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some garbage even with robust_parsing
+            msgs = self._parser.parse_buffer(data) or []
+        except Exception as exc:  # robust parsing should not raise; never let a datagram kill the sim
+            self.refuse("parser", f"parser raised {exc!r}")
+            self._parser = self._new_parser()
             return
+        if self._parser.buf_len() > 0:  # MAVLink over UDP never splits a packet: a leftover is a cut packet
+            self.refuse("truncated", f"{self._parser.buf_len()} bytes of a cut packet from {addr}")
+            self._parser = self._new_parser()
         server = self.server
         for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self.refuse(_bad_data_reason(msg.reason), f"{msg.reason} from {addr}")
+                continue
+            if kind.startswith("UNKNOWN_"):  # no definition: its CRC cannot be checked
+                self.refuse("unknown_id", f"{kind} from {addr}")
+                continue
+            if msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
+                self.refuse("autopilot", f"{kind} from autopilot {msg.get_srcSystem()}/1 at {addr}")
                 continue
             self.rx += 1
+            self.remote = addr
             self.remote_sysid, self.remote_compid = msg.get_srcSystem(), msg.get_srcComponent()
             if server.queueing():  # lockstep with a lead: handled at the next block boundary, in order
                 server.inbox.append((self, msg))
@@ -291,11 +397,25 @@ class Link:
             else:
                 self.dispatch(msg)
 
+    def refuse(self, reason: str, detail: str) -> None:
+        """Count one refused input under ``reason`` and log it (at most one line a second per reason)."""
+        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+        self.server.refusals.note(f"{self.name} link: refused ({reason})", detail)
+
     def dispatch(self, msg: Any) -> None:
         try:
             self.server.handle(self, msg)
-        except Exception:
-            log.exception("handling %s", msg.get_type())
+        except Exception as exc:  # a handler's bug or an input it did not foresee: counted, the sim flies on
+            self.refuse("handler", f"{msg.get_type()}: {exc!r}")
+
+    def _new_parser(self) -> mavlink.MAVLink:
+        """A robust pymavlink parser checking signatures with ``mav.signing`` (the same object: a key set there
+        signs what is sent and checks what arrives); its own, so a cut packet is dropped without touching the
+        encoder's sequence."""
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+        parser.signing = self.mav.signing
+        return parser
 
     def send(self, msg: Any) -> None:
         """Send a pymavlink message object (with this link's sequence number): ``mav.send``."""
@@ -391,22 +511,34 @@ class SimServer:
         self._announced = self._vehicle_status()  # (mode, armed, failsafe) the last heartbeat told
         self._handlers: dict[str, Callable[[Link, Any], None] | None] = {}  # handle(): message type -> _on_*
         self._stopping = False
+        self.started = False
+        self.refusals = RateLimitedLog()  # the links' refused input, one log line a second per reason
+        self._event_seq = 0  # EVENT sequence (PX4's events interface)
+        self._refusals_due = 0.0  # sim time of the next NAMED_VALUE_INT report of the bad-input counters
+        self._refusals_told: dict[str, int] = {}
         self.steps_taken = 0
         self.wall_started = 0.0
         self.home = (config.sim_vehicle.home_lat_deg, config.sim_vehicle.home_lon_deg, config.sim_vehicle.home_alt_m)
 
     # -- sockets ----------------------------------------------------------------------------------
     async def start(self) -> dict[str, int]:
+        """Bind every port (refused with :class:`PortInUseError` if one is taken: nothing is shared)."""
         loop = asyncio.get_running_loop()
-        for link, port in ((self.api, self.ports.api_local), (self.gcs, self.ports.gcs_local), (self.truth, 0)):
-            remote = link.remote if link.connected else None
-            transport, _ = await loop.create_datagram_endpoint(
-                functools.partial(_Udp, link), local_addr=(HOST, port), remote_addr=remote
-            )
+        binds = ((self.api, self.ports.api_local, "api_local"), (self.gcs, self.ports.gcs_local, "gcs_local"),
+                 (self.truth, 0, "truth_local"))  # fmt: skip
+        for link, port, what in binds:
+            sock = _bind_udp(port, what, link.remote if link.connected else None)
+            transport, _ = await loop.create_datagram_endpoint(functools.partial(_Udp, link), sock=sock)
             link.transport = transport
         if self.frame_source is not None:
             self.camera = CameraServer(self.ports.camera)
-            await self.camera.start()
+            try:
+                await self.camera.start()
+            except OSError as exc:
+                if exc.errno != errno.EADDRINUSE:
+                    raise
+                raise PortInUseError(_in_use("TCP", self.ports.camera, "camera")) from None
+        self.started = True
         return self.bound_ports()
 
     def bound_ports(self) -> dict[str, int]:
@@ -433,6 +565,27 @@ class SimServer:
     def stop(self) -> None:
         self._stopping = True
         self._signal_release()
+
+    def refused_input(self) -> dict[str, int]:
+        """The bad-input counters by reason, over both links, with the vehicle's setpoint counters
+        (``sp_refused``: non-finite, ``sp_limited``: limited to what it can fly)."""
+        out: dict[str, int] = {}
+        for link in (*self.links, self.truth):
+            for reason, n in link.dropped.items():
+                out[reason] = out.get(reason, 0) + n
+        v = self.vehicle
+        out["sp_refused"], out["sp_limited"] = v.refused_setpoints, v.limited_setpoints
+        return out
+
+    def summary(self) -> str:
+        """One line for stderr at exit: the refused input by link and reason."""
+        parts = []
+        for link in (*self.links, self.truth):
+            counts = " ".join(f"{k}={n}" for k, n in sorted(link.dropped.items())) or "none"
+            parts.append(f"{link.name}: {counts}")
+        v = self.vehicle
+        parts.append(f"vehicle: sp_refused={v.refused_setpoints} sp_limited={v.limited_setpoints}")
+        return "sim: refused input: " + "; ".join(parts)
 
     def queueing(self) -> bool:
         """Is input queued for the block boundary (lockstep with a lead, attached, not running on)?"""
@@ -642,9 +795,22 @@ class SimServer:
                         self._render(tick, t)
                 nxt = min(nxt, self._camera_due)
             self._next_publish = nxt
+        if t >= self._refusals_due:
+            self._report_refusals(t)
         while self.vehicle.statustext:
             severity, text = self.vehicle.statustext.popleft()
             self._statustext(severity, text)
+
+    def _report_refusals(self, t: float) -> None:
+        """Each bad-input counter that moved, as NAMED_VALUE_INT (name = the reason) on both links, at most once a
+        second of sim time (docs/sim.md, Bad input)."""
+        self._refusals_due = t + 1.0
+        counts = self.refused_input()
+        for reason, n in counts.items():
+            if self._refusals_told.get(reason, 0) != n:
+                for link in self.links:
+                    link.mav.named_value_int_send(self.t_ms, reason.encode(), min(n, 2**31 - 1))
+        self._refusals_told = counts
 
     def _render(self, tick: int, t: float) -> None:
         """Render the frame of camera tick ``tick`` from the pose at ``t``.
@@ -681,8 +847,18 @@ class SimServer:
         self.api.mav.camera_trigger_send(t_us, seq)
 
     def _statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT on the links that have seen a GCS heartbeat (as PX4 sends its log messages); a refusal also
+        as an EVENT on every link (PX4's events interface, :func:`_refusal_event`)."""
         for link in self.links:
-            link.mav.statustext_send(severity, text.encode()[:50])
+            if link.gcs_seen:
+                link.mav.statustext_send(severity, text.encode()[:50])
+        event = _refusal_event(text)
+        if event is not None:
+            defn, args = event
+            payload = event_payload(defn, self.t_ms, self._event_seq, args)
+            self._event_seq = (self._event_seq + 1) & 0xFFFF
+            for link in self.links:
+                link.send(_EventMessage(payload))
 
     def _unix_us(self) -> int:
         return 1_700_000_000_000_000 + self.t_us  # a fixed epoch + sim time: deterministic
@@ -690,11 +866,11 @@ class SimServer:
     def _geo(self) -> tuple[int, int, int, int]:
         lat0, lon0, alt0 = self.home
         n, e, d = self.vehicle.state.position.tolist()
-        lat = lat0 + math.degrees(n / EARTH_RADIUS)
-        lon = lon0 + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(lat0))))
+        lat = min(max(lat0 + math.degrees(n / EARTH_RADIUS), -90.0), 90.0)
+        lon = (lon0 + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(lat0)))) + 180.0) % 360.0 - 180.0
         ground = self.config.sim_vehicle.ground_z
         alt = alt0 - (d - ground)
-        return round(lat * 1e7), round(lon * 1e7), round(alt * 1000), round(-(d - ground) * 1000)
+        return _int32(lat * 1e7), _int32(lon * 1e7), _int32(alt * 1000), _int32(-(d - ground) * 1000)
 
     def _heartbeat(self, mav: mavlink.MAVLink) -> Any:
         v = self.vehicle
@@ -799,7 +975,7 @@ class SimServer:
         if name == "HIGHRES_IMU":
             mag = _rotate_t(r, _MAG_NED)
             alt = self.home[2] - (st.position[2] - self.config.sim_vehicle.ground_z)
-            pressure = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588  # hPa, ISA
+            pressure = 1013.25 * max(1.0 - 2.25577e-5 * alt, 0.0) ** 5.25588  # hPa, ISA (0 above 44 km)
             return mav.highres_imu_encode(st.t_imu, *st.accel, *st.gyro, *mag, pressure, 0.0, alt, 25.0, 0x1FFF, 0)
         t_att_ms = st.t_att // 1000
         if name == "ATTITUDE":
@@ -867,7 +1043,7 @@ class SimServer:
         q, w, pos = s.quaternion.tolist(), s.omega.tolist(), s.position.tolist()
         acc_mg = [_int16(a / 9.80665 * 1000) for a in v.specific_force.tolist()]
         cm = [_int16(x * 100) for x in vn]
-        speed = min(round(math.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + vn[2] * vn[2]) * 100), 65535)
+        speed = _clamped_int(math.sqrt(vn[0] * vn[0] + vn[1] * vn[1] + vn[2] * vn[2]) * 100, 0, 65535)
         t_us, t_ms = self.t_us, self.t_ms
         mav.hil_state_quaternion_send(t_us, q, *w, lat, lon, alt, *cm, speed, speed, *acc_mg)
         mav.local_position_ned_send(t_ms, *pos, *vn)
@@ -1005,6 +1181,7 @@ class SimServer:
             0.0 if tm & 4 else msg.body_yaw_rate,
         )
         if not (math.isfinite(r[0]) and math.isfinite(r[1]) and math.isfinite(r[2]) and math.isfinite(thrust)):
+            link.refuse("sp_nonfin", f"SET_ATTITUDE_TARGET rates {r}, thrust {thrust}")
             return
         rates = np.array(r)
         if tm & 128:
@@ -1013,6 +1190,7 @@ class SimServer:
             q = np.array(msg.q, dtype=float)
             n = float(np.linalg.norm(q))
             if not math.isfinite(n) or n < 0.5:
+                link.refuse("sp_invalid", f"SET_ATTITUDE_TARGET quaternion {msg.q}")
                 return
             v.offer_setpoint(AttitudeThrust(q / n, thrust, rates))
         self._setpoint_arrived(stamp_ms=msg.time_boot_ms)
@@ -1035,6 +1213,7 @@ class SimServer:
             return
         c = np.array(msg.controls[:4], float)
         if not np.all(np.isfinite(c)):
+            link.refuse("sp_nonfin", f"SET_ACTUATOR_CONTROL_TARGET controls {c.tolist()}")
             return
         v = self.vehicle
         if msg.group_mlx == GROUP_SI:
@@ -1045,6 +1224,7 @@ class SimServer:
             scale = np.array([vp.arm * full / 2.0, vp.arm * full / 2.0, vp.kappa * full / 2.0])
             v.offer_setpoint(TorqueThrust(v.thrust_from_normalised(float(c[3])), np.clip(c[:3], -1, 1) * scale))
         else:
+            link.refuse("sp_invalid", f"SET_ACTUATOR_CONTROL_TARGET group {msg.group_mlx}")
             return
         self._setpoint_arrived(stamp_us=msg.time_usec)
 
@@ -1054,7 +1234,8 @@ class SimServer:
             link.send(link.mav.timesync_encode(self.t_us * 1000, msg.ts1))
 
     def _on_heartbeat(self, link: Link, msg: Any) -> None:
-        pass
+        if msg.type == mavlink.MAV_TYPE_GCS:
+            link.gcs_seen = True
 
     def _on_system_time(self, link: Link, msg: Any) -> None:
         """Lockstep: the app's echo of a marker (``time_unix_usec = 0``, on the API link) releases the step
@@ -1111,8 +1292,40 @@ def _param_id(raw: Any) -> str:
     return str(raw).split("\x00", 1)[0]
 
 
+def _clamped_int(x: float, lo: int, hi: int) -> int:
+    """``round(x)`` within [lo, hi], 0 for NaN: a telemetry integer that fits its field whatever the state."""
+    if x != x:
+        return 0
+    return lo if x <= lo else hi if x >= hi else round(x)
+
+
 def _int16(x: float) -> int:
-    return min(max(round(x), -32768), 32767)
+    return _clamped_int(x, -32768, 32767)
+
+
+def _int32(x: float) -> int:
+    return _clamped_int(x, -(2**31), 2**31 - 1)
+
+
+_REFUSAL_EVENTS = {  # the vehicle's refusal texts -> their events (offboard.core.events.REFUSALS)
+    "Arming denied: not landed": "sim_arm_denied_not_landed",
+    "Arming denied: offboard signal lost": "sim_arm_denied_offboard_lost",
+    "Arming denied: land mode": "sim_arm_denied_land_mode",
+    "Disarming denied: not landed": "commander_disarming_denied_not_landed",
+}
+_MODE_REFUSAL = re.compile(r"Switching to (?:mode (\d+)\.(\d+)|Offboard) is")
+
+
+def _refusal_event(text: str) -> tuple[EventDef, tuple[int, ...]] | None:
+    """The EVENT (definition, arguments) of a vehicle refusal text, None for other texts."""
+    name = _REFUSAL_EVENTS.get(text)
+    if name is not None:
+        return BY_NAME[name], ()
+    m = _MODE_REFUSAL.match(text)
+    if m is None:
+        return None
+    main, sub = (int(m.group(1)) & 0xFF, int(m.group(2)) & 0xFF) if m.group(1) else (6, 0)  # 6: OFFBOARD
+    return BY_NAME["commander_modeswitch_not_avail"], ((main << 16) | (sub << 24), navigation_mode(main, sub))
 
 
 def _resolve(fut: asyncio.Future[bool], value: bool) -> None:
@@ -1121,13 +1334,17 @@ def _resolve(fut: asyncio.Future[bool], value: bool) -> None:
 
 
 async def serve(server: SimServer, ready: Callable[[dict[str, int]], None] | None = None) -> None:
-    ports = await server.start()
-    if ready is not None:
-        ready(ports)
+    """Bind, say ``ready``, run; at the end one line on stderr with the refused input (:meth:`SimServer.summary`)."""
     try:
+        ports = await server.start()
+        if ready is not None:
+            ready(ports)
         await server.run()
     finally:
         await server.close()
+        if server.started:
+            sys.stderr.write(server.summary() + "\n")
+            sys.stderr.flush()
 
 
 def print_ready(server: SimServer, ports: dict[str, int]) -> None:
@@ -1146,4 +1363,4 @@ def print_ready(server: SimServer, ports: dict[str, int]) -> None:
     sys.stdout.flush()
 
 
-__all__ = ["GROUP_SI", "Ports", "SimServer", "decode_custom_mode", "print_ready", "serve"]
+__all__ = ["GROUP_SI", "PortInUseError", "Ports", "SimServer", "decode_custom_mode", "print_ready", "serve"]

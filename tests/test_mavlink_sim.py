@@ -12,6 +12,7 @@ from collections import Counter
 import pytest
 from sim_harness import HOST, SimProcess
 
+from offboard.app.events import refusal_reason
 from sim_bridge.camera_stream import GRAY8, read_frame
 
 mavlink = pytest.importorskip("pymavlink.dialects.v20.common")
@@ -24,6 +25,10 @@ NAN = math.nan
 
 def main_sub(hb) -> tuple[int, int]:
     return (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
+
+
+def gcs_heartbeat(c):
+    return c.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
 
 
 def rates_setpoint(c, thrust: float, t_ms: int = 0):
@@ -179,8 +184,10 @@ def test_commands_acks_and_refusals(fast):
     c = fast.api
     R = mavlink
     assert c.recv("HEARTBEAT", 3.0) is not None
-    # OFFBOARD without a setpoint stream: refused, as PX4
+    # OFFBOARD without a setpoint stream: refused, as PX4, with PX4's event
     assert c.command(SET_MODE, CUSTOM, 6, 0).result == R.MAV_RESULT_TEMPORARILY_REJECTED
+    reason = refusal_reason(c.recv("UNKNOWN_410", 2.0))
+    assert reason == "Switching to mode 'Offboard' is currently not possible"
     assert c.command(SET_MODE, CUSTOM, 3, 0).result == R.MAV_RESULT_TEMPORARILY_REJECTED  # POSCTL, no RC
     assert c.command(SET_MODE, CUSTOM, 4, 3).result == R.MAV_RESULT_ACCEPTED  # Hold
     assert c.command(ARM, 2).result == R.MAV_RESULT_UNSUPPORTED
@@ -197,8 +204,15 @@ def test_commands_acks_and_refusals(fast):
     assert lp.z == pytest.approx(-2.5, abs=0.3)
     assert c.recv("EXTENDED_SYS_STATE", 2.0).landed_state == R.MAV_LANDED_STATE_IN_AIR
     assert c.command(ARM, 0).result == R.MAV_RESULT_TEMPORARILY_REJECTED  # not landed
+    # as PX4: the refusal as an EVENT on every link, as STATUSTEXT only on a link that has seen a GCS heartbeat
+    first = c.recv(("STATUSTEXT", "UNKNOWN_410"), 2.0)
+    assert first is not None and first.get_type() == "UNKNOWN_410"
+    assert refusal_reason(first) == "Disarming denied, not landed"
+    c.send(gcs_heartbeat(c))
+    assert c.command(ARM, 0).result == R.MAV_RESULT_TEMPORARILY_REJECTED
     st = c.recv("STATUSTEXT", 2.0, cond=lambda m: "not landed" in m.text)
     assert st is not None
+    assert refusal_reason(c.recv("UNKNOWN_410", 2.0)) == "Disarming denied, not landed"
     assert c.command(LAND).result == R.MAV_RESULT_ACCEPTED
     assert c.recv("HEARTBEAT", 3.0, cond=lambda m: main_sub(m) == (4, 6)) is not None
     assert c.recv("EXTENDED_SYS_STATE", 3.0, cond=lambda m: m.landed_state == R.MAV_LANDED_STATE_LANDING)
@@ -225,6 +239,7 @@ def test_offboard_rate_hover_and_loss_failsafe_timing():
         c = sim.api
         R = mavlink
         assert c.recv("SYSTEM_TIME", 5.0).time_boot_ms == 0  # waiting at t = 0 to be attached
+        c.send(gcs_heartbeat(c))  # STATUSTEXT (the failsafe's) goes to links that have seen a GCS
         c.send(c.mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 0.5, R.MAV_PARAM_TYPE_REAL32))
         assert c.recv("PARAM_VALUE", 2.0, cond=lambda m: m.param_id == "COM_OF_LOSS_T").param_value == 0.5
         c.send(c.mav.param_set_encode(1, 1, b"COM_OBL_RC_ACT", 4.0, R.MAV_PARAM_TYPE_INT32))  # Land
