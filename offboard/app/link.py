@@ -2,8 +2,10 @@
 
 Connection strings follow mavutil / MAVProxy:
 
-- ``udpin:HOST:PORT`` (also ``udp:HOST:PORT``): bind and listen; replies go to the last sender, as
-  mavutil does (PX4 SITL's offboard port 14540 is used this way by MAVSDK);
+- ``udpin:HOST:PORT`` (also ``udp:HOST:PORT``): bind and listen; replies go to the vehicle's last address,
+  as mavutil does (PX4 SITL's offboard port 14540 is used this way by MAVSDK), but the peer moves only on a
+  CRC-valid packet of a known message from the vehicle's system (``vehicle_sysid``): garbage, cut or unknown
+  packets and packets of other systems never re-target the link (counted in :class:`LinkStats`);
 - ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral local port and read the replies there;
 - ``tcp:HOST:PORT``: connect as a client; ``tcpin:HOST:PORT``: accept one client at a time;
 - a serial device: ``/dev/ttyUSB0``, ``/dev/ttyUSB0,57600`` (MAVProxy), ``/dev/ttyUSB0:57600`` or
@@ -14,7 +16,12 @@ Encoding and parsing are pymavlink's (``pymavlink.dialects.v20.ardupilotmega``, 
 (MAVLink 2), ``MAVLink.parse_buffer`` on the way in. So MAVLink 2 signing is pymavlink's too: with a key
 in ``link.mav.signing`` (``secret_key``, ``sign_outgoing``) the link signs what it sends and checks the
 signatures of what it receives. Bytes that do not parse (bad magic, bad CRC, bad signature, truncated
-datagrams) are counted in :class:`LinkStats` and skipped; nothing received can raise out of the link.
+datagrams) are counted in :class:`LinkStats` (``dropped``, by reason) and skipped; nothing received can raise
+out of the link.
+
+A port the link must bind (``udpin``, ``tcpin``) that another socket holds is refused with a :class:`LinkError`
+that names it: the UDP socket is bound without SO_REUSEADDR / SO_REUSEPORT, so a second flight on the same port
+is told, never silently shares it.
 
 Every packet, in and out, is handed to an optional recorder ``recorder(direction, packet, t_wall)``
 with ``direction`` ``"in"`` or ``"out"`` and ``t_wall`` the Unix time in seconds (the I/O edge is the
@@ -27,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import ipaddress
 import logging
 import os
@@ -162,6 +170,13 @@ class LinkStats:
     rx_seq_lost: int = 0  # packets missing according to the senders' sequence numbers
     tx_errors: int = 0  # sends that the OS refused (peer gone, buffer full ...)
     by_type: dict[str, int] = field(default_factory=dict)
+    # what was dropped, by reason: "bad_prefix" (bytes that are no packet), "bad_crc", "bad_signature",
+    # "malformed" (length, flags or payload), "truncated" (a datagram cut inside a packet), "parser_error"
+    dropped: dict[str, int] = field(default_factory=dict)
+    peer_changes: int = 0  # udpin: times the peer moved (the first packet of the vehicle included)
+    # udpin: datagrams from another address that did not move the peer, by reason: "no_valid_packet" (nothing
+    # CRC-valid of a known message in it), "other_system" (valid, but not from vehicle_sysid)
+    peer_refused: dict[str, int] = field(default_factory=dict)
 
 
 class _Wire:
@@ -195,9 +210,12 @@ class MavLink:
         recorder: Recorder | None = None,
         heartbeat_hz: float = 1.0,
         loopback_only: bool = True,
+        vehicle_sysid: int | None = None,
     ) -> None:
         self.endpoint = url if isinstance(url, Endpoint) else parse_endpoint(url, loopback_only=loopback_only)
         self.sysid, self.compid = sysid, compid
+        # the system whose packets may move a udpin peer (default: ours; a companion shares the vehicle's)
+        self.vehicle_sysid = sysid if vehicle_sysid is None else vehicle_sysid
         self.recorder = recorder
         self.heartbeat_hz = heartbeat_hz
         self.stats = LinkStats()
@@ -221,9 +239,7 @@ class MavLink:
         loop = asyncio.get_running_loop()
         ep = self.endpoint
         if ep.kind == "udpin":
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: _UdpProtocol(self), local_addr=(ep.host, ep.port), family=_family(ep.host)
-            )
+            transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self), sock=_bind_udp(ep))
             self._transport = transport
         elif ep.kind == "udpout":
             transport, _ = await loop.create_datagram_endpoint(
@@ -238,7 +254,12 @@ class MavLink:
         elif ep.kind == "tcp":
             self._tasks.append(asyncio.create_task(self._tcp_client(), name="link-tcp"))
         elif ep.kind == "tcpin":
-            self._server = await loop.create_server(lambda: _StreamProtocol(self), ep.host, ep.port)
+            try:
+                self._server = await loop.create_server(lambda: _StreamProtocol(self), ep.host, ep.port)
+            except OSError as exc:
+                if exc.errno != errno.EADDRINUSE:
+                    raise
+                raise LinkError(_in_use(ep, "TCP")) from None
         elif ep.kind == "serial":
             self._open_serial(ep)
         else:  # pragma: no cover - parse_endpoint refuses it
@@ -317,16 +338,32 @@ class MavLink:
 
     def _feed(self, data: bytes, addr: tuple[str, int] | None = None) -> None:
         """Bytes from the transport: parse, count, record, dispatch. Never raises."""
-        if addr is not None and self.endpoint.kind == "udpin":
-            if self._peer != addr:
-                self._peer = addr
-                self.connected.set()
         self.stats.rx_bytes += len(data)
         good = self._parse(data, udp=addr is not None)
+        if addr is not None and self.endpoint.kind == "udpin" and self._peer != addr:
+            self._consider_peer(addr, good)
         if self._held or self._buffered:
             self._buffered.extend(good)
         else:
             self._dispatch(good)
+
+    def _consider_peer(self, addr: tuple[str, int], good: list[Message]) -> None:
+        """udpin: move the peer to ``addr`` if the datagram held a CRC-valid packet of a known message (pymavlink
+        hands on an unknown message id as ``UNKNOWN_<id>`` without checking its CRC) from the vehicle's system."""
+        verified = [m for m in good if not m.get_type().startswith("UNKNOWN_")]
+        if any(m.get_srcSystem() == self.vehicle_sysid for m in verified):
+            self._peer = addr
+            self.stats.peer_changes += 1
+            self.connected.set()
+            return
+        reason = "other_system" if verified else "no_valid_packet"
+        self.stats.peer_refused[reason] = self.stats.peer_refused.get(reason, 0) + 1
+
+    def _drop(self, reason: str, nbytes: int) -> None:
+        st = self.stats
+        st.bad_packets += 1
+        st.bad_bytes += nbytes
+        st.dropped[reason] = st.dropped.get(reason, 0) + 1
 
     def _parse(self, data: bytes, udp: bool) -> list[Message]:
         """The good messages in ``data`` through pymavlink's robust parser; counts them and the bad bytes."""
@@ -336,19 +373,16 @@ class MavLink:
             log.debug("parser raised %r; resetting the parser", exc)
             msgs = []
             self._parser = self._new_parser()
-            self.stats.bad_packets += 1
-            self.stats.bad_bytes += len(data)
+            self._drop("parser_error", len(data))
         if udp and self._parser.buf_len() > 0:
             # MAVLink over UDP never splits a packet across datagrams: a leftover is a truncated packet.
-            self.stats.bad_packets += 1
-            self.stats.bad_bytes += self._parser.buf_len()
+            self._drop("truncated", self._parser.buf_len())
             self._parser = self._new_parser()
         good = []
         for msg in msgs:
             name = msg.get_type()
             if name == "BAD_DATA":  # bad magic, length, CRC or signature
-                self.stats.bad_packets += 1
-                self.stats.bad_bytes += len(msg.data)
+                self._drop(_bad_data_reason(msg.reason), len(msg.data))
                 continue
             self._count_rx(msg, name)
             good.append(msg)
@@ -553,6 +587,36 @@ class _StreamProtocol(asyncio.Protocol):
 
 def _family(host: str) -> int:
     return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
+def _bind_udp(ep: Endpoint) -> socket.socket:
+    """The udpin socket, bound without SO_REUSEADDR / SO_REUSEPORT: a port in use is a :class:`LinkError`."""
+    sock = socket.socket(_family(ep.host), socket.SOCK_DGRAM)
+    try:
+        sock.bind((ep.host, ep.port))
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise LinkError(_in_use(ep, "UDP")) from None
+        raise
+    sock.setblocking(False)
+    return sock
+
+
+def _in_use(ep: Endpoint, proto: str) -> str:
+    return (f"{ep}: {proto} port {ep.port} on {ep.host} is already in use (another flight or MAVLink client on "
+            "this machine?); choose a free port")
+
+
+def _bad_data_reason(reason: str) -> str:
+    """The ``LinkStats.dropped`` key of a pymavlink BAD_DATA ``reason``."""
+    if reason == "Bad prefix":
+        return "bad_prefix"
+    if "CRC" in reason:
+        return "bad_crc"
+    if "signature" in reason:
+        return "bad_signature"
+    return "malformed"
 
 
 def _any_local(host: str) -> str:
