@@ -5,7 +5,8 @@ Connection strings follow mavutil / MAVProxy:
 - ``udpin:HOST:PORT`` (also ``udp:HOST:PORT``): bind and listen; replies go to the vehicle's last address,
   as mavutil does (PX4 SITL's offboard port 14540 is used this way by MAVSDK), but the peer moves only on a
   CRC-valid packet of a known message from the vehicle's system (``vehicle_sysid``): garbage, cut or unknown
-  packets and packets of other systems never re-target the link (counted in :class:`LinkStats`);
+  packets and packets of other systems (which the link drops on every transport) never re-target it
+  (counted in :class:`LinkStats`);
 - ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral local port and read the replies there;
 - ``tcp:HOST:PORT``: connect as a client; ``tcpin:HOST:PORT``: accept one client at a time;
 - a serial device: ``/dev/ttyUSB0``, ``/dev/ttyUSB0,57600`` (MAVProxy), ``/dev/ttyUSB0:57600`` or
@@ -170,13 +171,12 @@ class LinkStats:
     rx_seq_lost: int = 0  # packets missing according to the senders' sequence numbers
     tx_errors: int = 0  # sends that the OS refused (peer gone, buffer full ...)
     by_type: dict[str, int] = field(default_factory=dict)
-    # what was dropped, by reason: "bad_prefix" (bytes that are no packet), "bad_crc", "bad_signature",
-    # "malformed" (length, flags or payload), "truncated" (a datagram cut inside a packet), "parser_error"
+    # what was dropped (not dispatched, not recorded), by reason: "bad_prefix" (bytes that are no packet),
+    # "bad_crc", "bad_signature", "malformed" (length, flags or payload), "truncated" (a datagram cut inside a
+    # packet), "parser_error", "other_system" (a valid packet, but not from vehicle_sysid)
     dropped: dict[str, int] = field(default_factory=dict)
     peer_changes: int = 0  # udpin: times the peer moved (the first packet of the vehicle included)
-    # udpin: datagrams from another address that did not move the peer, by reason: "no_valid_packet" (nothing
-    # CRC-valid of a known message in it), "other_system" (valid, but not from vehicle_sysid)
-    peer_refused: dict[str, int] = field(default_factory=dict)
+    peer_refused: int = 0  # udpin: datagrams from another address that did not move the peer
 
 
 class _Wire:
@@ -214,7 +214,8 @@ class MavLink:
     ) -> None:
         self.endpoint = url if isinstance(url, Endpoint) else parse_endpoint(url, loopback_only=loopback_only)
         self.sysid, self.compid = sysid, compid
-        # the system whose packets may move a udpin peer (default: ours; a companion shares the vehicle's)
+        # the system whose packets the link hands on and that may move a udpin peer (default: ours; a companion
+        # shares the vehicle's); packets of other systems are dropped
         self.vehicle_sysid = sysid if vehicle_sysid is None else vehicle_sysid
         self.recorder = recorder
         self.heartbeat_hz = heartbeat_hz
@@ -350,14 +351,12 @@ class MavLink:
     def _consider_peer(self, addr: tuple[str, int], good: list[Message]) -> None:
         """udpin: move the peer to ``addr`` if the datagram held a CRC-valid packet of a known message (pymavlink
         hands on an unknown message id as ``UNKNOWN_<id>`` without checking its CRC) from the vehicle's system."""
-        verified = [m for m in good if not m.get_type().startswith("UNKNOWN_")]
-        if any(m.get_srcSystem() == self.vehicle_sysid for m in verified):
+        if any(not m.get_type().startswith("UNKNOWN_") for m in good):  # (good: the vehicle's system only)
             self._peer = addr
             self.stats.peer_changes += 1
             self.connected.set()
-            return
-        reason = "other_system" if verified else "no_valid_packet"
-        self.stats.peer_refused[reason] = self.stats.peer_refused.get(reason, 0) + 1
+        else:
+            self.stats.peer_refused += 1
 
     def _drop(self, reason: str, nbytes: int) -> None:
         st = self.stats
@@ -383,6 +382,9 @@ class MavLink:
             name = msg.get_type()
             if name == "BAD_DATA":  # bad magic, length, CRC or signature
                 self._drop(_bad_data_reason(msg.reason), len(msg.data))
+                continue
+            if _src_system(msg, name) != self.vehicle_sysid:  # another vehicle, a GCS, a stranger: not ours to read
+                self.stats.dropped["other_system"] = self.stats.dropped.get("other_system", 0) + 1
                 continue
             self._count_rx(msg, name)
             good.append(msg)
@@ -606,6 +608,14 @@ def _bind_udp(ep: Endpoint) -> socket.socket:
 def _in_use(ep: Endpoint, proto: str) -> str:
     return (f"{ep}: {proto} port {ep.port} on {ep.host} is already in use (another flight or MAVLink client on "
             "this machine?); choose a free port")
+
+
+def _src_system(msg: Message, name: str) -> int:
+    """The sender's system id; of an ``UNKNOWN_<id>`` from its header bytes (pymavlink sets no header on those)."""
+    if name.startswith("UNKNOWN_"):
+        buf = msg.get_msgbuf()
+        return int(buf[5] if buf[0] == mavlink.PROTOCOL_MARKER_V2 else buf[3])
+    return msg.get_srcSystem()
 
 
 def _bad_data_reason(reason: str) -> str:
