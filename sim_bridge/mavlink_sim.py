@@ -202,14 +202,12 @@ class PortInUseError(RuntimeError):
     """A port the sim must bind is taken (another flight, PX4 SITL, a GCS ...); the message names it."""
 
 
-def _bind_udp(port: int, what: str, remote: tuple[str, int] | None) -> socket.socket:
-    """A UDP socket bound to ``HOST:port`` (0: ephemeral), connected to ``remote`` if given. No SO_REUSEADDR or
-    SO_REUSEPORT: a port another socket holds is refused (:class:`PortInUseError`), never shared."""
+def _bind_udp(port: int, what: str) -> socket.socket:
+    """A UDP socket bound to ``HOST:port`` (0: ephemeral). No SO_REUSEADDR or SO_REUSEPORT: a port another socket
+    holds is refused (:class:`PortInUseError`), never shared."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.bind((HOST, port))
-        if remote is not None:
-            sock.connect(remote)
     except OSError as exc:
         sock.close()
         if exc.errno == errno.EADDRINUSE:
@@ -524,12 +522,16 @@ class SimServer:
     async def start(self) -> dict[str, int]:
         """Bind every port (refused with :class:`PortInUseError` if one is taken: nothing is shared)."""
         loop = asyncio.get_running_loop()
-        binds = ((self.api, self.ports.api_local, "api_local"), (self.gcs, self.ports.gcs_local, "gcs_local"),
-                 (self.truth, 0, "truth_local"))  # fmt: skip
-        for link, port, what in binds:
-            sock = _bind_udp(port, what, link.remote if link.connected else None)
+        for link, port, what in ((self.api, self.ports.api_local, "api_local"),
+                                 (self.gcs, self.ports.gcs_local, "gcs_local")):  # fmt: skip
+            sock = _bind_udp(port, what)
             transport, _ = await loop.create_datagram_endpoint(functools.partial(_Udp, link), sock=sock)
             link.transport = transport
+        # the ground truth: send-only from an ephemeral port, connected (so port-unreachable errors show)
+        transport, _ = await loop.create_datagram_endpoint(
+            functools.partial(_Udp, self.truth), local_addr=(HOST, 0), remote_addr=self.truth.remote
+        )
+        self.truth.transport = transport
         if self.frame_source is not None:
             self.camera = CameraServer(self.ports.camera)
             try:
