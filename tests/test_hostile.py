@@ -296,6 +296,66 @@ def test_sim_statustext_only_on_links_with_a_gcs_heartbeat():
     assert [m.get_type() for m in a].count("UNKNOWN_410") == 1 and [m.get_type() for m in g].count("UNKNOWN_410") == 1
 
 
+class _Transport:
+    """The datagrams a sim link sends, without a socket."""
+
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def sendto(self, data: bytes, addr: object = None) -> None:
+        self.sent.append(data)
+
+
+def test_sim_telemetry_of_an_absurd_state_fits_its_fields_or_is_dropped_and_counted():
+    """A state no limit lets the vehicle reach (10^30 m away, 10^39 m beyond float32): every integer field is
+    clamped into its type (latitude within +-90 deg, longitude wrapped), a float32 field that cannot hold the
+    value drops that one packet (counted as ``pack``), and nothing raises into the sim's loop."""
+    from sim_bridge.mavlink_sim import SimServer
+    from sim_bridge.simconfig import load_sim_config
+
+    server = SimServer(load_sim_config())
+    for link in (server.api, server.truth):
+        link.transport = _Transport()
+    parser = mavlink.MAVLink(None)
+    server.vehicle.state.position[:] = (1e30, -1e30, -1e30)
+    server.vehicle.state.velocity[:] = (1e30, 1e30, 1e30)
+    server._send_truth()
+    server._send_stream(server.api, "GLOBAL_POSITION_INT")
+    msgs = [m for link in (server.api, server.truth) for d in link.transport.sent for m in parser.parse_buffer(d)]
+    by_type = {m.get_type(): m for m in msgs}
+    gp, hil = by_type["GLOBAL_POSITION_INT"], by_type["HIL_STATE_QUATERNION"]
+    assert -90e7 <= gp.lat <= 90e7 and -180e7 <= gp.lon < 180e7 and gp.alt == 2**31 - 1
+    assert hil.vx == 32767 and hil.ind_airspeed == 65535
+    assert server.truth.dropped == {} and server.api.dropped == {}
+    server.vehicle.state.position[:] = (1e39, 0.0, 0.0)  # beyond float32: LOCAL_POSITION_NED cannot carry it
+    server._send_stream(server.api, "LOCAL_POSITION_NED")
+    server._send_truth()
+    assert server.api.dropped == {"pack": 1} and server.truth.dropped == {"pack": 1}
+
+
+def test_event_decoding_checks_the_crc_pymavlink_cannot():
+    """An EVENT from the sim reads as its refusal; the same packet with one payload bit flipped is refused (pymavlink
+    hands both on as UNKNOWN_410 unchecked)."""
+    from offboard.app.events import decode_event, refusal_reason
+    from sim_bridge.mavlink_sim import SimServer
+    from sim_bridge.simconfig import load_sim_config
+
+    server = SimServer(load_sim_config())
+    server.api.transport = _Transport()
+    server.gcs.transport = _Transport()
+    server._statustext(2, "Arming denied: land mode")
+    (data,) = server.api.transport.sent
+    (msg,) = mavlink.MAVLink(None).parse_buffer(data)
+    assert msg.get_type() == "UNKNOWN_410" and refusal_reason(msg) == "Arming denied: land mode"
+    assert decode_event(msg).level == 2  # critical
+    flipped = bytearray(data)
+    flipped[12] ^= 0x01
+    (bad,) = mavlink.MAVLink(None).parse_buffer(bytes(flipped))
+    assert bad.get_type() == "UNKNOWN_410" and refusal_reason(bad) is None
+    assert [m.get_type() for d in server.gcs.transport.sent for m in mavlink.MAVLink(None).parse_buffer(d)] == [
+        "UNKNOWN_410"]  # no GCS heartbeat on either link: no STATUSTEXT
+
+
 # -- ports in use ------------------------------------------------------------------------------------
 
 
