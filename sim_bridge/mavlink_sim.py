@@ -16,7 +16,10 @@ camera          TCP listen 14570           frames, see ``sim_bridge.camera_strea
 ==============  =========================  ==========================================================
 
 As PX4 does, each UDP link replies to the last address that sent to it (so MAVSDK/mavutil
-``udpin:127.0.0.1:14540`` on the app side and a client that connects *to* 14580 both work).
+``udpin:127.0.0.1:14540`` on the app side and a client that connects *to* 14580 both work); "sent" means a
+CRC-valid packet of a known message from a GCS or companion: whatever else arrives is refused, counted by
+reason and logged at most once a second per reason (docs/sim.md, Bad input). Ports are bound without sharing:
+one in use is a :class:`PortInUseError` that names it.
 Identity: sysid 1, compid 1 (MAV_COMP_ID_AUTOPILOT1), MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, PX4
 custom modes (``sim_bridge.vehicle.Mode``). Times in messages are sim time (``time_boot_ms`` since sim
 start; TIMESYNC answers with sim nanoseconds).
