@@ -22,7 +22,8 @@ from offboard.cli.fly import (
     pixel_feature_source,
 )
 from offboard.core.scenario import load_scenario
-from offboard.records.writer import LINK_OUT, read_tlog
+from offboard.records.writer import LINK_OUT
+from tests.mavlogdump import read_tlog
 
 SERVO = 2.0  # s of sim time
 

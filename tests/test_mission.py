@@ -32,7 +32,8 @@ from offboard.core.mission import (
     VehicleView,
 )
 from offboard.core.setpoints import SetpointConfig
-from offboard.records.writer import LINK_OUT, read_tlog
+from offboard.records.writer import LINK_OUT
+from tests.mavlogdump import read_tlog
 from tests.scripted_vehicle import LAND, LOITER, OFFBOARD, POSCTL, Script, ScriptedVehicle
 
 # -- pure state machine ------------------------------------------------------------------------------

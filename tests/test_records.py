@@ -20,7 +20,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.records.reader import load_run
-from offboard.records.writer import LINK_IN, LINK_OUT, RunRecorder, new_run_dir, read_tlog, tlog_record
+from offboard.records.writer import LINK_IN, LINK_OUT, RunRecorder, new_run_dir, tlog_record
+from tests.mavlogdump import read_tlog
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -80,3 +80,41 @@ def test_the_unit_quaternion_is_numpys_division_bit_for_bit():
         for s in out.samples:
             assert s.q.dtype == np.float64 and s.q.tobytes() == (np.array(q32) / n).tobytes()
         out.samples.clear()
+
+
+class _Texts(TelemetryListener):
+    def __init__(self) -> None:
+        self.texts: list[tuple[int, str]] = []
+
+    def on_statustext(self, severity, text):
+        self.texts.append((severity, text))
+
+
+def test_an_autopilots_refusal_event_reaches_the_app_as_text():
+    """PX4 (and the built-in sim) give refusal reasons as EVENT messages to a companion that sent no GCS heartbeat:
+    the app's telemetry reads them as it reads STATUSTEXT; a packet whose CRC does not hold is not read."""
+    from sim_bridge.mavlink_sim import SimServer
+    from sim_bridge.simconfig import load_sim_config
+
+    class _Transport:
+        def __init__(self) -> None:
+            self.sent: list[bytes] = []
+
+        def sendto(self, data, addr=None):
+            self.sent.append(bytes(data))
+
+    server = SimServer(load_sim_config())
+    server.api.transport = _Transport()
+    server.gcs.transport = _Transport()
+    server._statustext(2, "Arming denied: land mode")
+    (data,) = server.api.transport.sent
+    texts = _Texts()
+    tel = Telemetry((1, 1), texts)
+    (msg,) = mavlink.MAVLink(None).parse_buffer(data)
+    tel(msg)
+    assert texts.texts == [(2, "Arming denied: land mode")] and tel.statustext[-1] == "Arming denied: land mode"
+    flipped = bytearray(data)
+    flipped[12] ^= 0x01
+    (bad,) = mavlink.MAVLink(None).parse_buffer(bytes(flipped))
+    tel(bad)
+    assert len(texts.texts) == 1

@@ -15,7 +15,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.records.tlog import TlogStats, iter_tlog, read_tlog_file, sequence_gaps
-from offboard.records.writer import read_tlog
+from tests.mavlogdump import read_tlog
 
 N_STATES = 60
 

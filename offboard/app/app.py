@@ -49,7 +49,7 @@ from estimator.passthrough import TelemetryEstimator
 from offboard.app.clock import Wakeup, make_clock
 from offboard.app.flight_record import RunSummary, flight_record
 from offboard.app.frames import FrameResult
-from offboard.app.link import LinkStats, MavLink
+from offboard.app.link import LinkError, LinkStats, MavLink
 from offboard.app.settings import AppSettings
 from offboard.app.status import LatencyMeter, RateMeter, StatusLine
 from offboard.app.telemetry import Telemetry, TelemetryListener
@@ -200,16 +200,22 @@ class OffboardApp:
             recorder=self.recorder,
             heartbeat_hz=s.link.heartbeat_hz,
             loopback_only=s.link.loopback_only,
+            vehicle_sysid=s.link.target_system,
         )
         self.link.add_listener(self.telemetry)
         self.link.add_listener(TimesyncResponder(self.link))  # the autopilot's TIMESYNC requests, as a companion must
         attach = getattr(self.feature_source, "attach_link", None)
         if attach is not None:  # e.g. offboard.app.timesync.TimesyncSource: its listener and requests on our link
             attach(self.link)
+        try:
+            await self.link.open()
+        except LinkError:  # e.g. the port is in use: nothing flew, so no run folder is left behind
+            if own_recorder and self.recorder is not None:
+                self.recorder.discard()
+            raise
         installed = self._install_signals() if s.handle_signals else []
         tasks: list[asyncio.Task[Any]] = []
         try:
-            await self.link.open()
             tasks = [asyncio.create_task(self._status_task(), name="status")]
             control = self.clock.control_task()
             if control is not None:  # (lockstep: each marker is answered where it is parsed)

@@ -383,7 +383,7 @@ class MavLink:
             if name == "BAD_DATA":  # bad magic, length, CRC or signature
                 self._drop(_bad_data_reason(msg.reason), len(msg.data))
                 continue
-            if _src_system(msg, name) != self.vehicle_sysid:  # another vehicle, a GCS, a stranger: not ours to read
+            if sender(msg)[0] != self.vehicle_sysid:  # another vehicle, a GCS, a stranger: not ours to read
                 self.stats.dropped["other_system"] = self.stats.dropped.get("other_system", 0) + 1
                 continue
             self._count_rx(msg, name)
@@ -610,12 +610,14 @@ def _in_use(ep: Endpoint, proto: str) -> str:
             "this machine?); choose a free port")
 
 
-def _src_system(msg: Message, name: str) -> int:
-    """The sender's system id; of an ``UNKNOWN_<id>`` from its header bytes (pymavlink sets no header on those)."""
-    if name.startswith("UNKNOWN_"):
+def sender(msg: Message) -> tuple[int, int]:
+    """(system, component) of a message's sender; of an ``UNKNOWN_<id>`` from its header bytes (pymavlink sets no
+    header on those)."""
+    if msg.get_type().startswith("UNKNOWN_"):
         buf = msg.get_msgbuf()
-        return int(buf[5] if buf[0] == mavlink.PROTOCOL_MARKER_V2 else buf[3])
-    return msg.get_srcSystem()
+        v2 = buf[0] == mavlink.PROTOCOL_MARKER_V2
+        return int(buf[5] if v2 else buf[3]), int(buf[6] if v2 else buf[4])
+    return msg.get_srcSystem(), msg.get_srcComponent()
 
 
 def _bad_data_reason(reason: str) -> str:

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from offboard.app.events import decode_event, refusal_reason
+from offboard.app.link import sender
 from offboard.core.estimate import AttitudeSample, ImuSample, OdometrySample, PositionSample, Sample
 from offboard.core.geometry import quat_to_rot
 from offboard.records.stamps import ms_to_s
@@ -85,12 +87,10 @@ class Telemetry:
         self._handlers: dict[str, Callable[[Any], None] | None] = {}  # message type -> _on_<type>
 
     def __call__(self, msg: Any) -> None:
-        header = msg._header  # what get_srcSystem() and get_srcComponent() read (five messages a lockstep step)
-        if header.srcSystem != self.target[0]:
+        system, component = sender(msg)
+        if system != self.target[0] or (self.target[1] != 0 and component != self.target[1]):
             return
-        if self.target[1] != 0 and header.srcComponent != self.target[1]:
-            return
-        kind = msg._type  # get_type()
+        kind = msg.get_type()
         try:
             handler = self._handlers[kind]
         except KeyError:
@@ -134,6 +134,13 @@ class Telemetry:
         text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else str(msg.text)
         self.statustext.append(text)
         self.listener.on_statustext(int(msg.severity), text)
+
+    def _on_unknown_410(self, msg: Any) -> None:  # EVENT (PX4's refusal reasons; pymavlink has no class for it)
+        event = decode_event(msg)
+        text = refusal_reason(msg)
+        if event is not None and text is not None:
+            self.statustext.append(text)
+            self.listener.on_statustext(event.level, text)
 
     def _on_system_time(self, msg: Any) -> None:
         t = ms_to_s(msg.time_boot_ms)

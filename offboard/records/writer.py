@@ -260,6 +260,11 @@ class RunRecorder:
             await asyncio.sleep(self.flush_interval)
             self.flush()
 
+    def discard(self) -> None:
+        """Close and remove the run folder: for a run that never started (its link could not open)."""
+        self.close()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
     def close(self) -> None:
         if self.closed:
             return
@@ -279,25 +284,3 @@ class RunRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def read_tlog(path: str | Path) -> list[tuple[float, int, Any]]:
-    """``[(t_wall, link, msg)]`` of a tlog, through pymavlink's own reader (what mavlogdump uses)."""
-    import os
-
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil
-
-    conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega", robust_parsing=True)
-    out = []
-    try:
-        while True:
-            msg = conn.recv_msg()
-            if msg is None:
-                break
-            if msg.get_type() == "BAD_DATA":
-                continue
-            out.append((msg._timestamp, getattr(msg, "_link", 0), msg))
-    finally:
-        conn.close()
-    return out
