@@ -34,8 +34,9 @@ from offboard.core.control import IbvsController
 from offboard.core.mission import MissionConfig
 from offboard.core.scenario import load_scenario
 from offboard.core.setpoints import SetpointConfig
-from offboard.records.writer import LINK_OUT, read_tlog
+from offboard.records.writer import LINK_OUT
 from tests.flight_records import vehicle_clock_features
+from tests.mavlogdump import read_tlog
 from tests.sim_harness import SimProcess
 
 REPO = Path(__file__).resolve().parent.parent

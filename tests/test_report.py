@@ -21,8 +21,9 @@ from offboard.core.features import exact_features
 from offboard.core.scenario import Target
 from offboard.records.reader import load_run
 from offboard.records.stamps import ms_to_s
-from offboard.records.writer import RunRecorder, read_tlog
+from offboard.records.writer import RunRecorder
 from tests.flight_records import CONFIG, app_run
+from tests.mavlogdump import read_tlog
 
 TAU, V_D, T_SERVO, T_END, DT = 1.0, 0.3, 2.0, 10.0, 0.02
 E0, H0 = 0.5, 0.3  # initial lateral and height errors
