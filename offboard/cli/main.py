@@ -146,6 +146,64 @@ def cmd_run(args: argparse.Namespace) -> int:
                camera_latency=args.camera_latency)
 
 
+def origin_ned(text: str) -> tuple[float, float, float]:
+    """N,E,D in metres, finite."""
+    parts = text.split(",")
+    try:
+        values = tuple(float(v) for v in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be three finite numbers N,E,D in metres")
+    return values[0], values[1], values[2]
+
+
+def cmd_camera(args: argparse.Namespace) -> int:
+    """The pose camera (sim_bridge/pose_camera.py): an autopilot's pose over MAVLink -> rendered frames on TCP."""
+    import asyncio
+    import contextlib
+    import signal
+
+    from pymavlink import mavutil
+
+    from offboard.app.link import parse_endpoint
+    from sim_bridge.pose_camera import PoseTracker, serve
+    from sim_bridge.simconfig import load_sim_config, renderer_frame_source
+
+    endpoint = parse_endpoint(args.connect)  # LinkError (exit 2) for a bad or non-loopback connection string
+    cfg = load_sim_config(args.scenario)
+    rendered = renderer_frame_source(cfg, cfg.seed)
+    if rendered is None:
+        raise ConfigError(f"scenario {args.scenario!r}: the pose camera needs [camera] and [target] tables")
+    frame_source, rate_hz = rendered
+    tracker = PoseTracker(np.array(args.origin), args.pose)
+    conn = mavutil.mavlink_connection(str(endpoint) if endpoint.kind != "serial" else endpoint.device,
+                                      baud=endpoint.baud, source_system=255, source_component=100,
+                                      dialect="ardupilotmega")
+
+    def ready(port: int) -> None:
+        print(json.dumps({"ready": True, "port": port, "connect": args.connect, "pose": args.pose,
+                          "rate_hz": rate_hz, "origin": list(args.origin)}), flush=True)
+
+    async def go() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError):
+                loop.add_signal_handler(sig, stop.set)
+        stats = await serve(conn, conn.mav, tracker, frame_source, rate_hz, args.port,
+                            pose_rate_hz=args.pose_rate, ready=ready, stop=stop)
+        source = "truth" if tracker.seen_truth else "estimate"
+        print(f"offboard camera: {stats.poses} poses ({source}), {stats.frames} frames, "
+              f"{tracker.ignored} messages ignored", file=sys.stderr)
+
+    try:
+        asyncio.run(go())
+    finally:
+        conn.close()
+    return 0
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from sim_bridge.__main__ import run as sim_run
 
@@ -214,6 +272,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=positive_seconds, default=None, help="servo seconds")
     p.add_argument("--out", default="runs")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("camera", help="a rendered downward camera for any autopilot: its pose over MAVLink, the "
+                                      "scenario's lines, the built-in sim's camera stream (docs/sim.md, Pose camera)")
+    p.add_argument("--connect", required=True,
+                   help="the autopilot's link for the pose: PX4 SIH ground truth udpin:127.0.0.1:19410, ArduPilot "
+                        "SITL tcp:127.0.0.1:5762 (SIM_STATE), or any link with LOCAL_POSITION_NED")
+    p.add_argument("--scenario", default="paper_ideal_pixels", help="the [camera], [stripes] and [target] rendered")
+    p.add_argument("--port", type=udp_port, default=14570,
+                   help="TCP port of the camera stream (default: %(default)s, the built-in sim's; 0 = any free port, "
+                        "printed on the ready line)")
+    p.add_argument("--origin", type=origin_ned, default=(0.0, 0.0, 0.0), metavar="N,E,D",
+                   help="where the scenario's frame origin lies from the autopilot's home, m NED (default 0,0,0)")
+    p.add_argument("--pose", choices=("auto", "truth", "estimate"), default="auto",
+                   help="the simulator's ground truth (HIL_STATE_QUATERNION, SIM_STATE), the autopilot's estimate "
+                        "(LOCAL_POSITION_NED + ATTITUDE_QUATERNION), or auto: the truth once it arrives")
+    p.add_argument("--pose-rate", type=positive_seconds, default=100.0, metavar="HZ",
+                   help="rate asked for the pose messages (SET_MESSAGE_INTERVAL; default %(default)s Hz)")
+    p.set_defaults(func=cmd_camera)
 
     from sim_bridge.__main__ import build_parser as sim_parser
 
