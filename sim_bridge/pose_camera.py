@@ -224,9 +224,9 @@ class FrameClock:
         self._last: int | None = None
 
     def due(self, t_us: int) -> bool:
-        if self._last is not None and t_us <= self._last:
+        if self._last is not None and self._last - self.period_us <= t_us <= self._last:
             return False  # not newer than the last frame (a repeated or reordered stamp)
-        if self._due is None or t_us >= self._due + self.period_us or t_us < self._due - self.period_us:
+        if self._due is None or t_us >= self._due + self.period_us or t_us < self._due - 2.0 * self.period_us:
             self._due = t_us + self.period_us  # first frame, a gap, or a clock that went back (reboot)
         elif t_us >= self._due:
             self._due += self.period_us
