@@ -254,7 +254,11 @@ AP_HOME = "-35.363261,149.165230,584,353"
 
 class ArduCopter:
     """``arducopter --model quad --defaults copter.parm -I0`` in a fresh directory (MAVLink 2 on TCP 5760,
-    5762, 5763)."""
+    5762, 5763).
+
+    SITL waits at boot for a client on SERIAL0 (5760, "Waiting for connection"): :meth:`connect` opens it, as the
+    test's own link. ArduPilot sends STATUSTEXT only on channels that have heard from a GCS, so that link sends
+    a heartbeat every second while it waits for the EKF."""
 
     def __init__(self, ns: Namespace, root: Path) -> None:
         self.ns = ns
@@ -265,12 +269,24 @@ class ArduCopter:
                "-I0", "--home", AP_HOME]
         self.proc = ns.start("arducopter", cmd, cwd=self.workdir, mount=True)
 
+    def connect(self, timeout: float = 30.0) -> mavutil.mavfile:
+        """The test's link on SERIAL0, once SITL listens there; it boots on from that connection."""
+        wait_for_text(self.proc, "SERIAL0 on TCP port 5760", timeout)
+        conn = self.ns.mavlink(AP_SERIAL0)
+        if conn.wait_heartbeat(timeout=timeout) is None:
+            raise AssertionError(f"ArduCopter: no HEARTBEAT on SERIAL0:\n{self.proc.text()[-2000:]}")
+        return conn
+
     def wait_ekf_gps(self, conn: mavutil.mavfile, timeout: float = 120.0) -> None:
         """Wait for "EKF3 IMU0 is using GPS" (about 40 s after start) on ``conn``."""
         deadline = time.monotonic() + timeout
         seen: list[str] = []
+        beat = 0.0
         while time.monotonic() < deadline:
-            msg = conn.recv_match(type="STATUSTEXT", blocking=True, timeout=1.0)
+            if time.monotonic() >= beat:
+                conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                beat = time.monotonic() + 1.0
+            msg = conn.recv_match(type="STATUSTEXT", blocking=True, timeout=0.5)
             if msg is not None:
                 seen.append(msg.text)
                 if "is using GPS" in msg.text:

@@ -166,11 +166,14 @@ def cmd_camera(args: argparse.Namespace) -> int:
 
     from pymavlink import mavutil
 
-    from offboard.app.link import parse_endpoint
+    from offboard.app.link import is_loopback, parse_endpoint
     from sim_bridge.pose_camera import PoseTracker, serve
     from sim_bridge.simconfig import load_sim_config, renderer_frame_source
 
-    endpoint = parse_endpoint(args.connect)  # LinkError (exit 2) for a bad or non-loopback connection string
+    endpoint = parse_endpoint(args.connect, loopback_only=False)  # LinkError: exit 2, one line
+    if endpoint.kind != "serial" and not is_loopback(endpoint.host):
+        raise LinkError(f"--connect {args.connect!r}: host {endpoint.host!r} is not a loopback address (the pose "
+                        "camera renders for simulated autopilots on this machine)")
     cfg = load_sim_config(args.scenario)
     rendered = renderer_frame_source(cfg, cfg.seed)
     if rendered is None:
