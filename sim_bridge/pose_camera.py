@@ -196,11 +196,13 @@ class PoseTracker:
         if kind == "HIL_STATE_QUATERNION":  # degE7, degE7, mm
             q = _unit_quaternion(np.asarray(getattr(msg, "attitude_quaternion", ()), dtype=float))
             lat, lon, alt = _fields(msg, "lat", "lon", "alt") * np.array([1e-7, 1e-7, 1e-3])
-        else:  # SIM_STATE: deg, deg, m (lat_int/lon_int in degE7 where the sender fills them)
+        else:  # SIM_STATE: lat_int/lon_int degE7 (MAVLink 2 extensions), else the float lat/lon; alt m
             q = _unit_quaternion(_fields(msg, "q1", "q2", "q3", "q4"))
             lat_int, lon_int = _field(msg, "lat_int"), _field(msg, "lon_int")
             use_int = math.isfinite(lat_int) and math.isfinite(lon_int) and (lat_int != 0.0 or lon_int != 0.0)
-            lat, lon = (lat_int * 1e-7, lon_int * 1e-7) if use_int else (_field(msg, "lat"), _field(msg, "lon"))
+            lat, lon = (lat_int, lon_int) if use_int else (_field(msg, "lat"), _field(msg, "lon"))
+            if use_int or abs(lat) > 90.0 or abs(lon) > 180.0:  # degE7: ArduPilot fills the floats with degE7 too
+                lat, lon = lat * 1e-7, lon * 1e-7
             alt = _field(msg, "alt")
         t = stamp if stamp is not None else self.link_time_us
         if q is None or not _finite(lat, lon, alt) or (lat == 0.0 and lon == 0.0):

@@ -32,10 +32,13 @@ from sim_bridge.camera_stream import parse_header
 from sim_bridge.pose_camera import Message, PoseTracker, StampedPose
 from sim_bridge.renderer import StripeConfig
 from tests.sitl import (
+    AP_SERIAL1,
+    AP_SERIAL2,
     PX4_API,
     PX4_GCS,
     PX4_TRUTH,
     ROOT,
+    ArduCopter,
     Namespace,
     Proc,
     Px4Sih,
@@ -344,6 +347,60 @@ def test_px4_failsafe_when_the_app_dies(px4: Px4Sih) -> None:
     assert px4.proc.popen.poll() is None
 
 
+def set_param(conn: mavutil.mavfile, name: str, value: float,
+              kind: int = mavutil.mavlink.MAV_PARAM_TYPE_INT32, timeout: float = 10.0) -> float:
+    """PARAM_SET, as a user would; the value the vehicle answers with (PARAM_VALUE)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        conn.mav.param_set_send(1, 1, name.encode(), value, kind)
+        reply = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
+        while reply is not None and reply.param_id != name:
+            reply = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
+        if reply is not None:
+            return float(reply.param_value)
+    raise AssertionError(f"no PARAM_VALUE for {name}")
+
+
+def test_offboard_run_on_arducopter() -> None:
+    """``offboard run --mode rates`` against ArduCopter SITL (GUIDED): GUID_OPTIONS bit 3 set by a PARAM_SET first,
+    as a user would (the app refuses to start without it); the camera reads SIM_STATE on SERIAL1, the app flies on
+    SERIAL2, the test listens on SERIAL0. The whole mission runs and the copter ends disarmed on the ground."""
+    root = sitl_root()
+    with namespace() as ns:
+        copter = ArduCopter(ns, root)
+        link = copter.connect()
+        copter.wait_ekf_gps(link, 120.0)
+        assert set_param(link, "GUID_OPTIONS", 8) == 8
+        # The app normalises thrust by MOT_THST_HOVER, read before the flight; copter.parm says 0.39 but the SITL quad
+        # hovers at 0.365 (../shared/sitl/README.md). With 0.39 the app's take-off hold settles 0.52 m above the start
+        # pose (measured), outside its 0.25 m tolerance, and the mission ends in its take-off-timeout failsafe. The
+        # test sets the measured value, as a user who knows the vehicle would.
+        assert abs(set_param(link, "MOT_THST_HOVER", 0.365, mavutil.mavlink.MAV_PARAM_TYPE_REAL32) - 0.365) < 1e-6
+        _, port = start_camera(ns, AP_SERIAL1, str(flight_scenario(ns)))
+        out = ns.scratch / "runs"
+        app = start_app(ns, out, port, duration=15.0, connect=AP_SERIAL2)
+        try:
+            code = app.popen.wait(150.0)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"offboard run did not finish within 150 s:\n{app.text()[-3000:]}")
+        text = app.text()
+        print("\n" + text[-2500:])
+        assert code == 0, f"offboard run exited {code}:\n{text[-3000:]}"
+        run = run_folder(out)
+        report = json.loads((run / "report.json").read_text())
+        assert report["outcome"]["outcome"] == "completed", report["outcome"]
+        print("servo figures:", json.dumps(servo_figures(report, run / "flight.tlog")))
+        link.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        beat = link.recv_match(type="HEARTBEAT", condition="HEARTBEAT.get_srcComponent() == 1", blocking=True,
+                               timeout=5.0)
+        assert beat is not None and not beat.base_mode & ARMED, "ArduCopter still armed after the mission"
+        link.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                   mavutil.mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0, 0, 0, 0, 0, 0)
+        pos = link.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5.0)
+        assert pos is not None and abs(pos.relative_alt) < 300, f"not on the ground: {pos}"  # mm above home
+        assert copter.proc.popen.poll() is None, "ArduCopter died"
+
+
 # -- the pose camera's pure parts, without a SITL ---------------------------------------------------------------
 
 
@@ -353,6 +410,8 @@ def mav(kind: str, **fields: object) -> Message:
     values = {name: fields.get(name, [0.0] * 4 if name in ("q", "attitude_quaternion") else 0)
               for name in cls.fieldnames}
     msg: Message = cls(**values)
+    for name, value in fields.items():  # MAVLink 2 extension fields (SIM_STATE.lat_int ...) the constructor drops
+        setattr(msg, name, value)
     return msg
 
 
@@ -424,3 +483,19 @@ def test_frame_clock_keeps_the_camera_rate_from_any_pose_rate() -> None:
     assert clock.due(50_000)  # a clock that went back (a reboot) starts over
     with pytest.raises(ValueError, match="camera rate"):
         FrameClock(0.0)
+
+
+def test_tracker_reads_sim_state_in_deg_e7() -> None:
+    """ArduPilot's SIM_STATE (no time of its own: the link's newest boot time), in its integer and float forms."""
+    from sim_bridge.pose_camera import geodetic_to_ned
+
+    tracker = PoseTracker(np.zeros(3), "truth")
+    home = dict(HOME, latitude=-353632610, longitude=1491652350, altitude=584000)
+    tracker.update(mav("HOME_POSITION", **home))
+    tracker.update(mav("ATTITUDE", time_boot_ms=40_000))
+    want = geodetic_to_ned(-35.363251, 149.165245, 586.5, -35.363261, 149.165235, 584.0)
+    for fields in ({"lat_int": -353632510, "lon_int": 1491652450}, {"lat": -353632510.0, "lon": 1491652450.0},
+                   {"lat": -35.363251, "lon": 149.165245}):
+        pose = tracker.update(mav("SIM_STATE", q1=1.0, alt=586.5, **fields))
+        assert pose is not None and pose.t_us == 40_000_000
+        assert np.allclose(pose.position, want, atol=2e-3), fields
