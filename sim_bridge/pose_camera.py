@@ -256,9 +256,8 @@ class CommandSender(Protocol):
 
 @dataclass
 class CameraStats:
-    poses: int = 0
-    frames: int = 0
-    last_t_us: int | None = None
+    poses: int = 0  # poses the tracker produced
+    frames: int = 0  # frames rendered and published
 
 
 def pose_messages(source: PoseSource) -> tuple[int, ...]:
@@ -270,14 +269,15 @@ def pose_messages(source: PoseSource) -> tuple[int, ...]:
 
 async def serve(conn: MavConnection, mav: CommandSender, tracker: PoseTracker, frame_source: FrameSource,
                 rate_hz: float, port: int, *, pose_rate_hz: float = 100.0,
-                ready: Callable[[int], None] | None = None, stop: asyncio.Event | None = None,
-                stats: CameraStats | None = None) -> CameraStats:
-    """Serve frames on TCP ``port`` (0: any free port; ``ready(port)`` once bound) until ``stop`` is set.
+                ready: Callable[[int], None] | None = None, on_home: Callable[[Home], None] | None = None,
+                stop: asyncio.Event | None = None) -> CameraStats:
+    """Serve frames on TCP ``port`` (0: any free port; ``ready(port)`` once bound) until ``stop`` is set;
+    ``on_home(home)`` once the tracker has its home (the reference every frame is rendered from).
 
     Every second until HOME_POSITION has come the camera asks for it (MAV_CMD_REQUEST_MESSAGE) and for the pose
     messages at ``pose_rate_hz`` (SET_MESSAGE_INTERVAL); an autopilot without some of them simply ignores those.
     A frame is rendered only while a reader is connected."""
-    stats = stats or CameraStats()
+    stats = CameraStats()
     stop = stop or asyncio.Event()
     clock = FrameClock(rate_hz)
     server = CameraServer(port)
@@ -288,14 +288,16 @@ async def serve(conn: MavConnection, mav: CommandSender, tracker: PoseTracker, f
 
     def on_readable() -> None:
         while (msg := conn.recv_msg()) is not None:
+            had_home = tracker.home is not None
             pose = tracker.update(msg)
+            if not had_home and tracker.home is not None and on_home is not None:
+                on_home(tracker.home)
             if pose is None:
                 continue
             stats.poses += 1
             if server.has_readers and clock.due(pose.t_us):
                 server.publish(pose.t_us, frame_source(pose.state(), pose.t_us * 1e-6))
                 stats.frames += 1
-                stats.last_t_us = pose.t_us
 
     def ask() -> None:
         sysid, compid = conn.target_system or 1, conn.target_component or 1

@@ -29,7 +29,7 @@ from offboard.core.geometry import quat_to_rot
 from offboard.core.scenario import load_scenario
 from offboard.core.vision import ExtractorConfig, LineExtractor
 from sim_bridge.camera_stream import parse_header
-from sim_bridge.pose_camera import Message, PoseTracker, StampedPose
+from sim_bridge.pose_camera import Home, Message, PoseTracker, StampedPose
 from sim_bridge.renderer import StripeConfig
 from tests.sitl import (
     AP_SERIAL1,
@@ -95,6 +95,17 @@ def start_camera(ns: Namespace, connect: str = PX4_TRUTH, scenario: str = SCENAR
     return proc, int(info["port"])
 
 
+def camera_home(camera: Proc, timeout: float = 20.0) -> Home:
+    """The home the camera renders from (its second stdout line, once HOME_POSITION came)."""
+    out = camera.popen.stdout
+    assert out is not None
+    ready, _, _ = select.select([out], [], [], timeout)
+    line = out.readline() if ready else b""
+    assert line, f"offboard camera printed no home line:\n{camera.text()}"
+    h = json.loads(line)["home"]
+    return Home(h["lat_deg"], h["lon_deg"], h["alt_m"], np.array(h["local_ned"]))
+
+
 def gcs_link(ns: Namespace) -> mavutil.mavfile:
     """The test's own link: PX4's GCS link, with the SIH ground truth asked for on it at 50 Hz."""
     gcs = ns.mavlink(PX4_GCS)
@@ -155,8 +166,12 @@ def test_pose_camera_on_px4_sih(px4: Px4Sih) -> None:
     # take off (AUTO.TAKEOFF to MIS_TAKEOFF_ALT 2.5 m) and hover: the lines 1 m either side of home below
     assert command(gcs, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
     assert command(gcs, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
-    truth = PoseTracker(np.zeros(3), "truth")  # the truth as the GCS link carries it, stamped on its boot time
+    # the truth as the GCS link carries it, stamped on its boot time, about the camera's home (PX4 refines home
+    # while it boots and moves it at arming: the first HOME_POSITION each link gets can differ by decimetres)
+    home = camera_home(camera)
+    truth = PoseTracker(np.zeros(3), "truth")
     estimate = PoseTracker(np.zeros(3), "estimate")
+    truth.home = estimate.home = home
     truths: list[StampedPose] = []
     estimates: list[StampedPose] = []
 
@@ -179,12 +194,13 @@ def test_pose_camera_on_px4_sih(px4: Px4Sih) -> None:
     sock = ns.inside(lambda: socket.create_connection(("127.0.0.1", port), timeout=10.0))
     ex = extractor()
     lines = load_scenario(SCENARIO).lines
-    stamps, h_err, u_err, offsets = [], [], [], []
+    stamps, seqs, h_err, u_err, offsets = [], [], [], [], []
     try:
         for _ in range(20):
-            _, t_us, image = read_frame(sock)
+            seq, t_us, image = read_frame(sock)
             drain(time.monotonic() + 0.02)
             stamps.append(t_us)
+            seqs.append(seq)
             near = min(truths, key=lambda p: abs(p.t_us - t_us))
             offsets.append((near.t_us - t_us) * 1e-3)
             seen = ex.extract(image, t_us * 1e-6)
@@ -197,24 +213,30 @@ def test_pose_camera_on_px4_sih(px4: Px4Sih) -> None:
     finally:
         sock.close()
     assert all(b > a for a, b in itertools.pairwise(stamps)), f"frame stamps not increasing: {stamps}"
-    rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-6)
+    # frames the camera published (seq counts them all; this reader takes the newest when it asks)
+    rate = (seqs[-1] - seqs[0]) / ((stamps[-1] - stamps[0]) * 1e-6)
     print(f"\npose camera on PX4 SIH: {rate:.1f} frames/s of vehicle time, last frame "
           f"{1e-3 * (now_us - stamps[-1]):.1f} ms before the vehicle's clock, nearest truth "
           f"{np.max(np.abs(offsets)):.1f} ms away; h error max {max(h_err):.3f} deg, U error max {max(u_err):.3f} deg")
-    assert 20.0 < rate < 40.0  # the scenario's 30 Hz camera, paced by the autopilot's clock
+    assert 27.0 < rate < 33.0  # the scenario's 30 Hz camera, paced by the autopilot's clock
     assert -50_000 < now_us - stamps[-1] < 500_000  # stamped on the vehicle's boot clock (not wall or Unix time)
     assert max(h_err) < 1.0 and max(u_err) < 1.0
     # the truth placed in the autopilot's own local frame agrees with its estimate: decimetres, and a tilt within
-    # 3 deg (PX4's heading, measured here, wanders 5-20 deg from the SIH truth after take-off: printed only)
-    est = min(estimates, key=lambda p: abs(p.t_us - truths[-1].t_us))
-    r_est, r_true = quat_to_rot(est.quaternion), quat_to_rot(truths[-1].quaternion)
-    tilt = math.degrees(math.acos(min(1.0, float(r_est[:, 2] @ r_true[:, 2]))))
-    heading = math.degrees(math.atan2(float(r_est[1, 0] * r_true[0, 0] - r_est[0, 0] * r_true[1, 0]),
-                                      float(r_est[0, 0] * r_true[0, 0] + r_est[1, 0] * r_true[1, 0])))
-    print(f"PX4 estimate - SIH truth: position {np.linalg.norm(est.position - truths[-1].position):.2f} m, tilt "
-          f"{tilt:.2f} deg, heading {heading:+.1f} deg")
-    assert np.linalg.norm(est.position - truths[-1].position) < 0.5
-    assert tilt < 3.0
+    # 3 deg (PX4's heading, measured here, wanders 5-20 deg from the SIH truth after take-off: printed only).
+    # Medians over the hover's last 3 s, each truth against the estimate nearest in time.
+    pairs = [(tp, min(estimates, key=lambda e: abs(e.t_us - tp.t_us))) for tp in truths
+             if tp.t_us >= truths[-1].t_us - 3_000_000]
+    position, tilt, heading = [], [], []
+    for tp, ep in pairs:
+        r_true, r_est = quat_to_rot(tp.quaternion), quat_to_rot(ep.quaternion)
+        position.append(float(np.linalg.norm(ep.position - tp.position)))
+        tilt.append(math.degrees(math.acos(min(1.0, float(r_est[:, 2] @ r_true[:, 2])))))
+        heading.append(math.degrees(math.atan2(float(r_est[1, 0] * r_true[0, 0] - r_est[0, 0] * r_true[1, 0]),
+                                               float(r_est[0, 0] * r_true[0, 0] + r_est[1, 0] * r_true[1, 0]))))
+    print(f"PX4 estimate - SIH truth (median of {len(pairs)}): position {np.median(position):.2f} m, tilt "
+          f"{np.median(tilt):.2f} deg (max {max(tilt):.2f}), heading {np.median(heading):+.1f} deg")
+    assert np.median(position) < 0.5
+    assert np.median(tilt) < 3.0
     assert camera.popen.poll() is None
 
 

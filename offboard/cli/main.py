@@ -167,7 +167,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
     from pymavlink import mavutil
 
     from offboard.app.link import is_loopback, parse_endpoint
-    from sim_bridge.pose_camera import PoseTracker, serve
+    from sim_bridge.pose_camera import Home, PoseTracker, serve
     from sim_bridge.simconfig import load_sim_config, renderer_frame_source
 
     endpoint = parse_endpoint(args.connect, loopback_only=False)  # LinkError: exit 2, one line
@@ -188,6 +188,10 @@ def cmd_camera(args: argparse.Namespace) -> int:
         print(json.dumps({"ready": True, "port": port, "connect": args.connect, "pose": args.pose,
                           "rate_hz": rate_hz, "origin": list(args.origin)}), flush=True)
 
+    def on_home(home: Home) -> None:  # the reference of every frame, once it is known
+        print(json.dumps({"home": {"lat_deg": home.lat_deg, "lon_deg": home.lon_deg, "alt_m": home.alt_m,
+                                   "local_ned": home.local.tolist()}}), flush=True)
+
     async def go() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
@@ -195,7 +199,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
             with contextlib.suppress(NotImplementedError):
                 loop.add_signal_handler(sig, stop.set)
         stats = await serve(conn, conn.mav, tracker, frame_source, rate_hz, args.port,
-                            pose_rate_hz=args.pose_rate, ready=ready, stop=stop)
+                            pose_rate_hz=args.pose_rate, ready=ready, on_home=on_home, stop=stop)
         source = "truth" if tracker.seen_truth else "estimate"
         print(f"offboard camera: {stats.poses} poses ({source}), {stats.frames} frames, "
               f"{tracker.ignored} messages ignored", file=sys.stderr)
