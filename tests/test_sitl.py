@@ -290,7 +290,12 @@ def servo_figures(report: dict, tlog: Path) -> dict[str, float | None]:
 
 def test_offboard_run_on_px4_sih(px4: Px4Sih) -> None:
     """``offboard run --connect ... --camera sim:PORT --mode rates`` against PX4 SIH at its default parameters:
-    the whole mission runs and the vehicle ends disarmed on the ground. The servo figures are printed."""
+    the whole mission runs and the vehicle ends disarmed on the ground. The servo figures are printed.
+
+    Real time on a shared machine: at a load average near 9 on 2 cores (setpoints at 110-130 Hz instead of 250,
+    gaps over 50 ms) this run was measured to fail twice, once "vehicle lost" (no heartbeat for 3 s, 8.7 % of the
+    link lost), once with the rates-mode servo diverging (roll 121 deg) into the features-lost failsafe, which
+    then landed and disarmed."""
     ns = px4.ns
     _, port = start_camera(ns, scenario=str(flight_scenario(ns)))
     gcs = gcs_link(ns)
