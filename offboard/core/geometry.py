@@ -7,12 +7,17 @@ Conventions (everywhere in the project):
   body-to-world rotation (Hamilton product, ``R(q) v = q * v * q^-1``);
 - Euler angles are aerospace ZYX (yaw, pitch, roll): ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
 
-Pure functions, no I/O.
+Pure functions, no I/O. :func:`cross`, :func:`quat_normalize`, :func:`quat_multiply` and :func:`quat_to_rot` are
+compiled (``offboard.core.compiled``): the plant's RK4 calls them from machine code, every other caller from Python.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from offboard.core.compiled import compiled
 
 _EPS = 1e-12
 
@@ -23,6 +28,7 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+@compiled
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a x b`` for two 3-vectors (``np.cross`` is for batches of vectors and costs several times more on one)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
@@ -66,13 +72,16 @@ def rotvec_to_quat(phi: np.ndarray) -> np.ndarray:
     return np.concatenate(([np.cos(theta / 2.0)], np.sin(theta / 2.0) * axis))
 
 
+@compiled
 def quat_normalize(q: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(q))
-    if not np.isfinite(n) or n < _EPS:
-        raise ValueError(f"cannot normalise quaternion {q!r}")
-    return np.asarray(q, dtype=float) / n
+    """``q / |q|``; a zero or non-finite ``q`` raises ValueError."""
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not math.isfinite(n) or n < _EPS:
+        raise ValueError("cannot normalise a zero or non-finite quaternion")
+    return np.array([q[0] / n, q[1] / n, q[2] / n, q[3] / n])
 
 
+@compiled
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` of scalar-first quaternions."""
     aw, ax, ay, az = a
@@ -91,7 +100,9 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
     return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
+@compiled
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """The body-to-world rotation ``R(q / |q|)``."""
     w, x, y, z = quat_normalize(q)
     return np.array(
         [

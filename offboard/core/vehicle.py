@@ -1,6 +1,7 @@
 """The vehicle and its state, as the controller, the estimator and the simulator all see them: the X4's
 parameters (Section IV), the Section IV perturbations of the plant, drag (72) and torque surge (71), and
-the rigid-body state ``(xi, V, q, Omega)`` of (1)-(4). Pure: no I/O, no clock.
+the rigid-body state ``(xi, V, q, Omega)`` of (1)-(4). Pure: no I/O, no clock. :func:`drag_force` and
+:func:`torque_surge` are compiled (``offboard.core.compiled``): the plant's RK4 calls them from machine code.
 
 State: position ``xi`` (NED, m), body velocity ``V`` (FRD, m/s), attitude quaternion ``q`` (w, x, y, z,
 body to world) and body rate ``Omega`` (rad/s).
@@ -13,6 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from offboard.core.compiled import compiled
 from offboard.core.config import Fields
 from offboard.core.geometry import quat_to_rot
 from offboard.core.mixing import X4Mixer
@@ -69,11 +71,13 @@ class Perturbations:
         return cls(drag, surge)
 
 
+@compiled
 def drag_force(v_body: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
     """Eq. (72), read component-wise: ``D_i = -c_i |V_i| V_i`` in the body frame."""
     return -coefficients * np.abs(v_body) * v_body
 
 
+@compiled
 def torque_surge(t: float, amplitude: float) -> np.ndarray:
     """Eq. (71): the deterministic 'surge' added to the angular acceleration tau (70), rad/s^2."""
     return amplitude * np.array(
