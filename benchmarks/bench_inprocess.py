@@ -1,4 +1,5 @@
-"""In-process closed-loop speed: plant step, control law, and simulated seconds per wall second.
+"""In-process closed-loop speed: plant step (in one ``advance`` and one per call, as the sim steps it), control law,
+and simulated seconds per wall second.
 
 Run: python3 benchmarks/bench_inprocess.py [--duration S]
 """
@@ -40,6 +41,8 @@ def main() -> None:
     t0 = time.perf_counter()
     plant.advance(state, 1e-3, n, 6.0, torque)
     print(f"plant RK4 step (drag + surge on): {(time.perf_counter() - t0) / n * 1e6:7.2f} us")
+    one_step_us = per_call_us(lambda: plant.step_wrench(state, 1e-3, 6.0, torque), 5000)
+    print(f"plant step_wrench (one per call): {one_step_us:7.2f} us")
 
     r = state.rotation
     feats = exact_features(sc.lines, state.position, r, 0.0)

@@ -63,3 +63,20 @@ def test_normalize_refuses_zero_and_nan():
         g.quat_normalize(np.zeros(4))
     with pytest.raises(ValueError):
         g.quat_normalize(np.array([np.nan, 0, 0, 1.0]))
+
+
+def test_compiled_helpers_take_what_python_callers_pass():
+    """cross, quat_multiply and quat_to_rot are compiled: strided views, integer arrays and tuples still work,
+    with numpy's results."""
+    m = RNG.normal(size=(3, 3))
+    a, b = m[:, 0], m[:, 1]  # column views (strided)
+    np.testing.assert_allclose(g.cross(a, b), np.cross(a, b), atol=1e-14)
+    np.testing.assert_array_equal(g.cross(np.array([1, 0, 0]), np.array([0, 1, 0])), [0, 0, 1])
+    np.testing.assert_allclose(g.cross((1.0, 2.0, 3.0), (-1.0, 0.5, 2.0)), np.cross([1, 2, 3], [-1, 0.5, 2]))
+    q = g.rotvec_to_quat(RNG.normal(size=3))
+    columns = np.stack((q, 3.0 * q), axis=1)  # q and 3 q as strided views
+    np.testing.assert_allclose(g.quat_to_rot(columns[:, 1]), g.quat_to_rot(q), atol=1e-14)
+    np.testing.assert_array_equal(g.quat_to_rot(np.array([0, 0, 0, 2])), np.diag([-1.0, -1.0, 1.0]))
+    np.testing.assert_allclose(g.quat_multiply(columns[:, 0], (1.0, 0.0, 0.0, 0.0)), q)
+    with pytest.raises(ValueError):
+        g.quat_to_rot(np.array([0.0, 0.0, np.inf, 0.0]))

@@ -1,3 +1,5 @@
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -153,3 +155,24 @@ def test_plant_follows_the_recorded_trajectory() -> None:
     actual = plant_trajectory()
     assert_within_reference(actual, expected, PLANT_REL_TOL, "plant states")
     assert not np.allclose(actual[-1], actual[0])  # the airframe moved: the comparison is not between constants
+
+
+# -- the compiled code is cached ---------------------------------------------------------------------------
+ROOT = Path(__file__).resolve().parents[1]
+BUILD_A_PLANT = (
+    "from offboard.core.scenario import load_scenario\n"
+    "from sim_bridge.plant import X4Plant, rk4_advance\n"
+    "sc = load_scenario('paper_perturbed')\n"
+    "X4Plant(sc.vehicle, sc.perturbations)\n"
+    "print(sum(rk4_advance.stats.cache_hits.values()), sum(rk4_advance.stats.cache_misses.values()))\n"
+)
+
+
+def test_building_a_plant_loads_its_machine_code_and_a_second_process_compiles_nothing() -> None:
+    """The RK4 loop is compiled when the plant is built (not at a flight's first step), and written to the cache
+    beside the source: the next process (the sim is started as ``python -m sim_bridge`` by many tests) loads it."""
+    runs = [subprocess.run([sys.executable, "-c", BUILD_A_PLANT], capture_output=True, text=True, cwd=ROOT,
+                           timeout=600) for _ in range(2)]  # fmt: skip
+    assert all(r.returncode == 0 for r in runs), [r.stderr for r in runs]
+    assert sum(int(n) for n in runs[0].stdout.split()) == 1  # loaded or compiled while the plant was built
+    assert runs[1].stdout.split() == ["1", "0"]  # one cache hit, no compilation
