@@ -185,6 +185,8 @@ class ErrorStateEkf:
             (np.full(3, cfg.gap_attitude_walk**2), np.full(3, cfg.gap_velocity_walk**2), np.zeros(6))
         )
         self._x = NominalState(np.array([1.0, 0.0, 0.0, 0.0]), _ZERO3, _ZERO3, _ZERO3)
+        # Load predict's machine code (compile it, the first time after a change) now, not at the first IMU sample.
+        predict(self._x, ImuReading(_ZERO3, _ZERO3), 0.0, self._gravity)
         self._P = np.eye(N_ERR)
         self.kf = KalmanFilter(dim_x=N_ERR, dim_z=3)  # the linear error-state step; P lives in self._P
         self.kf.x = np.zeros(N_ERR)  # the error state, zero between updates (1-D: z and dx are 1-D too)

@@ -18,17 +18,21 @@ specific force ``f = accel_mean - b_a`` (the filter averages the two IMU samples
 
 :func:`predict` gives that map and its *exact* Jacobian with respect to the error state (checked against
 finite differences in ``tests/test_ekf.py``). The paper (Remark 3.1) leaves the filter to the reader:
-the equations here are the standard error-state filter's, not numbered in it. No I/O, no clock.
+the equations here are the standard error-state filter's, not numbered in it. :func:`predict` and the functions it
+calls are compiled (``offboard.core.compiled``, issue 16). No I/O, no clock.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
+from offboard.core.compiled import compiled
 from offboard.core.geometry import (
+    mat_mul,
+    mat_vec,
     quat_conjugate,
     quat_multiply,
     quat_normalize,
@@ -44,8 +48,7 @@ E3 = np.array([0.0, 0.0, 1.0])
 _I3 = np.eye(3)
 
 
-@dataclass(frozen=True)
-class NominalState:
+class NominalState(NamedTuple):
     """``x = (q, v, b_g, b_a)``: unit quaternion (w >= 0), NED velocity, gyro and accelerometer biases (body)."""
 
     q: np.ndarray
@@ -54,24 +57,25 @@ class NominalState:
     b_a: np.ndarray
 
 
-@dataclass(frozen=True)
-class ImuReading:
+class ImuReading(NamedTuple):
     """Gyro rate (rad/s) and specific force (m/s^2), body FRD, as the IMU reads them (biases included)."""
 
     gyro: np.ndarray
     accel: np.ndarray
 
 
+@compiled
 def right_jacobian(phi: np.ndarray) -> np.ndarray:
     """``J_r(phi)`` with ``Exp(phi + d) = Exp(phi) Exp(J_r(phi) d) + O(d^2)``."""
-    th2 = float(phi @ phi)
+    th2 = np.sum(phi * phi)
     k = skew(phi)
     if th2 < 1e-12:
-        return _I3 - 0.5 * k + (1.0 / 6.0) * (k @ k)
+        return _I3 - 0.5 * k + (1.0 / 6.0) * mat_mul(k, k)
     th = math.sqrt(th2)
-    return _I3 - ((1.0 - math.cos(th)) / th2) * k + ((th - math.sin(th)) / (th2 * th)) * (k @ k)
+    return _I3 - ((1.0 - math.cos(th)) / th2) * k + ((th - math.sin(th)) / (th2 * th)) * mat_mul(k, k)
 
 
+@compiled
 def quat_times_exp(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """``q * Exp(phi)`` renormalised, sign fixed to ``w >= 0`` (right perturbation of a scalar-first quaternion)."""
     out = quat_normalize(quat_multiply(q, rotvec_to_quat(phi)))
@@ -81,6 +85,7 @@ def quat_times_exp(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
 # -- process model --------------------------------------------------------------------------------
 
 
+@compiled
 def predict(x: NominalState, imu: ImuReading, dt: float, gravity: float) -> tuple[NominalState, np.ndarray]:
     """``(x+, F)``: the nominal state after ``dt`` with the mean IMU readings ``imu``, and the exact Jacobian
     ``F = d dx+ / d dx`` of that map at the estimate ``x``.
@@ -100,13 +105,13 @@ def predict(x: NominalState, imu: ImuReading, dt: float, gravity: float) -> tupl
     phi = dt * w
     m = so3_exp(0.5 * phi)
     r = quat_to_rot(x.q)
-    rm = r @ m
-    x_next = NominalState(quat_times_exp(x.q, phi), x.v + dt * (rm @ f) + (dt * gravity) * E3, x.b_g, x.b_a)
+    rm = mat_mul(r, m)
+    x_next = NominalState(quat_times_exp(x.q, phi), x.v + dt * mat_vec(rm, f) + (dt * gravity) * E3, x.b_g, x.b_a)
     f_big = np.eye(N_ERR)
     f_big[0:3, 0:3] = so3_exp(phi).T
     f_big[0:3, 6:9] = -dt * right_jacobian(phi)
-    f_big[3:6, 0:3] = -dt * (r @ skew(m @ f))
-    f_big[3:6, 6:9] = (0.5 * dt * dt) * (rm @ skew(f) @ right_jacobian(0.5 * phi))
+    f_big[3:6, 0:3] = -dt * mat_mul(r, skew(mat_vec(m, f)))
+    f_big[3:6, 6:9] = (0.5 * dt * dt) * mat_mul(mat_mul(rm, skew(f)), right_jacobian(0.5 * phi))
     f_big[3:6, 9:12] = -dt * rm
     return x_next, f_big
 

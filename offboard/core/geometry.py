@@ -7,8 +7,10 @@ Conventions (everywhere in the project):
   body-to-world rotation (Hamilton product, ``R(q) v = q * v * q^-1``);
 - Euler angles are aerospace ZYX (yaw, pitch, roll): ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
 
-Pure functions, no I/O. :func:`cross`, :func:`quat_normalize`, :func:`quat_multiply` and :func:`quat_to_rot` are
-compiled (``offboard.core.compiled``): the plant's RK4 calls them from machine code, every other caller from Python.
+Pure functions, no I/O. :func:`skew`, :func:`cross`, :func:`mat_mul`, :func:`mat_vec`, :func:`so3_exp`,
+:func:`rotvec_to_quat`, :func:`quat_normalize`, :func:`quat_multiply` and :func:`quat_to_rot` are compiled
+(``offboard.core.compiled``): the plant's RK4 and the EKF's predict call them from machine code, every other caller
+from Python.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from offboard.core.compiled import compiled
 _EPS = 1e-12
 
 
+@compiled
 def skew(v: np.ndarray) -> np.ndarray:
     """The matrix ``v_x`` with ``skew(v) @ w == cross(v, w)`` (the paper's ``sk(v)`` / ``v_x``)."""
     x, y, z = v
@@ -34,18 +37,40 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
+@compiled
+def mat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` for compiled code (numba's ``@`` calls scipy's BLAS, no dependency of the core)."""
+    out = np.zeros((a.shape[0], b.shape[1]))
+    for i in range(a.shape[0]):
+        for j in range(b.shape[1]):
+            for k in range(a.shape[1]):
+                out[i, j] += a[i, k] * b[k, j]
+    return out
+
+
+@compiled
+def mat_vec(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``a @ v`` for compiled code (as :func:`mat_mul`)."""
+    out = np.zeros(a.shape[0])
+    for i in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            out[i] += a[i, k] * v[k]
+    return out
+
+
 def vee(m: np.ndarray) -> np.ndarray:
     """Inverse of :func:`skew` for a skew-symmetric matrix."""
     return np.array([m[2, 1], m[0, 2], m[1, 0]])
 
 
+@compiled
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: the rotation ``exp(skew(phi))``."""
-    theta = float(np.linalg.norm(phi))
+    theta = math.sqrt(np.sum(phi * phi))
     k = skew(phi)
     if theta < 1e-8:
-        return np.eye(3) + k + 0.5 * k @ k
-    return np.eye(3) + (np.sin(theta) / theta) * k + ((1.0 - np.cos(theta)) / theta**2) * k @ k
+        return np.eye(3) + k + 0.5 * mat_mul(k, k)
+    return np.eye(3) + (math.sin(theta) / theta) * k + ((1.0 - math.cos(theta)) / theta**2) * mat_mul(k, k)
 
 
 def so3_log(r: np.ndarray) -> np.ndarray:
@@ -64,12 +89,15 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
     return angle * q[1:] / s
 
 
+@compiled
 def rotvec_to_quat(phi: np.ndarray) -> np.ndarray:
-    theta = float(np.linalg.norm(phi))
+    """``Exp(phi)`` as a unit quaternion."""
+    theta = math.sqrt(np.sum(phi * phi))
     if theta < 1e-12:
         return quat_normalize(np.array([1.0, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2]]))
     axis = phi / theta
-    return np.concatenate(([np.cos(theta / 2.0)], np.sin(theta / 2.0) * axis))
+    s = math.sin(theta / 2.0)
+    return np.array([math.cos(theta / 2.0), s * axis[0], s * axis[1], s * axis[2]])
 
 
 @compiled
