@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -176,3 +177,32 @@ def test_building_a_plant_loads_its_machine_code_and_a_second_process_compiles_n
     assert all(r.returncode == 0 for r in runs), [r.stderr for r in runs]
     assert sum(int(n) for n in runs[0].stdout.split()) == 1  # loaded or compiled while the plant was built
     assert runs[1].stdout.split() == ["1", "0"]  # one cache hit, no compilation
+
+
+CALLEE = "from offboard.core.compiled import compiled\n\n\n@compiled\ndef gain(x: float) -> float:\n    return {} * x\n"
+CALLER = (
+    "from offboard.core.compiled import compiled\nfrom callee import gain\n\n\n"
+    "@compiled\ndef twice(x: float) -> float:\n    return 2.0 * gain(x)\n"
+)
+RUN_CALLER = (
+    "from caller import twice\n"
+    "print(twice(1.0), sum(twice.stats.cache_hits.values()), sum(twice.stats.cache_misses.values()))\n"
+)
+
+
+def test_a_change_in_a_callees_file_recompiles_its_cached_callers(tmp_path: Path) -> None:
+    """numba checks a cached function against its own file only; ``compiled`` adds its callees' stamps, so the
+    plant's cached RK4 cannot keep an old ``quat_to_rot`` after a change of geometry.py."""
+    (tmp_path / "caller.py").write_text(CALLER)
+    env_path = {"PYTHONPATH": str(ROOT)}
+
+    def run(factor: str) -> list[str]:
+        (tmp_path / "callee.py").write_text(CALLEE.format(factor))
+        out = subprocess.run([sys.executable, "-c", RUN_CALLER], capture_output=True, text=True, cwd=tmp_path,
+                             timeout=600, env={**os.environ, **env_path})  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        return out.stdout.split()
+
+    assert run("3.0") == ["6.0", "0", "1"]  # compiled
+    assert run("3.0") == ["6.0", "1", "0"]  # loaded from the cache
+    assert run("30.0") == ["60.0", "0", "1"]  # the callee changed: the caller is compiled again
