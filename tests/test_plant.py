@@ -196,13 +196,14 @@ def test_a_change_in_a_callees_file_recompiles_its_cached_callers(tmp_path: Path
     (tmp_path / "caller.py").write_text(CALLER)
     env_path = {"PYTHONPATH": str(ROOT)}
 
-    def run(factor: str) -> list[str]:
-        (tmp_path / "callee.py").write_text(CALLEE.format(factor))
+    def run() -> list[str]:
         out = subprocess.run([sys.executable, "-c", RUN_CALLER], capture_output=True, text=True, cwd=tmp_path,
                              timeout=600, env={**os.environ, **env_path})  # fmt: skip
         assert out.returncode == 0, out.stderr
         return out.stdout.split()
 
-    assert run("3.0") == ["6.0", "0", "1"]  # compiled
-    assert run("3.0") == ["6.0", "1", "0"]  # loaded from the cache
-    assert run("30.0") == ["60.0", "0", "1"]  # the callee changed: the caller is compiled again
+    (tmp_path / "callee.py").write_text(CALLEE.format("3.0"))
+    assert run() == ["6.0", "0", "1"]  # compiled
+    assert run() == ["6.0", "1", "0"]  # loaded from the cache
+    (tmp_path / "callee.py").write_text(CALLEE.format("30.0"))
+    assert run() == ["60.0", "0", "1"]  # the callee changed: the caller is compiled again
