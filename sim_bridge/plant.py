@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from offboard.core.compiled import compiled
-from offboard.core.geometry import cross, quat_multiply, quat_to_rot
+from offboard.core.geometry import cross, mat_vec, quat_multiply, quat_to_rot
 from offboard.core.vehicle import Perturbations, PlantState, VehicleParams, drag_force, torque_surge
 
 E3 = np.array([0.0, 0.0, 1.0])
@@ -45,8 +45,7 @@ def rigid_body_derivative(t: float, x: np.ndarray, thrust: float, torque: np.nda
     omega_dot = (torque - cross(omega, body.inertia * omega)) / body.inertia  # (4), I diagonal
     omega_dot += torque_surge(t, body.surge)  # (70)-(71)
     dx = np.empty(13)
-    for i in range(3):
-        dx[i] = r[i, 0] * v[0] + r[i, 1] * v[1] + r[i, 2] * v[2]  # (1): dxi/dt = R V
+    dx[0:3] = mat_vec(r, v)  # (1): dxi/dt = R V
     dx[3:6] = force / body.mass - cross(omega, v)  # (2): m dV/dt = -m Omega x V + F
     dx[6:10] = 0.5 * quat_multiply(q, np.array([0.0, omega[0], omega[1], omega[2]]))  # (3): dq/dt = q * (0, Omega) / 2
     dx[10:13] = omega_dot
