@@ -21,6 +21,8 @@ commit)::
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -219,3 +221,26 @@ def test_a_new_step_without_measurements_runs_when_the_state_is_next_needed() ->
     np.testing.assert_array_equal(lazy.q, eager.q)
     np.testing.assert_array_equal(lazy.v, eager.v)
     np.testing.assert_array_equal(lazy.P, eager.P)
+
+
+FLY_WITH_ONE_PREDICT = (
+    "from estimator.config import EstimatorConfig\n"
+    "from estimator.ekf import ErrorStateEkf\n"
+    "from estimator.models import predict\n"
+    "from tests.test_ekf_reference import fly_stream_outputs\n"
+    "ErrorStateEkf(EstimatorConfig())\n"
+    "built = len(predict.signatures)\n"
+    "fly_stream_outputs()\n"
+    "print(built, len(predict.signatures))\n"
+)
+
+
+def test_building_the_filter_loads_the_one_compiled_predict_the_fly_stream_uses() -> None:
+    """``predict`` is compiled: building the filter loads (or compiles) it, for the argument types the fly stream
+    then passes, so no IMU sample of a flight waits for the compiler. In a fresh process: one specialisation after
+    building, still one after the fly stream."""
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", FLY_WITH_ONE_PREDICT], capture_output=True, text=True, cwd=root,
+                         timeout=900)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["1", "1"]
