@@ -7,25 +7,55 @@ Conventions (everywhere in the project):
   body-to-world rotation (Hamilton product, ``R(q) v = q * v * q^-1``);
 - Euler angles are aerospace ZYX (yaw, pitch, roll): ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
 
-Pure functions, no I/O.
+Pure functions, no I/O. :func:`skew`, :func:`cross`, :func:`mat_mul`, :func:`mat_vec`, :func:`so3_exp`,
+:func:`rotvec_to_quat`, :func:`quat_normalize`, :func:`quat_multiply` and :func:`quat_to_rot` are compiled
+(``offboard.core.compiled``): the plant's RK4 and the EKF's predict call them from machine code, every other caller
+from Python.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from offboard.core.compiled import compiled
 
 _EPS = 1e-12
 
 
+@compiled
 def skew(v: np.ndarray) -> np.ndarray:
     """The matrix ``v_x`` with ``skew(v) @ w == cross(v, w)`` (the paper's ``sk(v)`` / ``v_x``)."""
     x, y, z = v
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+@compiled
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a x b`` for two 3-vectors (``np.cross`` is for batches of vectors and costs several times more on one)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@compiled
+def mat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` for compiled code (numba's ``@`` calls scipy's BLAS, no dependency of the core)."""
+    out = np.zeros((a.shape[0], b.shape[1]))
+    for i in range(a.shape[0]):
+        for j in range(b.shape[1]):
+            for k in range(a.shape[1]):
+                out[i, j] += a[i, k] * b[k, j]
+    return out
+
+
+@compiled
+def mat_vec(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``a @ v`` for compiled code (as :func:`mat_mul`)."""
+    out = np.zeros(a.shape[0])
+    for i in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            out[i] += a[i, k] * v[k]
+    return out
 
 
 def vee(m: np.ndarray) -> np.ndarray:
@@ -33,13 +63,14 @@ def vee(m: np.ndarray) -> np.ndarray:
     return np.array([m[2, 1], m[0, 2], m[1, 0]])
 
 
+@compiled
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: the rotation ``exp(skew(phi))``."""
-    theta = float(np.linalg.norm(phi))
+    theta = math.sqrt(np.sum(phi * phi))
     k = skew(phi)
     if theta < 1e-8:
-        return np.eye(3) + k + 0.5 * k @ k
-    return np.eye(3) + (np.sin(theta) / theta) * k + ((1.0 - np.cos(theta)) / theta**2) * k @ k
+        return np.eye(3) + k + 0.5 * mat_mul(k, k)
+    return np.eye(3) + (math.sin(theta) / theta) * k + ((1.0 - math.cos(theta)) / theta**2) * mat_mul(k, k)
 
 
 def so3_log(r: np.ndarray) -> np.ndarray:
@@ -58,21 +89,27 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
     return angle * q[1:] / s
 
 
+@compiled
 def rotvec_to_quat(phi: np.ndarray) -> np.ndarray:
-    theta = float(np.linalg.norm(phi))
+    """``Exp(phi)`` as a unit quaternion."""
+    theta = math.sqrt(np.sum(phi * phi))
     if theta < 1e-12:
         return quat_normalize(np.array([1.0, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2]]))
     axis = phi / theta
-    return np.concatenate(([np.cos(theta / 2.0)], np.sin(theta / 2.0) * axis))
+    s = math.sin(theta / 2.0)
+    return np.array([math.cos(theta / 2.0), s * axis[0], s * axis[1], s * axis[2]])
 
 
+@compiled
 def quat_normalize(q: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(q))
-    if not np.isfinite(n) or n < _EPS:
-        raise ValueError(f"cannot normalise quaternion {q!r}")
-    return np.asarray(q, dtype=float) / n
+    """``q / |q|``; a zero or non-finite ``q`` raises ValueError."""
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not math.isfinite(n) or n < _EPS:
+        raise ValueError("cannot normalise a zero or non-finite quaternion")
+    return np.array([q[0] / n, q[1] / n, q[2] / n, q[3] / n])
 
 
+@compiled
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` of scalar-first quaternions."""
     aw, ax, ay, az = a
@@ -91,7 +128,9 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
     return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
+@compiled
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """The body-to-world rotation ``R(q / |q|)``."""
     w, x, y, z = quat_normalize(q)
     return np.array(
         [
