@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
-from offboard.app.flight_record import SCENARIO_TABLES
 from offboard.app.settings import AppSettings, LinkSettings
 from offboard.core.config import ConfigError, deep_merge
 from offboard.core.mission import MissionConfig
+from offboard.core.scenario import SCENARIO_TABLES
 from offboard.core.setpoints import SetpointConfig
 from offboard.core.takeoff import HoldGains
 

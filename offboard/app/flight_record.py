@@ -13,14 +13,11 @@ from typing import Any
 from offboard.app.settings import AppSettings
 from offboard.core.config import ConfigError, load_toml, resolve_config
 from offboard.core.estimate import Estimator
+from offboard.core.scenario import SCENARIO_TABLES
 from offboard.core.step import Controller
 
 log = logging.getLogger(__name__)
 
-SCENARIO_TABLES = (
-    "scenario", "vehicle", "target", "setpoint", "gains", "initial", "perturbations", "sensing", "sim",
-    "camera", "stripes", "sensors", "estimator", "sim_vehicle", "params",
-)  # fmt: skip
 _NOT_FLOWN = ("config_data", "config_sources", "records_dir", "run_name", "status", "status_interval", "handle_signals")
 
 

@@ -19,8 +19,13 @@ from offboard.core.features import WorldLine, q_star
 from offboard.core.geometry import euler_to_quat, euler_to_rot
 from offboard.core.vehicle import Perturbations, PlantState, VehicleParams
 
-OTHER_TABLES = ("camera", "stripes", "sensors", "estimator", "link", "app", "failsafe",
-                "sim_vehicle", "sim_link", "sim_failsafe", "sim_params", "rates_gains")
+# The tables of a scenario file: its own (read here), those of the camera, estimator, rates law and simulator
+# (read by their modules from ``Scenario.raw``), and the app's (a scenario may carry its link settings too).
+OWN_TABLES = ("scenario", "vehicle", "target", "setpoint", "gains", "initial", "perturbations", "sensing", "sim")
+APP_TABLES = ("link", "app", "failsafe")
+OTHER_TABLES = ("camera", "stripes", "sensors", "estimator", "rates_gains",
+                "sim_vehicle", "sim_link", "sim_failsafe", "sim_params", *APP_TABLES)
+SCENARIO_TABLES = OWN_TABLES + tuple(t for t in OTHER_TABLES if t not in APP_TABLES)  # all but the app's
 
 
 @dataclass(frozen=True)
