@@ -5,6 +5,7 @@ Examples::
     python -m sim_bridge                                  # sim.toml, real time, PX4 SITL ports
     python -m sim_bridge --scenario paper_ideal --speed 5
     python -m sim_bridge --lockstep --seed 3 --ports api=24540,api_local=0,gcs=24550,gcs_local=0
+    python -m sim_bridge --key vehicle.key                # MAVLink 2 signing (offboard keygen vehicle.key)
 
 Once the sockets are bound it prints one JSON line ``{"ready": true, "ports": {...}, ...}`` on stdout
 (``api_local``/``gcs_local`` are the actually bound ports, useful with 0 = ephemeral). Ports, the
@@ -23,6 +24,7 @@ import signal
 import sys
 
 from offboard.core.config import ConfigError
+from offboard.core.keys import KeyFileError, load_key
 
 
 def build_parser(prog: str = "python -m sim_bridge", add_help: bool = True) -> argparse.ArgumentParser:
@@ -66,6 +68,9 @@ def build_parser(prog: str = "python -m sim_bridge", add_help: bool = True) -> a
         help="state telemetry: true state (ideal) or sim_bridge.sensors models with the scenario's [sensors] "
         "(else configs/sensors.toml); default [sim_vehicle] sensors",
     )
+    p.add_argument("--key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (`offboard keygen`): sign everything, refuse unsigned or wrongly "
+                        "signed commands and setpoints (docs/sim.md, Signing)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -84,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_sim_config(args.scenario)
-    except ConfigError as exc:
+        key = None if args.key is None else load_key(args.key)
+    except (ConfigError, KeyFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if not args.speed > 0:
@@ -136,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         camera_rate_hz=camera_hz,
         sensors=sensors,
         duration=args.duration,
+        key=key,
     )
 
     async def go() -> None:

@@ -38,6 +38,13 @@ SET_ACTUATOR_CONTROL_TARGET: group_mlx 0 = PX4 normalised (controls[0..2] roll/p
 **group_mlx 200 = built-in sim only, paper-exact: controls[0..2] body torque in N m (FRD),
 controls[3] collective thrust in N**, straight to the rotor allocation.
 
+Signing (``--key FILE``, :meth:`SimServer.sign_with`): every link signs what it sends (link ids 0 api, 1 GCS,
+2 truth, one replay window over all of them) and refuses every packet not signed with the key, counted as
+``unsigned`` or ``bad_sign`` (a wrong signature, a replayed or too old timestamp), except HEARTBEAT and
+RADIO_STATUS, accepted unsigned as PX4 does (``offboard.core.keys.UNSIGNED_OK``) but never moving a link's peer.
+SETUP_SIGNING sets the key of every link (all zeros: signing off), as PX4 stores it; with a key it must come
+signed with that key (docs/sim.md, Signing).
+
 Parameters: PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET, INT32 values byte-wise encoded as
 PX4 does (a C-cast float is accepted on PARAM_SET when unambiguous). A PARAM_SET out of range is
 answered with the unchanged value; unknown names get no answer.
@@ -70,6 +77,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.core.events import BY_NAME, EVENT_CRC_EXTRA, MSG_ID_EVENT, EventDef, event_payload, navigation_mode
+from offboard.core.keys import KEY_BYTES, accept_unsigned_ok, is_signed_packet, setup_signing
 from sim_bridge.camera_stream import CameraServer, FrameSource
 from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
 from sim_bridge.sensors import SensorConfig, SensorSuite
@@ -225,14 +233,14 @@ def _in_use(proto: str, port: int, what: str) -> str:
             "choose free ports with --ports or [sim_link]")
 
 
-def _bad_data_reason(reason: str) -> str:
-    """The counter of a pymavlink BAD_DATA ``reason`` (docs/sim.md, Bad input)."""
+def _bad_data_reason(reason: str, data: bytes | bytearray) -> str:
+    """The counter of a pymavlink BAD_DATA ``reason`` about packet ``data`` (docs/sim.md, Bad input)."""
     if reason == "Bad prefix":
         return "bad_prefix"
     if "CRC" in reason:
         return "bad_crc"
-    if "signature" in reason:
-        return "bad_sign"
+    if "signature" in reason:  # pymavlink says "Invalid signature" of both: the header's flag tells them apart
+        return "bad_sign" if is_signed_packet(data) else "unsigned"
     return "malformed"  # a length, flags or payload that does not decode
 
 
@@ -381,7 +389,7 @@ class Link:
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":
-                self.refuse(_bad_data_reason(msg.reason), f"{msg.reason} from {addr}")
+                self.refuse(_bad_data_reason(msg.reason, msg.data), f"{msg.reason} from {addr}")
                 continue
             if kind.startswith("UNKNOWN_"):  # no definition: its CRC cannot be checked
                 self.refuse("unknown_id", f"{kind} from {addr}")
@@ -390,8 +398,9 @@ class Link:
                 self.refuse("autopilot", f"{kind} from autopilot {msg.get_srcSystem()}/1 at {addr}")
                 continue
             self.rx += 1
-            self.remote = addr
-            self.remote_sysid, self.remote_compid = msg.get_srcSystem(), msg.get_srcComponent()
+            if self.mav.signing.secret_key is None or msg.get_signed():  # (an UNSIGNED_OK message moves nothing)
+                self.remote = addr
+                self.remote_sysid, self.remote_compid = msg.get_srcSystem(), msg.get_srcComponent()
             if server.queueing():  # lockstep with a lead: handled at the next block boundary, in order
                 server.inbox.append((self, msg))
                 server.wake_input()
@@ -461,6 +470,7 @@ class SimServer:
         camera_rate_hz: float | None = None,
         sensors: SensorConfig | None = None,
         duration: float | None = None,
+        key: bytes | None = None,
     ) -> None:
         self.config = config
         self.vehicle = Vehicle(
@@ -520,6 +530,19 @@ class SimServer:
         self.steps_taken = 0
         self.wall_started = 0.0
         self.home = (config.sim_vehicle.home_lat_deg, config.sim_vehicle.home_lon_deg, config.sim_vehicle.home_alt_m)
+        if key is not None:
+            self.sign_with(key)
+
+    # -- signing ----------------------------------------------------------------------------------
+    def sign_with(self, key: bytes, initial_timestamp: int = 0) -> None:
+        """MAVLink 2 signing with ``key`` on every link (see the module docstring); the signing timestamp starts at
+        the wall clock (the spec's clock for it, not the sim's), or at ``initial_timestamp`` if that is later."""
+        streams: dict[tuple[int, int, int], int] = {}  # one replay window: a packet replayed on another link fails
+        for link_id, link in enumerate((self.api, self.gcs, self.truth)):
+            signing = link.mav.signing
+            setup_signing(signing, key, link_id, time.time(), accept_unsigned_ok)
+            signing.timestamp = max(signing.timestamp, initial_timestamp)
+            signing.stream_timestamps = streams
 
     # -- sockets ----------------------------------------------------------------------------------
     async def start(self) -> dict[str, int]:
@@ -1236,6 +1259,20 @@ class SimServer:
     def _on_timesync(self, link: Link, msg: Any) -> None:
         if msg.tc1 == 0:
             link.send(link.mav.timesync_encode(self.t_us * 1000, msg.ts1))
+
+    def _on_setup_signing(self, link: Link, msg: Any) -> None:
+        """The key for every link (all zeros and timestamp 0: signing off), as PX4 stores the one it is sent. With a
+        key, only a SETUP_SIGNING signed with it gets here (it is not in UNSIGNED_OK)."""
+        if not self._for_me(msg):
+            return
+        key = bytes(msg.secret_key).ljust(KEY_BYTES, b"\0")
+        if key == bytes(KEY_BYTES) and msg.initial_timestamp == 0:
+            for each in (*self.links, self.truth):
+                each.mav.signing.secret_key, each.mav.signing.sign_outgoing = None, False
+            log.warning("signing off (SETUP_SIGNING from %d/%d)", msg.get_srcSystem(), msg.get_srcComponent())
+            return
+        self.sign_with(key, msg.initial_timestamp)
+        log.warning("signing key set (SETUP_SIGNING from %d/%d)", msg.get_srcSystem(), msg.get_srcComponent())
 
     def _on_heartbeat(self, link: Link, msg: Any) -> None:
         if msg.type == mavlink.MAV_TYPE_GCS:

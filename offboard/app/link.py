@@ -15,8 +15,10 @@ Connection strings follow mavutil / MAVProxy:
 Encoding and parsing are pymavlink's (``pymavlink.dialects.v20.ardupilotmega``, a superset of
 ``common``) through its public API: ``MAVLink.send`` and the ``<name>_send`` methods on the way out
 (MAVLink 2), ``MAVLink.parse_buffer`` on the way in. So MAVLink 2 signing is pymavlink's too: with a key
-in ``link.mav.signing`` (``secret_key``, ``sign_outgoing``) the link signs what it sends and checks the
-signatures of what it receives. Bytes that do not parse (bad magic, bad CRC, bad signature, truncated
+(:meth:`MavLink.sign_with`, ``offboard.core.keys``) the link signs what it sends and hands on only packets
+signed with that key; unsigned ones (``unsigned``) and wrongly signed or replayed ones (``bad_signature``) are
+dropped and counted. Without a key, packets that arrive signed are counted in ``LinkStats.signed_rx``.
+Bytes that do not parse (bad magic, bad CRC, bad signature, truncated
 datagrams) are counted in :class:`LinkStats` (``dropped``, by reason) and skipped; nothing received can raise
 out of the link.
 
@@ -49,6 +51,8 @@ from typing import Any, Protocol
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.core.keys import is_signed_packet, setup_signing
 
 log = logging.getLogger(__name__)
 
@@ -172,11 +176,13 @@ class LinkStats:
     tx_errors: int = 0  # sends that the OS refused (peer gone, buffer full ...)
     by_type: dict[str, int] = field(default_factory=dict)
     # what was dropped (not dispatched, not recorded), by reason: "bad_prefix" (bytes that are no packet),
-    # "bad_crc", "bad_signature", "malformed" (length, flags or payload), "truncated" (a datagram cut inside a
-    # packet), "parser_error", "other_system" (a valid packet, but not from vehicle_sysid)
+    # "bad_crc", "bad_signature" (a link with a key: a wrong signature or a replayed / too old timestamp),
+    # "unsigned" (a link with a key: no signature), "malformed" (length, flags or payload), "truncated" (a
+    # datagram cut inside a packet), "parser_error", "other_system" (a valid packet, but not from vehicle_sysid)
     dropped: dict[str, int] = field(default_factory=dict)
     peer_changes: int = 0  # udpin: times the peer moved (the first packet of the vehicle included)
     peer_refused: int = 0  # udpin: datagrams from another address that did not move the peer
+    signed_rx: int = 0  # packets handed on that arrived signed (without a key: signed, but not checked)
 
 
 class _Wire:
@@ -381,14 +387,31 @@ class MavLink:
         for msg in msgs:
             name = msg.get_type()
             if name == "BAD_DATA":  # bad magic, length, CRC or signature
-                self._drop(_bad_data_reason(msg.reason), len(msg.data))
+                self._drop(_bad_data_reason(msg.reason, msg.data), len(msg.data))
                 continue
             if sender(msg)[0] != self.vehicle_sysid:  # another vehicle, a GCS, a stranger: not ours to read
                 self.stats.dropped["other_system"] = self.stats.dropped.get("other_system", 0) + 1
                 continue
+            if name.startswith("UNKNOWN_") and self.signing and not self._unknown_signed(msg):
+                continue
             self._count_rx(msg, name)
+            if is_signed_packet(msg.get_msgbuf()):  # (get_signed() is False without a key to check it)
+                self.stats.signed_rx += 1
             good.append(msg)
         return good
+
+    def _unknown_signed(self, msg: Message) -> bool:
+        """A link with a key: is an ``UNKNOWN_<id>`` (e.g. PX4's EVENT), which pymavlink hands on without checking
+        its signature, signed with the key? Checked by pymavlink's ``check_signature`` (replay window included);
+        dropped and counted if not."""
+        buf = msg.get_msgbuf()
+        if not is_signed_packet(buf):
+            self._drop("unsigned", len(buf))
+            return False
+        if not self._parser.check_signature(bytearray(buf), *sender(msg)):
+            self._drop("bad_signature", len(buf))
+            return False
+        return True
 
     def _new_parser(self) -> mavlink.MAVLink:
         """A robust pymavlink parser that checks signatures with the link's ``mav.signing`` (the same object:
@@ -451,6 +474,18 @@ class MavLink:
             if gap < 128:  # larger "gaps" are reorders/duplicates or a restarted sender
                 st.rx_seq_lost += gap
         self._last_seq[key] = seq
+
+    # -- signing ----------------------------------------------------------------------------------
+    def sign_with(self, key: bytes, link_id: int = 0) -> None:
+        """MAVLink 2 signing with ``key`` from now on (before :meth:`open`): every packet sent is signed, and only
+        packets signed with ``key`` are handed on (``offboard.core.keys.setup_signing``; the signing timestamp
+        starts at the wall clock, as the spec wants)."""
+        setup_signing(self.mav.signing, key, link_id, time.time())
+
+    @property
+    def signing(self) -> bool:
+        """Does the link sign and check (a key was given)?"""
+        return self.mav.signing.secret_key is not None
 
     # -- sending ----------------------------------------------------------------------------------
     def send(self, msg: Message) -> None:
@@ -620,15 +655,16 @@ def sender(msg: Message) -> tuple[int, int]:
     return msg.get_srcSystem(), msg.get_srcComponent()
 
 
-def _bad_data_reason(reason: str) -> str:
-    """The ``LinkStats.dropped`` key of a pymavlink BAD_DATA ``reason``."""
+def _bad_data_reason(reason: str, data: bytes | bytearray) -> str:
+    """The ``LinkStats.dropped`` key of a pymavlink BAD_DATA ``reason`` about packet ``data``."""
     if reason == "Bad prefix":
         return "bad_prefix"
     if "CRC" in reason:
         return "bad_crc"
-    if "signature" in reason:
-        return "bad_signature"
+    if "signature" in reason:  # pymavlink says "Invalid signature" of both: the header's flag tells them apart
+        return "bad_signature" if is_signed_packet(data) else "unsigned"
     return "malformed"
+
 
 
 def _any_local(host: str) -> str:

@@ -12,10 +12,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import secrets
 import select
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,6 +133,7 @@ class SimulatorProcess:
     lockstep_timeout: float | None = None  # wall s the lockstep sim waits for a setpoint (None: its config's)
     lockstep_lead: int | None = None  # 0 or 1 (None: its config's [sim_link] lockstep_lead)
     cpus_apart: bool = False  # while it runs: the sim and the calling thread on separate CPUs (pin_apart)
+    key_file: Path | None = None  # MAVLink 2 signing key file for the sim (--key)
     proc: subprocess.Popen[str] | None = None
     info: dict[str, Any] = field(default_factory=dict)
     cpus_before: set[int] | None = None  # the calling thread's CPUs while pinned apart (None: not pinned)
@@ -140,6 +143,8 @@ class SimulatorProcess:
         ports = f"api={self.api_port},api_local=0,gcs={self.gcs_port},gcs_local=0,truth={self.truth_port},camera=0"
         cmd = [sys.executable, *python, "-m", "sim_bridge", "--scenario", self.scenario, "--ports", ports,
                "--sensors", self.sensors, "--camera", self.camera]  # fmt: skip
+        if self.key_file is not None:
+            cmd += ["--key", str(self.key_file)]
         if not self.lockstep:
             return [*cmd, "--speed", str(self.speed)]
         timeout = [] if self.lockstep_timeout is None else ["--lockstep-timeout", str(self.lockstep_timeout)]
@@ -268,13 +273,39 @@ def _finish(summary: RunSummary, sc: Scenario) -> int:
     return 0 if summary.ok else 1
 
 
+def run_key_file() -> tuple[Path, bytes]:
+    """A fresh signing key for one ``offboard fly``, in a temp file of mode 0600 for the sim (the caller removes
+    it); the app keeps the bytes."""
+    from offboard.core.keys import write_key
+
+    fd, name = tempfile.mkstemp(prefix="offboard-", suffix=".key")  # mode 0600
+    os.close(fd)
+    key = secrets.token_bytes(32)
+    write_key(name, key, force=True)
+    return Path(name), key
+
+
 def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep: bool = True, speed: float = 1.0,
         duration: float | None = None, records: Path = Path("runs"), api_port: int | None = None,
-        status: bool = True, lockstep_lead: int = FLY_LOCKSTEP_LEAD, cpus: str = "apart") -> int:
+        status: bool = True, lockstep_lead: int = FLY_LOCKSTEP_LEAD, cpus: str = "apart", signing: bool = True) -> int:
     """Start the built-in simulator, fly ``scenario`` from its camera, write the run folder and figures. ``cpus``
     ``"apart"``: in lockstep, the sim and the app on separate CPUs (:func:`pin_apart`); ``"shared"``: as the system
-    schedules them."""
+    schedules them. ``signing``: the sim and the app sign with a key made for this run (:func:`run_key_file`,
+    removed at the end)."""
+    key_file, key = run_key_file() if signing else (None, None)
+    try:
+        return _fly(scenario, mode, estimator, lockstep, speed, duration, records, api_port, status, lockstep_lead,
+                    cpus, key_file, key)
+    finally:
+        if key_file is not None:
+            key_file.unlink(missing_ok=True)
+
+
+def _fly(scenario: str, mode: str, estimator: str, lockstep: bool, speed: float, duration: float | None,
+         records: Path, api_port: int | None, status: bool, lockstep_lead: int, cpus: str, key_file: Path | None,
+         key: bytes | None) -> int:
     from offboard.app.app import run_app, run_event_loop
+    from offboard.app.signing import KeyedSource
 
     sc = load_scenario(scenario)
     if "camera" not in sc.raw:
@@ -285,39 +316,62 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
     sim = SimulatorProcess(str(sc.path), lockstep=lockstep, speed=speed,
                            sensors="model" if estimator == "ekf" else "ideal", api_port=port,
                            log_path=records / f"sim-{sc.name}.log", lockstep_lead=lockstep_lead,
-                           cpus_apart=lockstep and cpus == "apart")
+                           cpus_apart=lockstep and cpus == "apart", key_file=key_file)
     settings = app_settings(sc, f"udpin:{HOST}:{port}", mode, "lockstep" if lockstep else "wall", duration, records,
                             status=status)
     print(f"offboard fly: {sc.name} ({sc.description}); {mode} setpoints, estimator {estimator}, "
-          f"{'lockstep' if lockstep else f'real time x{speed}'}")
+          f"{'lockstep' if lockstep else f'real time x{speed}'}{', signed' if key else ', unsigned'}")
     with sim:
         assert sim.proc is not None  # started by the with
         pinned = "" if sim.cpus_before is None else \
             f"; sim on CPU {sorted(os.sched_getaffinity(sim.proc.pid))}, app on CPU {sorted(os.sched_getaffinity(0))}"
         print(f"simulator up: API link on udp {port}, GCS on udp {sim.gcs_port}, "
               f"camera on tcp {sim.info['ports']['camera']}{pinned}")
+        features = pixel_feature_source(sc, sim.info["ports"]["camera"])
         summary = run_event_loop(run_app(settings, controller=_controller(sc),
-                                      feature_source=pixel_feature_source(sc, sim.info["ports"]["camera"]),
+                                      feature_source=features if key is None else KeyedSource(features, key),
                                       estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)
 
 
 def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estimator: str = "ekf",
         duration: float | None = None, records: Path = Path("runs"), link_config: str = "link",
-        camera_latency: float = 0.0) -> int:
+        camera_latency: float = 0.0, key_file: str | None = None, setup_signing: bool = False,
+        allow_unsigned: bool = False) -> int:
     """Fly against any autopilot at ``connect``, with features from ``camera``.
 
     ``camera``: ``sim:PORT`` (the built-in simulator's camera stream on loopback), a video file (read through
     OpenCV VideoCapture, paced at its own frame times from the vehicle time 0), or a live device index / URL:
     its frames are stamped at arrival on the vehicle clock that TIMESYNC on the app's link measures
     (:mod:`offboard.app.timesync`), minus ``camera_latency`` s; frames before the first reply are dropped.
+
+    ``key_file``: sign with that key and accept only the vehicle's packets signed with it; ``setup_signing``: first
+    send the key to the vehicle (SETUP_SIGNING, in clear: a trusted link only). Without a key the run refuses a
+    vehicle that signs (rc 2) unless ``allow_unsigned``.
     """
     from offboard.app.app import run_app, run_event_loop
     from offboard.app.camera_sources import check_source, is_file, parse_source, videocapture_frames
     from offboard.app.frames import extract_in_thread, extractor_function
+    from offboard.app.signing import KeyedSource, provision, vehicle_signs
+    from offboard.core.keys import load_key
 
+    key = None if key_file is None else load_key(key_file)
+    if setup_signing and key is None:
+        raise ConfigError("--setup-signing needs the key to send: --key FILE")
     sc = load_scenario(scenario)
     settings = app_settings(sc, connect, mode, "wall", duration, records, link_config)
+    wait = settings.mission.vehicle_timeout
+    if setup_signing:
+        assert key is not None
+        failed = run_event_loop(provision(settings.link, key, wait))
+        if failed is not None:
+            print(f"offboard run: --setup-signing: {failed}", file=sys.stderr)
+            return 1
+        print("offboard run: the vehicle signs with the key now")
+    elif key is None and not allow_unsigned and run_event_loop(vehicle_signs(settings.link, wait)):
+        print(f"offboard run: the vehicle on {connect} signs its packets and no --key was given: refusing to fly "
+              "unsigned (--key FILE, or --allow-unsigned)", file=sys.stderr)
+        return 2
     features: AsyncIterable[FrameResult]
     if camera.startswith("sim:"):
         port = camera.split(":", 1)[1]
@@ -332,6 +386,8 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
             features = extract_in_thread(videocapture_frames(camera, realtime=True), extractor_function(extractor))
         else:
             features = live_feature_source(sc, camera, camera_latency)
+    if key is not None:
+        features = KeyedSource(features, key)
     summary = run_event_loop(run_app(settings, controller=_controller(sc), feature_source=features,
                                   estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)

@@ -16,6 +16,7 @@ import numpy as np
 from offboard.app.link import LinkError
 from offboard.cli.fly import FLY_LOCKSTEP_LEAD
 from offboard.core.config import ConfigError
+from offboard.core.keys import KeyFileError
 
 
 def _finite(text: str, ok: Callable[[float], bool], what: str) -> float:
@@ -135,7 +136,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     return fly(args.scenario, mode=args.mode, estimator=args.estimator, lockstep=args.speed is None,
                speed=args.speed or 1.0, duration=args.duration, records=Path(args.out), api_port=args.api_port,
-               status=not args.quiet, lockstep_lead=args.lockstep_lead, cpus=args.cpus)
+               status=not args.quiet, lockstep_lead=args.lockstep_lead, cpus=args.cpus, signing=not args.no_signing)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -143,7 +144,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     return run(args.connect, args.camera, args.scenario, mode=args.mode, estimator=args.estimator,
                duration=args.duration, records=Path(args.out), link_config=args.config,
-               camera_latency=args.camera_latency)
+               camera_latency=args.camera_latency, key_file=args.key, setup_signing=args.setup_signing,
+               allow_unsigned=args.allow_unsigned)
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    from offboard.core.keys import write_key
+
+    write_key(args.file, force=args.force)
+    print(f"wrote a new 32-byte signing key to {args.file} (mode 0600)")  # (never the key itself)
+    return 0
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -197,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--api-port", type=udp_port, default=None,
                    help="UDP port of the offboard API link (default 14540, PX4 SITL's; 0 = any free port)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--no-signing", action="store_true",
+                   help="no MAVLink 2 signing (default: the sim and the app sign with a key made for the run)")
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("run", help="fly against an autopilot (PX4, ArduPilot, the built-in sim)")
@@ -213,7 +225,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=("ekf", "telemetry"), default="ekf")
     p.add_argument("--duration", type=positive_seconds, default=None, help="servo seconds")
     p.add_argument("--out", default="runs")
+    p.add_argument("--key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (offboard keygen): sign everything, accept only signed packets")
+    p.add_argument("--setup-signing", action="store_true",
+                   help="first send the --key to the vehicle (SETUP_SIGNING, in clear: only over a link you trust)")
+    p.add_argument("--allow-unsigned", action="store_true",
+                   help="fly without a key even if the vehicle signs (refused by default)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file (32 random bytes, mode 0600)")
+    p.add_argument("file", help="the key file to create")
+    p.add_argument("--force", action="store_true", help="replace an existing file")
+    p.set_defaults(func=cmd_keygen)
 
     from sim_bridge.__main__ import build_parser as sim_parser
 
@@ -235,6 +258,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"offboard: config error: {exc}", file=sys.stderr)
         return 2
     except LinkError as exc:  # a connection string refused before the flight
+        print(f"offboard: {exc}", file=sys.stderr)
+        return 2
+    except KeyFileError as exc:  # a signing key file that cannot be used (one line; never the key)
         print(f"offboard: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
