@@ -204,6 +204,24 @@ def test_offboard_run_refuses_to_fly_unsigned_against_a_vehicle_that_signs(tmp_p
     assert not (tmp_path / "runs").exists()
 
 
+def test_offboard_run_with_a_key_refuses_a_vehicle_that_does_not_sign(tmp_path):
+    path = tmp_path / "vehicle.key"
+    write_key(path)
+    port = free_udp_port()
+    cmd = [sys.executable, "-m", "sim_bridge", "--camera", "off",
+           "--ports", f"api={port},api_local=0,gcs=0,gcs_local=0,truth=0,camera=0"]  # fmt: skip
+    proc, info = launch_simulator(cmd, subprocess.PIPE, 30.0, cwd=REPO)
+    try:
+        assert info.get("ready")
+        res = _cli("run", "--connect", f"udpin:{HOST}:{port}", "--camera", "sim:1", "--key", str(path),
+                   "--out", str(tmp_path / "runs"))
+    finally:
+        stop_simulator(proc, wait=5.0)
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert res.stderr.strip().count("\n") == 0 and "does not sign" in res.stderr and "--setup-signing" in res.stderr
+    assert not (tmp_path / "runs").exists()
+
+
 # -- the app's link with a key ----------------------------------------------------------------------------------
 
 

@@ -347,7 +347,7 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
 
     ``key_file``: sign with that key and accept only the vehicle's packets signed with it; ``setup_signing``: first
     send the key to the vehicle (SETUP_SIGNING, in clear: a trusted link only). Without a key the run refuses a
-    vehicle that signs (rc 2) unless ``allow_unsigned``.
+    vehicle that signs (rc 2) unless ``allow_unsigned``; with one, a vehicle that does not sign (rc 2).
     """
     from offboard.app.app import run_app, run_event_loop
     from offboard.app.camera_sources import check_source, is_file, parse_source, videocapture_frames
@@ -360,18 +360,6 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
         raise ConfigError("--setup-signing needs the key to send: --key FILE")
     sc = load_scenario(scenario)
     settings = app_settings(sc, connect, mode, "wall", duration, records, link_config)
-    wait = settings.mission.vehicle_timeout
-    if setup_signing:
-        assert key is not None
-        failed = run_event_loop(provision(settings.link, key, wait))
-        if failed is not None:
-            print(f"offboard run: --setup-signing: {failed}", file=sys.stderr)
-            return 1
-        print("offboard run: the vehicle signs with the key now")
-    elif key is None and not allow_unsigned and run_event_loop(vehicle_signs(settings.link, wait)):
-        print(f"offboard run: the vehicle on {connect} signs its packets and no --key was given: refusing to fly "
-              "unsigned (--key FILE, or --allow-unsigned)", file=sys.stderr)
-        return 2
     features: AsyncIterable[FrameResult]
     if camera.startswith("sim:"):
         port = camera.split(":", 1)[1]
@@ -386,6 +374,24 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
             features = extract_in_thread(videocapture_frames(camera, realtime=True), extractor_function(extractor))
         else:
             features = live_feature_source(sc, camera, camera_latency)
+    wait = settings.mission.vehicle_timeout
+    if setup_signing:
+        assert key is not None
+        failed = run_event_loop(provision(settings.link, key, wait))
+        if failed is not None:
+            print(f"offboard run: --setup-signing: {failed}", file=sys.stderr)
+            return 1
+        print("offboard run: the vehicle signs with the key now")
+    elif key is not None or not allow_unsigned:
+        signs = run_event_loop(vehicle_signs(settings.link, wait))
+        if key is None and signs:
+            print(f"offboard run: the vehicle on {connect} signs its packets and no --key was given: refusing to fly "
+                  "unsigned (--key FILE, or --allow-unsigned)", file=sys.stderr)
+            return 2
+        if key is not None and signs is False:
+            print(f"offboard run: the vehicle on {connect} does not sign its packets: it would ignore ours and we "
+                  "its (give it the key with --setup-signing over a trusted link)", file=sys.stderr)
+            return 2
     if key is not None:
         features = KeyedSource(features, key)
     summary = run_event_loop(run_app(settings, controller=_controller(sc), feature_source=features,
