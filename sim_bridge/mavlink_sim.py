@@ -77,7 +77,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.core.events import BY_NAME, EVENT_CRC_EXTRA, MSG_ID_EVENT, EventDef, event_payload, navigation_mode
-from offboard.core.keys import KEY_BYTES, accept_unsigned_ok, is_signed_packet, setup_signing
+from offboard.core.keys import KEY_BYTES, accept_unsigned_ok, check_keeping_window, is_signed_packet, setup_signing
 from sim_bridge.camera_stream import CameraServer, FrameSource
 from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
 from sim_bridge.sensors import SensorConfig, SensorSuite
@@ -277,6 +277,14 @@ class _GuardedMAVLink(mavlink.MAVLink):
             self._link.refuse("pack", f"{mavmsg.get_type()} not sent: {exc!r}")
 
 
+class _Parser(mavlink.MAVLink):
+    """pymavlink's parser, whose signature check leaves the replay window as it was when a packet fails it
+    (``offboard.core.keys.check_keeping_window``: one forged packet cannot make a client's next ones look old)."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        return check_keeping_window(self.signing, msgbuf, srcSystem, srcComponent, super().check_signature)
+
+
 class _EventMessage(mavlink.MAVLink_message):
     """A MAVLink EVENT (410) packet around a payload from ``offboard.core.events`` (pymavlink 2.4.50 has no EVENT
     class), framed by pymavlink like any message."""
@@ -422,7 +430,7 @@ class Link:
         """A robust pymavlink parser checking signatures with ``mav.signing`` (the same object: a key set there
         signs what is sent and checks what arrives); its own, so a cut packet is dropped without touching the
         encoder's sequence."""
-        parser = mavlink.MAVLink(None)
+        parser = _Parser(None)
         parser.robust_parsing = True
         parser.signing = self.mav.signing
         return parser

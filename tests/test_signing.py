@@ -148,7 +148,11 @@ def test_a_keyed_sim_refuses_and_counts_every_forged_packet_even_a_forced_disarm
         setup_signing(forger.mav.signing, key, 7, time.time() - 600)  # the right key, ten minutes ago: old
         old = [disarm.pack(forger.mav)]
         replayed = [signed_request, signed_request]  # ... and never again
-        for data in unsigned + random_key + old + replayed:
+        poser = Client(udp_socket(), c.remote)  # the client's own stream (link id 3, 255/190), a day ahead
+        setup_signing(poser.mav.signing, os.urandom(32), 3, time.time() + 86400)
+        poisoned = [disarm.pack(poser.mav)]
+        poser.sock.close()
+        for data in unsigned + random_key + old + replayed + poisoned:
             forger.sock.sendto(data, c.remote)
         # nothing of it acted: armed, in the air, no ACK anywhere, the forger hears nothing; the counters reported
         after = c.drain(3.0)
@@ -161,12 +165,14 @@ def test_a_keyed_sim_refuses_and_counts_every_forged_packet_even_a_forced_disarm
         with pytest.raises(BlockingIOError):
             forger.sock.recvfrom(65535)
         told = {m.name: m.value for m in after if m.get_type() == "NAMED_VALUE_INT"}
-        assert told.get("unsigned") == 4 and told.get("bad_sign") == 5, told
+        assert told.get("unsigned") == 4 and told.get("bad_sign") == 6, told
         forger.sock.close()
+        # the forged packet on the client's stream did not push its replay window: its next command is obeyed
+        assert c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148).result == mavlink.MAV_RESULT_ACCEPTED
     finally:
         sim.stop()
     err = sim.proc.stderr.read()
-    assert _refused(err, "api") == {"bad_sign": 5, "unsigned": 4}, err
+    assert _refused(err, "api") == {"bad_sign": 6, "unsigned": 4}, err
 
 
 def test_provisioning_a_vehicle_then_the_unsigned_probe_sees_it_sign(tmp_path):
@@ -245,6 +251,10 @@ def test_the_app_link_with_a_key_hands_on_only_packets_signed_with_it_and_counts
         good = hb.pack(vehicle)
         sock.sendto(good, addr)
         sock.sendto(good, addr)  # replayed
+        setup_signing(vehicle.signing, os.urandom(32), 0, time.time() + 86400)  # the vehicle's stream, a day ahead
+        sock.sendto(hb.pack(vehicle), addr)
+        setup_signing(vehicle.signing, key, 0, time.time())
+        sock.sendto(hb.pack(vehicle), addr)  # still accepted: the forgery did not move the replay window
         event = _EventMessage(bytes(range(1, 20)))  # an id pymavlink does not know: it checks no signature of it
         sock.sendto(event.pack(vehicle), addr)
         setup_signing(vehicle.signing, os.urandom(32), 0, time.time())
@@ -254,12 +264,12 @@ def test_the_app_link_with_a_key_hands_on_only_packets_signed_with_it_and_counts
         await asyncio.sleep(0.3)
         sock.close()
         await link.close()
-        assert seen == ["HEARTBEAT", "UNKNOWN_410"]
+        assert seen == ["HEARTBEAT", "HEARTBEAT", "UNKNOWN_410"]
         return link
 
     link = asyncio.run(main())
-    assert link.stats.dropped == {"unsigned": 2, "bad_signature": 3}
-    assert link.stats.by_type == {"HEARTBEAT": 1, "UNKNOWN_410": 1} and link.stats.signed_rx == 2
+    assert link.stats.dropped == {"unsigned": 2, "bad_signature": 4}
+    assert link.stats.by_type == {"HEARTBEAT": 2, "UNKNOWN_410": 1} and link.stats.signed_rx == 3
 
 
 # -- a signed flight ----------------------------------------------------------------------------------------------

@@ -52,7 +52,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.core.keys import is_signed_packet, setup_signing
+from offboard.core.keys import check_keeping_window, is_signed_packet, setup_signing
 
 log = logging.getLogger(__name__)
 
@@ -183,6 +183,14 @@ class LinkStats:
     peer_changes: int = 0  # udpin: times the peer moved (the first packet of the vehicle included)
     peer_refused: int = 0  # udpin: datagrams from another address that did not move the peer
     signed_rx: int = 0  # packets handed on that arrived signed (without a key: signed, but not checked)
+
+
+class _Parser(mavlink.MAVLink):
+    """pymavlink's parser, whose signature check leaves the replay window as it was when a packet fails it
+    (``offboard.core.keys.check_keeping_window``)."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        return check_keeping_window(self.signing, msgbuf, srcSystem, srcComponent, super().check_signature)
 
 
 class _Wire:
@@ -417,7 +425,7 @@ class MavLink:
         """A robust pymavlink parser that checks signatures with the link's ``mav.signing`` (the same object:
         a key set up there signs what is sent and checks what arrives). A parser of its own, so the partial
         packet it holds can be dropped (a truncated datagram) without touching the encoder's state."""
-        parser = mavlink.MAVLink(None)
+        parser = _Parser(None)
         parser.robust_parsing = True
         parser.signing = self.mav.signing
         return parser

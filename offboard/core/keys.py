@@ -72,6 +72,23 @@ def setup_signing(signing: SigningState, key: bytes, link_id: int, unix_s: float
     signing.allow_unsigned_callback = allow_unsigned
 
 
+def check_keeping_window(signing: SigningState, msgbuf: bytearray, src_system: int, src_component: int,
+                         check: Callable[[bytearray, int, int], bool]) -> bool:
+    """``check(msgbuf, src_system, src_component)`` (pymavlink's ``MAVLink.check_signature``), with the replay
+    window put back as it was when the packet fails. pymavlink records a packet's timestamp for its (link id,
+    system, component) stream before it compares the signature, so one forged packet with a far-future timestamp
+    would make every later genuine packet of that stream look old (a one-packet denial of service)."""
+    stream = (msgbuf[-13], src_system, src_component)  # the link id sits before the 6-byte timestamp
+    before = signing.stream_timestamps.get(stream)
+    if check(msgbuf, src_system, src_component):
+        return True
+    if before is None:
+        signing.stream_timestamps.pop(stream, None)
+    else:
+        signing.stream_timestamps[stream] = before
+    return False
+
+
 def accept_unsigned_ok(_mav: Any, msg_id: int) -> bool:
     """pymavlink's ``allow_unsigned_callback`` that lets :data:`UNSIGNED_OK` in unsigned (or wrongly signed)."""
     return msg_id in UNSIGNED_OK
