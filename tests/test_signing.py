@@ -46,6 +46,13 @@ def _sign(client: Client, key: bytes, link_id: int) -> None:
     setup_signing(client.mav.signing, key, link_id, time.time())
 
 
+def _result(c: Client, command: int, *params: float) -> int:
+    """The result of the sim's COMMAND_ACK to ``command`` (an ACK must come)."""
+    ack = c.command(command, *params)
+    assert ack is not None, f"no COMMAND_ACK to {command}"
+    return int(ack.result)
+
+
 def _refused(stderr: str, link: str) -> dict[str, int]:
     """The sim's exit line, one link's counters: ``api: bad_sign=2 unsigned=3`` -> {...}."""
     m = re.search(rf"{link}: ([^;]*)", stderr.splitlines()[-1])
@@ -56,7 +63,7 @@ def _refused(stderr: str, link: str) -> dict[str, int]:
 # -- key files ------------------------------------------------------------------------------------------------
 
 
-def test_keygen_writes_32_random_bytes_mode_0600_and_refuses_to_overwrite(tmp_path):
+def test_keygen_writes_32_random_bytes_mode_0600_and_refuses_to_overwrite(tmp_path: Path) -> None:
     path = tmp_path / "vehicle.key"
     res = _cli("keygen", str(path))
     assert res.returncode == 0, res.stderr
@@ -98,7 +105,7 @@ BAD = {"short": "31 bytes", "long": "more than 32 bytes", "empty": "0 bytes", "o
 
 
 @pytest.mark.parametrize("kind", sorted(BAD))
-def test_a_bad_key_file_is_one_clear_line_rc_2_for_the_sim_and_the_app(tmp_path, kind):
+def test_a_bad_key_file_is_one_clear_line_rc_2_for_the_sim_and_the_app(tmp_path: Path, kind: str) -> None:
     path = _bad_key(tmp_path, kind)
     runs = [
         subprocess.run([sys.executable, "-m", "sim_bridge", "--key", str(path), "--camera", "off",
@@ -117,7 +124,7 @@ def test_a_bad_key_file_is_one_clear_line_rc_2_for_the_sim_and_the_app(tmp_path,
 # -- the sim with a key -----------------------------------------------------------------------------------------
 
 
-def test_a_keyed_sim_refuses_and_counts_every_forged_packet_even_a_forced_disarm_in_the_air(tmp_path):
+def test_a_keyed_sim_refuses_and_counts_every_forged_packet_even_a_forced_disarm_in_the_air(tmp_path: Path) -> None:
     key = os.urandom(32)
     path = tmp_path / "vehicle.key"
     write_key(path, key)
@@ -125,11 +132,12 @@ def test_a_keyed_sim_refuses_and_counts_every_forged_packet_even_a_forced_disarm
     sim.start()
     try:
         c = sim.api
+        assert c.remote is not None
         _sign(c, key, 3)
         hb = c.recv("HEARTBEAT", 5.0)  # (the client checks the sim's signatures with the key)
         assert hb is not None and hb.get_signed()
-        assert c.command(ARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
-        assert c.command(TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN).result == mavlink.MAV_RESULT_ACCEPTED
+        assert _result(c, ARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+        assert _result(c, TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN) == mavlink.MAV_RESULT_ACCEPTED
         state = c.recv("EXTENDED_SYS_STATE", 20.0, cond=lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR)
         assert state is not None and state.get_signed()
         accepted = c.mav.command_long_encode(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
@@ -168,14 +176,15 @@ def test_a_keyed_sim_refuses_and_counts_every_forged_packet_even_a_forced_disarm
         assert told.get("unsigned") == 4 and told.get("bad_sign") == 6, told
         forger.sock.close()
         # the forged packet on the client's stream did not push its replay window: its next command is obeyed
-        assert c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148).result == mavlink.MAV_RESULT_ACCEPTED
+        assert _result(c, mavlink.MAV_CMD_REQUEST_MESSAGE, 148) == mavlink.MAV_RESULT_ACCEPTED
     finally:
         sim.stop()
+    assert sim.proc is not None and sim.proc.stderr is not None
     err = sim.proc.stderr.read()
     assert _refused(err, "api") == {"bad_sign": 6, "unsigned": 4}, err
 
 
-def test_provisioning_a_vehicle_then_the_unsigned_probe_sees_it_sign(tmp_path):
+def test_provisioning_a_vehicle_then_the_unsigned_probe_sees_it_sign(tmp_path: Path) -> None:
     port = free_udp_port()
     cmd = [sys.executable, "-m", "sim_bridge", "--camera", "off",
            "--ports", f"api={port},api_local=0,gcs=0,gcs_local=0,truth=0,camera=0"]  # fmt: skip
@@ -192,7 +201,7 @@ def test_provisioning_a_vehicle_then_the_unsigned_probe_sees_it_sign(tmp_path):
         stop_simulator(proc, wait=5.0)
 
 
-def test_offboard_run_refuses_to_fly_unsigned_against_a_vehicle_that_signs(tmp_path):
+def test_offboard_run_refuses_to_fly_unsigned_against_a_vehicle_that_signs(tmp_path: Path) -> None:
     path = tmp_path / "vehicle.key"
     write_key(path)
     port = free_udp_port()
@@ -210,7 +219,7 @@ def test_offboard_run_refuses_to_fly_unsigned_against_a_vehicle_that_signs(tmp_p
     assert not (tmp_path / "runs").exists()
 
 
-def test_offboard_run_with_a_key_refuses_a_vehicle_that_does_not_sign(tmp_path):
+def test_offboard_run_with_a_key_refuses_a_vehicle_that_does_not_sign(tmp_path: Path) -> None:
     path = tmp_path / "vehicle.key"
     write_key(path)
     port = free_udp_port()
@@ -231,7 +240,7 @@ def test_offboard_run_with_a_key_refuses_a_vehicle_that_does_not_sign(tmp_path):
 # -- the app's link with a key ----------------------------------------------------------------------------------
 
 
-def test_the_app_link_with_a_key_hands_on_only_packets_signed_with_it_and_counts_the_rest():
+def test_the_app_link_with_a_key_hands_on_only_packets_signed_with_it_and_counts_the_rest() -> None:
     key = os.urandom(32)
 
     async def main() -> MavLink:
@@ -241,6 +250,7 @@ def test_the_app_link_with_a_key_hands_on_only_packets_signed_with_it_and_counts
         link.add_listener(lambda m: seen.append(m.get_type()))
         await link.open()
         addr = link.local_address
+        assert addr is not None
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         hb = vehicle.heartbeat_encode(2, 12, 0, 0, 4)
@@ -275,7 +285,7 @@ def test_the_app_link_with_a_key_hands_on_only_packets_signed_with_it_and_counts
 # -- a signed flight ----------------------------------------------------------------------------------------------
 
 
-def test_a_signed_offboard_fly_completes_and_its_key_is_nowhere_in_the_run_folder(tmp_path):
+def test_a_signed_offboard_fly_completes_and_its_key_is_nowhere_in_the_run_folder(tmp_path: Path) -> None:
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     out = tmp_path / "runs"
