@@ -21,11 +21,14 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from offboard.analysis.recorded_config import parse_assignment
+from offboard.analysis.replay import replay
 from offboard.app.link import MavLink, sender
 from offboard.app.settings import LinkSettings
 from offboard.app.signing import provision, vehicle_signs
 from offboard.cli.fly import free_udp_port, launch_simulator, stop_simulator
 from offboard.core.keys import SIGNING_EPOCH_UNIX_S, is_signed_packet, setup_signing, write_key
+from offboard.records.reader import load_run
 from offboard.records.tlog import read_tlog_file
 from sim_bridge.mavlink_sim import _EventMessage
 
@@ -329,3 +332,10 @@ def test_a_signed_offboard_fly_completes_and_its_key_is_nowhere_in_the_run_folde
             assert m.get_type() == r.type and m.get_signed(), r.type
             good.append(m)
     assert {m.get_srcComponent() for m in good} == {1, 191}  # the sim's packets and the app's
+    # the signed record replays bit for bit but for the signature block (the key is not recorded); a change shows
+    (run_dir,) = [p for p in out.iterdir() if p.is_dir()]
+    same = replay(load_run(run_dir)).diff_summary()
+    assert same["setpoints_recorded"] > 200 and same["identical"] == same["setpoints_recorded"]
+    changed = replay(load_run(run_dir), [parse_assignment("gains.k1=0.3")]).diff_summary()["by_phase"]
+    assert changed["servo"]["identical"] < 0.05 * changed["servo"]["steps"]
+    assert changed["takeoff"]["identical"] == changed["takeoff"]["steps"]

@@ -10,6 +10,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.app.telemetry import GCS_OR_COMPANION_TYPES
+from offboard.core.keys import is_signed_packet
 from offboard.records.stamps import ms_to_s
 from offboard.records.tlog import TlogRecord
 
@@ -50,11 +51,20 @@ def setpoint_stamp(msg: Any) -> float:
 
 
 def encode_like(msg: Any, recorded: TlogRecord) -> bytes:
-    """``msg`` packed as the recorded packet's sender would have: same sysid, compid, sequence, version."""
+    """``msg`` packed as the recorded packet's sender would have: same sysid, compid, sequence, version. A signed
+    record (MAVLink 2 signing) is packed signed, with its signature block (link id, timestamp, signature) taken from
+    the record: the key is never recorded, so the signature cannot be made again; every other byte is compared."""
     rm = recorded.msg
+    raw = recorded.raw
     mav = mavlink.MAVLink(None, srcSystem=rm.get_srcSystem(), srcComponent=rm.get_srcComponent())
     mav.seq = rm.get_seq()
-    return bytes(msg.pack(mav, force_mavlink1=recorded.raw[0] == 0xFE))
+    if not is_signed_packet(raw):
+        return bytes(msg.pack(mav, force_mavlink1=raw[0] == 0xFE))
+    mav.signing.secret_key = bytes(32)  # a placeholder: its signature is replaced by the recorded one below
+    mav.signing.sign_outgoing = True
+    mav.signing.link_id = raw[-13]
+    mav.signing.timestamp = int.from_bytes(raw[-12:-6], "little")
+    return bytes(msg.pack(mav))[:-6] + bytes(raw[-6:])
 
 
 _DECODER = mavlink.MAVLink(None)
