@@ -125,3 +125,26 @@ def test_the_sim_camera_stream_reader_takes_frames_and_names_a_bad_header():
     got = asyncio.run(main())
     assert [(f.seq, f.t) for f in got] == [(1, 0.001), (2, 0.002)]
     assert all(np.array_equal(f.image, image + f.seq) for f in got) and got[0].fmt == frame_wire.GRAY8
+
+
+def test_a_frame_larger_than_the_configured_camera_is_refused_before_it_is_allocated():
+    """A 65535x65535 header (4.3 GB of pixels) from the stream ends it with an error naming both sizes."""
+    async def serve(reader, writer):
+        await reader.readexactly(1)
+        length = 65535 * 65535
+        writer.write(frame_wire.HEADER.pack(frame_wire.MAGIC, frame_wire.VERSION, frame_wire.GRAY8, 1, 0, 65535, 65535,
+                                            length))
+        await writer.drain()
+        await asyncio.sleep(0.5)
+
+    async def main():
+        server = await asyncio.start_server(serve, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        try:
+            with pytest.raises(ValueError, match="a 65535x65535 frame is larger than the configured 640x480 camera"):
+                async for _ in camera_stream_frames("127.0.0.1", port, max_size=(640, 480)):
+                    pass
+        finally:
+            server.close()
+
+    asyncio.run(main())

@@ -8,6 +8,7 @@ import json
 import os
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -294,14 +295,18 @@ class FakeController:
         return ControllerOutput(state.t, 6.0, 0.0, 0.0, tau, 0.4 * tau, "servo")
 
 
-async def features_from(vehicle: ScriptedVehicle, rate: float = 30.0, lose_after: float | None = None):
-    """Features stamped with the vehicle's clock, as the sim's camera stream does."""
+async def features_from(vehicle: ScriptedVehicle, rate: float = 30.0, lose_after: float | None = None,
+                        fail_after: float | None = None):
+    """Features stamped with the vehicle's clock, as the sim's camera stream does; ``fail_after`` s into servo the
+    stream fails as the camera client does on a bad header."""
     h = np.array([[0.0, 0.6, 0.8], [0.0, -0.6, 0.8]])
     t_first = None
     while True:
         await asyncio.sleep(1.0 / rate)
         t = vehicle.t
         t_first = t if t_first is None else t_first
+        if fail_after is not None and vehicle.mode == OFFBOARD and vehicle.armed and t - t_first > fail_after:
+            raise ValueError("camera stream: bad frame header b'NOPE'")
         if lose_after is not None and vehicle.mode == OFFBOARD and vehicle.armed and t - t_first > lose_after:
             yield FeaturesLost(t, "test: lines left the image")
         else:
@@ -335,7 +340,8 @@ def settings_for(port: int, tmp_path, **mission) -> AppSettings:
     )
 
 
-async def fly(script: Script | None, tmp_path, *, controller=None, lose_after=None, during=None, **mission):
+async def fly(script: Script | None, tmp_path, *, controller=None, lose_after=None, fail_after=None, during=None,
+              **mission):
     vehicle = ScriptedVehicle(script, position=(1.0, 0.5, 0.0))
     port = await vehicle.start()
     controller = controller or FakeController()
@@ -346,7 +352,7 @@ async def fly(script: Script | None, tmp_path, *, controller=None, lose_after=No
         summary = await run_app(
             settings,
             controller=controller,
-            feature_source=features_from(vehicle, lose_after=lose_after),
+            feature_source=features_from(vehicle, lose_after=lose_after, fail_after=fail_after),
             stop=stop,
         )
     finally:
@@ -471,6 +477,16 @@ def test_features_lost_triggers_failsafe_land(tmp_path):
     assert (LAND in [m for _, m in veh.mode_log]) and not veh.armed
     assert summary.features_lost > 0
     assert any(isinstance(f, FeaturesLost) for _, _, f in ctl.calls)
+
+
+def test_a_failed_camera_is_named_by_the_failsafe(tmp_path):
+    """The camera stream failing mid-servo (a bad header) ends in the features-lost failsafe, which says why."""
+    summary, veh, _ = run(fly(None, tmp_path, fail_after=0.3, servo_duration=30.0))
+    assert summary.outcome == "failsafe" and "features lost for" in summary.reason
+    assert "(camera: camera stream: bad frame header b'NOPE')" in summary.reason
+    assert (LAND in [m for _, m in veh.mode_log]) and not veh.armed
+    events = [json.loads(line) for line in (Path(summary.run_dir) / "events.jsonl").read_text().splitlines()]
+    assert any(e.get("event") == "camera" and "bad frame header" in e.get("text", "") for e in events)
 
 
 def test_vehicle_taking_over_is_not_fought(tmp_path):

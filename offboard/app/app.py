@@ -127,6 +127,7 @@ class OffboardApp:
         self.telemetry = Telemetry((settings.link.target_system, settings.link.target_component), _AppListener(self))
         self._wake_mission = Wakeup()
         self._features: LineFeatures | FeaturesLost | None = None
+        self.camera_fault: str | None = None  # why the feature source stopped, once it has
         self._features_at: float | None = None  # mission-clock time of the last *usable* features
         self.new_features = False  # features were used since the last control step
         self.frame_trigger: float | None = None  # perf_counter of the newest unconsumed frame
@@ -287,6 +288,7 @@ class OffboardApp:
             velocity=tel.velocity_ned,
             telemetry_age=None if tel.attitude_at is None else wall - tel.attitude_at,
             features_age=None if self._features_at is None else now - self._features_at,
+            camera_fault=self.camera_fault,
             vehicle_time=tel.vehicle_time,
         )
 
@@ -326,14 +328,22 @@ class OffboardApp:
             self.record_event("aborted", text=self.aborted)
 
     async def _features_task(self) -> None:
+        """The feature source's results to the clock; when the source fails or ends, the fault is named (logged,
+        recorded, and given with the features-lost failsafe) and the flight goes on to that failsafe."""
         assert self.feature_source is not None
-        async for item in self.feature_source:
-            now_pc = time.perf_counter()
-            if isinstance(item, FrameResult):
-                result = item if item.t_arrival is not None else replace(item, t_arrival=now_pc)
-            else:
-                result = FrameResult(item, getattr(item, "seq", None), now_pc)
-            self.clock.on_features(result)
+        try:
+            async for item in self.feature_source:
+                now_pc = time.perf_counter()
+                if isinstance(item, FrameResult):
+                    result = item if item.t_arrival is not None else replace(item, t_arrival=now_pc)
+                else:
+                    result = FrameResult(item, getattr(item, "seq", None), now_pc)
+                self.clock.on_features(result)
+            self.camera_fault = "camera: the stream ended"
+        except (OSError, ValueError) as exc:  # refused, reset, a bad header, an unreadable source (ConfigError)
+            self.camera_fault = f"camera: {exc}"
+        log.warning("%s", self.camera_fault)
+        self.record_event("camera", text=self.camera_fault)
 
     def use_features(self, result: FrameResult) -> None:
         """``result``'s features are the latest from now on (counted, recorded)."""

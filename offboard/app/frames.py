@@ -122,7 +122,8 @@ class _CameraProtocol(asyncio.BufferedProtocol):
     """The camera stream read straight into each frame's array (one copy, from the socket), a credit sent
     as soon as a frame is complete (before it is handed on)."""
 
-    def __init__(self) -> None:
+    def __init__(self, max_size: tuple[int, int] | None = None) -> None:
+        self.max_size = max_size  # (width, height) of the configured camera: no larger frame is taken
         self.frames: asyncio.Queue[CameraFrame | BaseException | None] = asyncio.Queue()  # None: stream ended
         self._head = bytearray(frame_wire.HEADER.size)
         self._buf = memoryview(self._head)
@@ -145,8 +146,14 @@ class _CameraProtocol(asyncio.BufferedProtocol):
         if self._frame is None:  # a header
             magic, _version, fmt, seq, t_us, width, height, length = frame_wire.HEADER.unpack(self._head)
             channels = frame_wire.CHANNELS.get(fmt)
+            error = None
             if magic != frame_wire.MAGIC or channels is None or length != width * height * channels:
-                self.frames.put_nowait(ValueError(f"camera stream: bad frame header {bytes(self._head)!r}"))
+                error = f"camera stream: bad frame header {bytes(self._head)!r}"
+            elif self.max_size is not None and (width > self.max_size[0] or height > self.max_size[1]):
+                error = (f"camera stream: a {width}x{height} frame is larger than the configured "
+                         f"{self.max_size[0]}x{self.max_size[1]} camera")  # refused before anything is allocated
+            if error is not None:
+                self.frames.put_nowait(ValueError(error))
                 assert self.transport is not None
                 self.transport.close()
                 return
@@ -167,8 +174,13 @@ class _CameraProtocol(asyncio.BufferedProtocol):
         self.frames.put_nowait(None)
 
 
-async def camera_stream_frames(host: str, port: int, *, loopback_only: bool = True) -> AsyncIterator[CameraFrame]:
+async def camera_stream_frames(
+    host: str, port: int, *, loopback_only: bool = True, max_size: tuple[int, int] | None = None
+) -> AsyncIterator[CameraFrame]:
     """Frames from the built-in sim's camera stream (TCP, credit-based: one byte asks for one frame).
+
+    ``max_size`` (width, height), the configured camera's: a larger frame ends the stream with an error that says
+    so, before its pixels are allocated (a bad or hostile header cannot make the app allocate gigabytes).
 
     One credit is kept outstanding: the next frame is requested as soon as one has arrived, so a slow
     consumer gets the newest frame, never a backlog (and in lockstep the sim writes every frame at once).
@@ -177,7 +189,7 @@ async def camera_stream_frames(host: str, port: int, *, loopback_only: bool = Tr
     if loopback_only and not is_loopback(host):
         raise LinkError(f"camera host {host!r} is not a loopback address (loopback_only)")
     loop = asyncio.get_running_loop()
-    transport, protocol = await loop.create_connection(_CameraProtocol, host, port)
+    transport, protocol = await loop.create_connection(lambda: _CameraProtocol(max_size), host, port)
     try:
         while True:
             item = await protocol.frames.get()

@@ -182,7 +182,9 @@ def pixel_feature_source(sc: Scenario, camera_port: int) -> AsyncIterator[FrameR
     """Frames from the sim's camera stream through the line extractor, in a worker thread."""
     from offboard.app.frames import camera_stream_frames, extract_in_thread, extractor_function
 
-    return extract_in_thread(camera_stream_frames(HOST, camera_port), extractor_function(_extractor(sc)))
+    extractor = _extractor(sc)
+    size = (extractor.camera.width, extractor.camera.height)
+    return extract_in_thread(camera_stream_frames(HOST, camera_port, max_size=size), extractor_function(extractor))
 
 
 def live_feature_source(sc: Scenario, camera: str, latency: float = 0.0) -> TimesyncSource[FrameResult]:

@@ -148,6 +148,7 @@ class VehicleView:
     velocity: np.ndarray | None = None  # NED, m/s
     telemetry_age: float | None = None  # s since the last attitude sample arrived
     features_age: float | None = None  # s since the last usable features arrived
+    camera_fault: str | None = None  # why the camera stopped delivering frames (closed, bad header ...), if it did
     vehicle_time: float | None = None  # latest vehicle clock, s
 
 
@@ -504,7 +505,8 @@ class OffboardMission:
         age = v.features_age if v.features_age is not None else v.now - self._phase_since
         if age > self.cfg.features_lost_timeout:
             what = "never received" if v.features_age is None else f"lost for {age:.1f} s"
-            self._begin_leave(v, self.cfg.on_failsafe, "failsafe", f"features {what}")
+            why = "" if v.camera_fault is None else f" ({v.camera_fault})"
+            self._begin_leave(v, self.cfg.on_failsafe, "failsafe", f"features {what}{why}")
 
     def _begin_leave(self, v: VehicleView, action: str, outcome: str, reason: str) -> None:
         self.outcome, self.reason = outcome, reason
