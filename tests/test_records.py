@@ -283,3 +283,23 @@ def test_the_reader_skips_what_a_crash_cut_and_says_so(tmp_path):
     assert [f.seq for f in run.features] == [0, 1, 2] and len(run.control) == 1
     assert any("features.jsonl: line 4 is not JSON" in w for w in run.warnings)
     assert any("control.csv: 1 incomplete row(s) skipped" in w for w in run.warnings)
+
+
+def test_a_full_disk_stops_the_recording_not_the_flight(tmp_path, caplog):
+    """Writes that fail with ENOSPC (the tlog on /dev/full, a device that is always full) stop the recording with
+    one log line; every later call returns quietly; what was written to the other files before stays readable."""
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "flight.tlog").symlink_to("/dev/full")
+    rec = RunRecorder(folder, flush_interval=0.0)
+    rec.event("takeoff", text="before the disk filled")
+    with caplog.at_level("ERROR"):
+        for i in range(1000):  # a flight's worth of packets, events and control rows
+            rec.packet("in", b"\xfd" + bytes(20), 1.0 + i)
+            rec.event("tick", i=i)
+            rec.control(0.004 * i, "servo", None, [0.0, 0.0, 0.0, 0.5])
+        rec.close()
+    assert rec.failed is not None and "No space left on device" in rec.failed
+    assert len([r for r in caplog.records if "recording stopped" in r.getMessage()]) == 1
+    events = (folder / "events.jsonl").read_text()
+    assert "before the disk filled" in events

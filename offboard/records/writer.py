@@ -22,21 +22,27 @@ default 0.5 s, so a crash or SIGKILL loses at most the last second and leaves re
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import functools
 import io
 import json
+import logging
 import math
 import re
 import shutil
 import struct
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, is_dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+
+log = logging.getLogger(__name__)
+R = TypeVar("R")
 
 TLOG_NAME = "flight.tlog"
 LINK_IN, LINK_OUT = 0, 1
@@ -114,8 +120,26 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def _degrades(method: Callable[..., R]) -> Callable[..., R | None]:
+    """A recorder method that cannot stop the flight: a failed write (a full disk, a folder made read-only)
+    stops the recording once, with one log line (``RunRecorder.failed`` says why); later calls do nothing."""
+
+    @functools.wraps(method)
+    def guarded(self: RunRecorder, *args: Any, **kwargs: Any) -> R | None:
+        if self.failed is not None:
+            return None
+        try:
+            return method(self, *args, **kwargs)
+        except OSError as exc:
+            self._stop_recording(exc)
+            return None
+
+    return guarded
+
+
 class RunRecorder:
-    """Writes one run folder. Not thread-safe: call it from the event loop."""
+    """Writes one run folder. Not thread-safe: call it from the event loop. A write that fails (a full disk)
+    stops the recording, never the flight: what was flushed before stays readable."""
 
     def __init__(self, folder: str | Path, *, flush_interval: float = 0.5) -> None:
         self.folder = Path(folder)
@@ -137,8 +161,10 @@ class RunRecorder:
         self.packets_in = 0
         self.packets_out = 0
         self.closed = False
+        self.failed: str | None = None  # why the recording stopped, if it did
 
     # -- writers ----------------------------------------------------------------------------------
+    @_degrades
     def packet(self, direction: str, packet: bytes, t_wall: float) -> None:
         """The link's recorder callback."""
         if self.closed:
@@ -154,6 +180,7 @@ class RunRecorder:
 
     __call__ = packet
 
+    @_degrades
     def frame(
         self, features: Any, *, seq: int | None = None, t_wall: float | None = None, extract_ms: float | None = None
     ) -> None:
@@ -186,6 +213,7 @@ class RunRecorder:
         self._features.write(json.dumps(row) + "\n")
         self.flush_if_due()
 
+    @_degrades
     def control(
         self,
         t: float,
@@ -217,6 +245,7 @@ class RunRecorder:
             )
         self.flush_if_due()
 
+    @_degrades
     def event(self, kind: str, **fields: Any) -> None:
         if self.closed:
             return
@@ -224,6 +253,7 @@ class RunRecorder:
         self._events.write(json.dumps(row) + "\n")
         self.flush_if_due()
 
+    @_degrades
     def config(self, settings: Any, sources: Iterable[str | Path] = (), flown: Mapping[str, Any] | None = None) -> None:
         """The config used: ``config.json`` from the settings (+ ``flown``: what flew, e.g. the effective
         settings, scenario, controller and estimator, under that key), and copies of the TOML sources."""
@@ -237,6 +267,7 @@ class RunRecorder:
                 name = "config.toml" if i == 0 else f"config-{i}-{src.name}"
                 shutil.copyfile(src, self.folder / name)
 
+    @_degrades
     def summary(self, summary: Any) -> None:
         (self.folder / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n", encoding="utf-8")
 
@@ -245,6 +276,7 @@ class RunRecorder:
         if time.monotonic() - self._last_flush >= self.flush_interval:
             self.flush()
 
+    @_degrades
     def flush(self) -> None:
         if self.closed:
             return
@@ -260,17 +292,28 @@ class RunRecorder:
             await asyncio.sleep(self.flush_interval)
             self.flush()
 
+    def _stop_recording(self, exc: OSError) -> None:
+        self.failed = f"{exc.strerror or exc} ({exc.filename or self.folder})"
+        log.error("recording stopped: %s; the flight goes on without a record", self.failed)
+        for f in self._files:
+            with contextlib.suppress(OSError):
+                f.close()
+        self.closed = True
+
     def discard(self) -> None:
         """Close and remove the run folder: for a run that never started (its link could not open)."""
         self.close()
         shutil.rmtree(self.folder, ignore_errors=True)
 
+    @_degrades
     def close(self) -> None:
         if self.closed:
             return
         import os
 
         self.flush()
+        if self.closed:  # the flush failed: the recording has stopped
+            return
         for f in self._files:
             try:
                 os.fsync(f.fileno())
