@@ -18,6 +18,7 @@ from offboard.core.estimate import VehicleState
 from offboard.core.features import FeaturesLost, exact_features
 from offboard.core.geometry import cross, euler_to_rot
 from offboard.core.scenario import load_scenario
+from offboard.core.takeoff import HoldGains, PoseHold
 from sim_bridge.plant import X4Plant
 
 PAPER_GAINS = {"k1": 0.4, "k2": 6.0, "k3": 3.5, "k4": 2.0, "l2": 1.0, "l3": 1.0, "l4": 1.0, "c1": 1.0, "c2": 1.0,
@@ -213,3 +214,51 @@ def test_law_matches_the_equations_written_out(sc):
         for got in (out.tau, out.torque, law.w1, e.delta2, s.sigma1):
             assert type(got) is np.ndarray and got.dtype == np.float64 and got.shape == (3,)
         np.testing.assert_allclose(out.torque, model.inertia @ tau + np.cross(W, model.inertia @ W), **close)
+
+
+# -- the take-off / hold law's height integral (offboard/core/takeoff.py) ------------------------------
+
+
+def _hold_flight(hold: PoseHold, thrust_scale: float, duration: float, start_z: float = -4.0,
+                 target_z: float = -4.0) -> np.ndarray:
+    """A point mass under the pose hold, level, vertical only: the thrust flown is ``thrust_scale`` times the
+    hold's (a hover-throttle parameter off by that factor). Returns (times, heights, integrals)."""
+    m, g, dt = 0.6, 10.0, 0.004
+    z, vz = start_z, 0.0
+    out: list[tuple[float, float, float]] = []
+    for k in range(int(duration / dt)):
+        t = k * dt
+        o = hold.update(t, np.array([0.0, 0.0, z]), np.array([0.0, 0.0, vz]), np.eye(3), np.zeros(3),
+                        np.array([0.0, 0.0, target_z]), 0.0)
+        vz += (g - thrust_scale * o.thrust / m) * dt
+        z += vz * dt
+        out.append((t, z, hold.integral))
+    return np.array(out).T
+
+
+def test_the_hold_height_integral_takes_up_a_hover_throttle_error() -> None:
+    """ArduCopter SITL hovers at 0.365 but reports 0.39: without the integral the hold settles 0.53 m high
+    (g (1 - 0.365/0.39) / kp), with ki = 0.4 it reaches the pose within the take-off tolerance (0.25 m) in
+    under 10 s and settles on it; the integral then stands for the thrust error."""
+    scale = 0.39 / 0.365
+    t, z, _ = _hold_flight(PoseHold(0.6, 10.0, np.diag([0.4, 0.4, 0.6]), HoldGains()), scale, 30.0)
+    assert z[-1] == pytest.approx(-4.0 - 10.0 * (1.0 - 1.0 / scale) / 1.2, abs=0.005)
+    t, z, integral = _hold_flight(PoseHold(0.6, 10.0, np.diag([0.4, 0.4, 0.6]), HoldGains(ki=0.4)), scale, 30.0)
+    assert np.all(np.abs(z[t > 10.0] + 4.0) < 0.25) and abs(z[-1] + 4.0) < 0.005
+    assert integral[-1] == pytest.approx(10.0 * (1.0 - 1.0 / scale), rel=0.01)  # a = g - T/m: T = m g / scale
+
+
+def test_the_hold_integral_does_not_wind_up() -> None:
+    """Far from the pose (beyond max_error) the integral does not run; near it, a thrust error it cannot take up
+    (the vehicle never climbs) leaves it at max_integral; reset() forgets it; ki >= kp kd is refused."""
+    hold = PoseHold(0.6, 10.0, np.diag([0.4, 0.4, 0.6]), HoldGains(ki=0.4, max_integral=0.5))
+    _, z, integral = _hold_flight(hold, 1.0, 5.0, start_z=0.0, target_z=-40.0)  # climbing far below the pose
+    assert np.all(integral == 0.0) and z[-1] < -5.0
+    # 0.9 of the thrust needs an integral of g (1 - 1/0.9) = -1.11 m/s^2: it stops at -0.5, the rest is an offset
+    _, z, integral = _hold_flight(hold, 0.9, 40.0, start_z=-4.0, target_z=-4.0)
+    assert integral.min() == -0.5 and integral[-1] == -0.5
+    assert z[-1] == pytest.approx(-4.0 + (10.0 / 0.9 - 10.0 - 0.5) / 1.2, abs=0.01)
+    hold.reset()
+    assert hold.integral == 0.0
+    with pytest.raises(ValueError, match=r"ki = 2\.2: must be >= 0 and < kp kd = 2\.16"):
+        HoldGains(ki=2.2)

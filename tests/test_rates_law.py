@@ -10,29 +10,36 @@ T_lead diverges at 0.2 s.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 from offboard.core.config import ConfigError, Fields
-from offboard.core.control import THRUST_AXIS, YAW_REFERENCE, Y, thrust_force
+from offboard.core.control import THRUST_AXIS, YAW_REFERENCE, ControllerOutput, Y, thrust_force
 from offboard.core.estimate import VehicleState
 from offboard.core.features import FeaturesLost, exact_features, interaction_q
-from offboard.core.geometry import cross, euler_to_quat, projector, quat_to_rot, skew
+from offboard.core.features import delta1 as image_error
+from offboard.core.geometry import cross, euler_to_quat, projector, quat_multiply, quat_to_rot, rotvec_to_quat, skew
 from offboard.core.rates_law import (
     RatesController,
     RatesGains,
-    RatesOutput,
+    RatesIntegral,
     RatesTerms,
+    forward_channel_polynomial,
+    handover_integral,
+    image_channel_polynomial,
+    image_integral_bound,
     rate_loop_margin,
+    rates_errors,
     rates_gains,
     rates_law,
     sigma3_matrix,
 )
 from offboard.core.scenario import Scenario, load_scenario
 from offboard.core.setpoints import SetpointConfig
-from sim_bridge.harness.rate_loop import RateLoop, closed_loop_jacobian, fly, stability_margin
+from sim_bridge.harness.rate_loop import RateLoop, RateLoopVehicle, closed_loop_jacobian, fly, stability_margin
 from sim_bridge.plant import X4Plant
 
 DT = 1e-3
@@ -61,15 +68,15 @@ def _table(**over: float) -> dict[str, float]:
 
 def test_rates_gains_are_validated_with_the_field_named() -> None:
     expected = RatesGains(0.4, 3.0, 2.0, 1.0, 1.0, 1.0, 0.01, 2.5)
-    assert RatesGains.from_fields(Fields(_table(), "rates_gains")) == expected
+    assert RatesGains.from_fields(Fields(_table(), "rates_gains"), 0.6) == expected
     with pytest.raises(ConfigError, match=r"rates_gains\.k1 = -0\.4: must be > 0"):
-        RatesGains.from_fields(Fields(_table(k1=-0.4), "rates_gains"))
+        RatesGains.from_fields(Fields(_table(k1=-0.4), "rates_gains"), 0.6)
     with pytest.raises(ConfigError, match=r"k2 = 2\.0 must exceed lambda_max = 2\.5"):
-        RatesGains.from_fields(Fields(_table(k2=2.0), "rates_gains"))
+        RatesGains.from_fields(Fields(_table(k2=2.0), "rates_gains"), 0.6)
     with pytest.raises(ConfigError, match=r"Sigma_3 is not positive definite at lambda\(Q\) = 2\.5"):
-        RatesGains.from_fields(Fields(_table(k3=1.0), "rates_gains"))
+        RatesGains.from_fields(Fields(_table(k3=1.0), "rates_gains"), 0.6)
     with pytest.raises(ConfigError, match="unknown field"):
-        RatesGains.from_fields(Fields(_table(k4=2.0), "rates_gains"))
+        RatesGains.from_fields(Fields(_table(k4=2.0), "rates_gains"), 0.6)
 
 
 # -- derivatives along the closed loop with the rates realised ----------------------------------------
@@ -84,17 +91,17 @@ def _random_states(count: int, seed: int) -> Iterator[np.ndarray]:
         yield np.concatenate((position, velocity, q, [rng.uniform(4.0, 8.0)]))
 
 
-def _closed_loop(sc: Scenario, gains: RatesGains, x0: np.ndarray) -> tuple[np.ndarray, list[RatesOutput]]:
+def _closed_loop(sc: Scenario, gains: RatesGains, x0: np.ndarray) -> tuple[np.ndarray, list[ControllerOutput]]:
     """RK4 on (xi, V, q, T) with Omega = the law's rates and dT/dt = the law's thrust rate."""
     plant, target, model = X4Plant(sc.vehicle), sc.control_target(), sc.model()
 
-    def law(t: float, x: np.ndarray) -> RatesOutput:
+    def law(t: float, x: np.ndarray) -> ControllerOutput:
         r = quat_to_rot(x[6:10])
         return rates_law(exact_features(sc.lines, x[0:3], r, t), r, x[3:6], x[10], gains, target, model)
 
     def deriv(t: float, x: np.ndarray) -> np.ndarray:
         out = law(t, x)
-        d = plant.derivative(t, np.concatenate((x[:10], out.rates)), x[10], np.zeros(3))
+        d = plant.derivative(t, np.concatenate((x[:10], _rates(out))), x[10], np.zeros(3))
         return np.concatenate((d[:10], [out.thrust_rate]))
 
     xs, outs = [], []
@@ -112,9 +119,14 @@ def _closed_loop(sc: Scenario, gains: RatesGains, x0: np.ndarray) -> tuple[np.nd
     return np.array(xs), outs
 
 
-def _terms(out: RatesOutput) -> RatesTerms:
-    assert out.law is not None, f"the law did not run: {out.status}"
+def _terms(out: ControllerOutput) -> RatesTerms:
+    assert isinstance(out.law, RatesTerms), f"the rates law did not run: {out.status}"
     return out.law
+
+
+def _rates(out: ControllerOutput) -> np.ndarray:
+    assert out.rates is not None, "the rates law and its hold give body rates"
+    return out.rates
 
 
 def _fd(values: object) -> np.ndarray:
@@ -142,11 +154,11 @@ def test_realised_rates_give_the_demanded_force_rate_and_lyapunov_decrease(
         force_world = [r @ thrust_force(x[10], r, model) for r, x in zip(rots, xs, strict=True)]
         _assert_matches(_fd(force_world), [r @ o.force_rate for r, o in zip(rots, outs, strict=True)])
         # dL3/dt = -X' Sigma_3 X / m <= 0 with the rates as inputs (note 12)
-        lyap = [o.errors.lyapunov for o in outs]
+        lyap = [o.primary.lyapunov for o in outs]
         pred = []
         for x, r, o in zip(xs, rots, outs, strict=True):
             q_mat = interaction_q(scenario.lines, x[0:3], r)
-            e = o.errors.stacked()
+            e = o.primary.stacked()
             pred.append(-(e @ sigma3_matrix(gains, q_mat, model.mass) @ e) / model.mass)
         fd = _fd(lyap)
         _assert_matches(fd, pred)
@@ -170,12 +182,12 @@ def test_the_rates_solve_the_force_rate_of_note_3(scenario: Scenario, gains: Rat
         r = quat_to_rot(x[6:10])
         out = rates_law(exact_features(scenario.lines, x[0:3], r, 0.0), r, x[3:6], x[10], gains,
                         scenario.control_target(), model)  # fmt: skip
-        realised = -out.thrust_rate * THRUST_AXIS - x[10] * cross(out.rates, THRUST_AXIS)
+        realised = -out.thrust_rate * THRUST_AXIS - x[10] * cross(_rates(out), THRUST_AXIS)
         terms = _terms(out)
         np.testing.assert_allclose(realised, terms.force_rate, atol=1e-12)
         # the demand's structure: across U it is -k1^2 k2 (k1 k2 + k3)/m^2 U x delta3, along U -l2 (l2 + l3) eta3
         U = exact_features(scenario.lines, x[0:3], r, 0.0).U
-        e = terms.errors
+        e = terms.primary
         np.testing.assert_allclose(cross(terms.force_rate, U), -gains.force_rate_gain / model.mass**2 * e.delta3,
                                    atol=1e-10)  # fmt: skip
         assert U @ terms.force_rate == pytest.approx(-gains.l2 * (gains.l2 + gains.l3) * e.eta3)
@@ -253,6 +265,164 @@ def test_controller_integrates_thrust_and_holds_level_when_features_are_lost(
     tilted = quat_to_rot(euler_to_quat(0.1, 0.0, 0.0))
     lost = ctl.update(VehicleState(1.0, tilted, s.velocity, s.omega), FeaturesLost(1.0, "dark"))
     assert lost.status == "hold" and lost.law is None
-    assert lost.rates[0] < 0.0  # rolled right: roll back left
+    assert _rates(lost)[0] < 0.0  # rolled right: roll back left
     with pytest.raises(ValueError, match="time went backwards"):
         ctl.update(VehicleState(0.5, s.rotation, s.velocity, s.omega), None)
+
+
+# -- integral action (note 12, "Integral action") ------------------------------------------------------
+
+INTEGRAL = {"ki_image": 0.02, "ki_speed": 0.2, "integral_force_max": 1.5, "integral_band": 0.05}
+LAM_LATERAL = 2 * 2.0**2 / np.hypot(2.0, 1.0) ** 3  # note 7, at the goal (h = 2 m, r = 2 m)
+LAM_HEIGHT = 2.0**2 / (2 * np.hypot(2.0, 1.0) ** 3)
+
+
+def test_integral_gains_are_validated_with_the_field_named() -> None:
+    g = RatesGains.from_fields(Fields(_table(**INTEGRAL), "rates_gains"), 0.6)
+    assert (g.ki_image, g.ki_speed, g.integral_force_max, g.integral_band) == (0.02, 0.2, 1.5, 0.05)
+    assert g.integrating
+    assert not RatesGains.from_fields(Fields(_table(), "rates_gains"), 0.6).integrating  # off by default
+    bound = image_integral_bound(g, 2.5, 0.6)
+    assert bound == pytest.approx(1.375)  # (a b - c) / a^2 at lambda_max, m = 0.6
+    with pytest.raises(ConfigError, match=r"rates_gains\.ki_image = 1\.4: must be < 1\.375"):
+        RatesGains.from_fields(Fields(_table(**{**INTEGRAL, "ki_image": 1.4}), "rates_gains"), 0.6)
+    with pytest.raises(ConfigError, match=r"rates_gains\.ki_speed = 2\.0: must be < l2 \+ l3 = 2"):
+        RatesGains.from_fields(Fields(_table(**{**INTEGRAL, "ki_speed": 2.0}), "rates_gains"), 0.6)
+    with pytest.raises(ConfigError, match=r"rates_gains\.integral_force_max = 0\.0: must be > 0"):
+        RatesGains.from_fields(Fields(_table(ki_image=0.1), "rates_gains"), 0.6)
+    with pytest.raises(ConfigError, match=r"rates_gains\.integral_band = 0\.0: must be > 0"):
+        RatesGains.from_fields(Fields(_table(ki_image=0.1, integral_force_max=1.0), "rates_gains"), 0.6)
+
+
+def _integral_jacobian(sc: Scenario, gains: RatesGains, tau_r: float, eps: float = 1e-6) -> np.ndarray:
+    """The Jacobian of the continuous closed loop with integral action behind a first-order rate loop, about
+    steady flight at the goal: the state of rate_loop.closed_loop_jacobian and the integrals across the lines
+    (world y, z) and along them (speed)."""
+    model, target, plant = sc.model(), sc.control_target(), X4Plant(sc.vehicle, sc.perturbations)
+    across, down = sc.target.across, np.array([0.0, 0.0, 1.0])
+    q0 = np.array([1.0, 0.0, 0.0, 0.0])  # level, nose along the lines (world x)
+    x0 = np.concatenate(([0.0, 0.0], [sc.setpoint.speed, 0.0, 0.0], np.zeros(6), [model.mass * model.gravity],
+                         np.zeros(3)))  # fmt: skip
+
+    def field(x: np.ndarray) -> np.ndarray:
+        position = sc.goal_position + x[0] * across + x[1] * down
+        q = quat_multiply(q0, rotvec_to_quat(x[5:8]))
+        r = quat_to_rot(q)
+        v, w, thrust = x[2:5], x[8:11], float(x[11])
+        integral = RatesIntegral(np.array([0.0, x[12], x[13]]), float(x[14]))
+        feats = exact_features(sc.lines, position, r, 0.0)
+        out = rates_law(feats, r, v, thrust, gains, target, model, integral)
+        assert out.rates is not None
+        accel = (out.rates - w) / tau_r
+        torque = model.inertia @ accel + np.cross(w, model.inertia @ w)
+        d = plant.derivative(0.0, np.concatenate((position, v, q, w)), thrust, torque)
+        d1 = r @ image_error(r.T @ target.goal(0.0), feats.h)
+        eta2 = model.mass * (float(feats.U @ v) - target.v_d)
+        return np.concatenate(([d[0:3] @ across, d[2]], d[3:6], w, d[10:13], [out.thrust_rate],
+                               gains.ki_image * d1[1:], [gains.ki_speed * eta2]))  # fmt: skip
+
+    n = x0.size
+    jac = np.zeros((n, n))
+    for i in range(n):
+        dx = np.zeros(n)
+        dx[i] = eps
+        jac[:, i] = (field(x0 + dx) - field(x0 - dx)) / (2.0 * eps)
+    return jac
+
+
+@pytest.mark.parametrize("tau_r", [0.1, 0.2])
+def test_integral_channel_polynomials_match_the_eigenvalues(scenario: Scenario, tau_r: float) -> None:
+    """Note 12: with integral action the linearised loop at the goal splits into the lateral channel
+    tau_r s^5 + s^4 + a s^3 + b s^2 + c s + c ki, the height channel (the same without tau_r, lambda of the
+    height), the forward channel tau_r s^4 + s^3 + (l2 + l3) s^2 + l2 (l2 + l3)(s + ki_speed) and the yaw
+    channel tau_r s^2 + s + c1: their roots are the Jacobian's eigenvalues, all in the left half-plane."""
+    gains = RatesGains.from_fields(Fields(_table(**INTEGRAL), "rates_gains"), 0.6)
+    m = scenario.model().mass
+    eig = np.linalg.eigvals(_integral_jacobian(scenario, gains, tau_r))
+    roots = np.concatenate((
+        np.roots(image_channel_polynomial(gains, LAM_LATERAL, m, tau_r)),
+        np.roots(image_channel_polynomial(gains, LAM_HEIGHT, m, 0.0)),
+        np.roots(forward_channel_polynomial(gains, tau_r)),
+        np.roots([tau_r, 1.0, gains.c1]),
+    ))  # fmt: skip
+    assert eig.size == roots.size == 15
+    for z in roots:  # each root of the channels is an eigenvalue (to the finite differences' accuracy)
+        assert np.min(np.abs(eig - z)) < 1e-4 * max(1.0, abs(z)), f"{z} not among {np.sort_complex(eig)}"
+    assert eig.real.max() < -0.05
+
+
+def _fly_with_thrust_error(sc: Scenario, gains: RatesGains, scale: float, duration: float) -> tuple[float, float]:
+    """The paper's scenario with exact features and the true state behind a first-order rate loop (0.1 s, 19.2
+    rad/s^2) whose thrust is ``scale`` times the commanded (a wrong hover-throttle parameter), the controller
+    reset at the start from the hover thrust flown (m g / scale, as the take-off hold leaves it). Returns the
+    largest |height error| and |lateral error| over the last 20 s."""
+    model, target = sc.model(), sc.control_target()
+    vehicle = RateLoopVehicle(X4Plant(sc.vehicle, sc.perturbations), RateLoop(0.1, ARDUPILOT_ACCEL_MAX))
+    ctl = RatesController(gains, target, model)
+    state = sc.initial.copy()
+    ctl.reset(model.mass * model.gravity / scale, t=0.0)
+    heights, laterals = [], []
+    period = 1.0 / 250.0
+    for k in range(int(round(duration * 250.0))):
+        t = k * period
+        state.time = t
+        r = state.rotation
+        out = ctl.update(VehicleState(t, r, state.velocity.copy(), state.omega.copy()),
+                         exact_features(sc.lines, state.position, r, t))  # fmt: skip
+        assert out.rates is not None and out.status == "servo"
+        if t >= duration - 20.0:
+            heights.append(state.position[2] - sc.goal_position[2])
+            laterals.append((state.position - sc.goal_position) @ sc.target.across)
+        state = vehicle.advance(state, period, scale * out.thrust, out.rates)
+    return float(np.max(np.abs(heights))), float(np.max(np.abs(laterals)))
+
+
+def test_integral_action_takes_up_a_hover_throttle_error(scenario: Scenario, gains: RatesGains) -> None:
+    """ArduCopter SITL hovers at 0.365 and reports 0.39: the thrust flown is 0.39/0.365 of the law's. Without
+    integral action the height settles off the goal (the law's model force balances the image error); with it,
+    started at the hand-over, height and lateral stay within 5 cm over the last 20 s of 60 s."""
+    scale = 0.39 / 0.365
+    off, _ = _fly_with_thrust_error(scenario, gains, scale, 60.0)
+    assert off > 0.5
+    with_integral = RatesGains.from_fields(Fields(_table(**INTEGRAL), "rates_gains"), 0.6)
+    height, lateral = _fly_with_thrust_error(scenario, with_integral, scale, 60.0)
+    assert height <= 0.05 and lateral <= 0.05, (height, lateral)
+
+
+def test_the_hand_over_integral_cancels_the_force_bias_and_windup_is_clipped(scenario: Scenario) -> None:
+    """handover_integral: at the thrust flown, delta3 = (m/k1) V x U - delta1 and eta3 = m (U'V - v_d) (the
+    model force's share cancelled); the integrals stay within integral_force_max however long an error lasts."""
+    gains = RatesGains.from_fields(Fields(_table(**INTEGRAL), "rates_gains"), 0.6)
+    model, target = scenario.model(), scenario.control_target()
+    for x in _random_states(10, 7):
+        r = quat_to_rot(x[6:10])
+        feats = exact_features(scenario.lines, x[0:3], r, 0.0)
+        thrust = 0.95 * model.mass * model.gravity
+        integral = handover_integral(feats.U, r, thrust, gains, model)
+        d1 = image_error(r.T @ target.goal(0.0), feats.h)
+        e = rates_errors(d1, feats.U, r, x[3:6], thrust, gains, target, model, integral)
+        force = thrust_force(thrust, r, model)
+        if np.linalg.norm(cross(force, feats.U)) * model.mass / (gains.k1**2 * gains.k2) < 0.9 * 1.5 * 0.6 / 0.48:
+            np.testing.assert_allclose(e.delta3, model.mass / gains.k1 * cross(x[3:6], feats.U) - d1, atol=1e-12)
+        if abs(force @ feats.U) < 1.5:
+            assert e.eta3 == pytest.approx(model.mass * (feats.U @ x[3:6] - target.v_d), abs=1e-12)
+    # far from the goal image (the start pose, |delta1| = 0.98 > integral_band) the integrals keep the hand-over's
+    ctl = RatesController(gains, target, model)
+    s = scenario.initial
+    hover = model.mass * model.gravity
+    ctl.reset(hover, t=0.0)
+    for k in range(100):
+        ctl.update(VehicleState(0.1 * k, s.rotation, np.zeros(3), np.zeros(3)),
+                   exact_features(scenario.lines, s.position, s.rotation, 0.1 * k))  # fmt: skip
+    np.testing.assert_array_equal(ctl.integral.image, np.zeros(3))  # level hover at m g: no bias to cancel
+    assert ctl.integral.speed == 0.0
+    # near it (0.15 m low, inside the band) and never moving, they run until they stand for integral_force_max
+    low = scenario.goal_position + np.array([0.0, 0.0, 0.15])
+    ctl = RatesController(dataclasses.replace(gains, ki_image=1.0), target, model)  # a fast image integral
+    ctl.reset(hover, t=0.0)
+    for k in range(3000):  # 300 s
+        out = ctl.update(VehicleState(0.1 * k, np.eye(3), np.zeros(3), np.zeros(3)),
+                         exact_features(scenario.lines, low, np.eye(3), 0.1 * k))  # fmt: skip
+    assert isinstance(out.law, RatesTerms) and 0.0 < np.linalg.norm(out.law.primary.delta1) < gains.integral_band
+    image_force = np.linalg.norm(ctl.integral.image) * gains.k1**2 * gains.k2 / model.mass
+    assert image_force == pytest.approx(1.5) and abs(ctl.integral.speed) * gains.l2 == pytest.approx(1.5)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numpy as np
 import pytest
@@ -154,7 +155,7 @@ def test_the_control_step_flags_a_refused_setpoint_and_sends_the_hover_hold_inst
     class Controller:
         thrust = 5.0
 
-        def reset(self, thrust, thrust_rate, t):
+        def reset(self, thrust, *, t):
             pass
 
         def update(self, est, features):
@@ -171,3 +172,64 @@ def test_the_control_step_flags_a_refused_setpoint_and_sends_the_hover_hold_inst
     assert res.setpoint_refused and res.error.startswith("setpoint refused")
     assert res.message is not None and np.isfinite(res.message.thrust) and res.setpoint is not None
     assert step.setpoint_errors == 1
+
+
+def test_a_law_s_own_rates_are_the_setpoint_clipped_without_the_lead_time() -> None:
+    """A rates-level output (rates_law, the pose hold): Omega_sp = its rates, whatever tau, omega and T_lead;
+    clipped per axis; non-finite refused; the torque conversion refuses it (it has no torque)."""
+    nan3 = np.full(3, np.nan)
+    out = ControllerOutput(0.1, 6.0, 0.0, 0.0, nan3, nan3, "servo", rates=np.array([0.2, -7.0, 0.05]))
+    sp = rates_setpoint(out, np.array([3.0, 3.0, 3.0]), CFG, 0.5)
+    np.testing.assert_array_equal(sp.rates, [0.2, -6.0, 0.05])
+    assert sp.saturated and sp.thrust == pytest.approx(0.5)
+    with pytest.raises(SetpointError, match="rates is not finite"):
+        rates_setpoint(ControllerOutput(0.1, 6.0, 0.0, 0.0, nan3, nan3, "servo", rates=nan3), np.zeros(3), CFG)
+    with pytest.raises(SetpointError, match="torque is not finite"):
+        torque_setpoint(out, SetpointConfig(mode="torque"))
+
+
+def test_the_hand_over_blends_the_law_s_rates_in_from_the_hold_s() -> None:
+    """offboard.core.step.ControlStep with handover_time = 1 s: the first servo setpoint is the last take-off
+    rate setpoint, half-way (smoothstep(0.5) = 1/2) the mean of the two, the law's own from 1 s on; the
+    controller is reset from the thrust flown; without handover_time the law's rates go out at once."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from offboard.app.settings import AppSettings
+    from offboard.core.step import ControlStep
+
+    law_rates = np.array([0.4, -0.2, 0.1])
+
+    class Controller:
+        reset_to: tuple[float, float] | None = None
+
+        def reset(self, thrust: float, *, t: float) -> None:
+            self.reset_to = (thrust, t)
+
+        def update(self, est: Any, features: Any) -> ControllerOutput:
+            nan3 = np.full(3, np.nan)
+            return ControllerOutput(est.t, 5.5, 0.0, 0.0, nan3, nan3, "servo", rates=law_rates)
+
+    def est(t: float) -> Any:
+        return SimpleNamespace(t=t, rotation=np.eye(3), velocity=np.zeros(3), omega=np.zeros(3), position=None)
+
+    def sent(step: ControlStep, t: float, mode: str) -> np.ndarray:
+        res = step.step(est(t), mode, None, np.array([0.0, 0.0, -3.9]), np.zeros(3), None, 0.5, t)
+        return np.array([res.message.body_roll_rate, res.message.body_pitch_rate, res.message.body_yaw_rate])
+
+    settings = dataclasses.replace(AppSettings(), handover_time=1.0)
+    controller = Controller()
+    step = ControlStep(settings, controller)
+    hold = sent(step, 9.996, "takeoff")
+    assert np.linalg.norm(hold - law_rates) > 0.1  # the two differ: the blend shows
+    assert step.last_output is not None
+    hold_thrust = step.last_output.thrust
+    first = sent(step, 10.0, "servo")
+    np.testing.assert_allclose(first, hold, atol=1e-7)  # float32 on the wire
+    assert controller.reset_to == (hold_thrust, 10.0)
+    np.testing.assert_allclose(sent(step, 10.5, "servo"), 0.5 * (hold + law_rates), atol=1e-7)
+    np.testing.assert_allclose(sent(step, 11.0, "servo"), law_rates, atol=1e-7)
+    np.testing.assert_allclose(sent(step, 11.5, "servo"), law_rates, atol=1e-7)
+    at_once = ControlStep(AppSettings(), Controller())
+    sent(at_once, 9.996, "takeoff")
+    np.testing.assert_allclose(sent(at_once, 10.0, "servo"), law_rates, atol=1e-7)

@@ -13,13 +13,16 @@ beside the code. The thrust direction is ``F = E3`` (body z, X4), the secondary 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from offboard.core.config import Fields
 from offboard.core.features import FeaturesLost, LineFeatures, delta1, q1
 from offboard.core.geometry import cross, projector
+
+if TYPE_CHECKING:
+    from offboard.core.rates_law import RatesTerms
 
 E1 = np.array([1.0, 0.0, 0.0])
 E3 = np.array([0.0, 0.0, 1.0])
@@ -137,9 +140,15 @@ class ControlTarget:
         """q*(t) in the world frame."""
         if self.ramp_time <= 0.0 or self.q_start_world is None:
             return self.q_star_world
-        x = min(max((t - self.t0) / self.ramp_time, 0.0), 1.0)
-        s = x**4 * (35.0 - 84.0 * x + 70.0 * x**2 - 20.0 * x**3)
+        s = smoothstep((t - self.t0) / self.ramp_time)
         return self.q_start_world + s * (self.q_star_world - self.q_start_world)
+
+
+def smoothstep(x: float) -> float:
+    """The C3 smoothstep of note 8 on [0, 1] (0 before, 1 after): value and first three derivatives 0 at 0 and
+    1, so a quantity ramped by it starts and ends without a step in it or its first three rates."""
+    x = min(max(x, 0.0), 1.0)
+    return x**4 * (35.0 - 84.0 * x + 70.0 * x**2 - 20.0 * x**3)
 
 
 @dataclass(frozen=True)
@@ -260,21 +269,25 @@ class LawTerms:
 @dataclass(frozen=True)
 class ControllerOutput:
     """What a control law asks of the vehicle for one step, whichever law ran; the setpoint conversion
-    (``offboard.core.setpoints``) reads ``t``, ``thrust``, ``tau`` and ``torque``.
+    (``offboard.core.setpoints``) reads ``t``, ``thrust``, ``rates`` or ``tau``, and ``torque``.
 
-    The laws: :func:`control_law` (status ``"servo"``), the level hover of :class:`IbvsController` when
-    the features are lost (``"hold"``), and the pose hold of ``offboard.core.takeoff`` (status: the mission
-    phase it serves, ``"takeoff"``, ``"hover"``, or ``"servo"`` when it stands in for a failed controller).
+    The laws: :func:`control_law` (status ``"servo"``) and the level hover of :class:`IbvsController` when
+    the features are lost (``"hold"``): ``tau``, ``torque``, no ``rates``; the rates-level law
+    (``offboard.core.rates_law``: ``"servo"`` and its level hover ``"hold"``): ``rates``, with ``tau`` and
+    ``torque`` nan (it demands no angular acceleration); the pose hold of ``offboard.core.takeoff`` (status: the
+    mission phase it serves, ``"takeoff"``, ``"hover"``, or ``"servo"`` when it stands in for a failed
+    controller): all three.
     """
 
     t: float  # s: the state's time (control_law, given no state time, stamps the features' time)
     thrust: float  # T, N
     thrust_rate: float  # dT/dt, N/s, of the dynamic extension; 0 for the pose hold, which sets T directly
-    f: float  # T'' = f, N/s^2: the dynamic extension's input, (41) or the level hover's; 0 for the pose hold
+    f: float  # T'' = f, N/s^2: the torque law's extension input, (41) or the level hover's; 0 for the others
     tau: np.ndarray  # angular acceleration demand Omega' = tau (38), body, rad/s^2
     torque: np.ndarray  # Gamma = I tau + Omega x I Omega, (37) inverted, body, N m
     status: str  # which law ran, see above
-    law: LawTerms | None = None  # the IBVS law's errors and intermediary inputs; None for the holds
+    law: LawTerms | RatesTerms | None = None  # the law's errors and intermediary terms; None for the holds
+    rates: np.ndarray | None = None  # the law's own body-rate setpoint, body FRD, rad/s (a rates-level law)
 
 
 def control_law(

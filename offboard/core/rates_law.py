@@ -8,9 +8,15 @@ the virtual assignments of ``D(F) x U`` and ``U^T D(F)`` that the paper's delta4
 the yaw task at its first stage ((53) with ``sigma2 = 0``). Derivation, Lyapunov function, inner-loop
 margin and the gains: docs/paper-notes.md, note 12.
 
-Pure: :func:`rates_law` is a function of the features, the state estimate ``(R, V, Omega)`` and the
-thrust ``T`` the law integrates (a first-order dynamic extension ``dT/dt = thrust_rate``);
-:class:`RatesController` owns ``T`` for sampled use.
+Integral action (note 12, "Integral action"): the image error across the lines (height and lateral) and the
+forward speed error, integrated, bias ``delta1`` and ``eta2`` so that a constant force the model does not know
+(hover-throttle error, drag, an attitude-estimate bias, wind) leaves no steady offset; off with the gains
+``ki_image = ki_speed = 0`` (the paper's scenarios).
+
+Pure: :func:`rates_law` is a function of the features, the state estimate ``(R, V, Omega)``, the thrust ``T``
+the law integrates (a first-order dynamic extension ``dT/dt = thrust_rate``) and the integral state;
+:class:`RatesController` owns ``T`` and the integral state for sampled use. Both return the one
+:class:`offboard.core.control.ControllerOutput`, with the body rates in its ``rates``.
 """
 
 from __future__ import annotations
@@ -24,11 +30,13 @@ from offboard.core.control import (
     E3,
     THRUST_AXIS,
     YAW_REFERENCE,
+    ControllerOutput,
     ControlTarget,
     HoldGains,
     ModelParams,
     StateInput,
     Y,
+    thrust_force,
     thrust_vector_errors,
 )
 from offboard.core.features import FeaturesLost, LineFeatures, delta1, q1
@@ -50,18 +58,42 @@ class RatesGains:
     c1: float  # 1/s, (53)
     lambda_min: float  # 1/m, (17): the region the Lyapunov condition is checked on
     lambda_max: float  # 1/m, (17)
+    ki_image: float = 0.0  # 1/s: integral action on the image error delta1 (note 12); 0 = off
+    ki_speed: float = 0.0  # 1/s: integral action on the forward speed error eta2 (note 12); 0 = off
+    integral_force_max: float = 0.0  # N: anti-windup, the largest force bias the integrals may stand for
+    integral_band: float = 0.0  # anti-windup: the integrals run only while |delta1| <= this (conditional integration)
 
     @classmethod
-    def from_fields(cls, f: Fields) -> RatesGains:
+    def from_fields(cls, f: Fields, mass: float) -> RatesGains:
+        """The ``[rates_gains]`` table; ``mass`` (kg, the vehicle's) sets the integral action's stability bound."""
         values = {name: f.float(name, gt=0.0) for name in ("k1", "k2", "k3", "l2", "l3", "c1")}
         lam_min = f.float("lambda_min", gt=0.0)
         lam_max = f.float("lambda_max", gt=lam_min)
+        ki_image = f.float("ki_image", 0.0, ge=0.0)
+        ki_speed = f.float("ki_speed", 0.0, ge=0.0)
+        force_max = f.float("integral_force_max", 0.0, ge=0.0)
+        band = f.float("integral_band", 0.0, ge=0.0)
+        for name, value in (("integral_force_max", force_max), ("integral_band", band)):
+            if (ki_image > 0.0 or ki_speed > 0.0) and value <= 0.0:
+                raise f.error(name, value, "must be > 0 when ki_image or ki_speed is on (anti-windup)")
+        gains = cls(**values, lambda_min=lam_min, lambda_max=lam_max, ki_image=ki_image, ki_speed=ki_speed,
+                    integral_force_max=force_max, integral_band=band)
+        bound = image_integral_bound(gains, lam_max, mass)
+        if ki_image >= bound:
+            raise f.error("ki_image", ki_image, f"must be < {bound:.4g} 1/s: the linearised image channel at "
+                          f"lambda_max = {lam_max} is unstable beyond it (docs/paper-notes.md note 12)")
+        if ki_speed >= gains.l2 + gains.l3:
+            raise f.error("ki_speed", ki_speed, f"must be < l2 + l3 = {gains.l2 + gains.l3:g} 1/s: the linearised "
+                          "forward channel is unstable beyond it (docs/paper-notes.md note 12)")
         f.done()
-        gains = cls(**values, lambda_min=lam_min, lambda_max=lam_max)
         problem = rates_lyapunov_violation(gains)
         if problem:
             raise f.section_error(problem)
         return gains
+
+    @property
+    def integrating(self) -> bool:
+        return self.ki_image > 0.0 or self.ki_speed > 0.0
 
     @property
     def force_rate_gain(self) -> float:
@@ -73,7 +105,7 @@ def rates_gains(sc: Scenario) -> RatesGains:
     """The scenario's ``[rates_gains]`` table, validated (errors name the file and field)."""
     if "rates_gains" not in sc.raw:
         raise ConfigError(f"{sc.path}: missing section rates_gains (the rates-level law's gains)")
-    return RatesGains.from_fields(Fields(sc.raw["rates_gains"], "rates_gains", f"{sc.path}: "))
+    return RatesGains.from_fields(Fields(sc.raw["rates_gains"], "rates_gains", f"{sc.path}: "), sc.vehicle.mass)
 
 
 def sigma3_block(gains: RatesGains, lam: float) -> np.ndarray:
@@ -119,12 +151,64 @@ def rate_loop_margin(gains: RatesGains, lam: float, mass: float) -> float:
     return (mass / gains.k2) * (1.0 / gains.k1 - lam / (gains.k1 * gains.k2 + gains.k3))
 
 
+def image_channel_polynomial(gains: RatesGains, lam: float, mass: float, tau_r: float) -> np.ndarray:
+    """The characteristic polynomial (highest power first) of a lateral or height channel with integral action,
+    linearised about steady flight at the goal behind a first-order rate loop ``tau_r`` (note 12):
+    ``tau_r s^5 + s^4 + a s^3 + b s^2 + c s + c ki_image`` (the height channel, actuated through dT/dt, has
+    ``tau_r = 0``). Without integral action its lowest root is 0 and the rest is note 12's quartic."""
+    a, b, c = _channel_coefficients(gains, lam, mass)
+    return np.array([tau_r, 1.0, a, b, c, c * gains.ki_image])
+
+
+def forward_channel_polynomial(gains: RatesGains, tau_r: float) -> np.ndarray:
+    """The forward channel's with integral action (note 12):
+    ``tau_r s^4 + s^3 + (l2 + l3) s^2 + l2 (l2 + l3) s + l2 (l2 + l3) ki_speed``."""
+    l2, l3 = gains.l2, gains.l3
+    return np.array([tau_r, 1.0, l2 + l3, l2 * (l2 + l3), l2 * (l2 + l3) * gains.ki_speed])
+
+
+def image_integral_bound(gains: RatesGains, lam: float, mass: float) -> float:
+    """The largest ``ki_image`` for which the image channel of eigenvalue ``lam`` is stable with an ideal rate
+    loop (Routh on ``s^4 + a s^3 + b s^2 + c s + c ki``): ``ki < (a b - c) / a^2`` (note 12)."""
+    a, b, c = _channel_coefficients(gains, lam, mass)
+    return (a * b - c) / a**2
+
+
+def _channel_coefficients(gains: RatesGains, lam: float, mass: float) -> tuple[float, float, float]:
+    """``a = (k1 k2 + k3)/m, b = k1 k2 (k1 k2 + k3)/m^2, c = lam k1^2 k2 (k1 k2 + k3)/m^3`` (note 12)."""
+    k1, k2, k3, m = gains.k1, gains.k2, gains.k3, mass
+    return (k1 * k2 + k3) / m, k1 * k2 * (k1 * k2 + k3) / m**2, lam * gains.force_rate_gain / m**3
+
+
 # -- the law ------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
+class RatesIntegral:
+    """The integral action's state (note 12): ``image`` biases delta1 (world frame, delta1's units: q* and the
+    lines are fixed in the world), ``speed`` biases eta2 (kg m/s). Zero: the paper's law."""
+
+    image: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    speed: float = 0.0
+
+    def clipped(self, gains: RatesGains, mass: float) -> RatesIntegral:
+        """Anti-windup: each part limited to what a force bias of ``integral_force_max`` N stands for
+        (``delta1`` of ``m/(k1^2 k2) |F x U|``, ``eta2`` of ``|F^T U| / l2``, from (28), (29))."""
+        image_max = gains.integral_force_max * mass / (gains.k1**2 * gains.k2)
+        n = float(np.linalg.norm(self.image))
+        image = self.image * (image_max / n) if n > image_max else self.image
+        speed_max = gains.integral_force_max / gains.l2
+        return RatesIntegral(image, min(max(self.speed, -speed_max), speed_max))
+
+
+NO_INTEGRAL = RatesIntegral()
+NAN3 = np.full(3, np.nan)  # the rates law demands no angular acceleration or torque: ControllerOutput's tau, torque
+
+
+@dataclass(frozen=True)
 class RatesErrors:
-    """The errors of the rates-level design: (11), (24), (28) and (18), (29)."""
+    """The errors of the rates-level design: (11), (24), (28) and (18), (29). ``delta1`` is the measured image
+    error; with integral action the others carry the integrals (note 12)."""
 
     delta1: np.ndarray
     delta2: np.ndarray
@@ -152,12 +236,15 @@ def rates_errors(
     gains: RatesGains,
     target: ControlTarget,
     p: ModelParams,
+    integral: RatesIntegral = NO_INTEGRAL,
 ) -> RatesErrors:
     """(24), (28), (18), (29) behind the image error ``delta1`` (11), from ``(R, V, T)``, with the rates
-    design's gains (``control.thrust_vector_errors``, the torque design's first stages)."""
-    delta2, delta3, eta2, eta3 = thrust_vector_errors(d1, U, rotation, velocity, thrust, gains.k1, gains.k2,
+    design's gains (``control.thrust_vector_errors``, the torque design's first stages); the integral action
+    adds ``R^T integral.image`` to delta1 in (24) and ``integral.speed`` to eta2 in (18), (29) (note 12)."""
+    biased = d1 + rotation.T @ integral.image
+    delta2, delta3, eta2, eta3 = thrust_vector_errors(biased, U, rotation, velocity, thrust, gains.k1, gains.k2,
                                                       gains.l2, target, p)
-    return RatesErrors(d1, delta2, delta3, eta2, eta3)
+    return RatesErrors(d1, delta2, delta3, eta2 + integral.speed, eta3 + integral.speed)
 
 
 def force_rate_demand(e: RatesErrors, U: np.ndarray, gains: RatesGains, mass: float) -> np.ndarray:
@@ -171,24 +258,13 @@ def force_rate_demand(e: RatesErrors, U: np.ndarray, gains: RatesGains, mass: fl
 
 @dataclass(frozen=True)
 class RatesTerms:
-    """The law's intermediate terms at one evaluation (records, figures and tests read them)."""
+    """The law's intermediate terms at one evaluation (records, figures and tests read them; ``primary`` is
+    named as the torque law's ``LawTerms.primary``, whose ``delta1`` and ``lyapunov`` the records read)."""
 
-    errors: RatesErrors
+    primary: RatesErrors
     sigma1: np.ndarray  # the yaw task's error (48)
     force_rate: np.ndarray  # D(F)^v, body, N/s (note 12)
-
-
-@dataclass(frozen=True)
-class RatesOutput:
-    """What the rates-level law asks of the vehicle: body rates and thrust, as SET_ATTITUDE_TARGET takes
-    them (the app normalises the thrust with the hover throttle, ``setpoints.normalized_thrust``)."""
-
-    t: float  # s, the state's time
-    thrust: float  # T, N: the collective thrust to command now
-    thrust_rate: float  # dT/dt, N/s: the law's input to its first-order extension of T
-    rates: np.ndarray  # Omega_sp, body FRD, rad/s
-    status: str  # "servo" (the law) or "hold" (level hover, features lost)
-    law: RatesTerms | None = None  # None for the hold
+    integral: RatesIntegral  # the integral action's state it ran with
 
 
 def rates_law(
@@ -199,8 +275,10 @@ def rates_law(
     gains: RatesGains,
     target: ControlTarget,
     p: ModelParams,
-) -> RatesOutput:
-    """Body rates and thrust rate for the current measurements, and the thrust ``T`` (note 12).
+    integral: RatesIntegral = NO_INTEGRAL,
+) -> ControllerOutput:
+    """Body rates (``ControllerOutput.rates``) and thrust rate for the current measurements, and the thrust ``T``
+    (note 12); ``tau`` and ``torque`` are nan (the law demands none).
 
     ``D(F) = -dT/dt F - T Omega x F`` (note 3) is solved for the demand ``D(F)^v``: along the thrust
     axis ``dT/dt = -F^T D(F)^v``, across it ``pi_F Omega = -F x D(F)^v / T``; the yaw rate is the yaw
@@ -212,13 +290,26 @@ def rates_law(
     F, U = THRUST_AXIS, features.U
     q_star_body = rotation.T @ target.goal(features.t)  # q* is fixed in the world (Section II)
     d1 = delta1(q_star_body, features.h)  # (10)-(11)
-    e = rates_errors(d1, U, rotation, velocity, thrust, gains, target, p)
+    e = rates_errors(d1, U, rotation, velocity, thrust, gains, target, p, integral)
     demand = force_rate_demand(e, U, gains, p.mass)
     thrust_rate = -float(F @ demand)  # F^T D(F) = -dT/dt (note 3)
     sigma1 = U - YAW_REFERENCE  # (48), q2^0 ~ U
     yaw_rate = -gains.c1 * float(Y @ sigma1)  # (53) with sigma2 = 0
     rates = -cross(F, demand) / thrust + yaw_rate * F  # F x D(F) = -T pi_F Omega (note 3)
-    return RatesOutput(features.t, thrust, thrust_rate, rates, "servo", RatesTerms(e, sigma1, demand))
+    terms = RatesTerms(e, sigma1, demand, integral)
+    return ControllerOutput(features.t, thrust, thrust_rate, 0.0, NAN3, NAN3, "servo", terms, rates)
+
+
+def handover_integral(
+    U: np.ndarray, rotation: np.ndarray, thrust: float, gains: RatesGains, p: ModelParams
+) -> RatesIntegral:
+    """The integral state that puts the law at rest at the hand-over from the take-off hold (note 12): in steady
+    hover the model force ``F`` of (5) at the thrust flown is the opposite of the force bias the hold has taken up
+    (a hover-throttle error, a tilt the estimate does not see), so ``R^T image = m/(k1^2 k2) F x U`` and
+    ``speed = -F^T U / l2`` cancel it in delta3 and eta3 ((28), (29)); clipped like the integrals."""
+    force = thrust_force(thrust, rotation, p)  # (5)
+    image = rotation @ ((p.mass / (gains.k1**2 * gains.k2)) * cross(force, U))
+    return RatesIntegral(image, -float(force @ U) / gains.l2).clipped(gains, p.mass)
 
 
 # -- sampled controller --------------------------------------------------------------------------
@@ -226,11 +317,16 @@ def rates_law(
 
 @dataclass
 class RatesController:
-    """Sampled use of :func:`rates_law`: owns the thrust ``T`` and its extension ``dT/dt = thrust_rate``.
+    """Sampled use of :func:`rates_law`: owns the thrust ``T``, its extension ``dT/dt = thrust_rate`` and the
+    integral state.
 
-    ``update`` integrates ``T`` exactly under the previous ``dT/dt`` from the previous time stamp to
-    this one, then evaluates the law. Features older than ``feature_timeout``, or none yet, switch to a
-    level hover (body rates that level the airframe, T brought to the hover thrust) until they return.
+    ``update`` integrates ``T`` and the integrals exactly under the previous rates from the previous time stamp
+    to this one, then evaluates the law. Anti-windup: the integrals run only while ``|delta1| <=
+    integral_band`` (not while the vehicle is still far from the goal image) and are clipped to
+    ``integral_force_max``. After :meth:`reset` with
+    integral action on, the first evaluation starts the integrals at :func:`handover_integral`. Features older
+    than ``feature_timeout``, or none yet, switch to a level hover (body rates that level the airframe, T brought
+    to the hover thrust; the integrals frozen) until they return.
     """
 
     gains: RatesGains
@@ -245,15 +341,22 @@ class RatesController:
     def reset(self, thrust: float, t: float | None = None) -> None:
         self.thrust = float(thrust)
         self._thrust_rate = 0.0
+        self.integral = NO_INTEGRAL
+        self._integral_rate = NO_INTEGRAL
+        self._handover = self.gains.integrating
         self._t = t
         self._features: LineFeatures | None = None
 
-    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> RatesOutput:
+    def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> ControllerOutput:
         if self._t is not None:
             dt = state.t - self._t
             if dt < 0.0:
                 raise ValueError(f"time went backwards: {self._t} -> {state.t}")
             self.thrust += self._thrust_rate * dt
+            if self.gains.integrating:
+                rate = self._integral_rate
+                moved = RatesIntegral(self.integral.image + rate.image * dt, self.integral.speed + rate.speed * dt)
+                self.integral = moved.clipped(self.gains, self.model.mass)
         self._t = state.t
         if isinstance(features, LineFeatures):
             self._features = features
@@ -261,11 +364,23 @@ class RatesController:
                 self.target = self.target.started(features.t, state.rotation @ q1(features.h))
         seen = self._features
         if seen is not None and state.t - seen.t <= self.feature_timeout and self.thrust > 1e-6:
-            out = rates_law(seen, state.rotation, state.velocity, self.thrust, self.gains, self.target, self.model)
+            if self._handover:
+                self._handover = False
+                self.integral = handover_integral(seen.U, state.rotation, self.thrust, self.gains, self.model)
+            out = rates_law(seen, state.rotation, state.velocity, self.thrust, self.gains, self.target, self.model,
+                            self.integral)  # fmt: skip
             self._thrust_rate = out.thrust_rate
+            if self.gains.integrating:
+                assert isinstance(out.law, RatesTerms)
+                e = out.law.primary
+                near = float(np.linalg.norm(e.delta1)) <= self.gains.integral_band
+                image_rate = self.gains.ki_image * (state.rotation @ e.delta1)
+                speed_rate = self.gains.ki_speed * (e.eta2 - self.integral.speed)
+                self._integral_rate = RatesIntegral(image_rate, speed_rate) if near else NO_INTEGRAL
             return replace(out, t=state.t)
         rates, self._thrust_rate = self._hold(state)
-        return RatesOutput(state.t, self.thrust, self._thrust_rate, rates, "hold")
+        self._integral_rate = NO_INTEGRAL
+        return ControllerOutput(state.t, self.thrust, self._thrust_rate, 0.0, NAN3, NAN3, "hold", rates=rates)
 
     def _hold(self, state: StateInput) -> tuple[np.ndarray, float]:
         """Level the airframe by its rates and bring T to the hover thrust (no yaw or position control)."""

@@ -1,8 +1,9 @@
 """Controller output -> MAVLink setpoint. Pure functions, no I/O, no clock.
 
 The backstepping controller (``offboard.core.control``) asks for a collective thrust ``T`` (N), an angular
-acceleration ``tau`` (rad/s^2, body) and the torque ``Gamma = I tau + Omega x I Omega`` (N m). Two ways
-to hand that to a vehicle:
+acceleration ``tau`` (rad/s^2, body) and the torque ``Gamma = I tau + Omega x I Omega`` (N m); the rates-level
+law (``offboard.core.rates_law``) and the pose hold ask for body rates ``rates`` directly. Two ways to hand that
+to a vehicle:
 
 ``rates`` (PX4 and ArduPilot, standard): SET_ATTITUDE_TARGET, ``type_mask = 128`` (ignore the
 attitude; use the three body rates and the throttle), ``q = (1, 0, 0, 0)``.
@@ -10,7 +11,8 @@ attitude; use the three body rates and the throttle), ``q = (1, 0, 0, 0)``.
 - Thrust: the vehicle maps a normalised throttle to thrust through its hover throttle, so
   ``thrust_norm = MPC_THR_HOVER * T / (m g)`` (exact at hover, first order around it; PX4's
   ``MPC_THR_HOVER``, ArduPilot's ``MOT_THST_HOVER``), clipped to [0, 1].
-- Body rates: the vehicle's inner rate loop behaves, to first order, like
+- Body rates: a law's own ``rates``, clipped to ``max_body_rate`` per axis. For the torque law's ``tau``:
+  the vehicle's inner rate loop behaves, to first order, like
   ``dOmega/dt = (Omega_sp - Omega) / T_lead`` with ``T_lead`` its closed-loop time constant. To obtain
   the angular acceleration ``tau`` the controller wants, we ask for
   ``Omega_sp = Omega_est + tau * T_lead`` (per axis). ``T_lead`` (``rate_lead_time``) must match the
@@ -132,15 +134,17 @@ def normalized_thrust(thrust: float, hover_thrust: float, mass: float, gravity: 
 def rates_setpoint(
     output: ControllerOutput, omega: np.ndarray, cfg: SetpointConfig, hover_thrust: float | None = None
 ) -> RatesSetpoint:
-    """Body-rate + throttle setpoint: ``Omega_sp = Omega_est + tau T_lead``, ``thr = hover T / (m g)``."""
+    """Body-rate + throttle setpoint, ``thr = hover T / (m g)``: the law's own rates ``output.rates`` (a
+    rates-level law, the pose hold), else the torque law's ``tau`` through ``Omega_sp = Omega_est + tau T_lead``."""
     hover = cfg.hover_thrust if hover_thrust is None else hover_thrust
     if not 0.0 < hover < 1.0:
         raise SetpointError(f"hover thrust {hover} is not in (0, 1)")
     t = _finite("t", output.t)
     thrust = _finite("thrust", output.thrust)
-    tau = _finite_vec("tau", output.tau)
-    w = _finite_vec("omega", omega)
-    raw = w + tau * cfg.rate_lead_time
+    if output.rates is not None:
+        raw = _finite_vec("rates", output.rates)
+    else:
+        raw = _finite_vec("omega", omega) + _finite_vec("tau", output.tau) * cfg.rate_lead_time
     rates = np.clip(raw, -cfg.max_body_rate, cfg.max_body_rate)
     thr, thr_sat = normalized_thrust(thrust, hover, cfg.mass, cfg.gravity)
     return RatesSetpoint(t, rates, thr, thr_sat or bool(np.any(rates != raw)))

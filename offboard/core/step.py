@@ -8,8 +8,11 @@ for this servo phase, the last output, error counters).
 
 - ``mode == "idle"`` or no estimate: the idle setpoint (zero rates / thrust);
 - ``"servo"``: ``controller.update(estimate, features)`` (reset once when servo starts, from the thrust
-  of the last output); if it fails, the hold law this step (the caller decides when to failsafe);
-- ``"takeoff"``: :class:`offboard.core.takeoff.PoseHold` to the mission's start pose;
+  of the last output); if it fails, the hold law this step (the caller decides when to failsafe). For
+  ``handover_time`` s after servo starts, an output's own body rates are blended from the last rates flown
+  before it into the law's (``control.smoothstep``), so the first rate setpoint does not step;
+- ``"takeoff"``: :class:`offboard.core.takeoff.PoseHold` to the mission's start pose (its height integral is
+  reset while ``"idle"``);
 - ``"hover"``: :class:`PoseHold` at ``hold_position`` (the telemetry position when None);
 - a setpoint the conversion refuses: the hover hold instead, or no setpoint at all.
 """
@@ -22,7 +25,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from offboard.core.control import ControllerOutput, StateInput, torque_from_tau
+from offboard.core.control import ControllerOutput, StateInput, smoothstep, torque_from_tau
 from offboard.core.estimate import Estimate
 from offboard.core.features import FeaturesLost, LineFeatures
 from offboard.core.geometry import rot_to_euler
@@ -42,9 +45,10 @@ CONTROLLER_OUTPUT_FIELDS = ("t", "thrust", "tau", "torque")
 
 
 class Controller(Protocol):
-    """What the step asks of the injected controller (``offboard.core.control.IbvsController``)."""
+    """What the step asks of the injected controller (``offboard.core.control.IbvsController``,
+    ``offboard.core.rates_law.RatesController``)."""
 
-    def reset(self, thrust: float, thrust_rate: float, t: float) -> None: ...
+    def reset(self, thrust: float, *, t: float) -> None: ...
 
     def update(self, state: StateInput, features: LineFeatures | FeaturesLost | None) -> ControllerOutput: ...
 
@@ -77,6 +81,9 @@ class StepSettings(Protocol):
     @property
     def link(self) -> StepTarget: ...
 
+    @property
+    def handover_time(self) -> float: ...
+
 
 @dataclass
 class StepResult:
@@ -102,6 +109,7 @@ class ControlStep:
         self.k_rate = 1.0 / sp.rate_lead_time  # per axis: the rates setpoint is then exactly w_d
         self.servo_started = False
         self.last_output: ControllerOutput | None = None
+        self._handover: tuple[float, np.ndarray] | None = None  # servo start time, the rates flown before it
         self.controller_errors = 0
         self.setpoint_errors = 0
 
@@ -129,6 +137,8 @@ class ControlStep:
         refused = False
         if mode != "servo":
             self.servo_started = False
+        if mode == "idle":
+            self.pose_hold.reset()
         try:
             if est is None or mode == "idle":
                 sp = hold_setpoint(est.t if est is not None else 0.0, s.setpoints)
@@ -167,7 +177,9 @@ class ControlStep:
             self.servo_started = True
             last = self.last_output
             thrust = last.thrust if last is not None else s.setpoints.mass * s.setpoints.gravity
-            self.controller.reset(thrust, 0.0, est.t)
+            self.controller.reset(thrust, t=est.t)
+            before = None if last is None else last.rates
+            self._handover = None if before is None else (est.t, np.asarray(before, dtype=float))
         try:
             out = self.controller.update(est, features)
             for name in CONTROLLER_OUTPUT_FIELDS:
@@ -175,7 +187,19 @@ class ControlStep:
         except Exception as exc:
             self.controller_errors += 1
             return None, exc
-        return out, None
+        return self._blend(out), None
+
+    def _blend(self, out: ControllerOutput) -> ControllerOutput:
+        """The output's rates, blended from the rates flown before servo over ``handover_time`` (module docstring)."""
+        period = self.settings.handover_time
+        if out.rates is None or self._handover is None or period <= 0.0:
+            return out
+        t0, before = self._handover
+        x = (out.t - t0) / period
+        if x >= 1.0:
+            self._handover = None
+            return out
+        return replace(out, rates=before + smoothstep(x) * (out.rates - before))
 
     def _hold_output(
         self,

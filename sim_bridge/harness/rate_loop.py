@@ -170,6 +170,7 @@ def fly(
         feats = exact_features(sc.lines, state.position, r, t)
         if law == "rates":
             out = rates_ctl.update(est, feats)
+            assert out.rates is not None  # the rates law and its hold always give body rates
             thrust, rates = out.thrust, out.rates
         else:
             torque_out = torque_ctl.update(est, feats)
