@@ -50,6 +50,7 @@ CONFIG: dict[str, Any] = {
     "link": {"connect": "udpout:127.0.0.1:9", "sysid": 7},
     "app": {
         "output": "rates",
+        "law": "torque",  # the torque law through rate_lead_time (CONFIG_RATES_LAW: the rates-level law)
         "control_rate_hz": 250.0,
         "clock": "wall",
         "servo_duration": 2.5,
@@ -88,7 +89,8 @@ async def _fly(folder: Path, config: dict[str, Any], estimator: str | None = Non
     try:
         features = _features(vehicle, lines)
         est = None if estimator is None else estimator_from_config(estimator, data)
-        return await run_app(settings, controller=build_controller(data), feature_source=features, estimator=est)
+        controller = build_controller(data, law=settings.controller_law)
+        return await run_app(settings, controller=controller, feature_source=features, estimator=est)
     finally:
         await vehicle.stop()
 
@@ -96,6 +98,14 @@ async def _fly(folder: Path, config: dict[str, Any], estimator: str | None = Non
 # the other output and clock: SET_ACTUATOR_CONTROL_TARGET (group 200: N m, N) stepped on the vehicle's clock
 CONFIG_TORQUE: dict[str, Any] = copy.deepcopy(CONFIG)
 CONFIG_TORQUE["app"].update({"output": "torque", "torque_group": 200, "clock": "vehicle", "servo_duration": 1.5})
+# the rates-level law (offboard/core/rates_law.py) with its integral action, the hold's height integral and the
+# hand-over blend on
+CONFIG_RATES_LAW: dict[str, Any] = copy.deepcopy(CONFIG)
+CONFIG_RATES_LAW["app"].update({"law": "rates", "handover_time": 0.5, "hold": {"ki": 0.4}})
+CONFIG_RATES_LAW["rates_gains"] = {
+    "k1": 0.4, "k2": 3.0, "k3": 2.0, "l2": 1.0, "l3": 1.0, "c1": 1.0, "lambda_min": 0.01, "lambda_max": 2.5,
+    "ki_image": 0.1, "ki_speed": 0.2, "integral_force_max": 1.5,
+}  # fmt: skip
 
 _CACHE: dict[str, Any] = {}
 
@@ -135,6 +145,7 @@ def sim_run(base: Path) -> tuple[Path, Any]:
             on_stop="loiter",
         ),
         clock="lockstep",
+        law="torque",  # the IbvsController below
         records_dir=base,
         status=False,
         handle_signals=False,
@@ -156,11 +167,12 @@ def sim_run(base: Path) -> tuple[Path, Any]:
 
 
 def app_run(base: Path, variant: str = "rates") -> tuple[Path, Any]:
-    """(run folder, RunSummary) of one real app flight ("rates": wall clock, SET_ATTITUDE_TARGET; "torque":
-    vehicle clock, SET_ACTUATOR_CONTROL_TARGET; "ekf": as "rates" with the EKF
-    (estimator.telemetry.EkfTelemetryEstimator) as the app's estimator), made once per session under ``base``."""
+    """(run folder, RunSummary) of one real app flight ("rates": wall clock, SET_ATTITUDE_TARGET from the torque law;
+    "torque": vehicle clock, SET_ACTUATOR_CONTROL_TARGET; "ekf": as "rates" with the EKF
+    (estimator.telemetry.EkfTelemetryEstimator) as the app's estimator; "rates_law": as "rates" with the rates-level
+    law), made once per session under ``base``."""
     if variant not in _CACHE:
-        cfg = CONFIG_TORQUE if variant == "torque" else CONFIG
+        cfg = {"torque": CONFIG_TORQUE, "rates_law": CONFIG_RATES_LAW}.get(variant, CONFIG)
         est = "ekf" if variant == "ekf" else None
         summary = asyncio.run(asyncio.wait_for(_fly(base, cfg, est), 60.0))
         assert summary.outcome == "completed", summary
@@ -168,4 +180,4 @@ def app_run(base: Path, variant: str = "rates") -> tuple[Path, Any]:
     return _CACHE[variant]
 
 
-__all__ = ["CONFIG", "CONFIG_TORQUE", "app_run", "np", "sim_run"]
+__all__ = ["CONFIG", "CONFIG_RATES_LAW", "CONFIG_TORQUE", "app_run", "np", "sim_run"]

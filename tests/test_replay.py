@@ -234,6 +234,31 @@ def test_an_app_flight_with_the_ekf_in_the_loop_is_reproduced_with_the_ekf(tmp_p
     assert sum(not s.identical for s in noisy.steps if s.phase == "servo") > 0.5 * len(servo)
 
 
+def test_a_flight_of_the_rates_law_is_reproduced_and_its_gains_replayed(tmp_path_factory):
+    """The rates-level law (app.law = "rates", with its integral action, the hold's height integral and the hand-over
+    blend): the record names its class, every setpoint is reproduced, a [rates_gains] override changes the servo
+    setpoints only, and the torque law's lead time changes none (the law and the hold give their own rates)."""
+    folder, summary = app_run(tmp_path_factory.mktemp("rates_law"), "rates_law")
+    run = load_run(folder)
+    flown = run.config["flown"]
+    assert flown["controller"]["class"] == "offboard.core.rates_law.RatesController"
+    assert flown["controller"]["gains"]["ki_image"] == 0.1 and flown["settings"]["law"] == "rates"
+    res = replay(run)
+    assert len(res.steps) == summary.setpoints_sent > 200
+    bad = [s for s in res.steps if not s.identical]
+    assert not bad, f"{len(bad)} setpoints differ, first: {bad[0]}"
+    servo = [s for s in res.steps if s.phase == "servo"]
+    assert sum(s.status == "servo" for s in servo) > 0.9 * len(servo)
+    assert max(s.delta1_norm for s in servo) > 0.01 and np.isfinite([s.lyapunov for s in servo]).all()
+    by = replay(run, [parse_assignment("rates_gains.ki_speed=0.5")]).diff_summary()["by_phase"]
+    assert by["takeoff"]["identical"] == by["takeoff"]["steps"] and by["idle"]["identical"] == by["idle"]["steps"]
+    assert by["servo"]["identical"] < 0.1 * by["servo"]["steps"]
+    lead = replay(run, [{"app": {"rate_lead_time": [0.06, 0.06, 0.2]}}])
+    assert all(s.identical for s in lead.steps)
+    with pytest.raises(ConfigError, match="ki_speed"):
+        replay(run, [parse_assignment("rates_gains.ki_speed=2.5")])  # beyond the forward channel's bound
+
+
 def test_a_lockstep_flight_against_the_built_in_sim_is_reproduced(tmp_path_factory, tmp_path, capsys):
     from offboard.cli.analysis import main
     from tests.flight_records import sim_run

@@ -26,7 +26,7 @@ from offboard.core.takeoff import HoldGains
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
-IBVS_CONTROLLER = "offboard.core.control.IbvsController"
+CONTROLLER_CLASSES = ("offboard.core.control.IbvsController", "offboard.core.rates_law.RatesController")
 ESTIMATOR_KINDS = ("telemetry", "ekf")
 
 D = TypeVar("D", bound="DataclassInstance")
@@ -44,7 +44,7 @@ class Flown:
 
     settings: Mapping[str, Any] | None = None  # the AppSettings fields, including what was set in code
     scenario_tables: Mapping[str, Any] | None = None  # the scenario's TOML tables
-    controller: Mapping[str, Any] | None = None  # the parameters of an IbvsController (another class: None)
+    controller: Mapping[str, Any] | None = None  # an IbvsController's or RatesController's (another class: None)
     estimator_kind: str | None = None  # "telemetry" or "ekf"
     estimator_config: Mapping[str, Any] | None = None  # the EKF's config (EstimatorConfig fields)
 
@@ -60,7 +60,7 @@ class Flown:
         return cls(
             settings=_table(flown, "settings"),
             scenario_tables=None if scenario is None else _table(scenario, "tables"),
-            controller=controller if controller is not None and controller.get("class") == IBVS_CONTROLLER else None,
+            controller=controller if controller is not None and controller.get("class") in CONTROLLER_CLASSES else None,
             estimator_kind=kind,
             estimator_config=_table(estimator, "config") if kind == "ekf" else None,
         )

@@ -464,7 +464,7 @@ def replay(
     intake = _Intake(settings, _estimator(kind, cfg, flown))
     if controller is None:
         from_tables = base is not None or touches(overrides, SCENARIO_CONTROL_TABLES)
-        controller = build_controller(cfg, flown.controller, from_tables=from_tables)
+        controller = build_controller(cfg, flown.controller, law=settings.controller_law, from_tables=from_tables)
     control = _ControlReplay(run, settings, intake, controller, recorded_hover)
     for event in _reporting(control_events(run), progress):
         control(event)

@@ -18,7 +18,7 @@ from offboard.core.step import Controller
 log = logging.getLogger(__name__)
 
 SCENARIO_TABLES = (
-    "scenario", "vehicle", "target", "setpoint", "gains", "initial", "perturbations", "sensing", "sim",
+    "scenario", "vehicle", "target", "setpoint", "gains", "rates_gains", "initial", "perturbations", "sensing", "sim",
     "camera", "stripes", "sensors", "estimator", "sim_vehicle", "params",
 )  # fmt: skip
 _NOT_FLOWN = ("config_data", "config_sources", "records_dir", "run_name", "status", "status_interval", "handle_signals")
@@ -30,8 +30,8 @@ def _class_name(obj: object) -> str:
 
 
 def describe_controller(controller: Controller) -> dict[str, Any]:
-    """The controller's class and parameters (for ``IbvsController``: gains, target, model, feature_timeout,
-    hold gains), as far as the object has them."""
+    """The controller's class and parameters (for ``IbvsController`` and ``RatesController``: gains, target,
+    model, feature_timeout, hold gains), as far as the object has them."""
     out: dict[str, Any] = {"class": _class_name(controller)}
     for name in ("gains", "target", "model", "feature_timeout", "hold"):
         if hasattr(controller, name):

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from offboard.app.link import MAV_COMP_ID_ONBOARD_COMPUTER, message_id, parse_endpoint
-from offboard.core.config import Fields, load_toml, resolve_config
+from offboard.core.config import ConfigError, Fields, load_toml, resolve_config
 from offboard.core.mission import MissionConfig
 from offboard.core.setpoints import SetpointConfig, setpoint_config_from_fields
 from offboard.core.takeoff import HoldGains
@@ -26,6 +26,7 @@ DEFAULT_STREAMS: dict[str, float] = {
     "ATTITUDE": 0.0,  # stopped on our link: ATTITUDE_QUATERNION carries the same
 }
 CLOCKS = ("wall", "vehicle", "lockstep")  # offboard.app.clock: what paces the control loop and the mission
+LAWS = ("auto", "rates", "torque")  # [app] law: the servo controller the composition root builds (offboard.cli.fly)
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,8 @@ class AppSettings:
     clock: str = "wall"  # "wall", "vehicle" or "lockstep"
     inertia: np.ndarray = field(default_factory=lambda: np.diag([0.4, 0.4, 0.6]))  # for the take-off hold
     hold_gains: HoldGains = field(default_factory=HoldGains)
+    law: str = "auto"  # "rates" (rates_law.RatesController), "torque" (control.IbvsController), "auto": the output's
+    handover_time: float = 0.0  # s: the law's rates blended in from the hold's at servo start (offboard.core.step)
     controller_error_limit: float = 0.5  # s of consecutive controller failures before a failsafe
     records_dir: Path | None = Path("runs")  # run folders are created here; None: no records
     run_name: str | None = None
@@ -89,6 +92,20 @@ class AppSettings:
             raise ValueError(f"clock must be 'wall', 'vehicle' or 'lockstep', not {self.clock!r}")
         if not self.control_rate_hz > 0:
             raise ValueError("control_rate_hz must be > 0")
+        if self.law not in LAWS:
+            raise ConfigError(f"app.law = {self.law!r}: must be one of {', '.join(LAWS)}")
+        if self.law == "rates" and self.setpoints.mode != "rates":
+            raise ConfigError(f"app.law = 'rates' with output {self.setpoints.mode!r}: the rates-level law gives body "
+                              "rates, which only output 'rates' (SET_ATTITUDE_TARGET) takes")
+        if not self.handover_time >= 0.0:
+            raise ConfigError(f"app.handover_time = {self.handover_time!r}: must be >= 0 s")
+
+    @property
+    def controller_law(self) -> str:
+        """The servo law to fly: ``law``, or for ``"auto"`` the one the output takes (body rates: the rates law)."""
+        if self.law != "auto":
+            return self.law
+        return "rates" if self.setpoints.mode == "rates" else "torque"
 
     @classmethod
     def from_config(cls, data: Mapping[str, Any], source: str = "", **overrides: Any) -> AppSettings:
@@ -114,6 +131,10 @@ class AppSettings:
         app = root.section("app", {})
         failsafe = root.section("failsafe", {})
         sp = setpoint_config_from_fields(app, mass=mass, gravity=gravity)
+        law = app.str("law", "auto", choices=LAWS)
+        if law == "rates" and sp.mode != "rates":
+            raise app.error("law", law, f"the rates-level law needs output = 'rates', not {sp.mode!r}")
+        hold_gains = _hold_gains(app.section("hold", {}))
         streams_f = app.section("streams", {})
         streams = dict(DEFAULT_STREAMS)
         raw_streams = data.get("app", {}).get("streams", {}) if isinstance(data.get("app"), Mapping) else {}
@@ -159,6 +180,9 @@ class AppSettings:
             control_rate_hz=app.float("control_rate_hz", 250.0, gt=0.0, le=2000.0),
             clock=app.str("clock", "wall", choices=CLOCKS),
             inertia=inertia,
+            hold_gains=hold_gains,
+            law=law,
+            handover_time=app.float("handover_time", 0.0, ge=0.0, le=10.0),
             controller_error_limit=failsafe.float("controller_error_limit", 0.5, gt=0.0),
             records_dir=Path(records) if records else None,
             status=app.bool("status", True),
@@ -172,6 +196,26 @@ class AppSettings:
         failsafe.done()
         values.update(overrides)
         return cls(**values)
+
+
+def _hold_gains(f: Fields) -> HoldGains:
+    """``[app.hold]``: the take-off/hold law's gains (``offboard.core.takeoff.HoldGains``; absent keys: its defaults).
+    ``k_rate`` is not read: the app's step sets it to ``1 / rate_lead_time`` (``offboard.core.step``)."""
+    d = HoldGains()
+    values = {
+        "kp": f.float("kp", d.kp, gt=0.0),
+        "kd": f.float("kd", d.kd, gt=0.0),
+        "k_att": f.float("k_att", d.k_att, gt=0.0),
+        "max_error": f.float("max_error", d.max_error, gt=0.0),
+        "max_accel": f.float("max_accel", d.max_accel, gt=0.0),
+        "max_tilt": f.float("max_tilt", d.max_tilt, gt=0.0, lt=1.5),
+        "max_integral": f.float("max_integral", d.max_integral, gt=0.0),
+    }
+    ki = f.float("ki", d.ki, ge=0.0)
+    if ki >= values["kp"] * values["kd"]:
+        raise f.error("ki", ki, f"must be < kp kd = {values['kp'] * values['kd']:g} (the vertical PID's Routh bound)")
+    f.done()
+    return HoldGains(**values, ki=ki)
 
 
 def _exposure_latency(data: Mapping[str, Any], src: str) -> float:

@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from offboard.app.settings import AppSettings
     from offboard.app.timesync import TimesyncSource
     from offboard.core.control import IbvsController
+    from offboard.core.rates_law import RatesController
     from offboard.core.vision import LineExtractor
 
 HOST = "127.0.0.1"
@@ -244,7 +245,13 @@ def app_settings(sc: Scenario, connect: str, mode: str, clock: str, duration: fl
     return dataclasses.replace(settings, setpoints=setpoints, mission=mission, link=link)
 
 
-def _controller(sc: Scenario) -> IbvsController:
+def _controller(sc: Scenario, settings: AppSettings) -> IbvsController | RatesController:
+    """The servo law ``settings.controller_law`` names (``[app] law``): the rates-level law with the scenario's
+    ``[rates_gains]``, or the torque law with its ``[gains]``."""
+    if settings.controller_law == "rates":
+        from offboard.core.rates_law import RatesController, rates_gains
+
+        return RatesController(rates_gains(sc), sc.control_target(), sc.model())
     from offboard.core.control import IbvsController
 
     return IbvsController(sc.gains, sc.control_target(), sc.model())
@@ -296,7 +303,7 @@ def fly(scenario: str, *, mode: str = "rates", estimator: str = "ekf", lockstep:
             f"; sim on CPU {sorted(os.sched_getaffinity(sim.proc.pid))}, app on CPU {sorted(os.sched_getaffinity(0))}"
         print(f"simulator up: API link on udp {port}, GCS on udp {sim.gcs_port}, "
               f"camera on tcp {sim.info['ports']['camera']}{pinned}")
-        summary = run_event_loop(run_app(settings, controller=_controller(sc),
+        summary = run_event_loop(run_app(settings, controller=_controller(sc, settings),
                                       feature_source=pixel_feature_source(sc, sim.info["ports"]["camera"]),
                                       estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)
@@ -332,7 +339,7 @@ def run(connect: str, camera: str, scenario: str, *, mode: str = "rates", estima
             features = extract_in_thread(videocapture_frames(camera, realtime=True), extractor_function(extractor))
         else:
             features = live_feature_source(sc, camera, camera_latency)
-    summary = run_event_loop(run_app(settings, controller=_controller(sc), feature_source=features,
+    summary = run_event_loop(run_app(settings, controller=_controller(sc, settings), feature_source=features,
                                   estimator=make_estimator(estimator, sc)))
     return _finish(summary, sc)
 
