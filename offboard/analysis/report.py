@@ -17,7 +17,8 @@ Definitions (time is the vehicle's clock, from the message stamps):
 - position errors against the goal line ``xi* + s u``: lateral ``(xi - xi*) . (e3 x u)`` and height
   ``z - z*``; forward speed ``v . u`` against ``v_d``; the convergence time of the position is the time
   after which both stay within ``position_tolerance`` (0.1 m);
-- steady state: the last third of the servo window (means = offsets; RMS = tracking errors);
+- steady state: the last third of the servo window (means = offsets; RMS = tracking errors), with the largest tilt
+  (body z from the world down) and the roll rate's statistics from ATTITUDE_QUATERNION;
 - setpoint rate: setpoints on the wire per second of wall time while streaming, and the gaps between them;
 - latency: wall time from the first telemetry packet carrying a vehicle time ``t`` to the setpoint stamped
   ``t`` (the app's own state-to-setpoint delay, as seen at its link edge).
@@ -59,6 +60,7 @@ class FlightSeries:
     t_att: np.ndarray  # ATTITUDE_QUATERNION stamps
     euler: np.ndarray  # (n, 3) roll, pitch, yaw, rad
     quat: np.ndarray  # (n, 4)
+    omega: np.ndarray  # (n, 3) body rates (rollspeed, pitchspeed, yawspeed), rad/s, at t_att
     t_feat: np.ndarray  # frame stamps of usable features
     delta1: np.ndarray  # |delta1| at those frames (nan without a goal)
     lines: np.ndarray  # line count per frame (all frames)
@@ -86,7 +88,7 @@ def flight_series(
     """The series of ``run``; ``base`` (a scenario) is merged under the recorded config, ``overrides`` over it."""
     veh = vehicle_ids(run.records)
     pos_t, pos, vel = [], [], []
-    att_t, quat = [], []
+    att_t, quat, rates = [], [], []
     sp_t, sp_w, sp = [], [], []
     pairs_w, pairs_v = [], []
     modes: list[tuple[float, str, bool]] = []
@@ -105,6 +107,7 @@ def flight_series(
                 if all(map(math.isfinite, q)) and 0.5 < math.sqrt(sum(x * x for x in q)) < 1.5:
                     att_t.append(ms_to_s(m.time_boot_ms))
                     quat.append(q)
+                    rates.append((m.rollspeed, m.pitchspeed, m.yawspeed))
                     pairs_w.append(r.t)
                     pairs_v.append(ms_to_s(m.time_boot_ms))
             elif typ == "HEARTBEAT" and m.type not in GCS_OR_COMPANION_TYPES:
@@ -173,6 +176,7 @@ def flight_series(
         t_att=att_t_a,
         euler=euler,
         quat=quat_a,
+        omega=np.asarray(rates, dtype=float).reshape(-1, 3),
         t_feat=np.asarray(t_feat),
         delta1=np.asarray(d1),
         lines=np.asarray(lines),
@@ -187,6 +191,13 @@ def flight_series(
         goal=goal,
         control={k: np.asarray(v) for k, v in ctl_cols.items()},
     )
+
+
+def tilt_angles(quat: np.ndarray) -> np.ndarray:
+    """The angle between the body z axis and the world down of each attitude ``(w, x, y, z)``, rad:
+    ``acos(R_33) = acos(1 - 2 (x^2 + y^2))`` for a unit quaternion (normalised here)."""
+    q = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    return np.arccos(np.clip(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1.0, 1.0))
 
 
 def tracking_errors(s: FlightSeries) -> dict[str, np.ndarray]:
@@ -331,6 +342,8 @@ def flight_report(
             if att.any():
                 steady["roll_mean_deg"] = float(np.degrees(np.mean(s.euler[att, 0])))
                 steady["pitch_mean_deg"] = float(np.degrees(np.mean(s.euler[att, 1])))
+                steady["tilt_max_deg"] = float(np.degrees(np.max(tilt_angles(s.quat[att]))))
+                steady["roll_rate"] = _stats(s.omega[att, 0])
             fsel = (s.t_feat >= t_ss) & (s.t_feat <= t1) & np.isfinite(s.delta1)
             steady["delta1"] = _stats(s.delta1[fsel])
             servo["steady_state"] = steady
@@ -417,6 +430,8 @@ def format_report(rep: Mapping[str, Any]) -> str:
                        f"(RMS speed error {_fmt(spd.get('rms'), '.4f')})")  # fmt: skip
             if "pitch_mean_deg" in ss:
                 out.append(f"    roll {ss['roll_mean_deg']:+.3f} deg, pitch {ss['pitch_mean_deg']:+.3f} deg, "
+                           f"tilt max {ss['tilt_max_deg']:.2f} deg, roll rate RMS "
+                           f"{_fmt(ss['roll_rate'].get('rms'), '.4f', ' rad/s')}, "
                            f"|delta1| RMS {_fmt(ss['delta1'].get('rms'), '.4f')}")  # fmt: skip
     sp = rep.get("setpoints")
     if sp:
