@@ -415,7 +415,7 @@ def main() -> int:
         features = pixel_feature_source(sc, sim.info["ports"]["camera"])
         from offboard.app.app import run_app, run_event_loop
 
-        coro = run_app(settings, controller=_controller(sc), feature_source=features, estimator=estimator)
+        coro = run_app(settings, controller=_controller(sc, settings), feature_source=features, estimator=estimator)
         t0 = time.perf_counter()
         cpu0 = time.thread_time()
         app_cpu0, sim_cpu0 = time.process_time(), process_cpu_s(sim.proc.pid)

@@ -104,7 +104,7 @@ CONFIG_RATES_LAW: dict[str, Any] = copy.deepcopy(CONFIG)
 CONFIG_RATES_LAW["app"].update({"law": "rates", "handover_time": 0.5, "hold": {"ki": 0.4}})
 CONFIG_RATES_LAW["rates_gains"] = {
     "k1": 0.4, "k2": 3.0, "k3": 2.0, "l2": 1.0, "l3": 1.0, "c1": 1.0, "lambda_min": 0.01, "lambda_max": 2.5,
-    "ki_image": 0.1, "ki_speed": 0.2, "integral_force_max": 1.5,
+    "ki_image": 0.02, "ki_speed": 0.2, "integral_force_max": 1.5, "integral_band": 0.05,
 }  # fmt: skip
 
 _CACHE: dict[str, Any] = {}

@@ -40,7 +40,7 @@ def fly_once(folder: Path, lead: int, scenario: str = "paper_ideal_pixels"):
     settings = dataclasses.replace(settings, mission=dataclasses.replace(settings.mission, on_stop="loiter"))
     assert settings.frame_latency == sc.raw["camera"].get("exposure_latency_s", 0.0)
     with sim:
-        summary = asyncio.run(run_app(settings, controller=_controller(sc),
+        summary = asyncio.run(run_app(settings, controller=_controller(sc, settings),
                                       feature_source=pixel_feature_source(sc, sim.info["ports"]["camera"]),
                                       estimator=make_estimator("ekf", sc)))
     log = (folder / "sim.log").read_text()

@@ -129,8 +129,8 @@ def test_flying_a_real_vehicle_loads_nothing_of_the_simulator():
         "import offboard.cli.fly as fly, offboard.app.app\n"
         "from offboard.core.scenario import load_scenario\n"
         "sc = load_scenario('paper_ideal_pixels')\n"
-        "fly._extractor(sc); fly._controller(sc); fly.make_estimator('ekf', sc)\n"
-        "fly.app_settings(sc, 'udpin:127.0.0.1:14540', 'rates', 'wall', None, Path('runs'))\n"
+        "settings = fly.app_settings(sc, 'udpin:127.0.0.1:14540', 'rates', 'wall', None, Path('runs'))\n"
+        "fly._extractor(sc); fly._controller(sc, settings); fly.make_estimator('ekf', sc)\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] == 'sim_bridge'))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)

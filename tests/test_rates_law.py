@@ -348,7 +348,7 @@ def test_integral_channel_polynomials_match_the_eigenvalues(scenario: Scenario, 
     assert eig.size == roots.size == 15
     for z in roots:  # each root of the channels is an eigenvalue (to the finite differences' accuracy)
         assert np.min(np.abs(eig - z)) < 1e-4 * max(1.0, abs(z)), f"{z} not among {np.sort_complex(eig)}"
-    assert eig.real.max() < -0.05
+    assert eig.real.max() < -0.01  # the slowest: the image integral's, about -ki_image
 
 
 def _fly_with_thrust_error(sc: Scenario, gains: RatesGains, scale: float, duration: float) -> tuple[float, float]:
@@ -377,15 +377,17 @@ def _fly_with_thrust_error(sc: Scenario, gains: RatesGains, scale: float, durati
     return float(np.max(np.abs(heights))), float(np.max(np.abs(laterals)))
 
 
-def test_integral_action_takes_up_a_hover_throttle_error(scenario: Scenario, gains: RatesGains) -> None:
-    """ArduCopter SITL hovers at 0.365 and reports 0.39: the thrust flown is 0.39/0.365 of the law's. Without
-    integral action the height settles off the goal (the law's model force balances the image error); with it,
-    started at the hand-over, height and lateral stay within 5 cm over the last 20 s of 60 s."""
+def test_integral_action_takes_up_a_hover_throttle_error(scenario: Scenario) -> None:
+    """ArduCopter SITL hovers at 0.365 and reports 0.39: the thrust flown is 0.39/0.365 of the law's. With the gains
+    the app flies (configs/paper_ideal_pixels_ardupilot_like.toml [rates_gains]) but no integral action the height
+    settles off the goal (the law's model force balances an image error); with it, started at the hand-over,
+    height and lateral stay within 5 cm over the last 20 s of 60 s from the paper's start pose."""
     scale = 0.39 / 0.365
-    off, _ = _fly_with_thrust_error(scenario, gains, scale, 60.0)
-    assert off > 0.5
-    with_integral = RatesGains.from_fields(Fields(_table(**INTEGRAL), "rates_gains"), 0.6)
-    height, lateral = _fly_with_thrust_error(scenario, with_integral, scale, 60.0)
+    gains = rates_gains(load_scenario("paper_ideal_pixels_ardupilot_like"))
+    assert gains.integrating
+    off, _ = _fly_with_thrust_error(scenario, dataclasses.replace(gains, ki_image=0.0, ki_speed=0.0), scale, 60.0)
+    assert off > 0.2
+    height, lateral = _fly_with_thrust_error(scenario, gains, scale, 60.0)
     assert height <= 0.05 and lateral <= 0.05, (height, lateral)
 
 

@@ -242,7 +242,7 @@ def test_a_flight_of_the_rates_law_is_reproduced_and_its_gains_replayed(tmp_path
     run = load_run(folder)
     flown = run.config["flown"]
     assert flown["controller"]["class"] == "offboard.core.rates_law.RatesController"
-    assert flown["controller"]["gains"]["ki_image"] == 0.1 and flown["settings"]["law"] == "rates"
+    assert flown["controller"]["gains"]["ki_image"] == 0.02 and flown["settings"]["law"] == "rates"
     res = replay(run)
     assert len(res.steps) == summary.setpoints_sent > 200
     bad = [s for s in res.steps if not s.identical]
