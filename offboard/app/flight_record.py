@@ -27,8 +27,8 @@ def _class_name(obj: object) -> str:
 
 
 def describe_controller(controller: Controller) -> dict[str, Any]:
-    """The controller's class and parameters (for ``IbvsController``: gains, target, model, feature_timeout,
-    hold gains), as far as the object has them."""
+    """The controller's class and parameters (for ``IbvsController`` and ``RatesController``: gains, target,
+    model, feature_timeout, hold gains), as far as the object has them."""
     out: dict[str, Any] = {"class": _class_name(controller)}
     for name in ("gains", "target", "model", "feature_timeout", "hold"):
         if hasattr(controller, name):
