@@ -725,7 +725,7 @@ class SimServer:
         if sensors is not None and not sensors.idle(t):  # (idle: nothing to sample or deliver at t)
             st = v.state
             v_ned = np.array(_velocity_ned(st)) if sensors.velocity_due(t) else None
-            for sample in sensors.step(t, v.reported_quaternion, st.omega, v_ned, v.specific_force):
+            for sample in sensors.step(t, st.quaternion, st.omega, v_ned, v.specific_force):
                 self._meas[sample.kind] = sample  # latest delivered sample of each kind
         self._publish()
 
@@ -981,7 +981,7 @@ class SimServer:
         pos = s.position.tolist()
         if self.sensors is None:
             imu = v.imu()
-            q = v.reported_quaternion.tolist()  # the vehicle's attitude estimate (the truth, unless biased)
+            q = s.quaternion.tolist()
             r = _rot(q)
             t = self.t_us
             out = _StateSample(
