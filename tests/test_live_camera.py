@@ -108,7 +108,8 @@ def test_run_flies_from_a_live_mjpeg_camera_stamped_by_timesync(tmp_path):
     with sim, MjpegRelay(sim.info["ports"]["camera"]) as relay:
         res = subprocess.run(
             [sys.executable, "-m", "offboard.cli", "run", "--connect", f"udpin:{HOST}:{port}",
-             "--camera", relay.url, "--scenario", "paper_ideal_pixels", "--duration", str(SERVO), "--out", str(out)],
+             "--camera", relay.url, "--scenario", "paper_ideal_pixels", "--duration", str(SERVO), "--out", str(out),
+             "--mode", "torque"],  # the torque law, as the in-process reference below flies
             capture_output=True, text=True, timeout=240,
         )  # fmt: skip
     assert res.returncode == 0, res.stdout + res.stderr
@@ -136,6 +137,7 @@ def test_run_flies_from_a_live_mjpeg_camera_stamped_by_timesync(tmp_path):
         assert i >= 0, f"frame stamped {t:.4f} s before the first frame served ({served[0]:.4f} s)"
         delays.append(t - served[i])
     delays = np.array(delays)
-    # stamp = arrival on the TIMESYNC clock: after the true time, by the render -> HTTP -> decode path
-    assert np.median(delays) == pytest.approx(0.01, abs=0.01)
-    assert np.percentile(delays, 95) < 0.03
+    # stamp = arrival on the TIMESYNC clock: after the true time, by the render -> JPEG -> HTTP -> decode path
+    # (the renderer's one per-pixel ray cast takes 5-7 ms CPU a frame, docs/sim.md, of the 0-30 ms allowed)
+    assert np.median(delays) == pytest.approx(0.015, abs=0.015)
+    assert np.percentile(delays, 95) < 0.045

@@ -336,6 +336,6 @@ def test_a_signed_offboard_fly_completes_and_its_key_is_nowhere_in_the_run_folde
     (run_dir,) = [p for p in out.iterdir() if p.is_dir()]
     same = replay(load_run(run_dir)).diff_summary()
     assert same["setpoints_recorded"] > 200 and same["identical"] == same["setpoints_recorded"]
-    changed = replay(load_run(run_dir), [parse_assignment("gains.k1=0.3")]).diff_summary()["by_phase"]
+    changed = replay(load_run(run_dir), [parse_assignment("rates_gains.k1=0.5")]).diff_summary()["by_phase"]
     assert changed["servo"]["identical"] < 0.05 * changed["servo"]["steps"]
     assert changed["takeoff"]["identical"] == changed["takeoff"]["steps"]
