@@ -7,6 +7,7 @@ asserted (the 5 cm criteria of issue 14 wait for the rates-level law)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -27,10 +28,10 @@ from offboard.core.features import FeaturesLost, exact_features
 from offboard.core.frame_wire import HEADER
 from offboard.core.geometry import quat_to_rot
 from offboard.core.scenario import load_scenario
+from offboard.core.scene import StripeConfig
 from offboard.core.vision import ExtractorConfig, LineExtractor
 from sim_bridge.camera_stream import parse_header
 from sim_bridge.pose_camera import Home, Message, PoseTracker, StampedPose
-from sim_bridge.renderer import StripeConfig
 from tests.sitl import (
     AP_SERIAL1,
     AP_SERIAL2,
@@ -150,7 +151,8 @@ def extractor() -> LineExtractor:
     sc = load_scenario(SCENARIO)
     camera = CameraConfig.from_fields(Fields(sc.raw["camera"], "camera"))
     stripes = StripeConfig.from_fields(Fields(sc.raw["stripes"], "stripes"))
-    return LineExtractor(camera, ExtractorConfig.for_target(camera, stripes, len(sc.lines), tracking=False))
+    return LineExtractor(camera, dataclasses.replace(ExtractorConfig.for_target(camera, stripes, len(sc.lines)),
+                                                     tracking=False))
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
