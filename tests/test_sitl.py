@@ -278,6 +278,7 @@ def link_state(gcs: mavutil.mavfile, seconds: float) -> tuple[int | None, bool |
 def start_app(ns: Namespace, out: Path, camera_port: int, duration: float, connect: str = PX4_API) -> Proc:
     return ns.start("app", offboard_cmd("run", "--connect", connect, "--camera", f"sim:{camera_port}",
                                         "--mode", "rates", "--scenario", str(flight_scenario(ns)),
+                                        "--config", str(Path(__file__).with_name("sitl_link.toml")),
                                         "--duration", str(duration), "--out", str(out)), env=offboard_env())
 
 
