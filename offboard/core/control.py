@@ -12,6 +12,7 @@ beside the code. The thrust direction is ``F = E3`` (body z, X4), the secondary 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Protocol
 
@@ -103,14 +104,25 @@ def lemma_3_3_violation(gains: Gains) -> str | None:
     """
     if gains.k2 <= gains.lambda_max:
         return f"k2 = {gains.k2} must exceed lambda_max = {gains.lambda_max} (27)"
-    for lam in (gains.lambda_min, gains.lambda_max):
-        eig = float(np.linalg.eigvalsh(sigma_block(gains, lam)).min())
+    bad = indefinite_end(lambda lam: sigma_block(gains, lam), gains.lambda_min, gains.lambda_max)
+    if bad is None:
+        return None
+    lam, eig = bad
+    return (
+        f"Sigma of Lemma 3.3 is not positive definite at lambda(Q) = {lam}: smallest eigenvalue "
+        f"{eig:.4g} with k1={gains.k1}, k2={gains.k2}, k3={gains.k3}, k4={gains.k4} "
+        "(raise k3/k4 or lower k1, see docs/paper-notes.md note 5)"
+    )
+
+
+def indefinite_end(block: Callable[[float], np.ndarray], lam_min: float, lam_max: float) -> tuple[float, float] | None:
+    """``(lam, smallest eigenvalue)`` at the first end of ``[lam_min, lam_max]`` where the symmetric ``block(lam)``
+    is not positive definite, or None. For a block affine in ``lam`` the set where it is positive definite is an
+    interval, so checking both ends is exact (note 5)."""
+    for lam in (lam_min, lam_max):
+        eig = float(np.linalg.eigvalsh(block(lam)).min())
         if eig <= 0.0:
-            return (
-                f"Sigma of Lemma 3.3 is not positive definite at lambda(Q) = {lam}: smallest eigenvalue "
-                f"{eig:.4g} with k1={gains.k1}, k2={gains.k2}, k3={gains.k3}, k4={gains.k4} "
-                "(raise k3/k4 or lower k1, see docs/paper-notes.md note 5)"
-            )
+            return lam, eig
     return None
 
 

@@ -36,6 +36,7 @@ from offboard.core.control import (
     ModelParams,
     StateInput,
     Y,
+    indefinite_end,
     thrust_force,
     thrust_vector_errors,
 )
@@ -134,14 +135,14 @@ def rates_lyapunov_violation(gains: RatesGains) -> str | None:
     """
     if gains.k2 <= gains.lambda_max:
         return f"k2 = {gains.k2} must exceed lambda_max = {gains.lambda_max} (27)"
-    for lam in (gains.lambda_min, gains.lambda_max):
-        eig = float(np.linalg.eigvalsh(sigma3_block(gains, lam)).min())
-        if eig <= 0.0:
-            return (
-                f"Sigma_3 is not positive definite at lambda(Q) = {lam}: smallest eigenvalue {eig:.4g} with "
-                f"k1={gains.k1}, k2={gains.k2}, k3={gains.k3} (raise k3 or lower k1, docs/paper-notes.md note 12)"
-            )
-    return None
+    bad = indefinite_end(lambda lam: sigma3_block(gains, lam), gains.lambda_min, gains.lambda_max)
+    if bad is None:
+        return None
+    lam, eig = bad
+    return (
+        f"Sigma_3 is not positive definite at lambda(Q) = {lam}: smallest eigenvalue {eig:.4g} with "
+        f"k1={gains.k1}, k2={gains.k2}, k3={gains.k3} (raise k3 or lower k1, docs/paper-notes.md note 12)"
+    )
 
 
 def rate_loop_margin(gains: RatesGains, lam: float, mass: float) -> float:
