@@ -77,7 +77,13 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.core.events import BY_NAME, EVENT_CRC_EXTRA, MSG_ID_EVENT, EventDef, event_payload, navigation_mode
-from offboard.core.keys import KEY_BYTES, accept_unsigned_ok, check_keeping_window, is_signed_packet, setup_signing
+from offboard.core.keys import (
+    KEY_BYTES,
+    accept_unsigned_ok,
+    bad_data_reason,
+    check_keeping_window,
+    setup_signing,
+)
 from sim_bridge.camera_stream import CameraServer, FrameSource
 from sim_bridge.clock import LockstepGate, RealTimePacer, SimClock
 from sim_bridge.sensors import SensorConfig, SensorSuite
@@ -233,17 +239,6 @@ def _in_use(proto: str, port: int, what: str) -> str:
             "choose free ports with --ports or [sim_link]")
 
 
-def _bad_data_reason(reason: str, data: bytes | bytearray) -> str:
-    """The counter of a pymavlink BAD_DATA ``reason`` about packet ``data`` (docs/sim.md, Bad input)."""
-    if reason == "Bad prefix":
-        return "bad_prefix"
-    if "CRC" in reason:
-        return "bad_crc"
-    if "signature" in reason:  # pymavlink says "Invalid signature" of both: the header's flag tells them apart
-        return "bad_sign" if is_signed_packet(data) else "unsigned"
-    return "malformed"  # a length, flags or payload that does not decode
-
-
 class RateLimitedLog:
     """Log lines at most once a second (wall clock) per key; the ones held back are counted in the next line."""
 
@@ -397,7 +392,7 @@ class Link:
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":
-                self.refuse(_bad_data_reason(msg.reason, msg.data), f"{msg.reason} from {addr}")
+                self.refuse(bad_data_reason(msg.reason, msg.data), f"{msg.reason} from {addr}")
                 continue
             if kind.startswith("UNKNOWN_"):  # no definition: its CRC cannot be checked
                 self.refuse("unknown_id", f"{kind} from {addr}")

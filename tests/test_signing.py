@@ -281,7 +281,7 @@ def test_the_app_link_with_a_key_hands_on_only_packets_signed_with_it_and_counts
         return link
 
     link = asyncio.run(main())
-    assert link.stats.dropped == {"unsigned": 2, "bad_signature": 4}
+    assert link.stats.dropped == {"unsigned": 2, "bad_sign": 4}
     assert link.stats.by_type == {"HEARTBEAT": 2, "UNKNOWN_410": 1} and link.stats.signed_rx == 3
 
 

@@ -16,7 +16,7 @@ Encoding and parsing are pymavlink's (``pymavlink.dialects.v20.ardupilotmega``, 
 ``common``) through its public API: ``MAVLink.send`` and the ``<name>_send`` methods on the way out
 (MAVLink 2), ``MAVLink.parse_buffer`` on the way in. So MAVLink 2 signing is pymavlink's too: with a key
 (:meth:`MavLink.sign_with`, ``offboard.core.keys``) the link signs what it sends and hands on only packets
-signed with that key; unsigned ones (``unsigned``) and wrongly signed or replayed ones (``bad_signature``) are
+signed with that key; unsigned ones (``unsigned``) and wrongly signed or replayed ones (``bad_sign``) are
 dropped and counted. Without a key, packets that arrive signed are counted in ``LinkStats.signed_rx``.
 Bytes that do not parse (bad magic, bad CRC, bad signature, truncated
 datagrams) are counted in :class:`LinkStats` (``dropped``, by reason) and skipped; nothing received can raise
@@ -52,7 +52,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.core.keys import check_keeping_window, is_signed_packet, setup_signing
+from offboard.core.keys import bad_data_reason, check_keeping_window, is_signed_packet, setup_signing
 
 log = logging.getLogger(__name__)
 
@@ -176,7 +176,7 @@ class LinkStats:
     tx_errors: int = 0  # sends that the OS refused (peer gone, buffer full ...)
     by_type: dict[str, int] = field(default_factory=dict)
     # what was dropped (not dispatched, not recorded), by reason: "bad_prefix" (bytes that are no packet),
-    # "bad_crc", "bad_signature" (a link with a key: a wrong signature or a replayed / too old timestamp),
+    # "bad_crc", "bad_sign" (a link with a key: a wrong signature or a replayed / too old timestamp),
     # "unsigned" (a link with a key: no signature), "malformed" (length, flags or payload), "truncated" (a
     # datagram cut inside a packet), "parser_error", "other_system" (a valid packet, but not from vehicle_sysid)
     dropped: dict[str, int] = field(default_factory=dict)
@@ -395,7 +395,7 @@ class MavLink:
         for msg in msgs:
             name = msg.get_type()
             if name == "BAD_DATA":  # bad magic, length, CRC or signature
-                self._drop(_bad_data_reason(msg.reason, msg.data), len(msg.data))
+                self._drop(bad_data_reason(msg.reason, msg.data), len(msg.data))
                 continue
             if sender(msg)[0] != self.vehicle_sysid:  # another vehicle, a GCS, a stranger: not ours to read
                 self.stats.dropped["other_system"] = self.stats.dropped.get("other_system", 0) + 1
@@ -417,7 +417,7 @@ class MavLink:
             self._drop("unsigned", len(buf))
             return False
         if not self._parser.check_signature(bytearray(buf), *sender(msg)):
-            self._drop("bad_signature", len(buf))
+            self._drop("bad_sign", len(buf))
             return False
         return True
 
@@ -661,17 +661,6 @@ def sender(msg: Message) -> tuple[int, int]:
         v2 = buf[0] == mavlink.PROTOCOL_MARKER_V2
         return int(buf[5] if v2 else buf[3]), int(buf[6] if v2 else buf[4])
     return msg.get_srcSystem(), msg.get_srcComponent()
-
-
-def _bad_data_reason(reason: str, data: bytes | bytearray) -> str:
-    """The ``LinkStats.dropped`` key of a pymavlink BAD_DATA ``reason`` about packet ``data``."""
-    if reason == "Bad prefix":
-        return "bad_prefix"
-    if "CRC" in reason:
-        return "bad_crc"
-    if "signature" in reason:  # pymavlink says "Invalid signature" of both: the header's flag tells them apart
-        return "bad_signature" if is_signed_packet(data) else "unsigned"
-    return "malformed"
 
 
 

@@ -37,6 +37,18 @@ def is_signed_packet(data: bytes | bytearray) -> bool:
     return len(data) > 2 and data[0] == MAVLINK2_MAGIC and bool(data[2] & IFLAG_SIGNED)
 
 
+def bad_data_reason(reason: str, data: bytes | bytearray) -> str:
+    """The counter name of a pymavlink BAD_DATA ``reason`` about packet ``data``, the same on the app's link and the
+    sim's (at most 10 characters: the sim reports its counters as NAMED_VALUE_INT names)."""
+    if reason == "Bad prefix":
+        return "bad_prefix"
+    if "CRC" in reason:
+        return "bad_crc"
+    if "signature" in reason:  # pymavlink says "Invalid signature" of both: the header's flag tells them apart
+        return "bad_sign" if is_signed_packet(data) else "unsigned"
+    return "malformed"  # a length, flags or payload that does not decode
+
+
 class KeyFileError(ValueError):
     """A key file that cannot be used; the message (one line) names the file and why, never the key."""
 
